@@ -1,0 +1,116 @@
+"""The typed values passed between the parts (design.md, "Contracts").
+
+Arrays are copied, shape-checked and made read-only on construction, so a value seen by the
+controller cannot change under it. World ENU / body FLU, SI units; quaternions are (w, x, y, z).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+def frozen_array(value: Any, shape: tuple[int, ...], name: str, *, finite: bool = True) -> FloatArray:
+    """A read-only float64 copy of `value` with the given shape (-1: any length)."""
+    a = np.array(value, dtype=np.float64)
+    if a.ndim != len(shape) or any(s not in (-1, g) for s, g in zip(shape, a.shape)):
+        want = "x".join("N" if s == -1 else str(s) for s in shape)
+        raise ValueError(f"{name}: expected shape {want}, got {'x'.join(map(str, a.shape))}")
+    if finite and not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: non-finite values")
+    a.setflags(write=False)
+    return a
+
+
+def _set(obj: object, name: str, value: Any) -> None:
+    object.__setattr__(obj, name, value)
+
+
+@dataclass(frozen=True, eq=False)
+class VehicleState:
+    """The vehicle as the controller sees it, world ENU, body FLU."""
+
+    t: float
+    pos_enu_m: FloatArray
+    vel_enu_m_s: FloatArray
+    q_enu_flu: FloatArray
+    rates_flu_rad_s: FloatArray = field(default_factory=lambda: np.zeros(3))
+    armed: bool = False
+    mode: str = "UNKNOWN"
+    landed: bool | None = None
+
+    def __post_init__(self) -> None:
+        _set(self, "pos_enu_m", frozen_array(self.pos_enu_m, (3,), "pos_enu_m"))
+        _set(self, "vel_enu_m_s", frozen_array(self.vel_enu_m_s, (3,), "vel_enu_m_s"))
+        q = frozen_array(self.q_enu_flu, (4,), "q_enu_flu")
+        n = float(np.linalg.norm(q))
+        if not 0.9 < n < 1.1:
+            raise ValueError(f"q_enu_flu: not a unit quaternion (norm {n:.3f})")
+        _set(self, "q_enu_flu", frozen_array(q / n, (4,), "q_enu_flu"))
+        _set(self, "rates_flu_rad_s", frozen_array(self.rates_flu_rad_s, (3,), "rates_flu_rad_s"))
+        if not np.isfinite(self.t):
+            raise ValueError("t: non-finite")
+
+
+@dataclass(frozen=True, eq=False)
+class ObstaclePrediction:
+    """Where one obstacle will be at each MPC stage k = 1..N: mean and covariance."""
+
+    obstacle_id: str
+    radius_m: float
+    means_enu_m: FloatArray
+    covs_enu_m2: FloatArray
+
+    def __post_init__(self) -> None:
+        m = frozen_array(self.means_enu_m, (-1, 2), "means_enu_m")
+        c = frozen_array(self.covs_enu_m2, (m.shape[0], 2, 2), "covs_enu_m2")
+        if not (np.isfinite(self.radius_m) and self.radius_m > 0):
+            raise ValueError(f"radius_m: must be positive, got {self.radius_m}")
+        _set(self, "means_enu_m", m)
+        _set(self, "covs_enu_m2", c)
+
+    @property
+    def stages(self) -> int:
+        return int(self.means_enu_m.shape[0])
+
+
+@dataclass(frozen=True, eq=False)
+class Setpoint:
+    """What goes to the autopilot: attitude of the FLU body in ENU and collective thrust."""
+
+    q_enu_flu: FloatArray
+    thrust_n: float
+    thrust_normalized: float
+    rates_flu_rad_s: FloatArray | None = None
+
+    def __post_init__(self) -> None:
+        q = frozen_array(self.q_enu_flu, (4,), "q_enu_flu")
+        _set(self, "q_enu_flu", frozen_array(q / np.linalg.norm(q), (4,), "q_enu_flu"))
+        if not (np.isfinite(self.thrust_n) and np.isfinite(self.thrust_normalized)):
+            raise ValueError("thrust: non-finite")
+        if not 0.0 <= self.thrust_normalized <= 1.0:
+            raise ValueError(f"thrust_normalized: must be in [0, 1], got {self.thrust_normalized}")
+        if self.rates_flu_rad_s is not None:
+            _set(self, "rates_flu_rad_s", frozen_array(self.rates_flu_rad_s, (3,), "rates"))
+
+
+@dataclass(frozen=True, eq=False)
+class Detection:
+    """One obstacle detection (schema smpc.obstacle.detection/1), world ENU."""
+
+    obstacle_id: str
+    stamp: float
+    position_enu_m: FloatArray
+    radius_m: float
+    measurement_cov_m2: FloatArray | None = None
+
+    def __post_init__(self) -> None:
+        _set(self, "position_enu_m", frozen_array(self.position_enu_m, (2,), "position"))
+        if self.measurement_cov_m2 is not None:
+            _set(self, "measurement_cov_m2",
+                 frozen_array(self.measurement_cov_m2, (2, 2), "measurement_covariance"))

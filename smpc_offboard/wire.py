@@ -1,0 +1,242 @@
+"""Zenoh payloads: one JSON object each, with a versioned `schema` and a `stamp`.
+
+Decoding validates everything (design.md, "Wire formats"): anything malformed raises
+WireError with a short `cause`, which the feed counts; nothing invalid reaches the tracker.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .types import Detection
+
+DETECTION = "smpc.obstacle.detection/1"
+TRUTH = "smpc.obstacle.truth/1"
+VEHICLE_STATE = "smpc.vehicle.state/1"
+PLAN = "smpc.vehicle.plan/1"
+TRACKS = "smpc.vehicle.tracks/1"
+ENCODING = "application/json"
+MAX_PAYLOAD_BYTES = 65536
+
+
+class WireError(ValueError):
+    """A payload that does not decode. `cause` is one of CAUSES."""
+
+    CAUSES = (
+        "too_large", "parse", "not_object", "schema", "frame", "shape_kind", "missing_field",
+        "type", "non_finite", "radius", "covariance", "id", "stamp",
+    )
+
+    def __init__(self, cause: str, detail: str) -> None:
+        assert cause in self.CAUSES, cause
+        self.cause = cause
+        super().__init__(f"{cause}: {detail}")
+
+
+def _obj(payload: bytes | str) -> dict[str, Any]:
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise WireError("too_large", f"{len(payload)} bytes")
+    try:
+        obj = json.loads(payload)
+    except (ValueError, UnicodeDecodeError) as e:
+        raise WireError("parse", str(e)[:80]) from None
+    if not isinstance(obj, dict):
+        raise WireError("not_object", type(obj).__name__)
+    return obj
+
+
+def _num(obj: dict[str, Any], key: str) -> float:
+    if key not in obj:
+        raise WireError("missing_field", key)
+    v = obj[key]
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise WireError("type", f"{key} must be a number")
+    if not math.isfinite(v):
+        raise WireError("non_finite", key)
+    return float(v)
+
+
+def _vec(obj: dict[str, Any], key: str, n: int) -> np.ndarray:
+    if key not in obj:
+        raise WireError("missing_field", key)
+    v = obj[key]
+    if not isinstance(v, list) or len(v) != n:
+        raise WireError("type", f"{key} must be an array of {n} numbers")
+    out = []
+    for x in v:
+        if isinstance(x, bool) or not isinstance(x, int | float):
+            raise WireError("type", f"{key} must hold numbers")
+        if not math.isfinite(x):
+            raise WireError("non_finite", key)
+        out.append(float(x))
+    return np.array(out)
+
+
+def _mat2(obj: dict[str, Any], key: str) -> np.ndarray:
+    v = obj[key]
+    if not isinstance(v, list) or len(v) != 2:
+        raise WireError("type", f"{key} must be a 2x2 array")
+    rows = [_vec({"r": r}, "r", 2) for r in v]
+    return np.array(rows)
+
+
+def check_covariance(c: np.ndarray, what: str = "covariance") -> None:
+    """Symmetric positive semi-definite, or WireError('covariance')."""
+    if not np.all(np.isfinite(c)):
+        raise WireError("non_finite", what)
+    scale = max(1.0, float(np.max(np.abs(c))))
+    if abs(c[0, 1] - c[1, 0]) > 1e-9 * scale:
+        raise WireError("covariance", f"{what} not symmetric")
+    if float(np.min(np.linalg.eigvalsh(c))) < -1e-12 * scale:
+        raise WireError("covariance", f"{what} not positive semi-definite")
+
+
+def _schema(obj: dict[str, Any], want: str) -> None:
+    s = obj.get("schema")
+    if s != want:
+        raise WireError("schema", f"expected {want}, got {str(s)[:60]!r}")
+
+
+def _id(obj: dict[str, Any]) -> str:
+    i = obj.get("id")
+    if not isinstance(i, str) or not (0 < len(i) <= 64) or any(c in i for c in "/*$# "):
+        raise WireError("id", f"bad id {str(i)[:40]!r}")
+    return i
+
+
+def encode_detection(d: Detection) -> bytes:
+    msg: dict[str, Any] = {
+        "schema": DETECTION, "id": d.obstacle_id, "stamp": d.stamp, "frame": "world_enu",
+        "shape": "cylinder", "position": [float(x) for x in d.position_enu_m],
+        "radius": float(d.radius_m),
+    }
+    if d.measurement_cov_m2 is not None:
+        msg["measurement_covariance"] = np.asarray(d.measurement_cov_m2).tolist()
+    return json.dumps(msg, separators=(",", ":")).encode()
+
+
+def decode_detection(payload: bytes | str) -> Detection:
+    obj = _obj(payload)
+    _schema(obj, DETECTION)
+    oid = _id(obj)
+    stamp = _num(obj, "stamp")
+    if stamp <= 0:
+        raise WireError("stamp", f"{stamp}")
+    if obj.get("frame") != "world_enu":
+        raise WireError("frame", f"{str(obj.get('frame'))[:40]!r}")
+    if obj.get("shape") != "cylinder":
+        raise WireError("shape_kind", f"{str(obj.get('shape'))[:40]!r}")
+    pos = _vec(obj, "position", 2)
+    radius = _num(obj, "radius")
+    if radius <= 0:
+        raise WireError("radius", f"{radius}")
+    cov = None
+    if obj.get("measurement_covariance") is not None:
+        cov = _mat2(obj, "measurement_covariance")
+        check_covariance(cov, "measurement_covariance")
+    return Detection(oid, stamp, pos, radius, cov)
+
+
+@dataclass(frozen=True)
+class Truth:
+    obstacle_id: str
+    stamp: float
+    position_enu_m: tuple[float, float]
+    radius_m: float
+    velocity_enu_m_s: tuple[float, float]
+
+
+def encode_truth(t: Truth) -> bytes:
+    return json.dumps({
+        "schema": TRUTH, "id": t.obstacle_id, "stamp": t.stamp,
+        "position": list(t.position_enu_m), "radius": t.radius_m,
+        "velocity": list(t.velocity_enu_m_s),
+    }, separators=(",", ":")).encode()
+
+
+def decode_truth(payload: bytes | str) -> Truth:
+    obj = _obj(payload)
+    _schema(obj, TRUTH)
+    oid = _id(obj)
+    p = _vec(obj, "position", 2)
+    v = _vec(obj, "velocity", 2)
+    r = _num(obj, "radius")
+    if r <= 0:
+        raise WireError("radius", f"{r}")
+    return Truth(oid, _num(obj, "stamp"), (p[0], p[1]), r, (v[0], v[1]))
+
+
+def encode_vehicle_state(stamp: float, pos_enu_m: Sequence[float], vel_enu_m_s: Sequence[float],
+                         mode: str, armed: bool) -> bytes:
+    return json.dumps({
+        "schema": VEHICLE_STATE, "stamp": stamp, "position": [float(x) for x in pos_enu_m],
+        "velocity": [float(x) for x in vel_enu_m_s], "mode": mode, "armed": bool(armed),
+    }, separators=(",", ":")).encode()
+
+
+def decode_vehicle_state(payload: bytes | str) -> dict[str, Any]:
+    obj = _obj(payload)
+    _schema(obj, VEHICLE_STATE)
+    _num(obj, "stamp")
+    _vec(obj, "position", 3)
+    _vec(obj, "velocity", 3)
+    if not isinstance(obj.get("mode"), str) or not isinstance(obj.get("armed"), bool):
+        raise WireError("type", "mode must be a string and armed a boolean")
+    return obj
+
+
+def encode_plan(stamp: float, dt: float, positions_enu_m: np.ndarray) -> bytes:
+    return json.dumps({
+        "schema": PLAN, "stamp": stamp, "dt": dt,
+        "positions": np.round(np.asarray(positions_enu_m, dtype=float), 4).tolist(),
+    }, separators=(",", ":")).encode()
+
+
+def decode_plan(payload: bytes | str) -> dict[str, Any]:
+    obj = _obj(payload)
+    _schema(obj, PLAN)
+    _num(obj, "stamp")
+    if _num(obj, "dt") <= 0:
+        raise WireError("type", "dt must be positive")
+    pos = obj.get("positions")
+    if not isinstance(pos, list) or not all(isinstance(p, list) and len(p) == 3 for p in pos):
+        raise WireError("type", "positions must be N x 3")
+    arr = np.asarray(pos, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise WireError("non_finite", "positions")
+    return obj
+
+
+def encode_tracks(stamp: float, tracks: Sequence[tuple[str, float, np.ndarray, np.ndarray]]) -> bytes:
+    return json.dumps({
+        "schema": TRACKS, "stamp": stamp,
+        "tracks": [
+            {"id": i, "radius": float(r), "mean": np.asarray(m, float).round(4).tolist(),
+             "covariance": np.asarray(c, float).round(5).tolist()}
+            for i, r, m, c in tracks
+        ],
+    }, separators=(",", ":")).encode()
+
+
+def decode_tracks(payload: bytes | str) -> dict[str, Any]:
+    obj = _obj(payload)
+    _schema(obj, TRACKS)
+    _num(obj, "stamp")
+    tr = obj.get("tracks")
+    if not isinstance(tr, list):
+        raise WireError("type", "tracks must be an array")
+    for t in tr:
+        if not isinstance(t, dict):
+            raise WireError("type", "track must be an object")
+        _id(t)
+        _vec(t, "mean", 2)
+        if "covariance" not in t:
+            raise WireError("missing_field", "covariance")
+        check_covariance(_mat2(t, "covariance"))
+    return obj

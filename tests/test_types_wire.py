@@ -1,0 +1,120 @@
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from smpc_offboard import wire
+from smpc_offboard.types import Detection, ObstaclePrediction, Setpoint, VehicleState
+
+
+def test_vehicle_state_shapes_checked() -> None:
+    s = VehicleState(0.0, [0, 0, 1], [0, 0, 0], [1, 0, 0, 0])
+    assert s.pos_enu_m.shape == (3,) and not s.pos_enu_m.flags.writeable
+    with pytest.raises(ValueError, match="pos_enu_m"):
+        VehicleState(0.0, [0, 0], [0, 0, 0], [1, 0, 0, 0])
+    with pytest.raises(ValueError, match="non-finite"):
+        VehicleState(0.0, [0, 0, math.nan], [0, 0, 0], [1, 0, 0, 0])
+    with pytest.raises(ValueError, match="unit quaternion"):
+        VehicleState(0.0, [0, 0, 0], [0, 0, 0], [2, 0, 0, 0])
+
+
+def test_prediction_and_setpoint_checks() -> None:
+    p = ObstaclePrediction("o1", 5.0, np.zeros((30, 2)), np.tile(np.eye(2), (30, 1, 1)))
+    assert p.stages == 30
+    with pytest.raises(ValueError, match="covs_enu_m2"):
+        ObstaclePrediction("o1", 5.0, np.zeros((30, 2)), np.zeros((29, 2, 2)))
+    with pytest.raises(ValueError, match="radius"):
+        ObstaclePrediction("o1", -1.0, np.zeros((3, 2)), np.zeros((3, 2, 2)))
+    with pytest.raises(ValueError, match="thrust_normalized"):
+        Setpoint([1, 0, 0, 0], 10.0, 1.5)
+    with pytest.raises(ValueError, match="non-finite"):
+        Setpoint([1, 0, 0, 0], math.inf, 0.5)
+
+
+ids = st.text(alphabet="abcdefghijklmnopqrstuvwxyz0123456789_-", min_size=1, max_size=20)
+num = st.floats(-1e4, 1e4, allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=200, deadline=None)
+@given(ids, st.floats(1.0, 2e9), num, num, st.floats(0.01, 100),
+       st.one_of(st.none(), st.tuples(st.floats(0, 10), st.floats(0, 10), st.floats(-1, 1))))
+def test_detection_round_trip(oid, stamp, x, y, r, cov) -> None:
+    c = None
+    if cov is not None:
+        a, b, rho = cov
+        c = np.array([[a, rho * math.sqrt(a * b)], [rho * math.sqrt(a * b), b]])
+    d = Detection(oid, stamp, [x, y], r, c)
+    back = wire.decode_detection(wire.encode_detection(d))
+    assert back.obstacle_id == oid and back.stamp == stamp and back.radius_m == r
+    np.testing.assert_array_equal(back.position_enu_m, [x, y])
+    if c is not None:
+        np.testing.assert_allclose(back.measurement_cov_m2, c)
+
+
+GOOD = {"schema": wire.DETECTION, "id": "o1", "stamp": 1765700000.125, "frame": "world_enu",
+        "shape": "cylinder", "position": [-20.3, 25.1], "radius": 5.0,
+        "measurement_covariance": [[0.04, 0.0], [0.0, 0.04]]}
+
+
+def _mut(**kw: object) -> bytes:
+    d = dict(GOOD)
+    for k, v in kw.items():
+        if v is _DEL:
+            d.pop(k)
+        else:
+            d[k] = v
+    return json.dumps(d).encode()
+
+
+_DEL = object()
+
+REJECT = [
+    (b"{not json", "parse"),
+    (b"\xff\xfe", "parse"),
+    (b"[1, 2]", "not_object"),
+    (_mut(schema="smpc.obstacle.detection/2"), "schema"),
+    (_mut(schema=_DEL), "schema"),
+    (_mut(frame="local_ned"), "frame"),
+    (_mut(shape="sphere"), "shape_kind"),
+    (_mut(position=_DEL), "missing_field"),
+    (_mut(position=[1.0]), "type"),
+    (_mut(position=["a", 1.0]), "type"),
+    (b'{"schema":"smpc.obstacle.detection/1","id":"o1","stamp":1.0,"frame":"world_enu",'
+     b'"shape":"cylinder","position":[NaN,1.0],"radius":5.0}', "non_finite"),
+    (_mut(radius=0.0), "radius"),
+    (_mut(radius=-2.0), "radius"),
+    (_mut(measurement_covariance=[[1.0, 0.5], [0.4, 1.0]]), "covariance"),
+    (_mut(measurement_covariance=[[1.0, 2.0], [2.0, 1.0]]), "covariance"),
+    (_mut(id="a/b"), "id"),
+    (_mut(id=7), "id"),
+    (_mut(stamp=-1.0), "stamp"),
+    (b"{" + b'"a":1,' * 20000 + b'"b":2}', "too_large"),
+]
+
+
+@pytest.mark.parametrize(("payload", "cause"), REJECT)
+def test_every_rejection_cause(payload: bytes, cause: str) -> None:
+    with pytest.raises(wire.WireError) as e:
+        wire.decode_detection(payload)
+    assert e.value.cause == cause
+
+
+def test_good_example_decodes() -> None:
+    d = wire.decode_detection(json.dumps(GOOD))
+    assert d.obstacle_id == "o1" and d.radius_m == 5.0
+
+
+def test_other_payload_round_trips() -> None:
+    t = wire.Truth("o1", 1.0, (1.0, 2.0), 5.0, (0.1, 0.0))
+    assert wire.decode_truth(wire.encode_truth(t)) == t
+    s = wire.decode_vehicle_state(wire.encode_vehicle_state(1.0, [1, 2, 3], [0, 0, 0], "OFFBOARD", True))
+    assert s["mode"] == "OFFBOARD" and s["position"] == [1.0, 2.0, 3.0]
+    p = wire.decode_plan(wire.encode_plan(1.0, 0.1, np.ones((30, 3))))
+    assert len(p["positions"]) == 30
+    tr = wire.decode_tracks(wire.encode_tracks(1.0, [("o1", 5.0, np.zeros(2), np.eye(2))]))
+    assert tr["tracks"][0]["id"] == "o1"
+    with pytest.raises(wire.WireError):
+        wire.decode_tracks(wire.encode_tracks(1.0, [("o1", 5.0, np.zeros(2), -np.eye(2))]))

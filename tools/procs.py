@@ -1,0 +1,183 @@
+"""Child programs for the demo and the loopback tests: free ports, READY lines, clean stops.
+
+Every program prints `READY <program> key=value ...` once it is listening (design.md).
+`start_child` runs `sys.executable -m MODULE ...` from the repository root, waits for that
+line within a deadline (a timeout raises, it never skips) and `Child.stop` ends it by pid.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+class ChildError(RuntimeError):
+    pass
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def free_ports(n: int, kind: str = "udp") -> list[int]:
+    """n distinct free ports (held open together so they differ)."""
+    socks = []
+    try:
+        for _ in range(n):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM if kind == "udp" else socket.SOCK_STREAM)
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+        return [int(s.getsockname()[1]) for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def parse_ready(line: str) -> dict[str, str]:
+    """`READY prog a=1 b=x` -> {'program': 'prog', 'a': '1', 'b': 'x'}."""
+    parts = line.strip().split()
+    if len(parts) < 2 or parts[0] != "READY":
+        raise ValueError(f"not a READY line: {line!r}")
+    out = {"program": parts[1]}
+    for p in parts[2:]:
+        k, _, v = p.partition("=")
+        out[k] = v
+    return out
+
+
+def ready_line(program: str, **fields: object) -> str:
+    return "READY " + program + "".join(f" {k}={v}" for k, v in fields.items())
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen[str]
+    ready: dict[str, str] = field(default_factory=dict)
+    lines: deque[str] = field(default_factory=lambda: deque(maxlen=5000))
+    _reader: threading.Thread | None = None
+    _cond: threading.Condition = field(default_factory=threading.Condition)
+    echo: bool = False
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            with self._cond:
+                self.lines.append(line.rstrip("\n"))
+                self._cond.notify_all()
+            if self.echo:
+                sys.stderr.write(f"[{self.name}] {line}")
+        with self._cond:
+            self._cond.notify_all()
+
+    def wait_for(self, predicate_text: str, timeout_s: float) -> str:
+        """Wait for an output line containing the text; raise ChildError on timeout or exit."""
+        deadline = time.monotonic() + timeout_s
+        seen = 0
+        with self._cond:
+            while True:
+                items = list(self.lines)
+                for line in items[seen:]:
+                    if predicate_text in line:
+                        return line
+                seen = len(items)
+                if self.proc.poll() is not None and not (self._reader and self._reader.is_alive()):
+                    raise ChildError(f"{self.name} exited ({self.proc.returncode}) before "
+                                     f"{predicate_text!r}; last output:\n" + "\n".join(items[-30:]))
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise ChildError(f"{self.name}: no {predicate_text!r} within {timeout_s} s; "
+                                     "last output:\n" + "\n".join(items[-30:]))
+                self._cond.wait(min(left, 0.2))
+
+    def output(self) -> str:
+        with self._cond:
+            return "\n".join(self.lines)
+
+    def signal(self, sig: int) -> None:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(self.pid, sig)
+
+    def stop(self, timeout_s: float = 10.0, sig: int = signal.SIGTERM) -> int:
+        """SIGTERM by pid, then SIGKILL after the timeout; returns the exit code."""
+        if self.proc.poll() is None:
+            self.signal(sig)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.signal(signal.SIGKILL)
+                self.proc.wait(5.0)
+        if self._reader is not None:
+            self._reader.join(2.0)
+        return int(self.proc.returncode)
+
+
+def start_child(name: str, module: str, args: list[str], *, ready_timeout_s: float = 30.0,
+                env: dict[str, str] | None = None, echo: bool = False) -> Child:
+    """Start `python -m module args` from the repo root and wait for its READY line."""
+    full_env = dict(os.environ)
+    full_env["PYTHONUNBUFFERED"] = "1"
+    full_env.setdefault("MAVLINK20", "1")
+    if env:
+        full_env.update(env)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", module, *args], cwd=REPO_ROOT, env=full_env,
+        stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        bufsize=1,
+    )
+    child = Child(name, proc, echo=echo)
+    child._reader = threading.Thread(target=child._read, name=f"read-{name}", daemon=True)
+    child._reader.start()
+    try:
+        line = child.wait_for("READY ", ready_timeout_s)
+    except ChildError:
+        child.stop(2.0)
+        raise
+    child.ready = parse_ready(line[line.index("READY "):])
+    return child
+
+
+class Children:
+    """A group of children stopped in reverse start order (context manager)."""
+
+    def __init__(self) -> None:
+        self.items: list[Child] = []
+
+    def add(self, c: Child) -> Child:
+        self.items.append(c)
+        return c
+
+    def stop_all(self) -> dict[str, int]:
+        codes = {}
+        for c in reversed(self.items):
+            codes[c.name] = c.stop()
+        return codes
+
+    def __enter__(self) -> Children:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop_all()
