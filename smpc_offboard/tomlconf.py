@@ -84,17 +84,17 @@ def _convert(tp: Any, value: Any, path: str, probs: _Problems) -> Any:
             return _MISSING
         return value
     if origin is tuple:
-        args = get_args(tp)
+        targs = get_args(tp)
         if not isinstance(value, list | tuple):
             probs.add(path, f"must be an array, got {type(value).__name__}")
             return _MISSING
-        if len(args) == 2 and args[1] is Ellipsis:
-            out = [_convert(args[0], v, _join(path, i), probs) for i, v in enumerate(value)]
+        if len(targs) == 2 and targs[1] is Ellipsis:
+            out: list[Any] = [_convert(targs[0], v, _join(path, i), probs) for i, v in enumerate(value)]
         else:
-            if len(args) != len(value):
-                probs.add(path, f"must have {len(args)} elements, got {len(value)}")
+            if len(targs) != len(value):
+                probs.add(path, f"must have {len(targs)} elements, got {len(value)}")
                 return _MISSING
-            out = [_convert(a, v, _join(path, i), probs) for i, (a, v) in enumerate(zip(args, value))]
+            out = [_convert(a, v, _join(path, i), probs) for i, (a, v) in enumerate(zip(targs, value))]
         if any(o is _MISSING for o in out):
             return _MISSING
         return tuple(out)
@@ -102,7 +102,7 @@ def _convert(tp: Any, value: Any, path: str, probs: _Problems) -> Any:
         if not isinstance(value, dict):
             probs.add(path, f"must be a table, got {type(value).__name__}")
             return _MISSING
-        return _build(tp, value, path, probs)
+        return _build(typing.cast(type, tp), value, path, probs)
     if tp is bool:
         if not isinstance(value, bool):
             probs.add(path, f"must be true or false, got {value!r}")

@@ -1,0 +1,88 @@
+"""Linearized chance constraints for cylindrical obstacles (paper eq. 4-6), plain functions.
+
+For obstacle mean mu_k and covariance Sigma_k at stage k, linearized at a point pbar_k,
+a = (pbar_k - mu_k) / |pbar_k - mu_k| and the deterministic constraint on the drone's
+horizontal position x_k is
+
+    a^T (x_k - mu_k) >= r_obs + r_safe + erfinv(1 - 2 delta) sqrt(2 a^T Sigma_k a)
+
+so that the obstacle's true position falls on the drone's side of the tangent half-space
+with probability 1 - delta.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.special import erfinv
+
+F64 = NDArray[np.float64]
+
+
+def tightening_factor(delta: float) -> float:
+    """erfinv(1 - 2 delta): the back-off per sqrt(2 a^T Sigma a). delta in (0, 0.5]."""
+    if not 0.0 < delta <= 0.5:
+        raise ValueError(f"delta must be in (0, 0.5], got {delta}")
+    return float(erfinv(1.0 - 2.0 * delta))
+
+
+def normals(lin_points: F64, means: F64) -> F64:
+    """Unit normals a_k = (pbar_k - mu_k)/|.| for arrays (..., 2); a safe default when equal."""
+    d = lin_points - means
+    n = np.linalg.norm(d, axis=-1, keepdims=True)
+    fallback = np.zeros_like(d)
+    fallback[..., 1] = 1.0
+    return np.where(n > 1e-9, d / np.maximum(n, 1e-12), fallback)
+
+
+def half_space_offsets(a: F64, means: F64, covs: F64, radius_m: float | F64,
+                       r_safe_m: float, delta: float) -> F64:
+    """b_k such that the constraint reads a_k^T x_k >= b_k (world frame).
+
+    a, means: (..., 2); covs: (..., 2, 2); radius_m broadcasts over the leading axes.
+    """
+    spread = np.einsum("...i,...ij,...j->...", a, covs, a)
+    back_off = tightening_factor(delta) * np.sqrt(2.0 * np.maximum(spread, 0.0))
+    return np.einsum("...i,...i->...", a, means) + radius_m + r_safe_m + back_off
+
+
+def steer_dead_ahead(a: F64, lin_points: F64, means: F64, direction_xy: F64, side: float,
+                     min_angle_rad: float) -> F64:
+    """Turn normals of an obstacle ahead so the vehicle goes round it on `side`.
+
+    An obstacle straight ahead gives a normal against the direction of travel, a wall the
+    vehicle would brake at. For stages where the obstacle lies ahead of the linearization
+    point, the normal is rotated toward the chosen side (+1 left, -1 right of travel) until
+    it makes at least min_angle_rad with the backward direction.
+    """
+    d = direction_xy / max(float(np.linalg.norm(direction_xy)), 1e-12)
+    n = side * np.array([-d[1], d[0]])
+    back = -d
+    ahead = (lin_points - means) @ d < 0.0
+    along = a @ back
+    lat = a @ n
+    alpha = np.arctan2(lat, along)
+    fix = ahead & (alpha < min_angle_rad)
+    if not np.any(fix):
+        return a
+    out = a.copy()
+    out[fix] = np.cos(min_angle_rad) * back + np.sin(min_angle_rad) * n
+    return out
+
+
+def choose_side(rel_xy: F64, direction_xy: F64, previous: float | None, hysteresis_m: float) -> float:
+    """Which side (+1 left, -1 right) to pass an obstacle, given the vehicle's position
+    relative to the obstacle; keeps the previous choice unless clearly on the other side."""
+    d = direction_xy / max(float(np.linalg.norm(direction_xy)), 1e-12)
+    lateral = float(rel_xy @ np.array([-d[1], d[0]]))
+    if previous is None:
+        return 1.0 if lateral >= 0.0 else -1.0
+    if lateral * previous < -hysteresis_m:
+        return -previous
+    return previous
+
+
+def violation_rate(x: F64, a: F64, samples: F64, radius_total_m: float) -> float:
+    """Fraction of sampled obstacle positions for which x is on the wrong side of the
+    half-space a^T (x - p) >= radius_total (the event the chance constraint bounds)."""
+    return float(np.mean((x - samples) @ a < radius_total_m))

@@ -1,0 +1,372 @@
+"""SmpcController: the paper's stochastic MPC as one pure object.
+
+`step(t, state, predictions)` re-solves the chance-constrained QP from the latest state and
+returns the first input as an attitude + thrust setpoint, the predicted plan and
+diagnostics. No I/O, no clock: t is passed in; the solve time is the solver's own figure.
+State kept explicitly: progress along the mission, integrators, the previous plan (warm
+start and re-linearization), the side chosen per obstacle, the failure count.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+from . import chance, frames
+from .missions import Mission
+from .model import GRAVITY_M_S2, PredictionModel, QuadParams, euler_zxy_from_matrix, rotation_zxy
+from .qp import ClarabelBackend, OsqpBackend, QpBackend, QpBounds, QpWeights, SmpcQp
+from .tomlconf import ConfigError, spec
+from .types import ObstaclePrediction, Setpoint, VehicleState
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    model: Literal["attitude", "full"] = spec("attitude", doc="prediction model")
+    params: QuadParams = spec(QuadParams(), doc="the vehicle the controller believes")
+    roll_time_constant_s: float = spec(0.15, gt=0.0, doc="attitude-loop lag (attitude model)")
+    pitch_time_constant_s: float = spec(0.15, gt=0.0)
+    mpc_dt_s: float = spec(0.1, gt=0.0, le=1.0, doc="MPC step")
+    horizon: int = spec(30, ge=2, le=200, doc="N stages")
+    max_obstacles: int = spec(10, ge=0, le=100, doc="M obstacle slots in the QP")
+    delta: float = spec(0.15, gt=0.0, le=0.5, doc="allowed violation probability per row")
+    r_safe_m: float = spec(0.5, ge=0.0, doc="drone radius added to each obstacle")
+    covariance_source: Literal["predictions", "fixed"] = spec("predictions")
+    fixed_covariance_m2: tuple[tuple[float, float], tuple[float, float]] = spec(
+        ((1.0, 0.0), (0.0, 1.0)), doc="used when covariance_source = fixed (paper's sweeps)")
+    linearization: Literal["plan", "current"] = spec(
+        "plan", doc="half-space point: previous plan shifted (plan) or current position")
+    dead_ahead_min_angle_deg: float = spec(35.0, ge=0.0, lt=90.0)
+    side_hysteresis_m: float = spec(1.0, ge=0.0)
+    hover_thrust: float = spec(0.5, gt=0.05, lt=0.95, doc="normalized hover thrust (MPC_THR_HOVER)")
+    integral_limit: float = spec(3.0, ge=0.0, doc="clamp of each integrator, m s")
+    integral_freeze_distance_m: float = spec(1.5, gt=0.0, doc="freeze integrators beyond this")
+    reference_lead_s: float = spec(1.0, gt=0.0, doc="max reference lead over the vehicle")
+    yaw_policy: Literal["path", "fixed"] = spec("path")
+    yaw_enu_rad: float = spec(0.0, doc="yaw_policy = fixed")
+    yaw_rate_limit_rad_s: float = spec(1.0, gt=0.0)
+    bounds_min_enu_m: tuple[float, float, float] = spec((-1e4, -1e4, 0.0))
+    bounds_max_enu_m: tuple[float, float, float] = spec((1e4, 1e4, 120.0))
+    altitude_floor_m: float = spec(1.0, ge=0.0)
+    solver: Literal["osqp", "clarabel"] = spec("osqp")
+    solver_eps: float = spec(1e-3, gt=0.0, le=1e-1)
+    max_failures: int = spec(5, ge=1, doc="consecutive failures before braking hover")
+    weights: QpWeights = spec(QpWeights())
+    bounds: QpBounds = spec(QpBounds())
+
+    def __post_init__(self) -> None:
+        c = np.asarray(self.fixed_covariance_m2)
+        if not np.allclose(c, c.T) or np.min(np.linalg.eigvalsh(c)) < 0:
+            raise ConfigError([("fixed_covariance_m2", "must be symmetric PSD")])
+
+
+@dataclass(frozen=True)
+class Plan:
+    t: float
+    dt_s: float
+    positions_enu_m: F64   # (N+1, 3), stage 0 = now
+    velocities_enu_m_s: F64
+    inputs: F64            # (N, nu)
+
+
+@dataclass(frozen=True)
+class Diagnostics:
+    status: str
+    ok: bool
+    iterations: int
+    solve_time_s: float
+    fallback: Literal["none", "shifted", "brake"]
+    failures: int
+    obstacles_considered: int
+    obstacle_rows_active: int
+    obstacle_slack_max: float
+    soft_slack_max: float
+    progress_s: float
+    yaw_enu_rad: float
+    integral: F64
+    integral_frozen: bool
+    reference_enu_m: F64
+    obstacle_ids: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class StepResult:
+    setpoint: Setpoint
+    plan: Plan
+    diagnostics: Diagnostics
+
+
+def make_backend(cfg: ControllerConfig) -> QpBackend:
+    if cfg.solver == "clarabel":
+        return ClarabelBackend()
+    return OsqpBackend(eps_abs=cfg.solver_eps, eps_rel=cfg.solver_eps)
+
+
+@dataclass
+class _Memory:
+    t: float | None = None
+    tau: float | None = None
+    yaw: float | None = None
+    integral: F64 = field(default_factory=lambda: np.zeros(3))
+    plan: Plan | None = None
+    plan_t: float = -np.inf
+    failures: int = 0
+    last_good_t: float = -np.inf
+    sides: dict[str, float] = field(default_factory=dict)
+    held: bool = False
+
+
+class SmpcController:
+    """The stochastic MPC of the paper (sections II-V), step by step."""
+
+    def __init__(self, config: ControllerConfig, mission: Mission,
+                 backend: QpBackend | None = None) -> None:
+        self.cfg = config
+        self.mission = mission
+        self.model = PredictionModel(config.model, config.params, config.roll_time_constant_s,
+                                     config.pitch_time_constant_s)
+        self.qp = SmpcQp(self.model, config.horizon, config.mpc_dt_s, config.max_obstacles,
+                         config.weights, config.bounds, backend or make_backend(config))
+        self.mem = _Memory()
+        self._stage_t: F64 = config.mpc_dt_s * np.arange(config.horizon + 1, dtype=np.float64)
+        self._kfac = chance.tightening_factor(config.delta)
+
+    @property
+    def stage_offsets_s(self) -> F64:
+        """Times ahead of now of stages k = 1..N, for the tracker's predictions."""
+        return self._stage_t[1:].copy()
+
+    def reset(self) -> None:
+        self.mem = _Memory()
+
+    # ------------------------------------------------------------------------------------
+    def step(self, t: float, state: VehicleState,
+             predictions: Sequence[ObstaclePrediction] = ()) -> StepResult:
+        cfg, mem, N = self.cfg, self.mem, self.cfg.horizon
+        dt_tick = 0.0 if mem.t is None else float(np.clip(t - mem.t, 0.0, 1.0))
+        mem.t = t
+        p0 = np.asarray(state.pos_enu_m, dtype=float)
+
+        # progress along the mission: advances in time, never far from the vehicle
+        tau_proj = self.mission.project(p0, 0.0 if mem.tau is None else mem.tau)
+        tau = tau_proj if mem.tau is None else mem.tau + dt_tick
+        mem.tau = tau = float(np.clip(tau, tau_proj - cfg.reference_lead_s,
+                                      tau_proj + cfg.reference_lead_s))
+        ref = self.mission.sample(tau + self._stage_t)
+
+        yaw = self._yaw(tau, dt_tick)
+        self.qp.set_yaw(yaw)
+
+        rot = frames.rotation_from_wxyz(state.q_enu_flu)
+        phi, theta, psi_meas = euler_zxy_from_matrix(rot.as_matrix())
+        psi_dev = frames.wrap_pi(psi_meas - yaw)
+
+        # integral action, frozen while held off the reference or on the ground
+        err = p0 - ref.pos_enu_m[0]
+        airborne = state.armed and state.landed is not True
+        frozen = (not airborne) or mem.held or float(np.linalg.norm(err)) > cfg.integral_freeze_distance_m
+        if not frozen:
+            mem.integral = np.clip(mem.integral + dt_tick * err, -cfg.integral_limit, cfg.integral_limit)
+
+        x0 = self.model.state_from(np.zeros(3), np.asarray(state.vel_enu_m_s), phi, theta, psi_dev,
+                                   np.asarray(state.rates_flu_rad_s))
+        z0 = np.concatenate([x0, mem.integral])
+        self.qp.set_initial(z0)
+
+        # references in the QP frame (centred on the current position)
+        rel = ref.pos_enu_m - p0
+        att_ref, u_ref = self.model.reference(ref.acc_enu_m_s2, ref.vel_enu_m_s, yaw)
+        nz, nx = self.qp.nz, self.qp.nx
+        z_ref = np.zeros((N + 1, nz))
+        z_ref[:, 0:3], z_ref[:, 3:6], z_ref[:, 6:8] = rel, ref.vel_enu_m_s, att_ref
+        self.qp.set_reference(z_ref, u_ref[:N])
+        c = np.zeros((N, nz))
+        c[:, nx:] = -self.qp.dt * rel[:N]
+        self.qp.set_affine(c)
+
+        # soft bounds: environment box, altitude floor (below the reference), speed, tilt
+        lo = np.empty((N, 8))
+        hi = np.empty((N, 8))
+        bmin, bmax = np.asarray(cfg.bounds_min_enu_m), np.asarray(cfg.bounds_max_enu_m)
+        lo[:, 0:3] = bmin - p0
+        hi[:, 0:3] = bmax - p0
+        floor = np.minimum(cfg.altitude_floor_m, ref.pos_enu_m[1:, 2] - 0.5)
+        lo[:, 2] = np.maximum(lo[:, 2], floor - p0[2])
+        vb = cfg.bounds.max_vel_m_s
+        lo[:, 3:6], hi[:, 3:6] = -np.array([vb[0], vb[0], vb[1]]), np.array([vb[0], vb[0], vb[1]])
+        lo[:, 6:8], hi[:, 6:8] = -cfg.bounds.max_tilt_rad, cfg.bounds.max_tilt_rad
+        self.qp.set_soft_bounds(lo, hi)
+
+        ids, a, b = self._obstacle_rows(t, p0, tau, predictions)
+        sol = self.qp.solve()
+        if sol.ok and sol.x is not None:
+            return self._accept(t, state, p0, yaw, tau, ref.pos_enu_m[0], frozen, ids, a, b, sol)
+        return self._fallback(t, state, p0, yaw, tau, ref.pos_enu_m[0], frozen, ids, sol)
+
+    # ------------------------------------------------------------------------------------
+    def _yaw(self, tau: float, dt_tick: float) -> float:
+        cfg, mem = self.cfg, self.mem
+        if cfg.yaw_policy == "fixed":
+            want = cfg.yaw_enu_rad
+        else:
+            d = self.mission.direction_xy(tau)
+            want = float(np.arctan2(d[1], d[0]))
+        if mem.yaw is None:
+            mem.yaw = want
+        else:
+            step = cfg.yaw_rate_limit_rad_s * dt_tick
+            mem.yaw = frames.wrap_pi(mem.yaw + float(np.clip(frames.wrap_pi(want - mem.yaw), -step, step)))
+        return mem.yaw
+
+    def _lin_points(self, t: float, p0: F64) -> F64:
+        """Horizontal linearization point per stage k = 1..N (world)."""
+        N = self.cfg.horizon
+        plan = self.mem.plan
+        if self.cfg.linearization == "current" or plan is None or t - self.mem.plan_t > 1.0:
+            return np.tile(p0[:2], (N, 1))
+        # previous plan, shifted by the time since it was made
+        shift = (t - plan.t) / plan.dt_s
+        idx = np.clip(np.arange(1, N + 1) + shift, 0, N)
+        return np.stack([np.interp(idx, np.arange(N + 1), plan.positions_enu_m[:, i]) for i in (0, 1)], 1)
+
+    def _obstacle_rows(self, t: float, p0: F64, tau: float,
+                       predictions: Sequence[ObstaclePrediction]) -> tuple[tuple[str, ...], F64, F64]:
+        cfg, N, M = self.cfg, self.cfg.horizon, self.cfg.max_obstacles
+        a_all = np.zeros((M, N, 2))
+        b_all = np.zeros((M, N))
+        active = np.zeros(M, dtype=bool)
+        if M == 0 or not predictions:
+            self.qp.set_obstacles(a_all, b_all, active)
+            return (), a_all, b_all
+        lin = self._lin_points(t, p0)
+        means, covs, radii, names = [], [], [], []
+        for pr in predictions:
+            m = pr.means_enu_m
+            cv = pr.covs_enu_m2
+            if pr.stages != N:  # hold the last prediction if the horizon differs
+                idx = np.minimum(np.arange(N), pr.stages - 1)
+                m, cv = m[idx], cv[idx]
+            if cfg.covariance_source == "fixed":
+                cv = np.broadcast_to(np.asarray(cfg.fixed_covariance_m2), (N, 2, 2))
+            means.append(m)
+            covs.append(cv)
+            radii.append(pr.radius_m)
+            names.append(pr.obstacle_id)
+        mu = np.asarray(means)
+        sig = np.asarray(covs)
+        rad = np.asarray(radii)
+        clearance = np.min(np.linalg.norm(lin[None] - mu, axis=2), axis=1) - rad
+        order = np.argsort(clearance)[:M]
+        direction = self.mission.direction_xy(tau)
+        min_ang = np.deg2rad(cfg.dead_ahead_min_angle_deg)
+        ids = []
+        for slot, j in enumerate(order):
+            oid = names[j]
+            a = chance.normals(lin, mu[j])
+            side = chance.choose_side(p0[:2] - mu[j, 0], direction, self.mem.sides.get(oid),
+                                      cfg.side_hysteresis_m)
+            self.mem.sides[oid] = side
+            a = chance.steer_dead_ahead(a, lin, mu[j], direction, side, min_ang)
+            b = chance.half_space_offsets(a, mu[j], sig[j], rad[j], cfg.r_safe_m, cfg.delta)
+            a_all[slot], b_all[slot], active[slot] = a, b - a @ p0[:2], True
+            ids.append(oid)
+        # forget sides of obstacles no longer considered
+        for k in list(self.mem.sides):
+            if k not in ids:
+                del self.mem.sides[k]
+        self.qp.set_obstacles(a_all, b_all, active)
+        return tuple(ids), a_all[:len(ids)], b_all[:len(ids)]
+
+    def _setpoint(self, phi: float, theta: float, yaw: float, thrust_n: float,
+                  rates: F64 | None = None) -> Setpoint:
+        p = self.cfg.params
+        thrust_n = float(np.clip(thrust_n, 0.0, p.max_thrust_n))
+        norm = float(np.clip(self.cfg.hover_thrust * thrust_n / p.hover_thrust_n, 0.0, 1.0))
+        q = frames.wxyz_from_rotation(Rotation.from_matrix(rotation_zxy(phi, theta, yaw)))
+        return Setpoint(q, thrust_n, norm, rates)
+
+    def _accept(self, t: float, state: VehicleState, p0: F64, yaw: float, tau: float, r0: F64,
+                frozen: bool, ids: tuple[str, ...], a: F64, b: F64, sol: object) -> StepResult:
+        from .qp import QpSolution
+
+        assert isinstance(sol, QpSolution) and sol.x is not None
+        cfg, qp, mem = self.cfg, self.qp, self.mem
+        zs, us = qp.states(sol.x), qp.inputs(sol.x)
+        pos = zs[:, 0:3] + p0
+        m, g = cfg.params.mass_kg, GRAVITY_M_S2
+        tilt = cfg.bounds.max_tilt_rad
+        if cfg.model == "attitude":
+            phi, theta, az = (float(np.clip(us[0, 0], -tilt, tilt)), float(np.clip(us[0, 1], -tilt, tilt)),
+                              float(us[0, 2]))
+            thrust = m * (g + az) / max(np.cos(phi) * np.cos(theta), 0.5)
+            sp = self._setpoint(phi, theta, yaw, thrust)
+        else:
+            phi = float(np.clip(zs[1, 6], -tilt, tilt))
+            theta = float(np.clip(zs[1, 7], -tilt, tilt))
+            thrust = (m * g + float(us[0, 0])) / max(np.cos(phi) * np.cos(theta), 0.5)
+            sp = self._setpoint(phi, theta, yaw + float(zs[1, 8]), thrust, zs[1, 9:12].copy())
+        plan = Plan(t, cfg.mpc_dt_s, pos, zs[:, 3:6].copy(), us.copy())
+        mem.plan, mem.plan_t = plan, t
+        mem.failures = 0
+        n = len(ids)
+        slack_o = qp.obstacle_slacks(sol.x)[:n]
+        rows_active = 0
+        if n:
+            resid = np.einsum("mki,ki->mk", a, zs[1:, 0:2]) - b
+            rows_active = int(np.sum(resid < 1e-3))
+            # held off the reference by an obstacle in the near future: freeze integrators
+            near = max(1, int(round(1.0 / cfg.mpc_dt_s)))
+            mem.held = bool(np.any(resid[:, :near] < 0.05))
+        else:
+            mem.held = False
+        soft = qp.soft_slacks(sol.x)
+        diag = Diagnostics(sol.status, True, sol.iterations, sol.solve_time_s, "none", 0, n,
+                           rows_active, float(np.max(slack_o, initial=0.0)),
+                           float(np.max(soft, initial=0.0)), tau, yaw, mem.integral.copy(), frozen,
+                           r0.copy(), ids)
+        return StepResult(sp, plan, diag)
+
+    def _fallback(self, t: float, state: VehicleState, p0: F64, yaw: float, tau: float, r0: F64,
+                  frozen: bool, ids: tuple[str, ...], sol: object) -> StepResult:
+        """Solver failure: the previous plan shifted, then a braking hover. Never NaN."""
+        from .qp import QpSolution
+
+        assert isinstance(sol, QpSolution)
+        cfg, mem, N = self.cfg, self.mem, self.cfg.horizon
+        mem.failures += 1
+        plan = mem.plan
+        m, g = cfg.params.mass_kg, GRAVITY_M_S2
+        use_shift = plan is not None and mem.failures < cfg.max_failures and t - plan.t < N * cfg.mpc_dt_s
+        if use_shift and plan is not None:
+            k = int(min(N - 1, round((t - plan.t) / plan.dt_s)))
+            u = plan.inputs[k]
+            if cfg.model == "attitude":
+                sp = self._setpoint(float(u[0]), float(u[1]), yaw,
+                                    m * (g + float(u[2])) / max(np.cos(u[0]) * np.cos(u[1]), 0.5))
+            else:
+                sp = self._setpoint(0.0, 0.0, yaw, m * g + float(u[0]))
+            mode: Literal["shifted", "brake"] = "shifted"
+            out_plan = plan
+        else:
+            v = np.asarray(state.vel_enu_m_s)
+            acc = -1.0 * v  # decelerate at 1 m/s^2 per m/s, level out
+            c, s = np.cos(yaw), np.sin(yaw)
+            lim = np.deg2rad(15.0)
+            theta = float(np.clip((c * acc[0] + s * acc[1]) / g, -lim, lim))
+            phi = float(np.clip((s * acc[0] - c * acc[1]) / g, -lim, lim))
+            thrust = m * (g + float(np.clip(acc[2], -2.0, 2.0))) / (np.cos(phi) * np.cos(theta))
+            sp = self._setpoint(phi, theta, yaw, thrust)
+            mode = "brake"
+            out_plan = Plan(t, cfg.mpc_dt_s, np.tile(p0, (N + 1, 1)), np.zeros((N + 1, 3)),
+                            np.zeros((N, self.model.nu)))
+        diag = Diagnostics(sol.status, False, sol.iterations, sol.solve_time_s, mode, mem.failures,
+                           len(ids), 0, np.nan, np.nan, tau, yaw, mem.integral.copy(), frozen,
+                           r0.copy(), ids)
+        return StepResult(sp, out_plan, diag)

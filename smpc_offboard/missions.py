@@ -1,0 +1,138 @@
+"""Missions: the reference over the horizon as a timed path in world ENU.
+
+Every mission kind (line, polynomial, helix, waypoints) becomes a densely sampled polyline
+with a time stamp per sample: take-off straight up from the start to the path's first
+height, a transfer to the path's start if needed, the path at cruise speed, then hold at
+the goal. The controller advances a progress time along it (never running away while the
+vehicle detours) and samples positions, velocities and accelerations for each stage.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .scenario import MissionSpec
+
+F64 = NDArray[np.float64]
+_SAMPLE_M = 0.25
+
+
+def _path_points(spec: MissionSpec) -> F64:
+    """The mission's own path (without take-off), finely sampled."""
+    if spec.kind in ("line", "waypoints"):
+        return np.asarray(spec.waypoints_enu_m, dtype=float)
+    s = np.linspace(0.0, 1.0, 2001)
+    if spec.kind == "polynomial":
+        cols = [np.polynomial.polynomial.polyval(s, np.asarray(c, float))
+                for c in (spec.poly_x, spec.poly_y, spec.poly_z)]
+        return np.stack(cols, axis=1)
+    # helix
+    ang = spec.helix_start_angle_rad + 2 * np.pi * spec.helix_turns * s
+    c = np.asarray(spec.helix_center_enu_m, float)
+    return np.stack([c[0] + spec.helix_radius_m * np.cos(ang),
+                     c[1] + spec.helix_radius_m * np.sin(ang),
+                     c[2] + spec.helix_climb_per_turn_m * spec.helix_turns * s], axis=1)
+
+
+def _resample(points: F64, step: float) -> F64:
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-9])
+    points = points[keep]
+    if len(points) < 2:
+        return points
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    n = max(2, int(np.ceil(s[-1] / step)) + 1)
+    si = np.linspace(0.0, s[-1], n)
+    # keep the corners exactly (waypoint missions)
+    si = np.unique(np.concatenate([si, s]))
+    return np.stack([np.interp(si, s, points[:, i]) for i in range(3)], axis=1)
+
+
+@dataclass(frozen=True)
+class Reference:
+    """Reference samples for K stages: positions, velocities, accelerations (K, 3), yaw."""
+
+    pos_enu_m: F64
+    vel_enu_m_s: F64
+    acc_enu_m_s2: F64
+
+
+class Mission:
+    """A timed reference path. Pure: time is what the caller passes in."""
+
+    def __init__(self, spec: MissionSpec, start_enu_m: ArrayLike) -> None:
+        self.spec = spec
+        start = np.asarray(start_enu_m, dtype=float)
+        path = _path_points(spec)
+        first = path[0]
+        climb_to = np.array([start[0], start[1], first[2]])
+        pre = [start, climb_to]
+        if np.linalg.norm(first[:2] - start[:2]) > 1e-6:
+            pre.append(first)
+        pre_arr = np.asarray(pre)
+        # time stamps: take-off legs at take-off speed, the path at cruise speed
+        pts_pre = _resample(pre_arr, _SAMPLE_M)
+        pts_path = _resample(path, _SAMPLE_M)
+        all_pts = np.concatenate([pts_pre, pts_path[1:]]) if len(pts_pre) > 1 else pts_path
+        n_pre = len(pts_pre) if len(pts_pre) > 1 else 1
+        seg = np.linalg.norm(np.diff(all_pts, axis=0), axis=1)
+        speeds = np.where(np.arange(len(seg)) < n_pre - 1, spec.takeoff_speed_m_s, spec.speed_m_s)
+        self.points = all_pts
+        self.times = np.concatenate([[0.0], np.cumsum(seg / speeds)])
+        self.takeoff_end_s = float(self.times[n_pre - 1])
+        self.duration_s = float(self.times[-1])
+        self.goal_enu_m = all_pts[-1].copy()
+
+    def sample(self, tau: F64) -> Reference:
+        """Positions, velocities and accelerations at progress times tau (K,)."""
+        tau = np.clip(np.asarray(tau, dtype=float), 0.0, self.duration_s)
+        pos = np.stack([np.interp(tau, self.times, self.points[:, i]) for i in range(3)], axis=1)
+        idx = np.clip(np.searchsorted(self.times, tau, side="right") - 1, 0, len(self.times) - 2)
+        dt = self.times[idx + 1] - self.times[idx]
+        vel = (self.points[idx + 1] - self.points[idx]) / dt[:, None]
+        vel[tau >= self.duration_s - 1e-9] = 0.0
+        acc = np.zeros_like(vel)
+        if len(tau) > 1:
+            dtau = np.diff(tau)
+            ok = dtau > 1e-9
+            acc[:-1][ok] = np.diff(vel, axis=0)[ok] / dtau[ok, None]
+            acc[-1] = acc[-2]
+        # bounded: corners are not infinitely sharp for the vehicle
+        acc = np.clip(acc, -3.0, 3.0)
+        return Reference(pos, vel, acc)
+
+    def project(self, pos_enu_m: ArrayLike, tau_hint: float, window_s: tuple[float, float] = (
+            -3.0, 6.0)) -> float:
+        """Progress time of the path point nearest the position, near tau_hint."""
+        p = np.asarray(pos_enu_m, dtype=float)
+        lo = int(np.searchsorted(self.times, tau_hint + window_s[0]))
+        hi = max(lo + 2, int(np.searchsorted(self.times, tau_hint + window_s[1])) + 1)
+        hi = min(hi, len(self.times))
+        a, b = self.points[lo:hi - 1], self.points[lo + 1:hi]
+        if len(a) == 0:
+            return float(np.clip(tau_hint, 0.0, self.duration_s))
+        ab = b - a
+        denom = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
+        f = np.clip(np.einsum("ij,ij->i", p - a, ab) / denom, 0.0, 1.0)
+        d = np.linalg.norm(a + f[:, None] * ab - p, axis=1)
+        i = int(np.argmin(d))
+        t0, t1 = self.times[lo + i], self.times[lo + i + 1]
+        return float(t0 + f[i] * (t1 - t0))
+
+    def direction_xy(self, tau: float) -> F64:
+        """Unit horizontal direction of travel at tau (looks ahead past vertical legs)."""
+        for look in (0.0, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 1e9):
+            r = self.sample(np.array([min(tau + look, self.duration_s)]))
+            v = r.vel_enu_m_s[0, :2]
+            n = float(np.linalg.norm(v))
+            if n > 1e-6:
+                return v / n
+        d = self.goal_enu_m[:2] - self.points[0, :2]
+        n = float(np.linalg.norm(d))
+        return d / n if n > 1e-6 else np.array([1.0, 0.0])
+
+    def at_goal(self, pos_enu_m: ArrayLike) -> bool:
+        return bool(np.linalg.norm(np.asarray(pos_enu_m) - self.goal_enu_m) <= self.spec.goal_tolerance_m)

@@ -1,0 +1,452 @@
+"""The SMPC quadratic program: built once with fixed sparsity, updated in place each step.
+
+Decision vector (sparse form, in a frame centred on the current position):
+    z_0..z_N   augmented states [x_k; i_k] (model state and position-error integral)
+    u_0..u_{N-1} inputs
+    sigma_jk   obstacle slacks, one per obstacle row and stage (exact L1 penalty)
+    eps_k      soft-bound slacks per stage: position box/floor, velocity, attitude
+Constraints: z_0 = measured; z_{k+1} = Az z_k + Bz u_k + c_k; hard input bounds; obstacle
+half-spaces a^T p_k + sigma >= b; soft bounds lo - eps <= s_k <= hi + eps; slacks >= 0.
+
+The solver sits behind `QpBackend` (OSQP by default; Clarabel for tests and benchmarks).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+from scipy.linalg import solve_discrete_are
+
+from .model import PredictionModel
+
+F64 = NDArray[np.float64]
+INF = np.inf
+
+
+@dataclass(frozen=True)
+class QpSolution:
+    x: F64 | None
+    ok: bool
+    status: str
+    iterations: int
+    solve_time_s: float
+    objective: float
+
+
+class QpBackend(Protocol):
+    """The wire to a QP solver: minimize 1/2 x'Px + q'x s.t. l <= Ax <= u."""
+
+    name: str
+
+    def setup(self, p: sp.csc_matrix, q: F64, a: sp.csc_matrix, l: F64, u: F64) -> None: ...
+
+    def update(self, q: F64, l: F64, u: F64, a_data: F64 | None, p_data: F64 | None) -> None: ...
+
+    def solve(self, warm_x: F64 | None) -> QpSolution: ...
+
+
+class OsqpBackend:
+    name = "osqp"
+
+    def __init__(self, eps_abs: float = 1e-3, eps_rel: float = 1e-3, max_iter: int = 400,
+                 polish: bool = False, time_limit_s: float = 0.0) -> None:
+        import osqp
+
+        self._osqp = osqp
+        self.settings = dict(eps_abs=eps_abs, eps_rel=eps_rel, max_iter=max_iter,
+                             polishing=polish, warm_starting=True, verbose=False,
+                             adaptive_rho=True, check_termination=10)
+        if time_limit_s > 0:
+            self.settings["time_limit"] = time_limit_s
+        self.solver: Any = None
+
+    def setup(self, p: sp.csc_matrix, q: F64, a: sp.csc_matrix, l: F64, u: F64) -> None:
+        s = self._osqp.OSQP()
+        s.setup(p, q, a, l, u, **self.settings)
+        self.solver = s
+
+    def update(self, q: F64, l: F64, u: F64, a_data: F64 | None, p_data: F64 | None) -> None:
+        kw: dict[str, F64] = {"q": q, "l": l, "u": u}
+        if a_data is not None:
+            kw["Ax"] = a_data
+        if p_data is not None:
+            kw["Px"] = p_data
+        assert self.solver is not None
+        self.solver.update(**kw)  # type: ignore[attr-defined]
+
+    def solve(self, warm_x: F64 | None) -> QpSolution:
+        s = self.solver
+        assert s is not None
+        r = s.solve(raise_error=False)  # type: ignore[attr-defined]
+        st = int(r.info.status_val)
+        solved = st in (1, 2)  # SOLVED, SOLVED_INACCURATE
+        if st == -2 and r.x is not None and float(r.info.prim_res) < 1e-2:  # max iterations
+            solved = True
+        x = None if r.x is None else np.asarray(r.x)
+        if x is not None and not np.all(np.isfinite(x)):
+            solved, x = False, None
+        return QpSolution(x if solved else None, solved, str(r.info.status), int(r.info.iter),
+                          float(r.info.run_time), float(r.info.obj_val) if solved else np.nan)
+
+
+class ClarabelBackend:
+    """An interior-point peer (test-only reference and benchmark). Re-set-up every solve."""
+
+    name = "clarabel"
+
+    def __init__(self, tol: float = 1e-9) -> None:
+        self.tol = tol
+        self.p: sp.csc_matrix | None = None
+
+    def setup(self, p: sp.csc_matrix, q: F64, a: sp.csc_matrix, l: F64, u: F64) -> None:
+        self.p, self.q, self.a, self.l, self.u = p.copy(), q.copy(), a.copy(), l.copy(), u.copy()
+
+    def update(self, q: F64, l: F64, u: F64, a_data: F64 | None, p_data: F64 | None) -> None:
+        self.q, self.l, self.u = q.copy(), l.copy(), u.copy()
+        if a_data is not None:
+            self.a.data[:] = a_data
+        if p_data is not None:
+            assert self.p is not None
+            self.p.data[:] = p_data
+
+    def solve(self, warm_x: F64 | None) -> QpSolution:
+        import clarabel
+
+        assert self.p is not None
+        a, l, u = self.a, self.l, self.u
+        eq = np.isfinite(l) & np.isfinite(u) & (np.abs(u - l) < 1e-12)
+        up = np.isfinite(u) & ~eq
+        lo = np.isfinite(l) & ~eq
+        a_all = sp.vstack([a[eq], a[up], -a[lo]]).tocsc()
+        b_all = np.concatenate([u[eq], u[up], -l[lo]])
+        cones = [clarabel.ZeroConeT(int(eq.sum())), clarabel.NonnegativeConeT(int(up.sum() + lo.sum()))]
+        st = clarabel.DefaultSettings()
+        st.verbose = False
+        st.tol_gap_abs = st.tol_gap_rel = st.tol_feas = self.tol
+        pu = sp.triu(self.p).tocsc()
+        solver = clarabel.DefaultSolver(pu, self.q, a_all, b_all, cones, st)
+        r = solver.solve()
+        ok = str(r.status) in ("Solved", "AlmostSolved")
+        x = np.asarray(r.x) if ok else None
+        return QpSolution(x, ok, str(r.status), int(r.iterations), float(r.solve_time),
+                          float(r.obj_val) if ok else np.nan)
+
+
+def _csc_with_slots(rows: F64, cols: F64, vals: F64, shape: tuple[int, int]) -> tuple[sp.csc_matrix, NDArray[np.int64]]:
+    """CSC matrix keeping every triplet as a stored entry (zeros too), and where each went."""
+    n = len(rows)
+    ids = np.arange(1, n + 1, dtype=np.float64)
+    m = sp.csc_matrix((ids, (rows, cols)), shape=shape)
+    m.sort_indices()
+    if m.nnz != n:
+        raise AssertionError("duplicate entries in the QP pattern")
+    perm = m.data.astype(np.int64) - 1
+    pos = np.empty(n, dtype=np.int64)
+    pos[perm] = np.arange(n)
+    out = sp.csc_matrix((np.asarray(vals, float)[perm], m.indices.copy(), m.indptr.copy()), shape=shape)
+    return out, pos
+
+
+class _Triplets:
+    def __init__(self) -> None:
+        self.r: list[NDArray[np.int64]] = []
+        self.c: list[NDArray[np.int64]] = []
+        self.v: list[F64] = []
+        self.n = 0
+
+    def add(self, rows: object, cols: object, vals: object) -> NDArray[np.int64]:
+        r = np.atleast_1d(np.asarray(rows, dtype=np.int64)).ravel()
+        c = np.atleast_1d(np.asarray(cols, dtype=np.int64)).ravel()
+        v = np.broadcast_to(np.asarray(vals, dtype=float), r.shape).ravel().copy()
+        idx = np.arange(self.n, self.n + len(r))
+        self.r.append(r)
+        self.c.append(c)
+        self.v.append(v)
+        self.n += len(r)
+        return idx
+
+    def arrays(self) -> tuple[F64, F64, F64]:
+        return (np.concatenate(self.r), np.concatenate(self.c), np.concatenate(self.v))
+
+
+@dataclass(frozen=True)
+class QpWeights:
+    q_pos: tuple[float, float] = (1.0, 4.0)       # horizontal, vertical
+    q_vel: tuple[float, float] = (0.4, 0.8)
+    q_att: float = 0.5
+    q_int: tuple[float, float] = (0.1, 0.4)
+    q_yaw: float = 1.0                            # full model
+    q_rates: float = 0.02                         # full model
+    r_att: float = 3.0                            # attitude model: roll/pitch commands
+    r_thrust: float = 0.3                         # attitude model: vertical acceleration
+    r_full: tuple[float, float] = (0.02, 50.0)    # full model: thrust (N), moments (N m)
+    rho_obstacle: float = 2000.0
+    rho_soft: float = 500.0
+
+
+@dataclass(frozen=True)
+class QpBounds:
+    max_tilt_rad: float = 0.45
+    acc_z_range_m_s2: tuple[float, float] = (-7.0, 7.0)
+    max_moment_n_m: tuple[float, float, float] = (1.5, 1.5, 0.3)
+    max_vel_m_s: tuple[float, float] = (6.0, 3.0)  # horizontal per axis, vertical
+    max_rate_rad_s: float = 3.0
+
+
+class SmpcQp:
+    """The QP of one SMPC configuration; `stage` methods set the per-step values."""
+
+    N_SOFT = 3  # position, velocity, attitude slack per stage
+
+    def __init__(self, model: PredictionModel, n_stages: int, dt_s: float, max_obstacles: int,
+                 weights: QpWeights, bounds: QpBounds, backend: QpBackend) -> None:
+        self.model, self.N, self.dt, self.M = model, n_stages, dt_s, max_obstacles
+        self.w, self.bounds, self.backend = weights, bounds, backend
+        nx, nu, N, M = model.nx, model.nu, n_stages, max_obstacles
+        nz = nx + 3
+        self.nx, self.nu, self.nz = nx, nu, nz
+        # variable offsets
+        self.oz = 0
+        self.ou = (N + 1) * nz
+        self.os = self.ou + N * nu
+        self.oe = self.os + M * N
+        self.nvar = self.oe + self.N_SOFT * N
+        self._psi = np.nan
+        self._build()
+
+    # --- indices -------------------------------------------------------------------------
+    def zi(self, k: int, j: int | NDArray[np.int64] = 0) -> NDArray[np.int64]:
+        return np.asarray(self.oz + k * self.nz + np.asarray(j), dtype=np.int64)
+
+    def ui(self, k: int, j: int | NDArray[np.int64] = 0) -> NDArray[np.int64]:
+        return np.asarray(self.ou + k * self.nu + np.asarray(j), dtype=np.int64)
+
+    def _stage_q(self) -> F64:
+        w, nx = self.w, self.nx
+        q = np.zeros(self.nz)
+        q[0:2], q[2] = w.q_pos[0], w.q_pos[1]
+        q[3:5], q[5] = w.q_vel[0], w.q_vel[1]
+        q[6:8] = w.q_att
+        if self.model.kind == "full":
+            q[8] = w.q_yaw
+            q[9:12] = w.q_rates
+        q[nx:nx + 2], q[nx + 2] = w.q_int[0], w.q_int[1]
+        return q
+
+    def _stage_r(self) -> F64:
+        w = self.w
+        if self.model.kind == "attitude":
+            return np.array([w.r_att, w.r_att, w.r_thrust])
+        return np.array([w.r_full[0], w.r_full[1], w.r_full[1], w.r_full[1]])
+
+    def augmented(self, psi: float) -> tuple[F64, F64]:
+        """(Az, Bz) of the state-and-integral system at yaw psi."""
+        ad, bd = self.model.discrete(psi, self.dt)
+        nx, nz = self.nx, self.nz
+        az = np.zeros((nz, nz))
+        az[:nx, :nx] = ad
+        az[nx:, 0:3] = self.dt * np.eye(3)
+        az[nx:, nx:] = np.eye(3)
+        bz = np.zeros((nz, self.nu))
+        bz[:nx] = bd
+        return az, bz
+
+    def terminal_cost(self, psi: float) -> F64:
+        """Riccati solution of the controllable state-and-integral error system."""
+        az, bz = self.augmented(psi)
+        return np.asarray(solve_discrete_are(az, bz, np.diag(self._stage_q()), np.diag(self._stage_r())))
+
+    def lqr_gain(self, psi: float) -> F64:
+        az, bz = self.augmented(psi)
+        p = self.terminal_cost(psi)
+        r = np.diag(self._stage_r())
+        return np.asarray(np.linalg.solve(r + bz.T @ p @ bz, bz.T @ p @ az))
+
+    # --- build ---------------------------------------------------------------------------
+    def _build(self) -> None:
+        N, M, nz, nu = self.N, self.M, self.nz, self.nu
+        # pattern of Az/Bz over yaw
+        probes = [self.augmented(p) for p in (0.0, 0.7, 2.3)]
+        az_pat = np.any([np.abs(a) > 1e-15 for a, _ in probes], axis=0)
+        bz_pat = np.any([np.abs(b) > 1e-15 for _, b in probes], axis=0)
+        self._az_pat, self._bz_pat = az_pat, bz_pat
+        az_r, az_c = np.nonzero(az_pat)
+        bz_r, bz_c = np.nonzero(bz_pat)
+
+        # cost: P = 2 blockdiag(Q,...,Q, P_N; R...), upper triangle
+        qd, rd = self._stage_q(), self._stage_r()
+        tp = _Triplets()
+        for k in range(N):
+            tp.add(self.zi(k, np.arange(nz)), self.zi(k, np.arange(nz)), 2.0 * qd)
+        iu = np.triu_indices(nz)
+        self._p_term_slots = tp.add(self.zi(N, iu[0]), self.zi(N, iu[1]), 0.0)
+        self._p_term_iu = iu
+        for k in range(N):
+            tp.add(self.ui(k, np.arange(nu)), self.ui(k, np.arange(nu)), 2.0 * rd)
+        pr, pc, pv = tp.arrays()
+        self.P, self._p_pos = _csc_with_slots(pr, pc, pv, (self.nvar, self.nvar))
+        self.qvec = np.zeros(self.nvar)
+        self.qvec[self.os:self.os + M * N] = self.w.rho_obstacle
+        self.qvec[self.oe:] = self.w.rho_soft
+        self._qd, self._rd = qd, rd
+
+        # constraints
+        ta = _Triplets()
+        row = 0
+        # initial condition and dynamics
+        ta.add(row + np.arange(nz), self.zi(0, np.arange(nz)), 1.0)
+        row += nz
+        self._az_slots, self._bz_slots = [], []
+        self.r_dyn = row
+        for k in range(N):
+            r0 = row + k * nz
+            ta.add(r0 + np.arange(nz), self.zi(k + 1, np.arange(nz)), 1.0)
+            # -Az z_k: diagonal of Az shares no slot with +I of z_{k+1} (different columns)
+            self._az_slots.append(ta.add(r0 + az_r, self.zi(k, az_c), 0.0))
+            self._bz_slots.append(ta.add(r0 + bz_r, self.ui(k, bz_c), 0.0))
+        row += N * nz
+        # inputs (hard)
+        self.r_u = row
+        for k in range(N):
+            ta.add(row + k * nu + np.arange(nu), self.ui(k, np.arange(nu)), 1.0)
+        row += N * nu
+        # obstacles: a_x x_k + a_y y_k + sigma_jk >= b   (k = 1..N)
+        self.r_obs = row
+        obs_x, obs_y = np.zeros((M, N), np.int64), np.zeros((M, N), np.int64)
+        for j in range(M):
+            for k in range(N):
+                r = row + j * N + k
+                obs_x[j, k] = ta.add(r, self.zi(k + 1, 0), 0.0)[0]
+                obs_y[j, k] = ta.add(r, self.zi(k + 1, 1), 0.0)[0]
+                ta.add(r, self.os + j * N + k, 1.0)
+        self._obs_x, self._obs_y = obs_x, obs_y
+        row += M * N
+        self.r_sig = row
+        ta.add(row + np.arange(M * N), self.os + np.arange(M * N), 1.0)
+        row += M * N
+        # soft bounds per stage k = 1..N: position (3), velocity (3), attitude (2)
+        self.r_soft = row
+        soft_idx = [np.arange(0, 3), np.arange(3, 6), np.arange(6, 8)]
+        self._soft_rows: list[tuple[int, int]] = []
+        for k in range(N):
+            for cat, idx in enumerate(soft_idx):
+                e = self.oe + k * self.N_SOFT + cat
+                n = len(idx)
+                ta.add(row + np.arange(n), self.zi(k + 1, idx), 1.0)    # s + eps >= lo
+                ta.add(row + np.arange(n), np.full(n, e), 1.0)
+                ta.add(row + n + np.arange(n), self.zi(k + 1, idx), 1.0)  # s - eps <= hi
+                ta.add(row + n + np.arange(n), np.full(n, e), -1.0)
+                self._soft_rows.append((row, n))
+                row += 2 * n
+        self.r_eps = row
+        ta.add(row + np.arange(self.N_SOFT * N), self.oe + np.arange(self.N_SOFT * N), 1.0)
+        row += self.N_SOFT * N
+        self.nrow = row
+        ar, ac, av = ta.arrays()
+        self.A, self._a_pos = _csc_with_slots(ar, ac, av, (row, self.nvar))
+        self.l = np.full(row, -INF)
+        self.u = np.full(row, INF)
+        self.l[self.r_sig:self.r_soft] = 0.0
+        self.l[self.r_eps:] = 0.0
+        # hard input bounds
+        lo_u, hi_u = self.input_bounds()
+        self.l[self.r_u:self.r_u + N * nu] = np.tile(lo_u, N)
+        self.u[self.r_u:self.r_u + N * nu] = np.tile(hi_u, N)
+        self.set_yaw(0.0)
+        self.backend.setup(self.P, self.qvec, self.A, self.l, self.u)
+        self._dirty_a = self._dirty_p = False
+
+    def input_bounds(self) -> tuple[F64, F64]:
+        b = self.bounds
+        if self.model.kind == "attitude":
+            t = b.max_tilt_rad
+            return (np.array([-t, -t, b.acc_z_range_m_s2[0]]), np.array([t, t, b.acc_z_range_m_s2[1]]))
+        m = self.model.params.mass_kg
+        mm = np.asarray(b.max_moment_n_m)
+        return (np.array([m * b.acc_z_range_m_s2[0], *(-mm)]),
+                np.array([m * b.acc_z_range_m_s2[1], *mm]))
+
+    # --- per step ------------------------------------------------------------------------
+    def set_yaw(self, psi: float) -> None:
+        """Re-linearize about hover at yaw psi (only when it changed)."""
+        if abs(psi - self._psi) < 1e-9:
+            return
+        self._psi = psi
+        az, bz = self.augmented(psi)
+        azv = -az[self._az_pat]
+        bzv = -bz[self._bz_pat]
+        for s in self._az_slots:
+            self.A.data[self._a_pos[s]] = azv
+        for s in self._bz_slots:
+            self.A.data[self._a_pos[s]] = bzv
+        pt = self.terminal_cost(psi)
+        self.P.data[self._p_pos[self._p_term_slots]] = 2.0 * pt[self._p_term_iu]
+        self.p_terminal = pt
+        self._dirty_a = self._dirty_p = True
+
+    def set_obstacles(self, a: F64, b: F64, active: NDArray[np.bool_]) -> None:
+        """a: (M, N, 2) normals, b: (M, N) offsets in the QP frame, active: (M,)."""
+        self.A.data[self._a_pos[self._obs_x]] = np.where(active[:, None], a[..., 0], 0.0)
+        self.A.data[self._a_pos[self._obs_y]] = np.where(active[:, None], a[..., 1], 0.0)
+        lo = np.where(active[:, None], b, -INF)
+        self.l[self.r_obs:self.r_obs + self.M * self.N] = lo.ravel()
+        self._dirty_a = True
+
+    def set_initial(self, z0: F64) -> None:
+        self.l[:self.nz] = z0
+        self.u[:self.nz] = z0
+
+    def set_affine(self, c: F64) -> None:
+        """c: (N, nz), the known terms of the dynamics (the reference in the integrator)."""
+        r = slice(self.r_dyn, self.r_dyn + self.N * self.nz)
+        self.l[r] = c.ravel()
+        self.u[r] = c.ravel()
+
+    def set_reference(self, z_ref: F64, u_ref: F64) -> None:
+        """z_ref: (N+1, nz), u_ref: (N, nu) in the QP frame."""
+        nz, nu, N = self.nz, self.nu, self.N
+        q = self.qvec
+        q[:N * nz] = (-2.0 * self._qd * z_ref[:N]).ravel()
+        q[N * nz:(N + 1) * nz] = -2.0 * self.p_terminal @ z_ref[N]
+        q[self.ou:self.ou + N * nu] = (-2.0 * self._rd * u_ref).ravel()
+        self._zr, self._ur = z_ref, u_ref
+
+    def constant_cost(self) -> float:
+        zr, ur, N = self._zr, self._ur, self.N
+        return float(np.sum(self._qd * zr[:N] ** 2) + zr[N] @ self.p_terminal @ zr[N]
+                     + np.sum(self._rd * ur ** 2))
+
+    def set_soft_bounds(self, lo: F64, hi: F64) -> None:
+        """lo, hi: (N, 8) bounds on [p(3), v(3), att(2)] per stage k = 1..N (QP frame)."""
+        cats = [slice(0, 3), slice(3, 6), slice(6, 8)]
+        i = 0
+        for k in range(self.N):
+            for c in cats:
+                row, n = self._soft_rows[i]
+                self.l[row:row + n] = lo[k, c]
+                self.u[row + n:row + 2 * n] = hi[k, c]
+                i += 1
+
+    def solve(self, warm_x: F64 | None = None) -> QpSolution:
+        self.backend.update(self.qvec, self.l, self.u,
+                            self.A.data if self._dirty_a else None,
+                            self.P.data if self._dirty_p else None)
+        self._dirty_a = self._dirty_p = False
+        return self.backend.solve(warm_x)
+
+    # --- reading a solution --------------------------------------------------------------
+    def states(self, x: F64) -> F64:
+        return x[:(self.N + 1) * self.nz].reshape(self.N + 1, self.nz)
+
+    def inputs(self, x: F64) -> F64:
+        return x[self.ou:self.ou + self.N * self.nu].reshape(self.N, self.nu)
+
+    def obstacle_slacks(self, x: F64) -> F64:
+        return x[self.os:self.os + self.M * self.N].reshape(self.M, self.N)
+
+    def soft_slacks(self, x: F64) -> F64:
+        return x[self.oe:].reshape(self.N, self.N_SOFT)

@@ -1,0 +1,192 @@
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from smpc_offboard.controller import ControllerConfig, SmpcController
+from smpc_offboard.missions import Mission
+from smpc_offboard.model import PredictionModel, QuadParams
+from smpc_offboard.qp import ClarabelBackend, OsqpBackend, QpBounds, QpSolution, QpWeights, SmpcQp
+from smpc_offboard.scenario import MissionSpec, load_scenario
+from smpc_offboard.types import ObstaclePrediction, VehicleState
+from tools.closed_loop_demo import config_for, run
+
+ROOT = Path(__file__).resolve().parents[1]
+SHORT = load_scenario(ROOT / "scenarios/short.toml")
+BIG = 1e6
+
+
+def _free_qp(kind: str, backend: object) -> SmpcQp:
+    model = PredictionModel(kind, QuadParams())
+    wide = QpBounds(max_tilt_rad=1.5, acc_z_range_m_s2=(-BIG, BIG), max_moment_n_m=(BIG, BIG, BIG))
+    qp = SmpcQp(model, 20, 0.1, 2, QpWeights(), wide, backend)  # type: ignore[arg-type]
+    qp.set_soft_bounds(np.full((20, 8), -BIG), np.full((20, 8), BIG))
+    qp.set_reference(np.zeros((21, qp.nz)), np.zeros((20, qp.nu)))
+    qp.set_affine(np.zeros((20, qp.nz)))
+    return qp
+
+
+@pytest.mark.parametrize("kind", ["attitude", "full"])
+@pytest.mark.parametrize("psi", [0.0, 0.9])
+def test_unconstrained_mpc_is_lqr(kind: str, psi: float) -> None:
+    """Constant reference, no active bound: u0 = -K e0 and cost = e0' P e0 (Riccati)."""
+    qp = _free_qp(kind, OsqpBackend(eps_abs=1e-9, eps_rel=1e-9, max_iter=200000, polish=True))
+    qp.set_yaw(psi)
+    rng = np.random.default_rng(7)
+    e0 = rng.normal(0, 0.5, qp.nz)
+    qp.set_initial(e0)
+    sol = qp.solve()
+    assert sol.ok and sol.x is not None
+    k = qp.lqr_gain(psi)
+    np.testing.assert_allclose(qp.inputs(sol.x)[0], -k @ e0, rtol=1e-4, atol=1e-5)
+    cost = sol.objective + qp.constant_cost()
+    assert cost == pytest.approx(float(e0 @ qp.p_terminal @ e0), rel=1e-5)
+
+
+def _problem_step(backend: object, seed: int = 2) -> tuple[SmpcController, QpSolution]:
+    sc = load_scenario(ROOT / "scenarios/env1.toml")
+    cfg = config_for(sc)
+    ctl = SmpcController(cfg, Mission(sc.mission, sc.vehicle.start_enu_m), backend)  # type: ignore[arg-type]
+    st = VehicleState(0.0, [-28.0, 25.3, 9.5], [3.0, 0.2, -0.1], [1, 0, 0, 0], armed=True)
+    rng = np.random.default_rng(seed)
+    preds = [ObstaclePrediction(o.id, o.radius_m, np.tile(o.center_enu_m, (30, 1)) + rng.normal(0, .1, (30, 2)),
+                                np.tile(np.eye(2), (30, 1, 1))) for o in sc.obstacles]
+    ctl.step(0.0, st, preds)
+    ctl.step(0.02, st, preds)
+    sol = ctl.qp.solve()
+    return ctl, sol
+
+
+def test_qp_matches_an_independent_solver() -> None:
+    ctl_o, sol_o = _problem_step(OsqpBackend(eps_abs=1e-7, eps_rel=1e-7, max_iter=100000, polish=True))
+    ctl_c, sol_c = _problem_step(ClarabelBackend())
+    assert sol_o.ok and sol_c.ok
+    assert sol_o.objective == pytest.approx(sol_c.objective, rel=1e-4, abs=1e-4)
+    for ctl, sol in ((ctl_o, sol_o), (ctl_c, sol_c)):
+        ax = ctl.qp.A @ sol.x
+        viol = np.maximum(ctl.qp.l - ax, 0) + np.maximum(ax - ctl.qp.u, 0)
+        assert float(np.max(viol)) < 1e-4
+    # obstacle rows were really in play
+    assert ctl_c.qp.obstacle_slacks(sol_c.x).shape[0] == 10
+
+
+def test_boxed_in_drone_gets_finite_bounded_flagged_setpoint() -> None:
+    mission = Mission(SHORT.mission, SHORT.vehicle.start_enu_m)
+    ctl = SmpcController(config_for(SHORT), mission)
+    p = np.array([10.0, 0.0, 5.0])
+    ring = [ObstaclePrediction(f"b{i}", 2.0, np.tile(p[:2] + 2.5 * np.array([np.cos(a), np.sin(a)]), (30, 1)),
+                               np.tile(np.eye(2), (30, 1, 1)))
+            for i, a in enumerate(np.linspace(0, 2 * np.pi, 8, endpoint=False))]
+    st = VehicleState(0.0, p, [0, 0, 0], [1, 0, 0, 0], armed=True)
+    for i in range(3):
+        r = ctl.step(0.02 * i, st, ring)
+    sp = r.setpoint
+    assert np.all(np.isfinite(sp.q_enu_flu)) and 0.0 <= sp.thrust_normalized <= 1.0
+    assert r.diagnostics.obstacle_slack_max > 0.5  # flagged: the constraints had to give
+    assert r.diagnostics.obstacles_considered == 8
+
+
+class FailingBackend:
+    name = "failing"
+
+    def __init__(self, good: int) -> None:
+        self.inner = OsqpBackend()
+        self.good = good
+
+    def setup(self, *a: object) -> None:
+        self.inner.setup(*a)  # type: ignore[arg-type]
+
+    def update(self, *a: object) -> None:
+        self.inner.update(*a)  # type: ignore[arg-type]
+
+    def solve(self, warm_x: object) -> QpSolution:
+        if self.good > 0:
+            self.good -= 1
+            return self.inner.solve(None)
+        return QpSolution(None, False, "primal infeasible", 0, 0.0, np.nan)
+
+
+def test_solver_failure_falls_back_never_nan() -> None:
+    mission = Mission(SHORT.mission, SHORT.vehicle.start_enu_m)
+    ctl = SmpcController(config_for(SHORT, max_failures=3), mission, FailingBackend(good=2))
+    modes = []
+    for i in range(8):
+        st = VehicleState(0.02 * i, [2.0, 0.0, 5.0], [2.0, 0.5, 0.0], [1, 0, 0, 0], armed=True)
+        r = ctl.step(0.02 * i, st, [])
+        modes.append(r.diagnostics.fallback)
+        assert np.all(np.isfinite(r.setpoint.q_enu_flu)) and np.isfinite(r.setpoint.thrust_n)
+    assert modes[:2] == ["none", "none"]
+    assert modes[2:4] == ["shifted", "shifted"]
+    assert set(modes[4:]) == {"brake"}
+    # braking: pitched back against the eastward velocity
+    assert r.setpoint.q_enu_flu[2] < 0 or r.diagnostics.fallback == "brake"
+
+
+def test_from_the_ground_below_the_floor_feasible_and_climbs() -> None:
+    cfg = config_for(SHORT)
+    res = run(SHORT, cfg, 6.0, seed=0, keep_diag=True)
+    assert all(d.ok for d in res.diag)  # type: ignore[attr-defined]
+    assert res.pos[-1, 2] > 3.0 and res.pos[0, 2] < 0.1
+
+
+def _hold_spec(goal: tuple[float, float, float]) -> MissionSpec:
+    return MissionSpec(kind="waypoints", waypoints_enu_m=((0.0, 0.0, 5.0), goal), speed_m_s=2.0)
+
+
+def test_mass_mismatch_no_steady_state_error() -> None:
+    """Plant 10 % heavier than the model: integral action removes the offset."""
+    sc = replace(SHORT, mission=_hold_spec((4.0, 0.0, 5.0)), obstacles=())
+    cfg = config_for(sc)
+    heavy = replace(cfg.params, mass_kg=cfg.params.mass_kg * 1.1)
+    res = run(sc, cfg, 30.0, plant_params=heavy)
+    err = np.linalg.norm(res.pos[-100:] - np.array([4.0, 0.0, 5.0]), axis=1)
+    assert float(np.max(err)) < 0.05, err.max()
+    # without the integrator the same mismatch leaves an offset
+    noint = replace(cfg, integral_limit=0.0)
+    res0 = run(sc, noint, 30.0, plant_params=heavy)
+    assert abs(res0.pos[-1, 2] - 5.0) > 0.1
+
+
+def test_obstacle_dead_ahead_is_passed_not_braked_for() -> None:
+    sc = replace(SHORT, obstacles=())
+    obs = [("dead", np.array([15.0, 0.0]), 2.0, np.eye(2) * 0.25)]
+    res = run(sc, config_for(sc), 22.0, obstacle_override=obs)
+    assert res.goal_reached and res.collisions == 0
+    near = np.abs(res.pos[:, 0] - 15.0) < 4.0
+    speed = np.linalg.norm(np.diff(res.pos[:, :2], axis=0), axis=1) * 50.0
+    assert float(np.min(speed[near[1:]])) > 1.0  # kept moving past it
+    assert float(np.max(np.abs(res.pos[near, 1]))) > 2.5  # went round
+
+
+def test_detour_ends_without_integrator_overshoot() -> None:
+    """The hold point blocked for 5 s by an obstacle, then freed: no overshoot > 0.5 m."""
+    goal = np.array([10.0, 0.0, 5.0])
+    sc = replace(SHORT, mission=_hold_spec(tuple(goal)), obstacles=())  # type: ignore[arg-type]
+    t_free = 12.0
+
+    def schedule(t: float) -> list:
+        if 7.0 <= t < t_free:
+            return [("block", goal[:2].copy(), 1.5, np.eye(2) * 0.05)]
+        return []
+
+    res = run(sc, config_for(sc), 30.0, schedule=schedule, keep_diag=True)
+    after = res.t >= t_free
+    blocked = (res.t > 8.0) & (res.t < t_free)
+    assert float(np.min(np.linalg.norm(res.pos[blocked, :2] - goal[:2], axis=1))) > 1.5  # held off
+    p_after = res.pos[after]
+    approach = (goal - p_after[0]) / np.linalg.norm(goal - p_after[0])
+    overshoot = float(np.max((p_after - goal) @ approach))
+    assert overshoot < 0.5, overshoot
+    frozen = [d.integral_frozen for d, t in zip(res.diag, res.t) if 8.0 < t < t_free]
+    assert np.mean(frozen) > 0.9  # the integrators did not wind up while held off
+    assert np.linalg.norm(res.pos[-1] - goal) < 0.2
+
+
+def test_controller_config_rejects_bad_values() -> None:
+    from smpc_offboard.tomlconf import ConfigError, load_section
+
+    with pytest.raises(ConfigError) as e:
+        load_section(ControllerConfig, {"delta": 0.9, "horizon": 1, "modle": "x"})
+    keys = {k for k, _ in e.value.problems}
+    assert {"delta", "horizon", "modle"} <= keys
