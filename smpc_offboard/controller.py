@@ -31,8 +31,8 @@ F64 = NDArray[np.float64]
 class ControllerConfig:
     model: Literal["attitude", "full"] = spec("attitude", doc="prediction model")
     params: QuadParams = spec(QuadParams(), doc="the vehicle the controller believes")
-    roll_time_constant_s: float = spec(0.15, gt=0.0, doc="attitude-loop lag (attitude model)")
-    pitch_time_constant_s: float = spec(0.15, gt=0.0)
+    roll_time_constant_s: float = spec(0.2, gt=0.0, doc="attitude-loop lag (mock roll step: 63 % at 0.22 s)")
+    pitch_time_constant_s: float = spec(0.2, gt=0.0)
     mpc_dt_s: float = spec(0.1, gt=0.0, le=1.0, doc="MPC step")
     horizon: int = spec(30, ge=2, le=200, doc="N stages")
     max_obstacles: int = spec(10, ge=0, le=100, doc="M obstacle slots in the QP")

@@ -117,18 +117,18 @@ class Child:
         with self._cond:
             return "\n".join(self.lines)
 
-    def signal(self, sig: int) -> None:
+    def send_signal(self, sig: int) -> None:
         with contextlib.suppress(ProcessLookupError):
             os.kill(self.pid, sig)
 
     def stop(self, timeout_s: float = 10.0, sig: int = signal.SIGTERM) -> int:
         """SIGTERM by pid, then SIGKILL after the timeout; returns the exit code."""
         if self.proc.poll() is None:
-            self.signal(sig)
+            self.send_signal(sig)
             try:
                 self.proc.wait(timeout_s)
             except subprocess.TimeoutExpired:
-                self.signal(signal.SIGKILL)
+                self.send_signal(signal.SIGKILL)
                 self.proc.wait(5.0)
         if self._reader is not None:
             self._reader.join(2.0)

@@ -1,0 +1,175 @@
+"""mock-vehicle: a PX4 SITL stand-in on real MAVLink/UDP, real time.
+
+    mock-vehicle --scenario scenarios/env1.toml [--instance I] [--rate HZ] [--seed N] [--wind]
+                 [--origin-at-start] [--truth-log PATH] [--offboard-local-port P] ...
+
+Prints `READY mock-vehicle ...` once listening; logs mode changes, arming and failsafes;
+exits cleanly on SIGINT and SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import logging
+import selectors
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import TextIO
+
+from smpc_offboard.scenario import load_scenario
+from smpc_offboard.tomlconf import ConfigError
+
+from .autopilot import Autopilot
+from .endpoint import Endpoint, UdpLink
+from .frames import enu_ned  # noqa: F401  (frames used by the endpoint; kept for clarity)
+
+TRUTH_HEADER = ["t_unix_s", "x_enu_m", "y_enu_m", "z_enu_m", "vx_enu_m_s", "vy_enu_m_s", "vz_enu_m_s",
+                "qw", "qx", "qy", "qz", "p_rad_s", "q_rad_s", "r_rad_s", "f1_n", "f2_n", "f3_n", "f4_n",
+                "mode", "armed"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="mock-vehicle", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenario", required=True, help="scenario TOML (its [vehicle] is the true airframe)")
+    ap.add_argument("--instance", type=int, default=0, help="multi-vehicle SITL instance: ports +i, sysid 1+i")
+    ap.add_argument("--rate", type=float, default=250.0, help="autopilot and plant rate, Hz (>= 250)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of gusts and sensor noise")
+    ap.add_argument("--wind", action="store_true", help="Dryden gusts (the scenario's [wind], or its defaults)")
+    ap.add_argument("--sensor-noise", action="store_true", help="noise on the reported state")
+    ap.add_argument("--origin-at-start", action="store_true",
+                    help="LOCAL_POSITION_NED origin at the start position, as PX4 at boot")
+    ap.add_argument("--truth-log", type=Path, help="CSV of the true state at 50 Hz, world ENU")
+    ap.add_argument("--truth-rate", type=float, default=50.0)
+    ap.add_argument("--bind", default="127.0.0.1", help="address the links bind")
+    ap.add_argument("--offboard-local-port", type=int, help="default 14580 + instance")
+    ap.add_argument("--offboard-remote-port", type=int, help="default 14540 + instance")
+    ap.add_argument("--gcs-local-port", type=int, help="default 18570 + instance")
+    ap.add_argument("--gcs-remote-port", type=int, help="default 14550 + instance")
+    ap.add_argument("--remote-host", default="127.0.0.1")
+    ap.add_argument("--sysid", type=int, help="default 1 + instance")
+    ap.add_argument("--legacy-offboard-reject", action="store_true",
+                    help="answer TEMPORARILY_REJECTED to OFFBOARD without a stream (older PX4)")
+    ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                    help="set an autopilot parameter at start (e.g. COM_OBL_RC_ACT=5)")
+    ap.add_argument("--duration", type=float, default=0.0, help="exit after this many seconds (0: run)")
+    return ap
+
+
+class TruthLog:
+    def __init__(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.fh: TextIO = path.open("w", newline="")
+        self.w = csv.writer(self.fh)
+        self.w.writerow(TRUTH_HEADER)
+
+    def write(self, t_unix: float, ap: Autopilot) -> None:
+        s = ap.true_state
+        self.w.writerow([f"{t_unix:.4f}", *(f"{v:.4f}" for v in s.pos_enu_m), *(f"{v:.4f}" for v in s.vel_enu_m_s),
+                         *(f"{v:.6f}" for v in s.q_enu_flu), *(f"{v:.5f}" for v in s.rates_flu_rad_s),
+                         *(f"{v:.4f}" for v in s.rotor_thrust_n), ap.mode.px4_name, int(ap.armed)])
+
+    def close(self) -> None:
+        self.fh.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(stream=sys.stdout, level=logging.INFO,
+                        format="%(asctime)s mock-vehicle %(levelname)s %(message)s")
+    log = logging.getLogger("mock_vehicle")
+    try:
+        sc = load_scenario(args.scenario)
+    except ConfigError as e:
+        print(f"mock-vehicle: {e}", file=sys.stderr)
+        return 2
+    if args.rate < 250.0:
+        print("mock-vehicle: --rate must be >= 250 Hz", file=sys.stderr)
+        return 2
+    i = args.instance
+    sysid = args.sysid if args.sysid is not None else 1 + i
+    ap = Autopilot(sc, seed=args.seed, sysid=sysid, rate_hz=args.rate, wind=args.wind,
+                   sensor_noise=args.sensor_noise, origin_at_start=args.origin_at_start,
+                   legacy_offboard_reject=args.legacy_offboard_reject)
+    for kv in args.param:
+        name, _, value = kv.partition("=")
+        if name not in ap.params:
+            print(f"mock-vehicle: unknown parameter {name!r}", file=sys.stderr)
+            return 2
+        ap.params[name] = float(value)
+    links = [
+        UdpLink("offboard", args.offboard_local_port if args.offboard_local_port is not None else 14580 + i,
+                (args.remote_host, args.offboard_remote_port or 14540 + i), sysid, bind_host=args.bind),
+        UdpLink("gcs", args.gcs_local_port if args.gcs_local_port is not None else 18570 + i,
+                (args.remote_host, args.gcs_remote_port or 14550 + i), sysid, bind_host=args.bind),
+    ]
+    ep = Endpoint(ap, links)
+    try:
+        ep.open()
+    except OSError as e:
+        print(f"mock-vehicle: cannot bind: {e}", file=sys.stderr)
+        return 1
+    truth = TruthLog(args.truth_log) if args.truth_log else None
+    running = True
+
+    def stop(signum: int, _frame: object) -> None:
+        nonlocal running
+        running = False
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    sel = selectors.DefaultSelector()
+    for ln in links:
+        sel.register(ln.fileno(), selectors.EVENT_READ)
+    off, gcs = links
+    print(f"READY mock-vehicle sysid={sysid} offboard_local={off.local_port} "
+          f"offboard_remote={off.default_remote[0]}:{off.default_remote[1]} gcs_local={gcs.local_port} "
+          f"gcs_remote={gcs.default_remote[0]}:{gcs.default_remote[1]} rate_hz={args.rate:g} "
+          f"scenario={sc.name}", flush=True)
+    dt = ap.dt
+    t0 = time.monotonic()
+    wall0 = time.time()
+    steps = 0
+    truth_every = max(1, int(round(args.rate / args.truth_rate)))
+    lag_events = 0
+    n_events = 0
+    while running:
+        now = time.monotonic()
+        due = int((now - t0) / dt) + 1 - steps
+        if due > 0:
+            if due > 50:  # fell far behind (machine stalled): skip ahead rather than spiral
+                lag_events += 1
+                steps += due - 1
+                due = 1
+            for _ in range(due):
+                ep.poll()
+                ap.step()
+                steps += 1
+                ep.tick()
+                if truth and steps % truth_every == 0:
+                    truth.write(wall0 + (time.monotonic() - t0), ap)
+            ev = ap.counters.events
+            while n_events < len(ev):
+                n_events += 1
+            if args.duration and steps * dt >= args.duration:
+                break
+            continue
+        timeout = t0 + (steps) * dt - now
+        if timeout > 0:
+            sel.select(timeout)
+        ep.poll()
+    ep.close()
+    if truth:
+        truth.close()
+    st = {ln.name: vars(ln.stats) for ln in links}
+    log.info("exit: t=%.1f s, setpoints=%d, lag_events=%d, links=%s, ignored=%s", ap.t, ep.setpoints_received,
+             lag_events, {k: {kk: v for kk, v in s.items() if kk != "by_type"} for k, s in st.items()},
+             dict(ep.ignored))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

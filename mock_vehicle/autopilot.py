@@ -1,0 +1,547 @@
+"""The mock's autopilot: PX4's behaviour on every point an offboard client can observe.
+
+Steps with an explicit dt (its own clock is the sum of dts). It takes what the wire would
+carry — `on_attitude_target(q_ned_frd, thrust_normalized, type_mask, rates_frd)` and
+`command(command_id, params)` — and exposes the true state and the telemetry it would send.
+Attitude control as PX4's: quaternion error (with yaw weight) to body-rate setpoint (P),
+body-rate PID to normalized torques, a mixer that keeps thrust and roll/pitch ahead of yaw.
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+from collections import deque
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+from numpy.typing import NDArray
+
+from smpc_offboard.scenario import Scenario
+
+from . import frames as fr
+from .plant import Airframe, G, Plant, PlantState
+from .wind import DrydenWind
+
+F64 = NDArray[np.float64]
+log = logging.getLogger("mock_vehicle.autopilot")
+
+# MAVLink values used here (common dialect); kept as plain ints so the core needs no pymavlink.
+RESULT_ACCEPTED, RESULT_TEMP_REJECTED, RESULT_DENIED, RESULT_UNSUPPORTED, RESULT_FAILED = 0, 1, 2, 3, 4
+CMD_NAV_RTL, CMD_NAV_LAND, CMD_NAV_TAKEOFF, CMD_DO_SET_MODE, CMD_ARM = 20, 21, 22, 176, 400
+CMD_NAV_LOITER_UNLIM = 17
+FORCE_MAGIC = 21196
+
+
+class Mode(Enum):
+    """PX4 modes: (main mode, sub mode) as packed in HEARTBEAT.custom_mode."""
+
+    MANUAL = (1, 0)
+    ALTCTL = (2, 0)
+    POSCTL = (3, 0)
+    AUTO_TAKEOFF = (4, 2)
+    AUTO_LOITER = (4, 3)
+    AUTO_MISSION = (4, 4)
+    AUTO_RTL = (4, 5)
+    AUTO_LAND = (4, 6)
+    ACRO = (5, 0)
+    OFFBOARD = (6, 0)
+    STABILIZED = (7, 0)
+
+    @property
+    def custom_mode(self) -> int:
+        main, sub = self.value
+        return (main << 16) | (sub << 24)
+
+    @staticmethod
+    def from_numbers(main: int, sub: int) -> Mode | None:
+        for m in Mode:
+            if m.value == (main, sub) or (m.value[0] == main and main != 4 and sub == 0):
+                return m
+        return None
+
+    @property
+    def px4_name(self) -> str:
+        return {"AUTO_LOITER": "AUTO.LOITER", "AUTO_LAND": "AUTO.LAND", "AUTO_TAKEOFF": "AUTO.TAKEOFF",
+                "AUTO_RTL": "AUTO.RTL", "AUTO_MISSION": "AUTO.MISSION"}.get(self.name, self.name)
+
+
+# Modes the mock flies itself (no RC here, so the manual ones act as position hold).
+SUPPORTED = {Mode.POSCTL, Mode.ALTCTL, Mode.AUTO_LOITER, Mode.AUTO_LAND, Mode.AUTO_TAKEOFF,
+             Mode.AUTO_RTL, Mode.OFFBOARD}
+OBL_ACTIONS = {0: Mode.POSCTL, 1: Mode.ALTCTL, 2: Mode.POSCTL, 3: Mode.AUTO_RTL, 4: Mode.AUTO_LAND,
+               5: Mode.AUTO_LOITER}
+
+INT_PARAMS = {"COM_OBL_RC_ACT", "COM_RCL_EXCEPT", "COM_RC_IN_MODE", "MAV_SYS_ID", "MAV_TYPE",
+              "SYS_AUTOSTART"}
+
+
+def default_params(af: Airframe, sysid: int) -> dict[str, float]:
+    return {
+        "MPC_THR_HOVER": af.hover_command(), "COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": 0,
+        "COM_DISARM_LAND": 2.0, "COM_RCL_EXCEPT": 4, "COM_RC_IN_MODE": 1, "MIS_TAKEOFF_ALT": 2.5,
+        "MPC_LAND_SPEED": 0.7, "MPC_XY_VEL_MAX": 5.0, "MPC_Z_VEL_MAX_UP": 2.0,
+        "MC_ROLL_P": 6.5, "MC_PITCH_P": 6.5, "MC_YAW_P": 2.8, "MC_YAW_WEIGHT": 0.4,
+        "MC_ROLLRATE_P": 0.15, "MC_ROLLRATE_I": 0.2, "MC_ROLLRATE_D": 0.003,
+        "MC_PITCHRATE_P": 0.15, "MC_PITCHRATE_I": 0.2, "MC_PITCHRATE_D": 0.003,
+        "MC_YAWRATE_P": 0.2, "MC_YAWRATE_I": 0.1, "MC_YAWRATE_D": 0.0,
+        "MC_ROLLRATE_MAX": 220.0, "MC_PITCHRATE_MAX": 220.0, "MC_YAWRATE_MAX": 200.0,
+        "THR_MDL_FAC": 0.0, "SIH_MASS": af.mass_kg, "SIH_T_MAX": af.rotor_max_thrust_n,
+        "SIH_L_ROLL": float(np.max(np.abs(af.rotor_pos_flu_m))), "MAV_SYS_ID": sysid, "MAV_TYPE": 2,
+        "SYS_AUTOSTART": 10040,
+    }
+
+
+def param_to_wire(name: str, value: float) -> tuple[float, int]:
+    """(float field, MAV_PARAM_TYPE): PX4 sends int32 parameters as their bits in the float."""
+    if name in INT_PARAMS:
+        return struct.unpack("<f", struct.pack("<i", int(value)))[0], 6  # MAV_PARAM_TYPE_INT32
+    return float(value), 9  # MAV_PARAM_TYPE_REAL32
+
+
+def param_from_wire(name: str, value: float, ptype: int) -> float:
+    if name in INT_PARAMS or ptype in (1, 2, 3, 4, 5, 6):
+        return float(struct.unpack("<i", struct.pack("<f", value))[0])
+    return float(value)
+
+
+@dataclass
+class OffboardSetpoint:
+    t: float
+    q_enu_flu: F64 | None
+    thrust: float | None
+    rates_flu: F64 | None
+
+
+@dataclass
+class Telemetry:
+    """What the autopilot would report, local NED / body FRD, with sensor noise."""
+
+    t: float
+    pos_ned_m: F64
+    vel_ned_m_s: F64
+    q_ned_frd: F64
+    rates_frd_rad_s: F64
+    armed: bool
+    mode: Mode
+    landed_state: int  # MAV_LANDED_STATE: 1 on ground, 2 in air, 3 takeoff, 4 landing
+    thrust_sp: float
+    q_sp_ned_frd: F64
+
+
+@dataclass
+class Counters:
+    setpoints: int = 0
+    setpoints_ignored_not_offboard: int = 0
+    setpoints_out_of_range: int = 0
+    setpoints_no_proof_of_life: int = 0
+    failsafes: int = 0
+    commands: int = 0
+    events: list[str] = field(default_factory=list)
+
+
+class Autopilot:
+    """PX4-like flight stack over a Plant. No clock, no socket."""
+
+    def __init__(self, scenario: Scenario, *, seed: int = 0, sysid: int = 1, rate_hz: float = 250.0,
+                 wind: bool = False, sensor_noise: bool = False, origin_at_start: bool = False,
+                 legacy_offboard_reject: bool = False) -> None:
+        self.af = Airframe.from_spec(scenario.vehicle)
+        st = PlantState()
+        st.pos_enu_m = np.asarray(scenario.vehicle.start_enu_m, float).copy()
+        yaw = scenario.vehicle.start_yaw_enu_rad
+        st.q_enu_flu = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+        self.plant = Plant(self.af, st)
+        self.dt = 1.0 / rate_hz
+        self.t = 0.0
+        self.sysid = sysid
+        self.params = default_params(self.af, sysid)
+        self.armed = False
+        self.mode = Mode.POSCTL
+        self.landed = True
+        self.landed_state = 1
+        self.legacy_offboard_reject = legacy_offboard_reject
+        self.origin_enu_m = st.pos_enu_m.copy() if origin_at_start else np.zeros(3)
+        self.rng = np.random.default_rng(seed)
+        self.sensor_noise = sensor_noise
+        self.wind = DrydenWind(scenario.wind, self.dt, seed + 1) if (wind or scenario.wind.enabled) else None
+        self.counters = Counters()
+        self._sp: OffboardSetpoint | None = None
+        self._pol: deque[float] = deque(maxlen=400)  # proof-of-life stamps
+        self._stream_start = -np.inf
+        self._last_pol = -np.inf
+        self._rate_int = np.zeros(3)
+        self._prev_rates = np.zeros(3)
+        self._hold_pos: F64 = st.pos_enu_m.copy()
+        self._hold_yaw = yaw
+        self._landed_since = 0.0
+        self._thrust_sp = 0.0
+        self._q_sp = st.q_enu_flu.copy()
+        self._rotor_cmd = np.zeros(4)
+        self._takeoff_alt = 0.0
+        self._home = st.pos_enu_m.copy()
+
+    # --- events -------------------------------------------------------------------------
+    def _event(self, text: str) -> None:
+        msg = f"t={self.t:.3f} {text}"
+        self.counters.events.append(msg)
+        log.info(msg)
+
+    @property
+    def hover_thrust(self) -> float:
+        return float(self.params["MPC_THR_HOVER"])
+
+    def set_mode(self, mode: Mode, why: str = "") -> None:
+        if mode is not self.mode:
+            self._event(f"mode {self.mode.px4_name} -> {mode.px4_name}" + (f" ({why})" if why else ""))
+            self.mode = mode
+            self._hold_pos = self.plant.state.pos_enu_m.copy()
+            self._hold_yaw = self._yaw()
+            if mode is Mode.AUTO_TAKEOFF:
+                self._takeoff_alt = self.plant.state.pos_enu_m[2] + float(self.params["MIS_TAKEOFF_ALT"])
+
+    def _yaw(self) -> float:
+        r = fr.quat_to_dcm(self.plant.state.q_enu_flu)
+        return float(np.arctan2(r[1, 0], r[0, 0]))
+
+    # --- inputs from the wire -----------------------------------------------------------
+    def offboard_signal_ok(self) -> bool:
+        """PX4's proof of life: a stream for about 1 s at > 2 Hz, none older than the timeout."""
+        return (self.t - self._last_pol <= float(self.params["COM_OF_LOSS_T"])
+                and self.t - self._stream_start >= 1.0)
+
+    def on_attitude_target(self, q_ned_frd: F64 | None, thrust_normalized: float, type_mask: int,
+                           rates_frd: F64 | None = None) -> bool:
+        """A SET_ATTITUDE_TARGET. Returns False when rejected (out of range)."""
+        c = self.counters
+        c.setpoints += 1
+        ign_att, ign_thr = bool(type_mask & 128), bool(type_mask & 64)
+        rates_set = rates_frd is not None and not (type_mask & 1) and not (type_mask & 2)
+        q = None
+        if not ign_att:
+            if q_ned_frd is None or not np.all(np.isfinite(q_ned_frd)) or \
+                    not 0.5 < float(np.linalg.norm(q_ned_frd)) < 1.5:
+                c.setpoints_out_of_range += 1
+                return False
+            q = fr.q_ned_frd_to_enu_flu(np.asarray(q_ned_frd, float) / np.linalg.norm(q_ned_frd))
+        if not ign_thr and (not np.isfinite(thrust_normalized) or not -1e-6 <= thrust_normalized <= 1.0 + 1e-6):
+            c.setpoints_out_of_range += 1
+            return False
+        rates = None
+        if rates_set and rates_frd is not None:
+            if not np.all(np.isfinite(rates_frd)):
+                c.setpoints_out_of_range += 1
+                return False
+            rates = fr.flu_frd(np.asarray(rates_frd, float))
+        # PX4 2026 (PR 27627): a setpoint that ignores thrust is not proof of life.
+        if (q is not None or rates is not None) and not ign_thr:
+            if self.t - self._last_pol > 0.5:
+                self._stream_start = self.t
+            self._last_pol = self.t
+        else:
+            c.setpoints_no_proof_of_life += 1
+        prev = self._sp
+        self._sp = OffboardSetpoint(self.t, q if q is not None else (prev.q_enu_flu if prev else None),
+                                    None if ign_thr else float(np.clip(thrust_normalized, 0.0, 1.0)),
+                                    rates)
+        if ign_thr and prev is not None:
+            self._sp.thrust = prev.thrust
+        if self.mode is not Mode.OFFBOARD:
+            c.setpoints_ignored_not_offboard += 1
+        return True
+
+    def command(self, command_id: int, params: tuple[float, ...]) -> int:
+        """A COMMAND_LONG / COMMAND_INT; returns the MAV_RESULT."""
+        self.counters.commands += 1
+        p = list(params) + [0.0] * (7 - len(params))
+        if command_id == CMD_ARM:
+            return self._arm(p[0] >= 0.5, int(round(p[1])) == FORCE_MAGIC)
+        if command_id == CMD_DO_SET_MODE:
+            if not int(p[0]) & 1:  # MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+                return RESULT_UNSUPPORTED
+            # PX4 casts param2 (main mode) and param3 (sub mode) to uint8.
+            main, sub = int(p[1]) & 0xFF, int(p[2]) & 0xFF
+            mode = Mode.from_numbers(main, sub)
+            if mode is None or mode not in SUPPORTED:
+                return RESULT_DENIED if mode is not None else RESULT_ACCEPTED
+            if mode is Mode.OFFBOARD and not self.offboard_signal_ok():
+                self._event("offboard refused: no setpoint stream (proof of life)")
+                return RESULT_TEMP_REJECTED if self.legacy_offboard_reject else RESULT_ACCEPTED
+            if mode is Mode.AUTO_TAKEOFF and not self.armed:
+                return RESULT_DENIED
+            self.set_mode(mode, "commanded")
+            return RESULT_ACCEPTED
+        if command_id == CMD_NAV_LAND:
+            self.set_mode(Mode.AUTO_LAND, "NAV_LAND")
+            return RESULT_ACCEPTED
+        if command_id == CMD_NAV_TAKEOFF:
+            if not self.armed:
+                return RESULT_DENIED
+            self.set_mode(Mode.AUTO_TAKEOFF, "NAV_TAKEOFF")
+            if np.isfinite(p[6]) and p[6] > 0:
+                self._takeoff_alt = p[6] - self.origin_enu_m[2]
+            return RESULT_ACCEPTED
+        if command_id == CMD_NAV_RTL:
+            self.set_mode(Mode.AUTO_RTL, "NAV_RETURN_TO_LAUNCH")
+            return RESULT_ACCEPTED
+        if command_id == CMD_NAV_LOITER_UNLIM:
+            self.set_mode(Mode.AUTO_LOITER, "NAV_LOITER_UNLIM")
+            return RESULT_ACCEPTED
+        return RESULT_UNSUPPORTED
+
+    def _arm(self, arm: bool, force: bool) -> int:
+        if arm:
+            if self.armed:
+                return RESULT_ACCEPTED
+            if self.mode is Mode.OFFBOARD and not self.offboard_signal_ok():
+                self._event("arming denied: offboard signal lost")
+                return RESULT_DENIED
+            if not self.landed and not force:
+                return RESULT_DENIED
+            self.armed = True
+            self._rate_int[:] = 0.0
+            self._landed_since = self.t
+            self._event("armed")
+            return RESULT_ACCEPTED
+        if not self.armed:
+            return RESULT_ACCEPTED
+        if not self.landed and not force:
+            self._event("disarm refused: in flight")
+            return RESULT_TEMP_REJECTED
+        self._disarm("commanded" + (" (forced)" if force else ""))
+        return RESULT_ACCEPTED
+
+    def _disarm(self, why: str) -> None:
+        self.armed = False
+        self._event(f"disarmed ({why})")
+        if self.mode in (Mode.AUTO_LAND, Mode.AUTO_RTL, Mode.AUTO_TAKEOFF):
+            self.set_mode(Mode.AUTO_LOITER, "landed")
+
+    # --- control ------------------------------------------------------------------------
+    def _position_control(self, target_enu: F64, vel_ff: F64, yaw: float) -> tuple[F64, float]:
+        st = self.plant.state
+        err = target_enu - st.pos_enu_m
+        vmax = float(self.params["MPC_XY_VEL_MAX"])
+        v_sp = np.clip(0.95 * err, -vmax, vmax) + vel_ff
+        v_sp[2] = np.clip(v_sp[2], -1.5, float(self.params["MPC_Z_VEL_MAX_UP"]))
+        acc = 1.8 * (v_sp - st.vel_enu_m_s)
+        acc[:2] = np.clip(acc[:2], -4.0, 4.0)
+        acc[2] = np.clip(acc[2], -3.0, 4.0)
+        f = acc + np.array([0.0, 0.0, G])
+        zb = f / np.linalg.norm(f)
+        # limit tilt to 35 deg
+        tilt = np.arccos(np.clip(zb[2], -1, 1))
+        if tilt > np.deg2rad(35):
+            h = zb[:2] / max(np.linalg.norm(zb[:2]), 1e-9)
+            zb = np.array([*(np.sin(np.deg2rad(35)) * h), np.cos(np.deg2rad(35))])
+        xc = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        yb = np.cross(zb, xc)
+        yb /= np.linalg.norm(yb)
+        xb = np.cross(yb, zb)
+        q = fr.dcm_to_quat(np.column_stack([xb, yb, zb]))
+        thrust = self.hover_thrust * float(f @ zb) / G
+        return q, float(np.clip(thrust, 0.0, 1.0))
+
+    def _attitude_control(self, q_sp: F64) -> F64:
+        """PX4's AttitudeControl: tilt first, yaw weighted; returns the body-rate setpoint."""
+        q = self.plant.state.q_enu_flu
+        r, rd = fr.quat_to_dcm(q), fr.quat_to_dcm(q_sp)
+        ez, ezd = r[:, 2], rd[:, 2]
+        # reduced attitude: shortest rotation taking the current thrust axis to the desired
+        axis = np.cross(ez, ezd)
+        cosang = float(np.clip(ez @ ezd, -1, 1))
+        qred_w = np.sqrt(max((1 + cosang) / 2, 0.0))
+        if qred_w > 1e-6:
+            q_red_world = np.array([qred_w, *(axis / (2 * qred_w))])
+        else:
+            q_red_world = np.array([0.0, 1.0, 0.0, 0.0])
+        q_red_world /= np.linalg.norm(q_red_world)
+        qd_red = _qmul(q_red_world, q)
+        q_mix = _qmul(_qinv(qd_red), q_sp)
+        if q_mix[0] < 0:
+            q_mix = -q_mix
+        w = float(self.params["MC_YAW_WEIGHT"])
+        q_mix_w = np.array([np.cos(w * np.arccos(np.clip(q_mix[0], -1, 1))), 0, 0,
+                            np.sin(w * np.arcsin(np.clip(q_mix[3], -1, 1)))])
+        qd = _qmul(qd_red, q_mix_w)
+        qe = _qmul(_qinv(q), qd)
+        if qe[0] < 0:
+            qe = -qe
+        eq = 2.0 * qe[1:]
+        gains = np.array([self.params["MC_ROLL_P"], self.params["MC_PITCH_P"], self.params["MC_YAW_P"]])
+        rate_sp = eq * gains
+        lim = np.deg2rad([self.params["MC_ROLLRATE_MAX"], self.params["MC_PITCHRATE_MAX"],
+                          self.params["MC_YAWRATE_MAX"]])
+        return np.clip(rate_sp, -lim, lim)
+
+    def _rate_control(self, rate_sp: F64, dt: float, thrust: float) -> F64:
+        """Body-rate PID (PX4 gains, normalized torque out)."""
+        w = self.plant.state.rates_flu_rad_s
+        pr = self.params
+        kp = np.array([pr["MC_ROLLRATE_P"], pr["MC_PITCHRATE_P"], pr["MC_YAWRATE_P"]])
+        ki = np.array([pr["MC_ROLLRATE_I"], pr["MC_PITCHRATE_I"], pr["MC_YAWRATE_I"]])
+        kd = np.array([pr["MC_ROLLRATE_D"], pr["MC_PITCHRATE_D"], pr["MC_YAWRATE_D"]])
+        err = rate_sp - w
+        dw = (w - self._prev_rates) / dt
+        self._prev_rates = w.copy()
+        if not self.landed and thrust > 0.1:  # PX4 freezes the integrator on the ground
+            self._rate_int = np.clip(self._rate_int + ki * err * dt, -0.3, 0.3)
+        return kp * err + self._rate_int - kd * dw
+
+    def _mix(self, thrust: float, torque: F64) -> F64:
+        """Normalized collective + torques -> rotor commands; roll/pitch before yaw."""
+        af = self.af
+        fmax = af.rotor_max_thrust_n
+        arm = float(np.max(np.abs(af.rotor_pos_flu_m)))
+        layout_gain = np.sqrt(2.0) if af.layout == "x" else 1.0
+        m_max = np.array([fmax * arm * layout_gain, fmax * arm * layout_gain,
+                          4 * fmax * af.yaw_moment_coefficient_m])
+        e = af.effectiveness()
+        e_inv = np.linalg.pinv(e)
+        total = 4 * fmax * thrust
+        f_rp = e_inv @ np.array([total, *(torque[:2] * m_max[:2]), 0.0])
+        # desaturate roll/pitch by shifting the collective within limits
+        lo, hi = af.rotor_min_thrust_n, fmax
+        over, under = float(np.max(f_rp) - hi), float(lo - np.min(f_rp))
+        if over > 0 and under <= 0:
+            f_rp -= min(over, -under + 0.0) if under < 0 else over
+        elif under > 0 and over <= 0:
+            f_rp += min(under, -over)
+        f_yaw = e_inv @ np.array([0.0, 0.0, 0.0, torque[2] * m_max[2]])
+        # scale yaw so no rotor saturates further
+        k = 1.0
+        for i in range(4):
+            if f_yaw[i] > 1e-12:
+                k = min(k, max(hi - f_rp[i], 0.0) / f_yaw[i])
+            elif f_yaw[i] < -1e-12:
+                k = min(k, max(f_rp[i] - lo, 0.0) / -f_yaw[i])
+        f = np.clip(f_rp + k * f_yaw, lo, hi)
+        return _inverse_curve(af, f)
+
+    # --- the step -----------------------------------------------------------------------
+    def step(self, dt: float | None = None) -> None:
+        dt = self.dt if dt is None else dt
+        st = self.plant.state
+        # offboard loss failsafe, checked every autopilot period
+        if self.mode is Mode.OFFBOARD and self.t - self._last_pol > float(self.params["COM_OF_LOSS_T"]):
+            act = int(self.params["COM_OBL_RC_ACT"])
+            self.counters.failsafes += 1
+            self._event(f"failsafe: offboard lost ({self.t - self._last_pol:.3f} s without setpoints), "
+                        f"COM_OBL_RC_ACT={act}")
+            if act in (6, 7):
+                self.set_mode(Mode.AUTO_LOITER, "offboard lost")
+                if self.armed:
+                    self._disarm("offboard lost: terminate" if act == 6 else "offboard lost")
+            else:
+                self.set_mode(OBL_ACTIONS.get(act, Mode.POSCTL), "offboard lost")
+        yaw = self._hold_yaw
+        rates_sp: F64 | None = None
+        if not self.armed:
+            rotor = np.zeros(4)
+            self._thrust_sp = 0.0
+            self._rate_int[:] = 0.0
+        else:
+            if self.mode is Mode.OFFBOARD and self._sp is not None:
+                sp = self._sp
+                thrust = sp.thrust if sp.thrust is not None else 0.0
+                if sp.q_enu_flu is not None:
+                    q_sp = sp.q_enu_flu
+                    rates_sp = self._attitude_control(q_sp)
+                elif sp.rates_flu is not None:
+                    q_sp = st.q_enu_flu
+                    rates_sp = sp.rates_flu
+                else:
+                    q_sp = st.q_enu_flu
+                    rates_sp = np.zeros(3)
+            else:
+                target = self._hold_pos.copy()
+                vff = np.zeros(3)
+                if self.mode is Mode.AUTO_LAND:
+                    target[2] = st.pos_enu_m[2]
+                    vff[2] = -float(self.params["MPC_LAND_SPEED"])
+                elif self.mode is Mode.AUTO_TAKEOFF:
+                    target[2] = self._takeoff_alt
+                    if abs(st.pos_enu_m[2] - self._takeoff_alt) < 0.3:
+                        self.set_mode(Mode.AUTO_LOITER, "takeoff complete")
+                elif self.mode is Mode.AUTO_RTL:
+                    target = np.array([self._home[0], self._home[1], max(st.pos_enu_m[2], self._home[2] + 5)])
+                    if np.linalg.norm(st.pos_enu_m[:2] - self._home[:2]) < 1.0:
+                        self.set_mode(Mode.AUTO_LAND, "RTL: above home")
+                q_sp, thrust = self._position_control(target, vff, yaw)
+                rates_sp = self._attitude_control(q_sp)
+            self._q_sp, self._thrust_sp = q_sp, thrust
+            torque = self._rate_control(rates_sp, dt, thrust)
+            rotor = self._mix(thrust, torque)
+        self._rotor_cmd = rotor
+        if self.wind is not None:
+            self.plant.wind_enu_m_s = self.wind.step()
+        self.plant.step(dt, rotor)
+        self.t += dt
+        self._land_detector(dt)
+
+    def _land_detector(self, dt: float) -> None:
+        st = self.plant.state
+        low_thrust = self._thrust_sp < 0.9 * self.hover_thrust or not self.armed
+        grounded = self.plant.on_ground and low_thrust
+        if grounded:
+            if not self.landed and self.t - self._landed_since >= 0.3:
+                self.landed = True
+                self._event("landed")
+            if self.landed and self.armed and self.t - self._landed_since >= float(self.params["COM_DISARM_LAND"]):
+                if self.params["COM_DISARM_LAND"] > 0 and self.mode is not Mode.OFFBOARD:
+                    self._disarm("auto-disarm after landing")
+        else:
+            self._landed_since = self.t
+            if self.landed and st.pos_enu_m[2] > 0.05:
+                self.landed = False
+                self._event("in air")
+        if self.landed:
+            self.landed_state = 1
+        elif self.mode is Mode.AUTO_LAND:
+            self.landed_state = 4
+        elif self.mode is Mode.AUTO_TAKEOFF:
+            self.landed_state = 3
+        else:
+            self.landed_state = 2
+
+    # --- outputs ------------------------------------------------------------------------
+    @property
+    def true_state(self) -> PlantState:
+        return self.plant.state
+
+    def telemetry(self) -> Telemetry:
+        st = self.plant.state
+        pos, vel, q, w = st.pos_enu_m - self.origin_enu_m, st.vel_enu_m_s, st.q_enu_flu, st.rates_flu_rad_s
+        if self.sensor_noise:
+            pos = pos + self.rng.normal(0, 0.02, 3)
+            vel = vel + self.rng.normal(0, 0.05, 3)
+            w = w + self.rng.normal(0, 0.01, 3)
+            dq = np.array([1.0, *self.rng.normal(0, 0.001, 3)])
+            q = _qmul(q, dq / np.linalg.norm(dq))
+        return Telemetry(self.t, fr.enu_ned(pos), fr.enu_ned(vel), fr.q_enu_flu_to_ned_frd(q), fr.flu_frd(w),
+                         self.armed, self.mode, self.landed_state, self._thrust_sp,
+                         fr.q_enu_flu_to_ned_frd(self._q_sp))
+
+    def rotor_thrusts(self) -> F64:
+        return self.plant.state.rotor_thrust_n.copy()
+
+
+def _qmul(a: F64, b: F64) -> F64:
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
+
+
+def _qinv(q: F64) -> F64:
+    return np.array([q[0], -q[1], -q[2], -q[3]])
+
+
+def _inverse_curve(af: Airframe, f: F64) -> F64:
+    """Rotor command for a wanted thrust (the mixer's assumption of the curve)."""
+    x = np.clip(f / af.rotor_max_thrust_n, 0.0, 1.0)
+    k = af.thrust_model_factor
+    if k < 1e-9:
+        return x
+    return (-(1 - k) + np.sqrt((1 - k) ** 2 + 4 * k * x)) / (2 * k)

@@ -1,0 +1,402 @@
+"""The mock's MAVLink endpoint: pymavlink's encoder and parser over the mock's own sockets.
+
+Each link binds its local port and sends to its default remote (PX4 SITL: the offboard link
+from 14580 to 127.0.0.1:14540, the ground-station link from 18570 to 127.0.0.1:14550) until
+a peer talks to it; it then answers that peer only (locked; with signing, the first correctly
+signed one). Only the common dialect. Telemetry at PX4's onboard rates, changeable with
+MAV_CMD_SET_MESSAGE_INTERVAL. Nothing received can crash it: bad datagrams are counted.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+os.environ.setdefault("MAVLINK20", "1")
+import numpy as np  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from .autopilot import (  # noqa: E402
+    RESULT_ACCEPTED,
+    RESULT_DENIED,
+    RESULT_UNSUPPORTED,
+    Autopilot,
+    Mode,
+    param_from_wire,
+    param_to_wire,
+)
+from .frames import euler_ned_frd, quat_to_dcm  # noqa: E402
+
+log = logging.getLogger("mock_vehicle.endpoint")
+
+MSG_IDS = {
+    "HEARTBEAT": 0, "SYS_STATUS": 1, "ATTITUDE": 30, "ATTITUDE_QUATERNION": 31, "LOCAL_POSITION_NED": 32,
+    "ODOMETRY": 331, "ATTITUDE_TARGET": 83, "EXTENDED_SYS_STATE": 245, "ESTIMATOR_STATUS": 230,
+    "HOME_POSITION": 242, "BATTERY_STATUS": 147, "HIGHRES_IMU": 105, "AUTOPILOT_VERSION": 148,
+}
+ONBOARD_RATES_HZ = {  # PX4's onboard-mode defaults (px4-offboard-facts.md)
+    0: 1.0, 30: 100.0, 31: 50.0, 105: 50.0, 32: 30.0, 331: 30.0, 83: 10.0, 245: 5.0, 1: 5.0, 230: 1.0,
+    242: 0.5, 147: 0.5,
+}
+GCS_RATES_HZ = {0: 1.0, 30: 20.0, 31: 10.0, 32: 10.0, 245: 2.0, 1: 2.0, 242: 0.5, 147: 0.5}
+CAPABILITIES = (
+    mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+)
+PX4_VERSION = (1 << 24) | (16 << 16) | (0 << 8) | 255  # 1.16.0 release
+
+
+class _Sender:
+    """File-like for pymavlink's MAVLink: write() sends one datagram to the locked peer."""
+
+    def __init__(self, link: UdpLink) -> None:
+        self.link = link
+
+    def write(self, buf: bytes) -> None:
+        self.link.send_bytes(buf)
+
+
+@dataclass
+class LinkStats:
+    datagrams: int = 0
+    messages: int = 0
+    bad_data: int = 0
+    other_peer: int = 0
+    other_system: int = 0
+    sent: int = 0
+    send_errors: int = 0
+    by_type: Counter[str] = field(default_factory=Counter)
+
+
+class UdpLink:
+    """One MAVLink link of the mock. Bind in open(), not in the constructor."""
+
+    def __init__(self, name: str, local_port: int, remote: tuple[str, int], sysid: int, compid: int = 1,
+                 bind_host: str = "127.0.0.1", signing_key: bytes | None = None) -> None:
+        self.name = name
+        self.local_port = local_port
+        self.default_remote = remote
+        self.peer: tuple[str, int] | None = None
+        self.bind_host = bind_host
+        self.sock: socket.socket | None = None
+        self.mav = mavlink.MAVLink(_Sender(self), sysid, compid)
+        self.mav.robust_parsing = True
+        self.stats = LinkStats()
+        self.rates_hz: dict[int, float] = {}
+        self.next_send: dict[int, float] = {}
+        if signing_key is not None:
+            self.mav.signing.secret_key = signing_key
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.link_id = 0
+
+    def open(self) -> None:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind((self.bind_host, self.local_port))
+        s.setblocking(False)
+        self.local_port = s.getsockname()[1]
+        self.sock = s
+
+    def close(self) -> None:
+        if self.sock is not None:
+            self.sock.close()
+            self.sock = None
+
+    def fileno(self) -> int:
+        assert self.sock is not None
+        return self.sock.fileno()
+
+    @property
+    def remote(self) -> tuple[str, int]:
+        return self.peer or self.default_remote
+
+    def send_bytes(self, buf: bytes) -> None:
+        if self.sock is None:
+            return
+        try:
+            self.sock.sendto(buf, self.remote)
+            self.stats.sent += 1
+        except OSError:
+            self.stats.send_errors += 1  # nobody listening yet (ICMP refused): keep going
+
+    def receive(self) -> list[Any]:
+        """Read every pending datagram; return valid messages from the (locked) peer."""
+        out: list[Any] = []
+        if self.sock is None:
+            return out
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                break
+            self.stats.datagrams += 1
+            if self.peer is not None and addr != self.peer:
+                self.stats.other_peer += 1
+                continue
+            _reset_parser(self.mav)  # a datagram is whole: never carry a partial frame over
+            try:
+                msgs = self.mav.parse_buffer(data) or []
+            except Exception:  # pymavlink raises on some malformed input even when robust
+                self.stats.bad_data += 1
+                continue
+            good = []
+            for m in msgs:
+                if m.get_type() == "BAD_DATA":
+                    self.stats.bad_data += 1
+                    continue
+                good.append(m)
+            if not good:
+                continue
+            if self.peer is None:
+                if self.mav.signing.secret_key is not None and not any(_signed(m) for m in good):
+                    continue
+                self.peer = addr
+                log.info("%s link locked onto %s:%d", self.name, *addr)
+            self.stats.messages += len(good)
+            for m in good:
+                self.stats.by_type[m.get_type()] += 1
+            out.extend(good)
+        return out
+
+
+def _reset_parser(mav: Any) -> None:
+    mav.buf = bytearray()
+    mav.buf_index = 0
+    mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+    mav.have_prefix_error = False
+
+
+def _signed(m: Any) -> bool:
+    return bool(getattr(m, "_signed", False))
+
+
+class Endpoint:
+    """The mock's MAVLink side: decodes what arrives, drives the autopilot, sends telemetry."""
+
+    def __init__(self, autopilot: Autopilot, links: list[UdpLink], statustext: bool = True) -> None:
+        self.ap = autopilot
+        self.links = links
+        for ln in links:
+            rates = ONBOARD_RATES_HZ if ln.name == "offboard" else GCS_RATES_HZ
+            ln.rates_hz = dict(rates)
+            ln.next_send = {mid: 0.0 for mid in rates}
+        self.ignored: Counter[str] = Counter()
+        self.setpoints_received = 0
+        self.commands_received: list[int] = []
+        self._events_sent = 0
+        self.statustext = statustext
+        self.on_command: Callable[[int, int], None] | None = None
+
+    def open(self) -> None:
+        for ln in self.links:
+            ln.open()
+
+    def close(self) -> None:
+        for ln in self.links:
+            ln.close()
+
+    # --- incoming -----------------------------------------------------------------------
+    def poll(self) -> None:
+        for ln in self.links:
+            for m in ln.receive():
+                try:
+                    self._handle(ln, m)
+                except Exception as e:  # never let one message stop the vehicle
+                    self.ignored[f"error:{m.get_type()}"] += 1
+                    log.warning("error handling %s: %s", m.get_type(), e)
+
+    def _for_us(self, m: Any) -> bool:
+        ts = getattr(m, "target_system", 0)
+        if ts not in (0, self.ap.sysid):
+            for ln in self.links:
+                ln.stats.other_system += 1
+            return False
+        return True
+
+    def _handle(self, ln: UdpLink, m: Any) -> None:
+        t = m.get_type()
+        if t == "HEARTBEAT":
+            return
+        if t == "SET_ATTITUDE_TARGET":
+            if not self._for_us(m):
+                return
+            self.setpoints_received += 1
+            rates = np.array([m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate])
+            if not self.ap.on_attitude_target(np.array(m.q, float), float(m.thrust), int(m.type_mask), rates):
+                self.ignored["SET_ATTITUDE_TARGET:out_of_range"] += 1
+            return
+        if t in ("COMMAND_LONG", "COMMAND_INT"):
+            if not self._for_us(m):
+                return
+            if t == "COMMAND_LONG":
+                params = (m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7)
+            else:
+                params = (m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z)
+            cmd = int(m.command)
+            self.commands_received.append(cmd)
+            result = self._command(ln, cmd, params)
+            ln.mav.command_ack_send(cmd, result, 0, 0, m.get_srcSystem(), m.get_srcComponent())
+            if self.on_command:
+                self.on_command(cmd, result)
+            return
+        if t == "PARAM_REQUEST_LIST":
+            if self._for_us(m):
+                names = sorted(self.ap.params)
+                for i, n in enumerate(names):
+                    self._param_value(ln, n, i, len(names))
+            return
+        if t == "PARAM_REQUEST_READ":
+            if self._for_us(m):
+                names = sorted(self.ap.params)
+                name = m.param_id if m.param_index < 0 else (names[m.param_index] if m.param_index < len(names) else "")
+                if name in self.ap.params:
+                    self._param_value(ln, name, names.index(name), len(names))
+            return
+        if t == "PARAM_SET":
+            if self._for_us(m):
+                name = m.param_id
+                names = sorted(self.ap.params)
+                if name in self.ap.params:
+                    v = param_from_wire(name, float(m.param_value), int(m.param_type))
+                    if np.isfinite(v):
+                        self.ap.params[name] = v
+                        log.info("param %s = %g", name, v)
+                    self._param_value(ln, name, names.index(name), len(names))
+            return
+        self.ignored[t] += 1
+
+    def _param_value(self, ln: UdpLink, name: str, index: int, count: int) -> None:
+        value, ptype = param_to_wire(name, self.ap.params[name])
+        ln.mav.param_value_send(name.encode(), value, ptype, count, index)
+
+    def _command(self, ln: UdpLink, cmd: int, p: tuple[float, ...]) -> int:
+        if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            mid, interval_us = int(p[0]), p[1]
+            if interval_us < 0:
+                ln.rates_hz.pop(mid, None)
+            elif interval_us == 0:
+                default = ONBOARD_RATES_HZ if ln.name == "offboard" else GCS_RATES_HZ
+                if mid in default:
+                    ln.rates_hz[mid] = default[mid]
+                else:
+                    ln.rates_hz.pop(mid, None)
+            else:
+                if mid not in MSG_IDS.values() or mid == MSG_IDS["AUTOPILOT_VERSION"]:
+                    return RESULT_DENIED
+                ln.rates_hz[mid] = min(1e6 / interval_us, 1000.0)
+            ln.next_send[mid] = self.ap.t
+            return RESULT_ACCEPTED
+        if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            mid = int(p[0])
+            if mid not in MSG_IDS.values():
+                return RESULT_DENIED
+            self._send_message(ln, mid)
+            return RESULT_ACCEPTED
+        if cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self._send_message(ln, MSG_IDS["AUTOPILOT_VERSION"])
+            return RESULT_ACCEPTED
+        result = self.ap.command(cmd, p)
+        return result if result is not None else RESULT_UNSUPPORTED
+
+    # --- outgoing -----------------------------------------------------------------------
+    def tick(self) -> None:
+        """Send whatever telemetry is due at the autopilot's time."""
+        t = self.ap.t
+        for ln in self.links:
+            for mid, hz in list(ln.rates_hz.items()):
+                if hz <= 0:
+                    continue
+                if t >= ln.next_send.get(mid, 0.0):
+                    self._send_message(ln, mid)
+                    ln.next_send[mid] = max(ln.next_send.get(mid, 0.0) + 1.0 / hz, t - 0.5 / hz)
+        if self.statustext:
+            ev = self.ap.counters.events
+            while self._events_sent < len(ev):
+                text = ev[self._events_sent].split(" ", 1)[1][:50]
+                sev = mavlink.MAV_SEVERITY_CRITICAL if "failsafe" in text else mavlink.MAV_SEVERITY_INFO
+                for ln in self.links:
+                    ln.mav.statustext_send(sev, text.encode())
+                self._events_sent += 1
+
+    def _send_message(self, ln: UdpLink, mid: int) -> None:
+        ap = self.ap
+        tel = ap.telemetry()
+        tb = int(tel.t * 1000) & 0xFFFFFFFF
+        tu = int(tel.t * 1e6)
+        mav = ln.mav
+        if mid == 0:
+            mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, self.base_mode(),
+                               ap.mode.custom_mode, self.system_status())
+        elif mid == 30:
+            roll, pitch, yaw = euler_ned_frd(tel.q_ned_frd)
+            mav.attitude_send(tb, roll, pitch, yaw, *tel.rates_frd_rad_s)
+        elif mid == 31:
+            mav.attitude_quaternion_send(tb, *tel.q_ned_frd, *tel.rates_frd_rad_s)
+        elif mid == 32:
+            mav.local_position_ned_send(tb, *tel.pos_ned_m, *tel.vel_ned_m_s)
+        elif mid == 331:
+            # PX4 sends ODOMETRY velocity in the body (child) frame
+            v_body = quat_to_dcm(tel.q_ned_frd).T @ tel.vel_ned_m_s
+            nan21 = [float("nan")] * 21
+            mav.odometry_send(tu, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD, *tel.pos_ned_m,
+                              list(tel.q_ned_frd), *v_body, *tel.rates_frd_rad_s, nan21, nan21, 0,
+                              mavlink.MAV_ESTIMATOR_TYPE_VIO, 100)
+        elif mid == 83:
+            mav.attitude_target_send(tb, 0, list(tel.q_sp_ned_frd), 0.0, 0.0, 0.0, float(tel.thrust_sp))
+        elif mid == 245:
+            mav.extended_sys_state_send(mavlink.MAV_VTOL_STATE_UNDEFINED, tel.landed_state)
+        elif mid == 1:
+            sensors = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+                       | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+                       | mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_AHRS
+                       | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY)
+            mav.sys_status_send(sensors, sensors, sensors, 200, 16200, 1000, 90, 0, 0, 0, 0, 0, 0)
+        elif mid == 230:
+            flags = (mavlink.ESTIMATOR_ATTITUDE | mavlink.ESTIMATOR_VELOCITY_HORIZ
+                     | mavlink.ESTIMATOR_VELOCITY_VERT | mavlink.ESTIMATOR_POS_HORIZ_REL
+                     | mavlink.ESTIMATOR_POS_HORIZ_ABS | mavlink.ESTIMATOR_POS_VERT_ABS)
+            mav.estimator_status_send(tu, flags, 0.1, 0.1, 0.1, 0.1, 0.0, 0.0, 0.5, 0.8)
+        elif mid == 242:
+            home = -ap.origin_enu_m + ap._home
+            h_ned = np.array([home[1], home[0], -home[2]])
+            mav.home_position_send(473977420, 85455940, 488000, *h_ned, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, tu)
+        elif mid == 147:
+            mav.battery_status_send(0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 2500,
+                                    [4050, 4050, 4050, 4050] + [65535] * 6, 1000, -1, -1, 90)
+        elif mid == 105:
+            acc = ap.plant.specific_force_flu()
+            acc_frd = np.array([acc[0], -acc[1], -acc[2]])
+            mav.highres_imu_send(tu, *acc_frd, *tel.rates_frd_rad_s, 0.2, 0.0, 0.4, 1013.0, 0.0, 488.0, 25.0,
+                                 0b111111111111)
+        elif mid == 148:
+            mav.autopilot_version_send(CAPABILITIES, PX4_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x26AC,
+                                       0x0011, 1000 + ap.sysid)
+
+    def base_mode(self) -> int:
+        ap = self.ap
+        mode = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+        if ap.armed:
+            mode |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        if ap.mode in (Mode.OFFBOARD, Mode.AUTO_LOITER, Mode.AUTO_LAND, Mode.AUTO_TAKEOFF, Mode.AUTO_RTL,
+                       Mode.POSCTL):
+            mode |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+        if ap.mode.value[0] == 4:
+            mode |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED
+        return int(mode)
+
+    def system_status(self) -> int:
+        if self.ap.counters.failsafes and self.ap.armed and self.ap.mode is not Mode.OFFBOARD:
+            return int(mavlink.MAV_STATE_CRITICAL)
+        return int(mavlink.MAV_STATE_ACTIVE if self.ap.armed else mavlink.MAV_STATE_STANDBY)

@@ -1,0 +1,66 @@
+"""The mock's own NED/ENU and FRD/FLU conversions (kept apart from smpc_offboard.frames on
+purpose: a shared mistake could not hide). The plant is world ENU / body FLU; MAVLink is
+local NED / body FRD with (w, x, y, z) quaternions."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+_T = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # ENU <-> NED
+_B = np.diag([1.0, -1.0, -1.0])                                     # FLU <-> FRD
+
+
+def enu_ned(v: F64) -> F64:
+    """ENU -> NED, and NED -> ENU (an involution)."""
+    return np.array([v[1], v[0], -v[2]])
+
+
+def flu_frd(v: F64) -> F64:
+    """FLU -> FRD, and back."""
+    return np.array([v[0], -v[1], -v[2]])
+
+
+def quat_to_dcm(q: F64) -> F64:
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def dcm_to_quat(r: F64) -> F64:
+    tr = r[0, 0] + r[1, 1] + r[2, 2]
+    if tr > 0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = np.array([0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s])
+    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
+        q = np.array([(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s])
+    elif r[1, 1] > r[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
+        q = np.array([(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s])
+    else:
+        s = 2.0 * np.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
+        q = np.array([(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s])
+    q = q / np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
+
+
+def q_enu_flu_to_ned_frd(q: F64) -> F64:
+    return dcm_to_quat(_T @ quat_to_dcm(q) @ _B)
+
+
+def q_ned_frd_to_enu_flu(q: F64) -> F64:
+    return dcm_to_quat(_T @ quat_to_dcm(q) @ _B)
+
+
+def euler_ned_frd(q_ned_frd: F64) -> tuple[float, float, float]:
+    """PX4's roll, pitch, yaw (Z-Y-X Tait-Bryan) of an FRD-in-NED quaternion."""
+    r = quat_to_dcm(q_ned_frd)
+    roll = float(np.arctan2(r[2, 1], r[2, 2]))
+    pitch = float(np.arcsin(np.clip(-r[2, 0], -1.0, 1.0)))
+    yaw = float(np.arctan2(r[1, 0], r[0, 0]))
+    return roll, pitch, yaw

@@ -1,0 +1,183 @@
+"""Known answers for the mock's plant and autopilot (classes stepped with explicit dt)."""
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mock_vehicle import frames as fr
+from mock_vehicle.autopilot import Autopilot, Mode
+from mock_vehicle.plant import Airframe, G, Plant, PlantState, eq3_euler_rhs
+from smpc_offboard.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+SC = load_scenario(ROOT / "scenarios/short.toml")
+
+
+def test_free_fall_with_linear_drag() -> None:
+    af = Airframe.from_spec(SC.vehicle)
+    st = PlantState()
+    st.pos_enu_m = np.array([0.0, 0.0, 500.0])
+    p = Plant(af, st)
+    dt, T = 0.004, 4.0
+    for _ in range(int(T / dt)):
+        p.step(dt, np.zeros(4))
+    m, c = af.mass_kg, af.drag_coefficient
+    vz = -(m * G / c) * (1 - np.exp(-c * T / m))
+    z = 500.0 - (m * G / c) * (T - (m / c) * (1 - np.exp(-c * T / m)))
+    assert p.state.vel_enu_m_s[2] == pytest.approx(vz, rel=1e-6)
+    assert p.state.pos_enu_m[2] == pytest.approx(z, rel=1e-6)
+
+
+def test_torque_free_spin_conserves_momentum_and_energy() -> None:
+    af = replace(Airframe.from_spec(SC.vehicle), inertia_kg_m2=np.array([0.02, 0.03, 0.05]))
+    st = PlantState()
+    st.pos_enu_m = np.array([0.0, 0.0, 1e4])
+    st.rates_flu_rad_s = np.array([0.3, 4.0, 0.5])  # near the unstable intermediate axis
+    p = Plant(af, st)
+
+    def momentum_energy() -> tuple[np.ndarray, float]:
+        w = p.state.rates_flu_rad_s
+        r = fr.quat_to_dcm(p.state.q_enu_flu)
+        return r @ (af.inertia_kg_m2 * w), 0.5 * float(w @ (af.inertia_kg_m2 * w))
+
+    l0, e0 = momentum_energy()
+    for _ in range(4000):
+        p.step(0.001, np.zeros(4))
+    l1, e1 = momentum_energy()
+    assert np.linalg.norm(l1 - l0) / np.linalg.norm(l0) < 1e-6
+    assert abs(e1 - e0) / e0 < 1e-6
+    assert abs(p.state.rates_flu_rad_s[1] - 4.0) > 0.1  # it did tumble: a real test
+
+
+def test_euler_and_quaternion_forms_agree_for_small_motions() -> None:
+    af = Airframe.from_spec(SC.vehicle)  # rotors start at their command: the lag plays no part
+    e = af.effectiveness()
+    st = PlantState()
+    st.pos_enu_m = np.array([0.0, 0.0, 50.0])
+    u = np.array([af.mass_kg * G * 1.02, 0.004, -0.003, 0.001])
+    f = np.linalg.solve(e, u)
+    st.rotor_thrust_n = f.copy()
+    p = Plant(af, st)
+    x = np.zeros(12)
+    x[2] = 50.0
+    dt = 0.002
+    for _ in range(1000):
+        p.step(dt, f / af.rotor_max_thrust_n)
+
+        def rhs(y: np.ndarray) -> np.ndarray:
+            return eq3_euler_rhs(y, u, af.mass_kg, af.inertia_kg_m2, af.drag_coefficient)
+
+        k1 = rhs(x)
+        k2 = rhs(x + dt / 2 * k1)
+        k3 = rhs(x + dt / 2 * k2)
+        k4 = rhs(x + dt * k3)
+        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    assert np.linalg.norm(p.state.pos_enu_m - x[0:3]) < 2e-3
+    assert abs(x[6]) > 0.05  # it rolled enough to matter
+
+
+def _airborne(alt: float = 20.0, **kw: object) -> Autopilot:
+    sc = replace(SC, vehicle=replace(SC.vehicle, start_enu_m=(0.0, 0.0, alt)))
+    ap = Autopilot(sc, **kw)  # type: ignore[arg-type]
+    ap.plant.state.rotor_thrust_n[:] = ap.af.mass_kg * G / 4
+    ap.plant.on_ground = False
+    ap.landed = False
+    ap.armed = True
+    q = fr.q_enu_flu_to_ned_frd(np.array([1.0, 0, 0, 0]))
+    for _ in range(300):
+        ap.on_attitude_target(q, ap.hover_thrust, 7)
+        ap.step()
+    assert ap.command(176, (1, 6, 0)) == 0 and ap.mode is Mode.OFFBOARD
+    return ap
+
+
+def test_hover_holds_altitude_at_mpc_thr_hover() -> None:
+    ap = _airborne()
+    z0 = ap.true_state.pos_enu_m[2]
+    q = fr.q_enu_flu_to_ned_frd(np.array([1.0, 0, 0, 0]))
+    for i in range(250 * 5):
+        if i % 5 == 0:
+            ap.on_attitude_target(q, ap.params["MPC_THR_HOVER"], 7)
+        ap.step()
+    assert abs(ap.true_state.pos_enu_m[2] - z0) < 0.05
+    assert np.linalg.norm(ap.true_state.vel_enu_m_s) < 0.02
+
+
+def test_roll_step_response(capsys: pytest.CaptureFixture[str]) -> None:
+    """The attitude loop's roll step: its 63 % rise time sets the SMPC's lag model."""
+    ap = _airborne()
+    r = np.deg2rad(10.0)
+    q = fr.q_enu_flu_to_ned_frd(np.array([np.cos(r / 2), np.sin(r / 2), 0, 0]))
+    rolls = []
+    for i in range(500):
+        if i % 5 == 0:
+            ap.on_attitude_target(q, ap.hover_thrust / np.cos(r), 7)
+        ap.step()
+        rolls.append(np.arcsin(fr.quat_to_dcm(ap.true_state.q_enu_flu)[2, 1]))
+    rolls_a = np.asarray(rolls)
+    rise = (int(np.argmax(rolls_a >= 0.63 * r)) + 1) * ap.dt
+    with capsys.disabled():
+        print(f"\nmock roll step 10 deg: 63% rise time {rise:.3f} s, peak {np.degrees(rolls_a.max()):.2f} deg")
+    assert 0.1 <= rise <= 0.35
+    assert abs(rolls_a[-1] - r) < np.deg2rad(0.5)
+
+
+def test_px4_checked_attitude_cases_move_the_right_way() -> None:
+    for q_ned, expect in (([0.996, 0.0, -0.087, 0.0], "north"), (None, "east")):
+        ap = _airborne(40.0)
+        if q_ned is None:  # roll +10 deg at PX4 yaw 0
+            a = np.deg2rad(10) / 2
+            q_ned = [np.cos(a), np.sin(a), 0.0, 0.0]
+        for i in range(250 * 2):
+            if i % 5 == 0:
+                ap.on_attitude_target(np.array(q_ned), ap.hover_thrust / 0.985, 7)
+            ap.step()
+        v = ap.true_state.vel_enu_m_s
+        if expect == "north":
+            assert v[1] > 1.0 and abs(v[0]) < 0.3
+        else:
+            assert v[0] > 1.0 and abs(v[1]) < 0.3
+
+
+def test_offboard_loss_failsafe_within_one_period() -> None:
+    ap = _airborne(params_loss := 20.0)  # noqa: F841
+    last = ap.t
+    while ap.mode is Mode.OFFBOARD and ap.t < last + 3.0:
+        ap.step()
+    assert ap.mode is Mode.POSCTL
+    assert 1.0 <= ap.t - last <= 1.0 + 2 * ap.dt
+    assert any("failsafe: offboard lost" in e for e in ap.counters.events)
+
+
+def test_thrust_ignored_is_not_proof_of_life() -> None:
+    ap = Autopilot(SC)
+    q = fr.q_enu_flu_to_ned_frd(np.array([1.0, 0, 0, 0]))
+    for _ in range(500):
+        ap.on_attitude_target(q, 0.0, 7 | 64)
+        ap.step()
+    assert not ap.offboard_signal_ok()
+    assert ap.command(176, (1, 6, 0)) == 0 and ap.mode is Mode.POSCTL  # ACK 0, no switch (PX4 main)
+    legacy = Autopilot(SC, legacy_offboard_reject=True)
+    assert legacy.command(176, (1, 6, 0)) == 1
+
+
+def test_arming_rules() -> None:
+    ap = _airborne()
+    assert ap.command(400, (0,)) == 1            # in-flight disarm refused
+    assert ap.command(400, (0, 21196)) == 0 and not ap.armed  # forced
+    ground = Autopilot(SC)
+    assert ground.command(400, (1,)) == 0 and ground.armed
+    assert ground.command(400, (0,)) == 0 and not ground.armed
+    assert ground.command(31337, ()) == 3
+
+
+def test_land_and_auto_disarm() -> None:
+    ap = _airborne(3.0)
+    assert ap.command(21, ()) == 0 and ap.mode is Mode.AUTO_LAND
+    for _ in range(250 * 12):
+        ap.step()
+    assert ap.landed and not ap.armed
+    assert ap.true_state.pos_enu_m[2] == 0.0
+    assert any("auto-disarm" in e for e in ap.counters.events)
