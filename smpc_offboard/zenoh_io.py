@@ -1,0 +1,143 @@
+"""Zenoh transport: session config, the obstacle feed, the daemon's publishers. Thin.
+
+Default config (design.md): loopback only, multicast and gossip scouting off; the daemon is
+a peer listening on tcp/127.0.0.1:7447, publishers and observers are clients connecting
+there. A zenoh JSON5 file (`--zenoh-config`) replaces the default entirely (router, TLS,
+access control).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from . import wire
+from .tracker import ObstacleTracker
+from .types import Detection
+
+log = logging.getLogger("smpc_offboard.zenoh")
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def make_config(mode: str, *, listen: list[str] | None = None, connect: list[str] | None = None,
+                file: str | Path | None = None, connect_timeout_s: float | None = None) -> zenoh.Config:
+    """A zenoh Config: the loopback default, or the given JSON5 file."""
+    if file is not None:
+        return zenoh.Config.from_file(str(file))
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(mode))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("scouting/gossip/enabled", "false")
+    if listen:
+        c.insert_json5("listen/endpoints", json.dumps(listen))
+    if connect:
+        c.insert_json5("connect/endpoints", json.dumps(connect))
+    if connect_timeout_s is not None:
+        c.insert_json5("connect/timeout_ms", json.dumps(int(connect_timeout_s * 1000)))
+    return c
+
+
+@dataclass
+class FeedStats:
+    received: int = 0
+    accepted: int = 0
+    rejected: Counter[str] = field(default_factory=Counter)
+    late: int = 0
+    last_stamp: dict[str, float] = field(default_factory=dict)
+    last_receive_mono: float = 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"received": self.received, "accepted": self.accepted, "rejected": dict(self.rejected),
+                "late": self.late, "ids": len(self.last_stamp)}
+
+
+class ObstacleFeed:
+    """Subscribes to <prefix>/obstacles/*/detection, validates, feeds the tracker under a lock.
+
+    Runs on zenoh's threads; a malformed payload is counted by cause and logged once per
+    cause, never raised. `clock` gives the monotonic receive time (for staleness).
+    """
+
+    def __init__(self, session: zenoh.Session, tracker: ObstacleTracker, prefix: str = "smpc",
+                 clock: Callable[[], float] | None = None) -> None:
+        self.session = session
+        self.tracker = tracker
+        self.prefix = prefix
+        self.lock = threading.Lock()
+        self.stats = FeedStats()
+        self._logged: set[str] = set()
+        self._sub: Any = None
+        self._clock = clock or time.monotonic
+
+    def start(self) -> None:
+        self._sub = self.session.declare_subscriber(f"{self.prefix}/obstacles/*/detection", self._on_sample)
+
+    def stop(self) -> None:
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None
+
+    def _on_sample(self, sample: Any) -> None:
+        try:
+            payload = sample.payload.to_bytes()
+            key = str(sample.key_expr)
+        except Exception:  # a sample we cannot even read
+            self._reject("payload", "unreadable sample")
+            return
+        self.handle(key, payload)
+
+    def handle(self, key: str, payload: bytes) -> bool:
+        """Decode and apply one payload (also the entry point of logic tests)."""
+        with self.lock:
+            self.stats.received += 1
+            self.stats.last_receive_mono = self._clock()
+        try:
+            d: Detection = wire.decode_detection(payload)
+        except wire.WireError as e:
+            self._reject(e.cause, str(e))
+            return False
+        parts = key.split("/")
+        if len(parts) >= 3 and parts[-1] == "detection" and parts[-2] != d.obstacle_id:
+            self._reject("id", f"key {key} does not match id {d.obstacle_id}")
+            return False
+        with self.lock:
+            ok = self.tracker.update(d)
+            if ok:
+                self.stats.accepted += 1
+                prev = self.stats.last_stamp.get(d.obstacle_id, 0.0)
+                self.stats.last_stamp[d.obstacle_id] = max(prev, d.stamp)
+            else:
+                self.stats.late += 1
+        return ok
+
+    def _reject(self, cause: str, detail: str) -> None:
+        with self.lock:
+            self.stats.rejected[cause] += 1
+            first = cause not in self._logged
+            self._logged.add(cause)
+        if first:
+            log.warning("obstacle feed: rejected (%s): %s (further ones counted, not logged)", cause, detail[:120])
+
+
+class Outputs:
+    """The daemon's publishers: <p>/vehicles/<vid>/{state,plan,tracks}."""
+
+    def __init__(self, session: zenoh.Session, prefix: str, vehicle_id: str) -> None:
+        enc = zenoh.Encoding.APPLICATION_JSON
+        base = f"{prefix}/vehicles/{vehicle_id}"
+        self.state = session.declare_publisher(f"{base}/state", encoding=enc)
+        self.plan = session.declare_publisher(f"{base}/plan", encoding=enc)
+        self.tracks = session.declare_publisher(f"{base}/tracks", encoding=enc)
+
+    def close(self) -> None:
+        for p in (self.state, self.plan, self.tracks):
+            p.undeclare()

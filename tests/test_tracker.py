@@ -1,0 +1,136 @@
+"""Tracker consistency on seeded runs of mock_vehicle.world (independent detections)."""
+
+import logging
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from mock_vehicle.world import Detector, ObstacleWorld
+from smpc_offboard.scenario import DetectorSpec, ObstacleSpec
+from smpc_offboard.tracker import ObstacleTracker, TrackerConfig
+from smpc_offboard.types import Detection
+
+T0 = 1.7e9  # wall-clock-like stamps
+
+
+def _run(spec: ObstacleSpec, seconds: float, seed: int, cfg: TrackerConfig, rate: float = 20.0,
+         noise: float = 0.2, on_update=None) -> tuple[ObstacleTracker, ObstacleWorld]:
+    w = ObstacleWorld((spec,), seed)
+    det = Detector(DetectorSpec(rate_hz=rate, noise_m=noise), seed + 10_000)
+    tr = ObstacleTracker(cfg)
+    for k in range(int(seconds * rate) + 1):
+        t = k / rate
+        w.advance(t)
+        if det.due(t):
+            det.measure(t, w)
+        for d in det.release(t):
+            tr.update(Detection(d.obstacle_id, T0 + d.stamp, d.position_enu_m, d.radius_m, d.covariance_m2))
+            if on_update:
+                on_update(tr, w)
+    return tr, w
+
+
+PAPER = ObstacleSpec(id="o1", center_enu_m=(5.0, 25.0), radius_m=5.0, motion="gaussian",
+                     covariance_m2=((1.0, 0.0), (0.0, 1.0)), redraw_hz=20.0)
+
+
+def test_spread_converges_to_the_truth_on_the_papers_model() -> None:
+    """60 s of 20 Hz detections: within 15 % in >= 95 of 100 seeds, 5 % on average."""
+    errs = []
+    for seed in range(100):
+        tr, _ = _run(PAPER, 60.0, seed, TrackerConfig())
+        p = tr.predict(T0 + 60.0, np.arange(1, 31) * 0.1)[0]
+        c = p.covs_enu_m2
+        errs.append(float(np.max(np.abs(np.diag(c[0]) - 1.0))))
+        assert np.allclose(c[0], c[-1], atol=0.02)  # flat over the horizon
+    errs_a = np.asarray(errs)
+    assert np.sum(errs_a <= 0.15) >= 95, np.sort(errs_a)[-6:]
+    assert float(np.mean(errs_a)) <= 0.05
+
+
+def test_static_model_nis_and_nees_in_chi_square_bounds() -> None:
+    nis, nees = [], []
+    for seed in range(40):
+        samples: list[float] = []
+
+        def collect(tr: ObstacleTracker, w: ObstacleWorld) -> None:
+            t = tr.tracks["o1"]
+            if t.updates > 100:
+                samples.append(t.last_nis)
+
+        # the world's mean is fixed: the matched model has no drift (the default drift is
+        # deliberately conservative for real obstacles)
+        tr, _ = _run(PAPER, 30.0, 500 + seed, TrackerConfig(drift_m2_s=0.0), on_update=collect)
+        nis.extend(samples[::20])  # thinned: NIS of a static mean is nearly independent
+        t = tr.tracks["o1"]
+        e = t.kf.x.ravel() - np.array(PAPER.center_enu_m)
+        nees.append(float(e @ np.linalg.solve(t.kf.P, e)))
+    k = len(nis)
+    lo, hi = chi2.ppf([0.005, 0.995], 2 * k) / k
+    assert lo <= np.mean(nis) <= hi, np.mean(nis)
+    n = len(nees)
+    lo, hi = chi2.ppf([0.005, 0.995], 2 * n) / n
+    assert lo <= np.mean(nees) <= hi, np.mean(nees)
+
+
+CV = ObstacleSpec(id="c1", center_enu_m=(0.0, 0.0), radius_m=1.0, motion="constant_velocity",
+                  velocity_enu_m_s=(1.0, -0.5), accel_noise_m_s2=0.3, max_speed_m_s=100.0)
+
+
+def test_constant_velocity_nees_nis_and_growing_covariance() -> None:
+    cfg = TrackerConfig(model="constant_velocity", accel_noise_m_s2=0.3)
+    nees, nis = [], []
+    for seed in range(60):
+        last: list[float] = []
+        tr, w = _run(CV, 20.0, seed, cfg, on_update=lambda tr, w: last.append(tr.tracks["c1"].last_nis))
+        t = tr.tracks["c1"]
+        ob = w.obs[0]
+        truth = np.array([ob.pos[0], ob.vel[0], ob.pos[1], ob.vel[1]])
+        e = t.kf.x.ravel() - truth
+        nees.append(float(e @ np.linalg.solve(t.kf.P, e)))
+        nis.extend(last[50::25])
+    n = len(nees)
+    lo, hi = chi2.ppf([0.005, 0.995], 4 * n) / n
+    assert lo <= np.mean(nees) <= hi, np.mean(nees)
+    k = len(nis)
+    lo, hi = chi2.ppf([0.005, 0.995], 2 * k) / k
+    assert lo <= np.mean(nis) <= hi, np.mean(nis)
+    p = tr.predict(T0 + 20.0, np.arange(1, 31) * 0.1)[0]
+    tr_cov = np.trace(p.covs_enu_m2, axis1=1, axis2=2)
+    assert np.all(np.diff(tr_cov) > 0) and tr_cov[-1] > 3 * tr_cov[0]
+    np.testing.assert_allclose(p.means_enu_m[-1] - p.means_enu_m[0], 2.9 * t.kf.x.ravel()[[1, 3]], rtol=1e-9)
+
+
+def _det(oid: str, t: float, x: float, y: float, r: float = 1.0) -> Detection:
+    return Detection(oid, T0 + t, [x, y], r, np.eye(2) * 0.01)
+
+
+def test_unobserved_tracks_widen_then_expire_with_a_warning(caplog: pytest.LogCaptureFixture) -> None:
+    tr = ObstacleTracker(TrackerConfig(max_age_s=5.0))
+    for i in range(40):
+        tr.update(_det("a", i * 0.05, 1.0, 2.0))
+    c_fresh = tr.predict(T0 + 2.0, np.array([0.1]))[0].covs_enu_m2[0, 0, 0]
+    c_stale = tr.predict(T0 + 4.5, np.array([0.1]))[0].covs_enu_m2[0, 0, 0]
+    # 0.5 m^2/s after a 1 s grace: unseen 2.55 s + 0.1 s stage - 1 s
+    assert c_stale - c_fresh == pytest.approx(0.5 * (2.55 + 0.1 - 1.0), abs=0.01)
+    assert tr.expire(T0 + 4.0) == []
+    with caplog.at_level(logging.WARNING):
+        assert tr.expire(T0 + 7.5) == ["a"]
+    assert "track a removed" in caplog.text and not tr.tracks
+
+
+def test_late_out_of_order_and_fused_detections() -> None:
+    tr = ObstacleTracker(TrackerConfig(max_lateness_s=0.5))
+    for i in range(20):
+        tr.update(_det("a", i * 0.05, 3.0, 4.0))
+    n = tr.tracks["a"].updates
+    assert tr.update(_det("a", 0.5, 3.0, 4.0))          # slightly late: used
+    assert not tr.update(_det("a", -2.0, 30.0, 40.0))   # far too old: rejected, counted
+    assert tr.rejected_late == 1 and tr.tracks["a"].updates == n + 1
+    # two detections with the same stamp are fused (sequential updates)
+    tr.update(_det("b", 1.0, 0.0, 0.0))
+    tr.update(_det("b", 1.0, 0.2, 0.0))
+    assert 0.0 < tr.tracks["b"].kf.x[0, 0] < 0.2
+    ids = {p.obstacle_id for p in tr.predict(T0 + 1.0, np.array([0.1, 0.2]))}
+    assert ids == {"a", "b"}

@@ -1,0 +1,153 @@
+"""The obstacle publisher: simulated moving cylinders over Zenoh, on the wall clock.
+
+    python -m tools.obstacle_publisher --scenario scenarios/env1.toml [--rate HZ] [--seed N]
+        [--noise M] [--dropout P] [--delay S] [--outage START:SECONDS] [--truth-log PATH]
+        [--zenoh-config FILE | --connect ENDPOINT] [--prefix P] [--duration S]
+
+A thin CLI over mock_vehicle.world: publishes <p>/obstacles/<id>/detection (noise, dropout,
+delay, outages) and <p>/obstacles/<id>/truth (at every redraw and >= 10 Hz, untouched by the
+detector's faults, also written to the CSV truth log). A zenoh client of
+tcp/127.0.0.1:7447 by default. Prints a READY line and a rate summary; exits cleanly on
+SIGINT and SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import signal
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import zenoh
+
+from mock_vehicle.world import Detector, ObstacleWorld
+from smpc_offboard import wire
+from smpc_offboard.scenario import load_scenario
+from smpc_offboard.tomlconf import ConfigError
+from smpc_offboard.types import Detection
+from smpc_offboard.zenoh_io import DEFAULT_ENDPOINT, make_config
+
+TRUTH_HEADER = ["t_unix_s", "id", "x_enu_m", "y_enu_m", "radius_m"]
+
+
+def parse_outage(text: str) -> tuple[float, float]:
+    try:
+        a, b = text.split(":")
+        start, dur = float(a), float(b)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--outage wants START:SECONDS, got {text!r}") from None
+    if start < 0 or dur <= 0:
+        raise argparse.ArgumentTypeError("--outage: START >= 0 and SECONDS > 0")
+    return start, dur
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="obstacle-publisher", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenario", required=True)
+    ap.add_argument("--rate", type=float, help="detector rate, Hz (default: the scenario's)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--noise", type=float, help="detection noise std, m (default: the scenario's)")
+    ap.add_argument("--dropout", type=float, help="probability a detection is lost")
+    ap.add_argument("--delay", type=float, help="detection latency, s")
+    ap.add_argument("--outage", type=parse_outage, action="append", default=[],
+                    help="START:SECONDS after start, the sensor is silent (the world goes on)")
+    ap.add_argument("--truth-log", type=Path)
+    ap.add_argument("--truth-rate", type=float, default=20.0, help="truth at >= this rate and every redraw")
+    ap.add_argument("--zenoh-config", type=Path, help="zenoh JSON5 config (replaces the default)")
+    ap.add_argument("--connect", default=DEFAULT_ENDPOINT, help="endpoint of the daemon (default config)")
+    ap.add_argument("--connect-timeout", type=float, default=60.0, help="seconds to wait for the daemon")
+    ap.add_argument("--prefix", default="smpc")
+    ap.add_argument("--duration", type=float, default=0.0, help="exit after S seconds (0: run)")
+    ap.add_argument("--summary-every", type=float, default=10.0, help="rate summary period, s (0: off)")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    try:
+        sc = load_scenario(a.scenario)
+    except ConfigError as e:
+        print(f"obstacle-publisher: {e}", file=sys.stderr)
+        return 2
+    det_spec = sc.detector
+    for k, v in (("rate_hz", a.rate), ("noise_m", a.noise), ("dropout", a.dropout), ("delay_s", a.delay)):
+        if v is not None:
+            det_spec = replace(det_spec, **{k: v})
+    running = True
+
+    def stop(signum: int, _f: object) -> None:
+        nonlocal running
+        running = False
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    cfg = make_config("client", connect=[a.connect], file=a.zenoh_config, connect_timeout_s=a.connect_timeout)
+    try:
+        session = zenoh.open(cfg)
+    except zenoh.ZError as e:
+        print(f"obstacle-publisher: cannot open zenoh session: {e}", file=sys.stderr)
+        return 1
+    enc = zenoh.Encoding.APPLICATION_JSON
+    pubs = {o.id: (session.declare_publisher(f"{a.prefix}/obstacles/{o.id}/detection", encoding=enc),
+                   session.declare_publisher(f"{a.prefix}/obstacles/{o.id}/truth", encoding=enc))
+            for o in sc.obstacles}
+    wall0 = time.time()
+    mono0 = time.monotonic()
+    world = ObstacleWorld(sc.obstacles, a.seed, t0=0.0)
+    detector = Detector(det_spec, a.seed + 7919, t0=0.0, outages=a.outage)
+    truth_fh = a.truth_log.open("w", newline="") if a.truth_log else None
+    truth_w = csv.writer(truth_fh) if truth_fh else None
+    if truth_w:
+        truth_w.writerow(TRUTH_HEADER)
+    print(f"READY obstacle-publisher obstacles={len(sc.obstacles)} rate_hz={det_spec.rate_hz:g} "
+          f"prefix={a.prefix} connect={a.connect if a.zenoh_config is None else a.zenoh_config} "
+          f"scenario={sc.name}", flush=True)
+    n_det = n_truth = 0
+    last_truth = -1.0
+    next_summary = a.summary_every
+    tick = 1.0 / max(det_spec.rate_hz, a.truth_rate, 100.0)
+    try:
+        while running:
+            t = time.monotonic() - mono0
+            if a.duration and t >= a.duration:
+                break
+            world.advance(t)
+            if detector.due(t):
+                detector.measure(t, world)
+            for d in detector.release(t):
+                msg = Detection(d.obstacle_id, wall0 + d.stamp, d.position_enu_m, d.radius_m, d.covariance_m2)
+                pubs[d.obstacle_id][0].put(wire.encode_detection(msg))
+                n_det += 1
+            redrawn = any(ob.redrawn for ob in world.obs)
+            if redrawn or t - last_truth >= 1.0 / a.truth_rate:
+                stamp = wall0 + t
+                for oid, pos, r, vel in world.truth():
+                    tr = wire.Truth(oid, stamp, (float(pos[0]), float(pos[1])), r, (float(vel[0]), float(vel[1])))
+                    pubs[oid][1].put(wire.encode_truth(tr))
+                    if truth_w:
+                        truth_w.writerow([f"{stamp:.4f}", oid, f"{pos[0]:.4f}", f"{pos[1]:.4f}", f"{r:g}"])
+                    n_truth += 1
+                for ob in world.obs:
+                    ob.redrawn = False
+                last_truth = t
+            if a.summary_every and t >= next_summary:
+                print(f"obstacle-publisher: t={t:.0f}s detections={n_det} ({n_det / t:.1f}/s) truth={n_truth} "
+                      f"dropped={detector.dropped} silenced={detector.silenced}", flush=True)
+                next_summary += a.summary_every
+            time.sleep(max(0.0, tick - ((time.monotonic() - mono0) - t)))
+    finally:
+        if truth_fh:
+            truth_fh.close()
+        t = time.monotonic() - mono0
+        print(f"obstacle-publisher: exit t={t:.1f}s detections={n_det} truth={n_truth} "
+              f"dropped={detector.dropped} silenced={detector.silenced}", flush=True)
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
