@@ -54,7 +54,7 @@ def test_static_model_nis_and_nees_in_chi_square_bounds() -> None:
     for seed in range(40):
         samples: list[float] = []
 
-        def collect(tr: ObstacleTracker, w: ObstacleWorld) -> None:
+        def collect(tr: ObstacleTracker, w: ObstacleWorld, samples: list[float] = samples) -> None:
             t = tr.tracks["o1"]
             if t.updates > 100:
                 samples.append(t.last_nis)
@@ -83,7 +83,7 @@ def test_constant_velocity_nees_nis_and_growing_covariance() -> None:
     nees, nis = [], []
     for seed in range(60):
         last: list[float] = []
-        tr, w = _run(CV, 20.0, seed, cfg, on_update=lambda tr, w: last.append(tr.tracks["c1"].last_nis))
+        tr, w = _run(CV, 20.0, seed, cfg, on_update=lambda tr, w, last=last: last.append(tr.tracks["c1"].last_nis))
         t = tr.tracks["c1"]
         ob = w.obs[0]
         truth = np.array([ob.pos[0], ob.vel[0], ob.pos[1], ob.vel[1]])
