@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from . import chance, frames
-from .missions import Mission
+from .missions import Mission, Reference
 from .model import GRAVITY_M_S2, PredictionModel, QuadParams, euler_zxy_from_matrix, rotation_zxy
 from .qp import ClarabelBackend, OsqpBackend, QpBackend, QpBounds, QpWeights, SmpcQp
 from .tomlconf import ConfigError, spec
@@ -147,19 +147,24 @@ class SmpcController:
         self.mem = _Memory()
 
     # ------------------------------------------------------------------------------------
-    def step(self, t: float, state: VehicleState,
-             predictions: Sequence[ObstaclePrediction] = ()) -> StepResult:
+    def step(self, t: float, state: VehicleState, predictions: Sequence[ObstaclePrediction] = (),
+             speed_scale: float = 1.0) -> StepResult:
+        """One control step. speed_scale in [0, 1] slows the mission's clock (0: stop where
+        the reference is), for a silent obstacle feed."""
         cfg, mem, N = self.cfg, self.mem, self.cfg.horizon
+        sc = float(np.clip(speed_scale, 0.0, 1.0))
         dt_tick = 0.0 if mem.t is None else float(np.clip(t - mem.t, 0.0, 1.0))
         mem.t = t
         p0 = np.asarray(state.pos_enu_m, dtype=float)
 
         # progress along the mission: advances in time, never far from the vehicle
         tau_proj = self.mission.project(p0, 0.0 if mem.tau is None else mem.tau)
-        tau = tau_proj if mem.tau is None else mem.tau + dt_tick
+        tau = tau_proj if mem.tau is None else mem.tau + dt_tick * sc
         mem.tau = tau = float(np.clip(tau, tau_proj - cfg.reference_lead_s,
-                                      tau_proj + cfg.reference_lead_s))
-        ref = self.mission.sample(tau + self._stage_t)
+                                      tau_proj + max(cfg.reference_lead_s * sc, 0.05)))
+        ref = self.mission.sample(tau + self._stage_t * sc)
+        if sc < 1.0:
+            ref = Reference(ref.pos_enu_m, ref.vel_enu_m_s * sc, ref.acc_enu_m_s2 * sc * sc)
 
         yaw = self._yaw(tau, dt_tick)
         self.qp.set_yaw(yaw)

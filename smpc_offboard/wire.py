@@ -172,7 +172,8 @@ def decode_truth(payload: bytes | str) -> Truth:
     return Truth(oid, _num(obj, "stamp"), (p[0], p[1]), r, (v[0], v[1]))
 
 
-def encode_vehicle_state(stamp: float, pos_enu_m: Sequence[float], vel_enu_m_s: Sequence[float],
+def encode_vehicle_state(stamp: float, pos_enu_m: Sequence[float] | np.ndarray,
+                         vel_enu_m_s: Sequence[float] | np.ndarray,
                          mode: str, armed: bool) -> bytes:
     return json.dumps({
         "schema": VEHICLE_STATE, "stamp": stamp, "position": [float(x) for x in pos_enu_m],

@@ -54,6 +54,7 @@ class FeedStats:
     late: int = 0
     last_stamp: dict[str, float] = field(default_factory=dict)
     last_receive_mono: float = 0.0
+    last_accept_mono: float = 0.0
 
     def as_dict(self) -> dict[str, Any]:
         return {"received": self.received, "accepted": self.accepted, "rejected": dict(self.rejected),
@@ -113,6 +114,7 @@ class ObstacleFeed:
             ok = self.tracker.update(d)
             if ok:
                 self.stats.accepted += 1
+                self.stats.last_accept_mono = self._clock()
                 prev = self.stats.last_stamp.get(d.obstacle_id, 0.0)
                 self.stats.last_stamp[d.obstacle_id] = max(prev, d.stamp)
             else:

@@ -1,0 +1,148 @@
+"""The daemon's configuration: one TOML file of frozen dataclasses, unknown keys rejected.
+
+`smpc-offboard run --config FILE` with CLI overrides; `smpc-offboard run --help-config`
+prints every key. See `config/example.toml` for an annotated example.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from .controller import ControllerConfig
+from .scenario import EnvironmentSpec, MissionSpec, load_scenario
+from .tomlconf import ConfigError, describe, load_section, read_toml, spec
+from .tracker import TrackerConfig
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    connection: str = spec("udpin:127.0.0.1:14540", doc="pymavlink connection string (udpin:, udpout:, tcp:, serial)")
+    baud: int = spec(921600, gt=0, doc="serial links")
+    source_system: int = spec(1, ge=1, le=255, doc="our MAVLink system id (PX4: same as the vehicle)")
+    source_component: int = spec(191, ge=1, le=255, doc="MAV_COMP_ID_ONBOARD_COMPUTER")
+    target_system: int = spec(0, ge=0, le=255, doc="vehicle system id; 0: the first autopilot heard")
+    heartbeat_timeout_s: float = spec(10.0, gt=0.0, doc="wait this long for the vehicle at start")
+    telemetry_rate_hz: float = spec(50.0, ge=1.0, le=500.0, doc="requested LOCAL_POSITION_NED / ATTITUDE_QUATERNION")
+    command_timeout_s: float = spec(1.0, gt=0.0)
+    command_retries: int = spec(3, ge=0, le=10)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    rate_hz: float = spec(50.0, ge=5.0, le=200.0, doc="control tick")
+    stale_state_s: float = spec(0.3, gt=0.0, doc="vehicle state older than this is not used")
+    stale_hover_s: float = spec(0.5, ge=0.0, doc="level hover setpoint this long when state goes stale")
+    publish_hz: float = spec(10.0, gt=0.0, le=200.0, doc="state/plan/tracks on zenoh")
+    log_every: int = spec(1, ge=1, doc="log every Nth tick")
+
+
+@dataclass(frozen=True)
+class FlightConfig:
+    arm: bool = spec(True, doc="false: as --no-arm, a pilot arms and switches")
+    shadow: bool = spec(False, doc="compute, log and publish; send nothing")
+    idle_thrust: float = spec(0.05, ge=0.0, le=0.3, doc="proof-of-life thrust on the ground")
+    proof_of_life_s: float = spec(1.5, ge=1.0, doc="stream before asking for OFFBOARD")
+    mode_confirm_s: float = spec(2.0, gt=0.0, doc="wait for the HEARTBEAT to show the mode")
+    mode_retries: int = spec(3, ge=1)
+    ramp_s: float = spec(1.0, ge=0.0, doc="thrust ramp from idle to the SMPC after arming")
+    hold_at_goal_s: float = spec(2.0, ge=0.0)
+    land: bool = spec(True, doc="AUTO.LAND after the hold, then wait for disarm")
+    disarm_timeout_s: float = spec(60.0, gt=0.0)
+    local_origin_enu_m: tuple[float, float, float] = spec(
+        (0.0, 0.0, 0.0), doc="the vehicle's local NED origin, world ENU")
+    require_obstacle_feed: bool = spec(True, doc="pre-arm: wait for a first valid detection")
+    obstacle_feed_wait_s: float = spec(15.0, gt=0.0)
+    feed_timeout_s: float = spec(1.0, gt=0.0, doc="obstacle feed silent this long: slow down and stop")
+    feed_stop_s: float = spec(1.5, gt=0.0, doc="time to bring the mission speed to zero")
+    max_state_age_preflight_s: float = spec(0.5, gt=0.0)
+    min_battery_percent: int = spec(20, ge=0, le=100)
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    config_file: str = spec("", doc="zenoh JSON5 config; empty: loopback peer listening on `listen`")
+    listen: str = spec("tcp/127.0.0.1:7447")
+    prefix: str = spec("smpc", nonempty=True)
+    vehicle_id: str = spec("", doc="default: the vehicle's MAVLink system id")
+    enabled: bool = spec(True)
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    path: str = spec("", doc="MCAP flight log; empty: runs/flight-<time>.mcap")
+    level: str = spec("INFO")
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    scenario: str = spec("", doc="scenario TOML to take the mission and environment box from")
+    mission: MissionSpec | None = spec(None, doc="inline mission (instead of a scenario's)")
+    link: LinkConfig = spec(LinkConfig())
+    loop: LoopConfig = spec(LoopConfig())
+    flight: FlightConfig = spec(FlightConfig())
+    controller: ControllerConfig = spec(ControllerConfig())
+    tracker: TrackerConfig = spec(TrackerConfig())
+    zenoh: ZenohConfig = spec(ZenohConfig())
+    log: LogConfig = spec(LogConfig())
+
+    def __post_init__(self) -> None:
+        if not self.scenario and self.mission is None:
+            raise ConfigError([("scenario", "give a scenario file or a [mission] table")])
+
+
+def _set_dotted(d: dict[str, Any], key: str, value: Any) -> None:
+    parts = key.split(".")
+    cur = d
+    for p in parts[:-1]:
+        cur = cur.setdefault(p, {})
+        if not isinstance(cur, dict):
+            raise ConfigError([(key, "is not a table")])
+    cur[parts[-1]] = value
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """`a.b=VALUE` with VALUE parsed as a TOML value (strings may be bare)."""
+    import tomllib
+
+    key, sep, raw = text.partition("=")
+    if not sep or not key:
+        raise ConfigError([(text, "an override is KEY=VALUE")])
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key.strip(), value
+
+
+def load_config(path: str | Path | None, overrides: list[tuple[str, Any]] = ()) -> DaemonConfig:  # type: ignore[assignment]
+    data: dict[str, Any] = read_toml(path) if path else {}
+    for k, v in overrides:
+        _set_dotted(data, k, v)
+    base = Path(path).parent if path else Path.cwd()
+    if isinstance(data.get("scenario"), str) and data["scenario"] and not Path(data["scenario"]).is_absolute():
+        cand = base / data["scenario"]
+        if not Path(data["scenario"]).exists() and cand.exists():
+            data["scenario"] = str(cand)
+    return load_section(DaemonConfig, data, "", str(path or "<overrides>"))
+
+
+def resolve_mission(cfg: DaemonConfig) -> tuple[MissionSpec, EnvironmentSpec | None]:
+    """The mission (inline, or the scenario's) and the scenario's environment box, if any."""
+    if cfg.mission is not None:
+        env = load_scenario(cfg.scenario).environment if cfg.scenario else None
+        return cfg.mission, env
+    sc = load_scenario(cfg.scenario)
+    return sc.mission, sc.environment
+
+
+def controller_with_environment(cfg: DaemonConfig, env: EnvironmentSpec | None) -> ControllerConfig:
+    if env is None:
+        return cfg.controller
+    return replace(cfg.controller, bounds_min_enu_m=env.bounds_min_enu_m, bounds_max_enu_m=env.bounds_max_enu_m,
+                   altitude_floor_m=env.altitude_floor_m)
+
+
+def help_text() -> str:
+    return "\n".join(describe(DaemonConfig))

@@ -1,0 +1,88 @@
+"""The flight log: an MCAP file with JSON-encoded, versioned channels (Foxglove opens it).
+
+Every tick is recorded on /smpc/tick (schema smpc.log.tick/1): time, state, setpoint,
+plan, solve diagnostics, the predictions of the considered obstacles (first stage every
+tick, the whole horizon at `horizon_every`), clearances. Events go on /smpc/event.
+Written by a thread from a queue so the control loop never waits on the disk.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+TICK_SCHEMA = "smpc.log.tick/1"
+EVENT_SCHEMA = "smpc.log.event/1"
+META_SCHEMA = "smpc.log.meta/1"
+_SCHEMAS = {
+    TICK_SCHEMA: {"type": "object", "properties": {"t": {"type": "number"}, "state": {"type": "object"},
+                                                   "setpoint": {"type": "object"}, "plan": {"type": "array"},
+                                                   "diag": {"type": "object"}, "tracks": {"type": "array"}}},
+    EVENT_SCHEMA: {"type": "object", "properties": {"t": {"type": "number"}, "text": {"type": "string"}}},
+    META_SCHEMA: {"type": "object"},
+}
+_TOPICS = {"/smpc/tick": TICK_SCHEMA, "/smpc/event": EVENT_SCHEMA, "/smpc/meta": META_SCHEMA}
+
+
+class FlightLog:
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.q: queue.Queue[tuple[str, float, dict[str, Any]] | None] = queue.Queue(maxsize=20000)
+        self.dropped = 0
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._thread = threading.Thread(target=self._run, name="flightlog", daemon=True)
+        self._thread.start()
+
+    def write(self, topic: str, t_wall: float, record: dict[str, Any]) -> None:
+        try:
+            self.q.put_nowait((topic, t_wall, record))
+        except queue.Full:
+            self.dropped += 1
+
+    def close(self) -> None:
+        if self._thread is not None:
+            self.q.put(None)
+            self._thread.join(10.0)
+
+    def _run(self) -> None:
+        with self.path.open("wb") as fh:
+            w = Writer(fh)
+            w.start(profile="", library="smpc-offboard")
+            chans = {}
+            for topic, schema in _TOPICS.items():
+                sid = w.register_schema(schema, "jsonschema", json.dumps(_SCHEMAS[schema]).encode())
+                chans[topic] = w.register_channel(topic, "json", sid)
+            while True:
+                item = self.q.get()
+                if item is None:
+                    break
+                topic, t, rec = item
+                ns = int(t * 1e9)
+                w.add_message(chans[topic], ns, json.dumps(rec, separators=(",", ":"), default=_num).encode(), ns)
+            w.finish()
+
+
+def _num(x: Any) -> Any:
+    if hasattr(x, "tolist"):
+        return x.tolist()
+    return float(x)
+
+
+def read_log(path: str | Path, topic: str = "/smpc/tick") -> Iterator[dict[str, Any]]:
+    """The records of one topic, checking their schema name and version."""
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        for schema, _channel, message in reader.iter_messages(topics=[topic]):
+            if schema is None or schema.name not in _SCHEMAS:
+                raise ValueError(f"{path}: unknown log schema {schema.name if schema else None!r}")
+            yield json.loads(message.data)

@@ -1,0 +1,374 @@
+"""The vehicle link: MAVLink 2 (common dialect) to PX4 or the mock, pymavlink for every byte.
+
+Policy here, the wire behind a small Transport: `UdpInTransport` owns its socket (bound
+where PX4's offboard link sends) and, once the autopilot's HEARTBEAT arrives, answers that
+address only (pymavlink's `udpin` would send to every address it ever heard from);
+`MavutilTransport` wraps any other pymavlink connection string (serial, tcp, udpout).
+The link locks onto the autopilot's system and component id and ignores other systems.
+Its own 1 Hz HEARTBEAT comes from a thread the control loop cannot block.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import struct
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+os.environ.setdefault("MAVLINK20", "1")
+import numpy as np  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+from . import frames, px4  # noqa: E402
+from .config import LinkConfig  # noqa: E402
+from .types import VehicleState  # noqa: E402
+
+log = logging.getLogger("smpc_offboard.link")
+AUTOPILOT_TYPES_IGNORED = {mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_TYPE_GENERIC}
+
+
+class Transport(Protocol):
+    def open(self) -> None: ...
+    def close(self) -> None: ...
+    def send(self, buf: bytes) -> None: ...
+    def recv(self, timeout_s: float) -> list[Any]: ...
+    def lock_peer(self) -> None: ...
+
+
+def _reset_parser(mav: Any) -> None:
+    mav.buf = bytearray()
+    mav.buf_index = 0
+    mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+    mav.have_prefix_error = False
+
+
+class UdpInTransport:
+    """Listen on host:port; after lock_peer(), talk to the last autopilot address only."""
+
+    def __init__(self, host: str, port: int) -> None:
+        self.host, self.port = host, port
+        self.sock: socket.socket | None = None
+        self.parser = mavlink.MAVLink(None)
+        self.parser.robust_parsing = True
+        self.peer: tuple[str, int] | None = None
+        self.locked = False
+        self.last_addr: tuple[str, int] | None = None
+        self.stats: Counter[str] = Counter()
+
+    def open(self) -> None:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        s.bind((self.host, self.port))
+        self.port = s.getsockname()[1]
+        self.sock = s
+
+    def close(self) -> None:
+        if self.sock:
+            self.sock.close()
+            self.sock = None
+
+    def lock_peer(self) -> None:
+        self.peer = self.last_addr
+        self.locked = True
+
+    def send(self, buf: bytes) -> None:
+        if self.sock is None or self.peer is None:
+            return
+        try:
+            self.sock.sendto(buf, self.peer)
+        except OSError:
+            self.stats["send_error"] += 1
+
+    def recv(self, timeout_s: float) -> list[Any]:
+        if self.sock is None:
+            return []
+        self.sock.settimeout(timeout_s)
+        try:
+            data, addr = self.sock.recvfrom(65535)
+        except (TimeoutError, BlockingIOError, OSError):
+            return []
+        if self.locked and addr != self.peer:
+            self.stats["other_peer"] += 1
+            return []
+        _reset_parser(self.parser)
+        try:
+            msgs = self.parser.parse_buffer(data) or []
+        except Exception:
+            self.stats["bad_data"] += 1
+            return []
+        good = [m for m in msgs if m.get_type() != "BAD_DATA"]
+        self.stats["bad_data"] += len(msgs) - len(good)
+        if good:
+            self.last_addr = addr
+        return good
+
+
+class MavutilTransport:
+    """Any other pymavlink connection string (serial, tcp, udpout)."""
+
+    def __init__(self, connection: str, baud: int) -> None:
+        self.connection, self.baud = connection, baud
+        self.conn: Any = None
+
+    def open(self) -> None:
+        from pymavlink import mavutil
+
+        self.conn = mavutil.mavlink_connection(self.connection, baud=self.baud, dialect="common", autoreconnect=True)
+
+    def close(self) -> None:
+        if self.conn is not None:
+            self.conn.close()
+
+    def lock_peer(self) -> None:
+        pass
+
+    def send(self, buf: bytes) -> None:
+        self.conn.write(buf)
+
+    def recv(self, timeout_s: float) -> list[Any]:
+        m = self.conn.recv_match(blocking=True, timeout=timeout_s)
+        return [] if m is None or m.get_type() == "BAD_DATA" else [m]
+
+
+def transport_for(cfg: LinkConfig) -> Transport:
+    c = cfg.connection
+    if c.startswith("udpin:") or c.startswith("udp:"):
+        host, _, port = c.split(":", 1)[1].rpartition(":")
+        return UdpInTransport(host or "0.0.0.0", int(port))
+    return MavutilTransport(c, cfg.baud)
+
+
+class _Writer:
+    def __init__(self, link: VehicleLink) -> None:
+        self.link = link
+
+    def write(self, buf: bytes) -> None:
+        self.link.transport.send(buf)
+
+
+@dataclass
+class Telemetry:
+    """Latest vehicle messages with their monotonic and wall receive times."""
+
+    lpn: Any = None
+    lpn_mono: float = -1e9
+    lpn_wall: float = 0.0
+    attq: Any = None
+    attq_mono: float = -1e9
+    heartbeat: Any = None
+    heartbeat_mono: float = -1e9
+    ext_state: Any = None
+    sys_status: Any = None
+    estimator: Any = None
+    counts: Counter[str] = field(default_factory=Counter)
+
+
+class VehicleLink:
+    """Policy of the MAVLink side. Constructing it opens nothing: call open()."""
+
+    def __init__(self, cfg: LinkConfig, local_origin_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                 transport: Transport | None = None) -> None:
+        self.cfg = cfg
+        self.origin = np.asarray(local_origin_enu_m, float)
+        self.transport = transport or transport_for(cfg)
+        self.mav = mavlink.MAVLink(_Writer(self), cfg.source_system, cfg.source_component)
+        self.send_lock = threading.Lock()
+        self.tel = Telemetry()
+        self.tel_lock = threading.Lock()
+        self.target_system = cfg.target_system
+        self.target_component = 1
+        self.autopilot_seen = threading.Event()
+        self._acks: dict[int, Any] = {}
+        self._params: dict[str, tuple[float, int]] = {}
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self.ignored_other_system = 0
+        self.statustexts: list[str] = []
+        self.sent_setpoints = 0
+
+    # --- lifecycle ----------------------------------------------------------------------
+    def open(self) -> None:
+        self.transport.open()
+        for name, fn in (("mav-rx", self._rx_loop), ("mav-hb", self._hb_loop)):
+            th = threading.Thread(target=fn, name=name, daemon=True)
+            th.start()
+            self._threads.append(th)
+
+    def close(self) -> None:
+        self._stop.set()
+        for th in self._threads:
+            th.join(2.0)
+        self.transport.close()
+
+    def wait_for_vehicle(self, timeout_s: float) -> bool:
+        return self.autopilot_seen.wait(timeout_s)
+
+    # --- receive ------------------------------------------------------------------------
+    def _rx_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msgs = self.transport.recv(0.2)
+            except Exception as e:  # a broken transport must not kill the thread silently
+                log.warning("link receive error: %s", e)
+                time.sleep(0.1)
+                continue
+            for m in msgs:
+                try:
+                    self._on_message(m)
+                except Exception as e:
+                    log.warning("error handling %s: %s", m.get_type(), e)
+
+    def _on_message(self, m: Any) -> None:
+        t = m.get_type()
+        src, comp = m.get_srcSystem(), m.get_srcComponent()
+        if not self.autopilot_seen.is_set():
+            if t == "HEARTBEAT" and m.type not in AUTOPILOT_TYPES_IGNORED and \
+                    m.autopilot != mavlink.MAV_AUTOPILOT_INVALID and \
+                    (self.target_system in (0, src)):
+                self.target_system, self.target_component = src, comp
+                self.transport.lock_peer()
+                log.info("locked onto autopilot system %d component %d (autopilot %d, type %d)",
+                         src, comp, m.autopilot, m.type)
+                self.autopilot_seen.set()
+            else:
+                return
+        if src != self.target_system:
+            self.ignored_other_system += 1
+            return
+        now_m, now_w = time.monotonic(), time.time()
+        with self.tel_lock:
+            tel = self.tel
+            tel.counts[t] += 1
+            if t == "LOCAL_POSITION_NED":
+                tel.lpn, tel.lpn_mono, tel.lpn_wall = m, now_m, now_w
+            elif t == "ATTITUDE_QUATERNION":
+                tel.attq, tel.attq_mono = m, now_m
+            elif t == "HEARTBEAT" and comp == self.target_component:
+                tel.heartbeat, tel.heartbeat_mono = m, now_m
+            elif t == "EXTENDED_SYS_STATE":
+                tel.ext_state = m
+            elif t == "SYS_STATUS":
+                tel.sys_status = m
+            elif t == "ESTIMATOR_STATUS":
+                tel.estimator = m
+        if t == "COMMAND_ACK":
+            with self._cond:
+                self._acks[int(m.command)] = m
+                self._cond.notify_all()
+        elif t == "PARAM_VALUE":
+            with self._cond:
+                self._params[m.param_id] = (float(m.param_value), int(m.param_type))
+                self._cond.notify_all()
+        elif t == "STATUSTEXT":
+            text = m.text
+            self.statustexts.append(text)
+            log.info("vehicle: %s", text)
+
+    # --- send ---------------------------------------------------------------------------
+    def _hb_loop(self) -> None:
+        while not self._stop.wait(1.0):
+            with self.send_lock:
+                self.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                        mavlink.MAV_STATE_ACTIVE)
+
+    def send_attitude_target(self, q_ned_frd: np.ndarray, thrust: float, rates_frd: np.ndarray | None = None) -> None:
+        """SET_ATTITUDE_TARGET: q of the FRD body in NED (as ATTITUDE_QUATERNION), thrust 0..1."""
+        type_mask = 7  # ignore body rates
+        r = (0.0, 0.0, 0.0)
+        if rates_frd is not None:
+            type_mask = 0
+            r = (float(rates_frd[0]), float(rates_frd[1]), float(rates_frd[2]))
+        tb = int(time.monotonic() * 1000) & 0xFFFFFFFF
+        with self.send_lock:
+            self.mav.set_attitude_target_send(tb, self.target_system, self.target_component, type_mask,
+                                              [float(x) for x in q_ned_frd], *r, float(thrust))
+            self.sent_setpoints += 1
+
+    def command(self, cmd: int, *params: float, timeout_s: float | None = None,
+                retries: int | None = None) -> int | None:
+        """COMMAND_LONG with retries (confirmation incremented); the MAV_RESULT or None."""
+        timeout = self.cfg.command_timeout_s if timeout_s is None else timeout_s
+        tries = 1 + (self.cfg.command_retries if retries is None else retries)
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        for confirmation in range(tries):
+            with self._cond:
+                self._acks.pop(cmd, None)
+            with self.send_lock:
+                self.mav.command_long_send(self.target_system, self.target_component, cmd, confirmation, *p)
+            deadline = time.monotonic() + timeout
+            with self._cond:
+                while cmd not in self._acks:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        break
+                    self._cond.wait(left)
+                ack = self._acks.pop(cmd, None)
+            if ack is not None:
+                return int(ack.result)
+        return None
+
+    def read_param(self, name: str, timeout_s: float = 1.0, retries: int = 3) -> float | None:
+        """A parameter by name; PX4 sends integers as int32 bits inside the float."""
+        for _ in range(retries):
+            with self._cond:
+                self._params.pop(name, None)
+            with self.send_lock:
+                self.mav.param_request_read_send(self.target_system, self.target_component, name.encode(), -1)
+            deadline = time.monotonic() + timeout_s
+            with self._cond:
+                while name not in self._params and time.monotonic() < deadline:
+                    self._cond.wait(max(0.0, deadline - time.monotonic()))
+                got = self._params.get(name)
+            if got is not None:
+                value, ptype = got
+                if ptype in (mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_UINT32, mavlink.MAV_PARAM_TYPE_INT16,
+                             mavlink.MAV_PARAM_TYPE_UINT16, mavlink.MAV_PARAM_TYPE_INT8, mavlink.MAV_PARAM_TYPE_UINT8):
+                    return float(struct.unpack("<i", struct.pack("<f", value))[0])
+                return value
+        return None
+
+    def set_message_interval(self, msg_id: int, hz: float) -> int | None:
+        return self.command(px4.CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+
+    # --- state --------------------------------------------------------------------------
+    def mode(self) -> tuple[str, bool, float]:
+        """(PX4 mode name, armed, heartbeat age s) from the latest HEARTBEAT."""
+        with self.tel_lock:
+            hb, t = self.tel.heartbeat, self.tel.heartbeat_mono
+        if hb is None:
+            return "UNKNOWN", False, float("inf")
+        return px4.mode_name(int(hb.custom_mode)), bool(hb.base_mode & px4.MODE_FLAG_SAFETY_ARMED), time.monotonic() - t
+
+    def landed_state(self) -> int | None:
+        with self.tel_lock:
+            es = self.tel.ext_state
+        return None if es is None else int(es.landed_state)
+
+    def state(self) -> tuple[VehicleState | None, float]:
+        """The freshest state in world ENU / FLU, and its age (monotonic seconds)."""
+        with self.tel_lock:
+            lpn, attq, lw = self.tel.lpn, self.tel.attq, self.tel.lpn_wall
+            lm, am = self.tel.lpn_mono, self.tel.attq_mono
+            hb, es = self.tel.heartbeat, self.tel.ext_state
+        if lpn is None or attq is None:
+            return None, float("inf")
+        age = time.monotonic() - min(lm, am)
+        pos = frames.local_ned_to_world_enu([lpn.x, lpn.y, lpn.z], self.origin)  # type: ignore[arg-type]
+        vel = frames.ned_to_enu([lpn.vx, lpn.vy, lpn.vz])
+        q = frames.q_ned_frd_to_enu_flu([attq.q1, attq.q2, attq.q3, attq.q4])
+        rates = frames.frd_to_flu([attq.rollspeed, attq.pitchspeed, attq.yawspeed])
+        armed = bool(hb.base_mode & px4.MODE_FLAG_SAFETY_ARMED) if hb is not None else False
+        mode = px4.mode_name(int(hb.custom_mode)) if hb is not None else "UNKNOWN"
+        landed = None if es is None else int(es.landed_state) == px4.LANDED_STATE_ON_GROUND
+        try:
+            st = VehicleState(lw, pos, vel, q, rates, armed, mode, landed)
+        except ValueError as e:
+            log.warning("bad vehicle telemetry rejected: %s", e)
+            return None, float("inf")
+        return st, age

@@ -1,0 +1,42 @@
+"""PX4's documented custom modes and the MAVLink numbers the daemon uses (pure, no pymavlink)."""
+
+from __future__ import annotations
+
+MODES: dict[str, tuple[int, int]] = {
+    "MANUAL": (1, 0), "ALTCTL": (2, 0), "POSCTL": (3, 0), "AUTO.TAKEOFF": (4, 2), "AUTO.LOITER": (4, 3),
+    "AUTO.MISSION": (4, 4), "AUTO.RTL": (4, 5), "AUTO.LAND": (4, 6), "ACRO": (5, 0), "OFFBOARD": (6, 0),
+    "STABILIZED": (7, 0),
+}
+_BY_NUM = {v: k for k, v in MODES.items()}
+
+CMD_DO_SET_MODE = 176
+CMD_COMPONENT_ARM_DISARM = 400
+CMD_NAV_LAND = 21
+CMD_SET_MESSAGE_INTERVAL = 511
+CMD_REQUEST_MESSAGE = 512
+MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MODE_FLAG_SAFETY_ARMED = 128
+LANDED_STATE_ON_GROUND = 1
+LANDED_STATE_IN_AIR = 2
+RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED",
+                5: "IN_PROGRESS", 6: "CANCELLED"}
+MSG_LOCAL_POSITION_NED = 32
+MSG_ATTITUDE_QUATERNION = 31
+MSG_EXTENDED_SYS_STATE = 245
+
+
+def mode_name(custom_mode: int) -> str:
+    """HEARTBEAT.custom_mode -> PX4 mode name (main << 16 | sub << 24)."""
+    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+    if main == 4:
+        return _BY_NUM.get((main, sub), f"AUTO.{sub}")
+    return _BY_NUM.get((main, 0), f"MODE{main}")
+
+
+def mode_numbers(name: str) -> tuple[int, int]:
+    """PX4 mode name -> (main, sub) for MAV_CMD_DO_SET_MODE param2/param3 (small numbers:
+    PX4 casts param2 to uint8, so the packed word would be acknowledged and ignored)."""
+    try:
+        return MODES[name]
+    except KeyError:
+        raise ValueError(f"unknown PX4 mode {name!r}; known: {', '.join(MODES)}") from None
