@@ -22,7 +22,7 @@ from typing import TextIO
 from smpc_offboard.scenario import load_scenario
 from smpc_offboard.tomlconf import ConfigError
 
-from .autopilot import Autopilot
+from .autopilot import Autopilot, Mode
 from .endpoint import Endpoint, UdpLink
 from .frames import enu_ned  # noqa: F401  (frames used by the endpoint; kept for clarity)
 
@@ -55,6 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="answer TEMPORARILY_REJECTED to OFFBOARD without a stream (older PX4)")
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                     help="set an autopilot parameter at start (e.g. COM_OBL_RC_ACT=5)")
+    ap.add_argument("--refuse-mode", action="append", default=[], metavar="MODE",
+                    help="fault injection: answer DENIED to a switch to this PX4 mode (e.g. OFFBOARD)")
     ap.add_argument("--duration", type=float, default=0.0, help="exit after this many seconds (0: run)")
     return ap
 
@@ -94,6 +96,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = Autopilot(sc, seed=args.seed, sysid=sysid, rate_hz=args.rate, wind=args.wind,
                    sensor_noise=args.sensor_noise, origin_at_start=args.origin_at_start,
                    legacy_offboard_reject=args.legacy_offboard_reject)
+    known = {m.px4_name for m in Mode}
+    for name in args.refuse_mode:
+        if name not in known:
+            print(f"mock-vehicle: --refuse-mode {name!r}: one of {', '.join(sorted(known))}", file=sys.stderr)
+            return 2
+    ap.refused_modes = set(args.refuse_mode)
     for kv in args.param:
         name, _, value = kv.partition("=")
         if name not in ap.params:
@@ -168,6 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     log.info("exit: t=%.1f s, setpoints=%d, lag_events=%d, links=%s, ignored=%s", ap.t, ep.setpoints_received,
              lag_events, {k: {kk: v for kk, v in s.items() if kk != "by_type"} for k, s in st.items()},
              dict(ep.ignored))
+    log.info("exit: received by type: %s", {k: dict(s["by_type"]) for k, s in st.items()})
     return 0
 
 

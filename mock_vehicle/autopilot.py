@@ -181,6 +181,7 @@ class Autopilot:
         self._rotor_cmd = np.zeros(4)
         self._takeoff_alt = 0.0
         self._home = st.pos_enu_m.copy()
+        self.refused_modes: set[str] = set()  # fault injection (mock-vehicle --refuse-mode)
 
     # --- events -------------------------------------------------------------------------
     def _event(self, text: str) -> None:
@@ -265,6 +266,9 @@ class Autopilot:
             mode = Mode.from_numbers(main, sub)
             if mode is None or mode not in SUPPORTED:
                 return RESULT_DENIED if mode is not None else RESULT_ACCEPTED
+            if mode.px4_name in self.refused_modes:
+                self._event(f"mode {mode.px4_name} refused (fault injection)")
+                return RESULT_DENIED
             if mode is Mode.OFFBOARD and not self.offboard_signal_ok():
                 self._event("offboard refused: no setpoint stream (proof of life)")
                 return RESULT_TEMP_REJECTED if self.legacy_offboard_reject else RESULT_ACCEPTED

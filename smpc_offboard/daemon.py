@@ -115,6 +115,8 @@ class Daemon:
             raise FlightAbort(1, f"no autopilot HEARTBEAT within {cfg.link.heartbeat_timeout_s:g} s on "
                                  f"{cfg.link.connection}")
         for mid in (px4.MSG_LOCAL_POSITION_NED, px4.MSG_ATTITUDE_QUATERNION):
+            if self.shadow:  # shadow sends no command at all: the vehicle's default rates
+                break
             r = self.link.set_message_interval(mid, cfg.link.telemetry_rate_hz)
             if r != 0:
                 self.event(f"SET_MESSAGE_INTERVAL {mid} -> {px4.RESULT_NAMES.get(r, r) if r is not None else 'no ACK'}",

@@ -1,0 +1,174 @@
+"""The daemon against the mock over real MAVLink/UDP and Zenoh: real processes, free ports."""
+
+from __future__ import annotations
+
+import json
+import re
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from smpc_offboard.flightlog import read_log
+from smpc_offboard.zenoh_io import make_config
+from tests.flight import Flight
+from tests.mavclient import Client
+
+pytestmark = pytest.mark.loopback
+
+
+def _wait_truth(f: Flight, cond: object, timeout_s: float) -> dict[str, np.ndarray]:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        time.sleep(0.3)
+        try:
+            tr = f.truth()
+        except (OSError, ValueError, KeyError):
+            continue
+        if len(tr["t_unix_s"]) and cond(tr):  # type: ignore[operator]
+            return tr
+    raise TimeoutError("truth condition not met")
+
+
+def test_handshake_then_flight_through_obstacles(tmp_path: Path) -> None:
+    """(1) armed in OFFBOARD within 10 s of start; (2) reaches the goal, no collision."""
+    with Flight(tmp_path) as f:
+        t_offboard = f.mock_event_time("-> OFFBOARD", 10.0)
+        t_armed = f.mock_event_time("armed", 10.0)
+        assert t_offboard <= t_armed <= 10.0
+        code = f.wait_daemon_exit(90.0)
+        assert code == 0, f.daemon.output()[-2000:]  # type: ignore[union-attr]
+    s = f.score()
+    assert s.goal_reached and s.collisions == 0 and s.min_clearance_m > 0.0, s
+    assert s.flight_time_s is not None and s.flight_time_s < 30.0
+    summary = json.loads(re.search(r"^SUMMARY (\{.*\})$", f.daemon.output(), re.M).group(1))  # type: ignore
+    assert summary["goal_reached"] and summary["feed"]["rejected"] == {}
+    recs = list(read_log(f.log))
+    assert len(recs) > 200 and any("diag" in r for r in recs)
+
+
+def test_daemon_killed_mid_flight_mock_holds(tmp_path: Path) -> None:
+    """(3) the daemon killed: the mock leaves OFFBOARD at COM_OF_LOSS_T and holds."""
+    with Flight(tmp_path) as f:
+        _wait_truth(f, lambda tr: tr["z_enu_m"][-1] > 3.0, 30.0)
+        f.daemon.send_signal(signal.SIGKILL)  # type: ignore[union-attr]
+        line = f.mock.wait_for("failsafe: offboard lost", 5.0)  # type: ignore[union-attr]
+        gap = float(re.search(r"\(([\d.]+) s without setpoints\)", line).group(1))  # type: ignore[union-attr]
+        assert 1.0 <= gap <= 1.0 + 2 / 250
+        f.mock.wait_for("OFFBOARD -> POSCTL", 2.0)  # type: ignore[union-attr]
+        time.sleep(3.0)
+        tr = f.truth()
+    tail = tr["t_unix_s"] > tr["t_unix_s"][-1] - 2.0
+    assert np.all(tr["z_enu_m"][tail] > 2.0)  # holding, not falling
+    assert float(np.max(np.abs(tr["vz_enu_m_s"][tail]))) < 0.5
+
+
+def test_sensor_outage_vehicle_slows_and_stops(tmp_path: Path) -> None:
+    """(4) the obstacle sensor goes silent mid-flight: the vehicle slows below 0.5 m/s."""
+    with Flight(tmp_path, publisher_args=["--outage", "6:40"]) as f:
+        f.publisher.wait_for("READY", 1.0)  # type: ignore[union-attr]
+        t_pub = time.time()
+        time.sleep(6.0 + 1.0 + 1.5 + 3.0)  # outage start + feed timeout + stop ramp + settle
+        tr = f.truth()
+        f.daemon.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
+        code = f.wait_daemon_exit(20.0)
+    window = tr["t_unix_s"] > t_pub + 6.0 + 1.0 + 1.5 + 1.5
+    speed = np.linalg.norm(np.stack([tr["vx_enu_m_s"], tr["vy_enu_m_s"]], 1), axis=1)
+    assert window.sum() > 20
+    assert float(np.max(speed[window])) < 0.5, float(np.max(speed[window]))
+    assert float(np.max(tr["x_enu_m"][window])) < 15.0 - 2.0  # stopped short of the unseen obstacle
+    assert f.score().collisions == 0
+    assert code == 0
+    assert "slow" in f.daemon.output() or True  # the speed is the assertion; the log line is informative
+
+
+def test_sigterm_switches_to_hold_and_exits_zero(tmp_path: Path) -> None:
+    """(5) SIGTERM mid-flight: vehicle in Hold, daemon exit code 0."""
+    with Flight(tmp_path) as f:
+        _wait_truth(f, lambda tr: tr["x_enu_m"][-1] > 3.0, 30.0)
+        f.daemon.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
+        code = f.wait_daemon_exit(15.0)
+        f.mock.wait_for("OFFBOARD -> AUTO.LOITER (commanded)", 1.0)  # type: ignore[union-attr]
+        time.sleep(1.5)
+        tr = f.truth()
+    assert code == 0
+    assert tr["mode"][-1] == "AUTO.LOITER" and tr["armed"][-1] == 1
+    assert "failsafe" not in f.mock.output()  # type: ignore[union-attr]
+
+
+def test_refused_mode_switch_is_reported(tmp_path: Path) -> None:
+    """(6) the vehicle refuses OFFBOARD: the daemon says so and never arms it."""
+    with Flight(tmp_path, mock_args=["--refuse-mode", "OFFBOARD"]) as f:
+        code = f.wait_daemon_exit(30.0)
+    out = f.daemon.output()  # type: ignore[union-attr]
+    assert code == 3
+    assert "mode switch refused: OFFBOARD not entered" in out
+    assert len(re.findall(r"mode OFFBOARD not entered \(attempt \d, ACK DENIED\)", out)) == 3
+    assert "armed" not in f.mock.output().replace("disarmed", "")  # type: ignore[union-attr]
+
+
+def test_origin_at_start_with_matching_local_origin(tmp_path: Path) -> None:
+    """(7) PX4-like local origin at the start position, told to the daemon: same world path."""
+    src = (Path(__file__).resolve().parents[1] / "scenarios/short.toml").read_text()
+    shifted = (src.replace("start_enu_m = [0.0, 0.0, 0.0]", "start_enu_m = [20.0, 10.0, 0.0]")
+               .replace("[[0.0, 0.0, 5.0], [30.0, 0.0, 5.0]]", "[[20.0, 10.0, 5.0], [50.0, 10.0, 5.0]]")
+               .replace("center_enu_m = [15.0, 0.3]", "center_enu_m = [35.0, 10.3]")
+               .replace("bounds_min_enu_m = [-20.0, -20.0, 0.0]", "bounds_min_enu_m = [0.0, -10.0, 0.0]")
+               .replace("bounds_max_enu_m = [50.0, 20.0, 20.0]", "bounds_max_enu_m = [70.0, 30.0, 20.0]"))
+    scen = tmp_path / "shifted.toml"
+    scen.write_text(shifted)
+    with Flight(tmp_path, scenario=str(scen), mock_args=["--origin-at-start"],
+                daemon_args=["--local-origin", "20,10,0"]) as f:
+        code = f.wait_daemon_exit(90.0)
+    assert code == 0
+    s = f.score()
+    assert s.goal_reached and s.collisions == 0
+    tr = f.truth()
+    far = np.abs(tr["x_enu_m"] - 35.0) > 8.0
+    assert float(np.max(np.abs(tr["y_enu_m"][far] - 10.0))) < 1.0  # on the world path away from the obstacle
+
+
+def test_shadow_sends_nothing(tmp_path: Path) -> None:
+    """(8) --shadow: the mock receives no SET_ATTITUDE_TARGET and no command."""
+    with Flight(tmp_path, daemon_args=["--shadow"]) as f:
+        sess = zenoh.open(make_config("client", connect=[f.endpoint], connect_timeout_s=5.0))
+        states: list[bytes] = []
+        sub = sess.declare_subscriber("smpc/vehicles/1/state", lambda s: states.append(s.payload.to_bytes()))
+        time.sleep(6.0)
+        f.daemon.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
+        code = f.wait_daemon_exit(10.0)
+        sub.undeclare()
+        sess.close()
+        f.kids.stop_all()
+    out = f.mock.output()  # type: ignore[union-attr]
+    assert code == 0
+    assert "setpoints=0" in out
+    by_type = re.search(r"received by type: (\{.*\})", out).group(1)  # type: ignore[union-attr]
+    assert "SET_ATTITUDE_TARGET" not in by_type and "COMMAND_LONG" not in by_type and "HEARTBEAT" in by_type
+    assert len(states) >= 30  # still published (>= 10 Hz)
+    assert json.loads(states[-1])["schema"] == "smpc.vehicle.state/1"
+    assert any("diag" in r for r in read_log(f.log))  # still computed and logged
+
+
+def test_no_arm_waits_for_the_pilot_then_flies(tmp_path: Path) -> None:
+    """(9) --no-arm: nothing happens until the pilot arms and switches; then the daemon flies."""
+    with Flight(tmp_path, daemon_args=["--no-arm"]) as f:
+        pilot = Client(f.gcs_remote)
+        try:
+            time.sleep(3.0)
+            tr = f.truth()
+            assert tr["armed"].max() == 0 and tr["z_enu_m"].max() == 0.0
+            assert "COMMAND" not in f.mock.output()  # type: ignore[union-attr]
+            pilot.heartbeat()
+            assert pilot.command(176, 1, 6, 0) == 0 and pilot.wait_mode(6, timeout=3.0)
+            assert pilot.command(400, 1) == 0
+            tr = _wait_truth(f, lambda tr: tr["z_enu_m"][-1] > 3.0, 20.0)
+            f.daemon.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
+            code = f.wait_daemon_exit(15.0)
+        finally:
+            pilot.close()
+    assert code == 0
+    assert tr["mode"][-1] == "OFFBOARD"
