@@ -70,6 +70,22 @@ def steer_dead_ahead(a: F64, lin_points: F64, means: F64, direction_xy: F64, sid
     return out
 
 
+def steer_dead_ahead_many(a: F64, lin_points: F64, means: F64, direction_xy: F64, sides: F64,
+                          min_angle_rad: float) -> F64:
+    """`steer_dead_ahead` for K obstacles at once: a, means (K, N, 2), sides (K,)."""
+    d = direction_xy / max(float(np.linalg.norm(direction_xy)), 1e-12)
+    left = np.array([-d[1], d[0]])
+    n = sides[:, None, None] * left                                  # (K, 1, 2)
+    back = -d
+    ahead = np.einsum("kni,i->kn", lin_points[None] - means, d) < 0.0
+    alpha = np.arctan2(np.einsum("kni,kmi->kn", a, n), a @ back)
+    fix = ahead & (alpha < min_angle_rad)
+    if not np.any(fix):
+        return a
+    turned = np.cos(min_angle_rad) * back + np.sin(min_angle_rad) * n  # (K, 1, 2)
+    return np.where(fix[..., None], turned, a)
+
+
 def choose_side(rel_xy: F64, direction_xy: F64, previous: float | None, hysteresis_m: float) -> float:
     """Which side (+1 left, -1 right) to pass an obstacle, given the vehicle's position
     relative to the obstacle; keeps the previous choice unless clearly on the other side."""

@@ -15,12 +15,11 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
 
 from . import chance, frames
 from .missions import Mission, Reference
-from .model import GRAVITY_M_S2, PredictionModel, QuadParams, euler_zxy_from_matrix, rotation_zxy
-from .qp import ClarabelBackend, OsqpBackend, QpBackend, QpBounds, QpWeights, SmpcQp
+from .model import GRAVITY_M_S2, PredictionModel, QuadParams, euler_zxy_from_matrix, matrix_from_quat, quat_zxy
+from .qp import ClarabelBackend, DaqpBackend, OsqpBackend, QpBackend, QpBounds, QpWeights, SmpcQp
 from .tomlconf import ConfigError, spec
 from .types import ObstaclePrediction, Setpoint, VehicleState
 
@@ -55,7 +54,7 @@ class ControllerConfig:
     bounds_min_enu_m: tuple[float, float, float] = spec((-1e4, -1e4, 0.0))
     bounds_max_enu_m: tuple[float, float, float] = spec((1e4, 1e4, 120.0))
     altitude_floor_m: float = spec(1.0, ge=0.0)
-    solver: Literal["osqp", "clarabel"] = spec("osqp")
+    solver: Literal["daqp", "osqp", "clarabel"] = spec("daqp", doc="daqp (condensed, fastest), osqp (sparse)")
     solver_eps: float = spec(1e-3, gt=0.0, le=1e-1)
     max_failures: int = spec(5, ge=1, doc="consecutive failures before braking hover")
     weights: QpWeights = spec(QpWeights())
@@ -106,6 +105,8 @@ class StepResult:
 def make_backend(cfg: ControllerConfig) -> QpBackend:
     if cfg.solver == "clarabel":
         return ClarabelBackend()
+    if cfg.solver == "daqp":
+        return DaqpBackend()
     return OsqpBackend(eps_abs=cfg.solver_eps, eps_rel=cfg.solver_eps)
 
 
@@ -169,8 +170,7 @@ class SmpcController:
         yaw = self._yaw(tau, dt_tick)
         self.qp.set_yaw(yaw)
 
-        rot = frames.rotation_from_wxyz(state.q_enu_flu)
-        phi, theta, psi_meas = euler_zxy_from_matrix(rot.as_matrix())
+        phi, theta, psi_meas = euler_zxy_from_matrix(matrix_from_quat(state.q_enu_flu))
         psi_dev = frames.wrap_pi(psi_meas - yaw)
 
         # integral action, frozen while held off the reference or on the ground
@@ -271,21 +271,21 @@ class SmpcController:
         order = np.argsort(clearance)[:M]
         direction = self.mission.direction_xy(tau)
         min_ang = np.deg2rad(cfg.dead_ahead_min_angle_deg)
-        ids = []
-        for slot, j in enumerate(order):
-            oid = names[j]
-            a = chance.normals(lin, mu[j])
-            side = chance.choose_side(p0[:2] - mu[j, 0], direction, self.mem.sides.get(oid),
-                                      cfg.side_hysteresis_m)
-            self.mem.sides[oid] = side
-            a = chance.steer_dead_ahead(a, lin, mu[j], direction, side, min_ang)
-            b = chance.half_space_offsets(a, mu[j], sig[j], rad[j], cfg.r_safe_m, cfg.delta)
-            a_all[slot], b_all[slot], active[slot] = a, b - a @ p0[:2], True
-            ids.append(oid)
+        sel = order
+        mu_s, sig_s, rad_s = mu[sel], sig[sel], rad[sel]                      # (K, N, 2), (K, N, 2, 2), (K,)
+        ids = [names[j] for j in sel]
+        sides = np.array([chance.choose_side(p0[:2] - mu_s[i, 0], direction, self.mem.sides.get(oid),
+                                             cfg.side_hysteresis_m) for i, oid in enumerate(ids)])
+        self.mem.sides.update(zip(ids, sides.tolist(), strict=True))
+        a = chance.normals(lin[None], mu_s)                                    # all obstacles at once
+        a = chance.steer_dead_ahead_many(a, lin, mu_s, direction, sides, min_ang)
+        b = chance.half_space_offsets(a, mu_s, sig_s, rad_s[:, None], cfg.r_safe_m, cfg.delta)
+        k = len(ids)
+        a_all[:k], b_all[:k], active[:k] = a, b - a @ p0[:2], True
         # forget sides of obstacles no longer considered
-        for k in list(self.mem.sides):
-            if k not in ids:
-                del self.mem.sides[k]
+        for oid in list(self.mem.sides):
+            if oid not in ids:
+                del self.mem.sides[oid]
         self.qp.set_obstacles(a_all, b_all, active)
         return tuple(ids), a_all[:len(ids)], b_all[:len(ids)]
 
@@ -294,8 +294,7 @@ class SmpcController:
         p = self.cfg.params
         thrust_n = float(np.clip(thrust_n, 0.0, p.max_thrust_n))
         norm = float(np.clip(self.cfg.hover_thrust * thrust_n / p.hover_thrust_n, 0.0, 1.0))
-        q = frames.wxyz_from_rotation(Rotation.from_matrix(rotation_zxy(phi, theta, yaw)))
-        return Setpoint(q, thrust_n, norm, rates)
+        return Setpoint(quat_zxy(phi, theta, yaw), thrust_n, norm, rates)
 
     def _accept(self, t: float, state: VehicleState, p0: F64, yaw: float, tau: float, r0: F64,
                 frozen: bool, ids: tuple[str, ...], a: F64, b: F64, sol: object) -> StepResult:

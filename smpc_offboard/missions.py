@@ -85,6 +85,19 @@ class Mission:
         self.takeoff_end_s = float(self.times[n_pre - 1])
         self.duration_s = float(self.times[-1])
         self.goal_enu_m = all_pts[-1].copy()
+        # horizontal direction of travel per segment, vertical legs taking the next one's
+        d = np.diff(all_pts[:, :2], axis=0)
+        n = np.linalg.norm(d, axis=1)
+        dirs = np.zeros_like(d)
+        nxt = np.array([1.0, 0.0])
+        goal_dir = all_pts[-1, :2] - all_pts[0, :2]
+        if np.linalg.norm(goal_dir) > 1e-6:
+            nxt = goal_dir / np.linalg.norm(goal_dir)
+        for i in range(len(d) - 1, -1, -1):
+            if n[i] > 1e-9:
+                nxt = d[i] / n[i]
+            dirs[i] = nxt
+        self._dirs = dirs
 
     def sample(self, tau: F64) -> Reference:
         """Positions, velocities and accelerations at progress times tau (K,)."""
@@ -123,16 +136,9 @@ class Mission:
         return float(t0 + f[i] * (t1 - t0))
 
     def direction_xy(self, tau: float) -> F64:
-        """Unit horizontal direction of travel at tau (looks ahead past vertical legs)."""
-        for look in (0.0, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 1e9):
-            r = self.sample(np.array([min(tau + look, self.duration_s)]))
-            v = r.vel_enu_m_s[0, :2]
-            n = float(np.linalg.norm(v))
-            if n > 1e-6:
-                return v / n
-        d = self.goal_enu_m[:2] - self.points[0, :2]
-        n = float(np.linalg.norm(d))
-        return d / n if n > 1e-6 else np.array([1.0, 0.0])
+        """Unit horizontal direction of travel at tau (vertical legs look ahead to the next)."""
+        i = int(np.clip(np.searchsorted(self.times, tau, side="right") - 1, 0, len(self._dirs) - 1))
+        return self._dirs[i].copy()
 
     def at_goal(self, pos_enu_m: ArrayLike) -> bool:
         return bool(np.linalg.norm(np.asarray(pos_enu_m) - self.goal_enu_m) <= self.spec.goal_tolerance_m)

@@ -57,6 +57,23 @@ def rotation_zxy(phi: float, theta: float, psi: float) -> F64:
     return rz @ rx @ ry
 
 
+def quat_zxy(phi: float, theta: float, psi: float) -> F64:
+    """(w, x, y, z) of Rz(psi) Rx(phi) Ry(theta), w >= 0 (the product of the three halves)."""
+    cz, sz = np.cos(psi / 2), np.sin(psi / 2)
+    cx, sx = np.cos(phi / 2), np.sin(phi / 2)
+    cy, sy = np.cos(theta / 2), np.sin(theta / 2)
+    q = np.array([cz * cx * cy - sz * sx * sy, cz * sx * cy - sz * cx * sy,
+                  cz * cx * sy + sz * sx * cy, sz * cx * cy + cz * sx * sy])
+    return q if q[0] >= 0 else -q
+
+
+def matrix_from_quat(q: F64) -> F64:
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
 def euler_zxy_from_matrix(r: F64) -> tuple[float, float, float]:
     """(phi, theta, psi) of R = Rz(psi) Rx(phi) Ry(theta)."""
     phi = float(np.arcsin(np.clip(r[2, 1], -1.0, 1.0)))

@@ -3,8 +3,10 @@
 Decision vector (sparse form, in a frame centred on the current position):
     z_0..z_N   augmented states [x_k; i_k] (model state and position-error integral)
     u_0..u_{N-1} inputs
-    sigma_jk   obstacle slacks, one per obstacle row and stage (exact L1 penalty)
-    eps_k      soft-bound slacks per stage: position box/floor, velocity, attitude
+    sigma_j    obstacle slacks, one per obstacle slot (its largest violation over the
+               horizon), exact L1 penalty plus a small quadratic term (keeps the
+               condensed Hessian positive definite)
+    eps_c      soft-bound slacks, one per category: position box/floor, velocity, attitude
 Constraints: z_0 = measured; z_{k+1} = Az z_k + Bz u_k + c_k; hard input bounds; obstacle
 half-spaces a^T p_k + sigma >= b; soft bounds lo - eps <= s_k <= hi + eps; slacks >= 0.
 
@@ -52,7 +54,7 @@ class QpBackend(Protocol):
 class OsqpBackend:
     name = "osqp"
 
-    def __init__(self, eps_abs: float = 1e-3, eps_rel: float = 1e-3, max_iter: int = 400,
+    def __init__(self, eps_abs: float = 1e-3, eps_rel: float = 1e-3, max_iter: int = 4000,
                  polish: bool = False, time_limit_s: float = 0.0) -> None:
         import osqp
 
@@ -136,6 +138,37 @@ class ClarabelBackend:
                           float(r.obj_val) if ok else np.nan)
 
 
+class DaqpBackend:
+    """Dual active-set (DAQP) on the condensed QP: inputs and slacks only."""
+
+    name = "daqp"
+    dense = True
+
+    def __init__(self, primal_tol: float = 1e-6, iter_limit: int = 2000) -> None:
+        import daqp
+
+        self._daqp = daqp
+        self.primal_tol, self.iter_limit = primal_tol, iter_limit
+
+    def setup(self, p: sp.csc_matrix, q: F64, a: sp.csc_matrix, l: F64, u: F64) -> None:
+        pass  # the condensed problem is rebuilt by SmpcQp each step
+
+    def update(self, q: F64, l: F64, u: F64, a_data: F64 | None, p_data: F64 | None) -> None:
+        pass
+
+    def solve(self, warm_x: F64 | None) -> QpSolution:  # the sparse path is never used
+        raise NotImplementedError("DaqpBackend solves condensed problems: SmpcQp.solve() calls solve_dense")
+
+    def solve_dense(self, h: F64, f: F64, a: F64, bu: F64, bl: F64) -> tuple[F64 | None, bool, str, int, float]:
+        x, _fval, flag, info = self._daqp.solve(h, f, a, bu, bl, None, primal_tol=self.primal_tol,
+                                                iter_limit=self.iter_limit)
+        ok = flag in (1, 2) and x is not None and bool(np.all(np.isfinite(x)))
+        names = {1: "solved", 2: "solved soft", -1: "primal infeasible", -2: "cycling", -3: "unbounded",
+                 -4: "iteration limit", -5: "nonconvex", -6: "overdetermined initial set"}
+        return (np.asarray(x) if ok else None, ok, names.get(int(flag), f"daqp {flag}"),
+                int(info.get("iterations", 0)), float(info.get("solve_time", 0.0)))
+
+
 def _csc_with_slots(rows: F64, cols: F64, vals: F64, shape: tuple[int, int]) -> tuple[sp.csc_matrix, NDArray[np.int64]]:
     """CSC matrix keeping every triplet as a stored entry (zeros too), and where each went."""
     n = len(rows)
@@ -186,6 +219,7 @@ class QpWeights:
     r_full: tuple[float, float] = (0.02, 50.0)    # full model: thrust (N), moments (N m)
     rho_obstacle: float = 2000.0
     rho_soft: float = 500.0
+    slack_quadratic: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -213,8 +247,8 @@ class SmpcQp:
         self.oz = 0
         self.ou = (N + 1) * nz
         self.os = self.ou + N * nu
-        self.oe = self.os + M * N
-        self.nvar = self.oe + self.N_SOFT * N
+        self.oe = self.os + M
+        self.nvar = self.oe + self.N_SOFT
         self._psi = np.nan
         self._build()
 
@@ -287,10 +321,12 @@ class SmpcQp:
         self._p_term_iu = iu
         for k in range(N):
             tp.add(self.ui(k, np.arange(nu)), self.ui(k, np.arange(nu)), 2.0 * rd)
+        ns = M + self.N_SOFT
+        tp.add(self.os + np.arange(ns), self.os + np.arange(ns), 2.0 * self.w.slack_quadratic)
         pr, pc, pv = tp.arrays()
         self.P, self._p_pos = _csc_with_slots(pr, pc, pv, (self.nvar, self.nvar))
         self.qvec = np.zeros(self.nvar)
-        self.qvec[self.os:self.os + M * N] = self.w.rho_obstacle
+        self.qvec[self.os:self.os + M] = self.w.rho_obstacle
         self.qvec[self.oe:] = self.w.rho_soft
         self._qd, self._rd = qd, rd
 
@@ -322,19 +358,19 @@ class SmpcQp:
                 r = row + j * N + k
                 obs_x[j, k] = ta.add(r, self.zi(k + 1, 0), 0.0)[0]
                 obs_y[j, k] = ta.add(r, self.zi(k + 1, 1), 0.0)[0]
-                ta.add(r, self.os + j * N + k, 1.0)
+                ta.add(r, self.os + j, 1.0)
         self._obs_x, self._obs_y = obs_x, obs_y
         row += M * N
         self.r_sig = row
-        ta.add(row + np.arange(M * N), self.os + np.arange(M * N), 1.0)
-        row += M * N
+        ta.add(row + np.arange(M), self.os + np.arange(M), 1.0)
+        row += M
         # soft bounds per stage k = 1..N: position (3), velocity (3), attitude (2)
         self.r_soft = row
         soft_idx = [np.arange(0, 3), np.arange(3, 6), np.arange(6, 8)]
         self._soft_rows: list[tuple[int, int]] = []
         for k in range(N):
             for cat, idx in enumerate(soft_idx):
-                e = self.oe + k * self.N_SOFT + cat
+                e = self.oe + cat
                 n = len(idx)
                 ta.add(row + np.arange(n), self.zi(k + 1, idx), 1.0)    # s + eps >= lo
                 ta.add(row + np.arange(n), np.full(n, e), 1.0)
@@ -343,8 +379,8 @@ class SmpcQp:
                 self._soft_rows.append((row, n))
                 row += 2 * n
         self.r_eps = row
-        ta.add(row + np.arange(self.N_SOFT * N), self.oe + np.arange(self.N_SOFT * N), 1.0)
-        row += self.N_SOFT * N
+        ta.add(row + np.arange(self.N_SOFT), self.oe + np.arange(self.N_SOFT), 1.0)
+        row += self.N_SOFT
         self.nrow = row
         ar, ac, av = ta.arrays()
         self.A, self._a_pos = _csc_with_slots(ar, ac, av, (row, self.nvar))
@@ -356,6 +392,11 @@ class SmpcQp:
         lo_u, hi_u = self.input_bounds()
         self.l[self.r_u:self.r_u + N * nu] = np.tile(lo_u, N)
         self.u[self.r_u:self.r_u + N * nu] = np.tile(hi_u, N)
+        self._obs = (np.zeros((M, N, 2)), np.zeros((M, N)), np.zeros(M, dtype=bool))
+        self._z0 = np.zeros(nz)
+        self._c = np.zeros((N, nz))
+        self._zr, self._ur = np.zeros((N + 1, nz)), np.zeros((N, nu))
+        self._soft = (np.full((N, 8), -INF), np.full((N, 8), INF))
         self.set_yaw(0.0)
         self.backend.setup(self.P, self.qvec, self.A, self.l, self.u)
         self._dirty_a = self._dirty_p = False
@@ -387,9 +428,12 @@ class SmpcQp:
         self.P.data[self._p_pos[self._p_term_slots]] = 2.0 * pt[self._p_term_iu]
         self.p_terminal = pt
         self._dirty_a = self._dirty_p = True
+        if getattr(self.backend, "dense", False):
+            self._condense_matrices(az, bz)
 
     def set_obstacles(self, a: F64, b: F64, active: NDArray[np.bool_]) -> None:
         """a: (M, N, 2) normals, b: (M, N) offsets in the QP frame, active: (M,)."""
+        self._obs = (a, b, active)
         self.A.data[self._a_pos[self._obs_x]] = np.where(active[:, None], a[..., 0], 0.0)
         self.A.data[self._a_pos[self._obs_y]] = np.where(active[:, None], a[..., 1], 0.0)
         lo = np.where(active[:, None], b, -INF)
@@ -397,12 +441,14 @@ class SmpcQp:
         self._dirty_a = True
 
     def set_initial(self, z0: F64) -> None:
+        self._z0 = np.asarray(z0, float).copy()
         self.l[:self.nz] = z0
         self.u[:self.nz] = z0
 
     def set_affine(self, c: F64) -> None:
         """c: (N, nz), the known terms of the dynamics (the reference in the integrator)."""
         r = slice(self.r_dyn, self.r_dyn + self.N * self.nz)
+        self._c = np.asarray(c, float).copy()
         self.l[r] = c.ravel()
         self.u[r] = c.ravel()
 
@@ -422,16 +468,127 @@ class SmpcQp:
 
     def set_soft_bounds(self, lo: F64, hi: F64) -> None:
         """lo, hi: (N, 8) bounds on [p(3), v(3), att(2)] per stage k = 1..N (QP frame)."""
-        cats = [slice(0, 3), slice(3, 6), slice(6, 8)]
-        i = 0
-        for k in range(self.N):
-            for c in cats:
-                row, n = self._soft_rows[i]
-                self.l[row:row + n] = lo[k, c]
-                self.u[row + n:row + 2 * n] = hi[k, c]
-                i += 1
+        self._soft = (np.asarray(lo, float).copy(), np.asarray(hi, float).copy())
+        if not hasattr(self, "_soft_lo_idx"):
+            lo_i: list[int] = []
+            hi_i: list[int] = []
+            for row, n in self._soft_rows:
+                lo_i.extend(range(row, row + n))
+                hi_i.extend(range(row + n, row + 2 * n))
+            self._soft_lo_idx, self._soft_hi_idx = np.array(lo_i), np.array(hi_i)
+        self.l[self._soft_lo_idx] = np.asarray(lo).ravel()
+        self.u[self._soft_hi_idx] = np.asarray(hi).ravel()
+
+    # --- condensed form (dense backends) ------------------------------------------------
+    def _condense_matrices(self, az: F64, bz: F64) -> None:
+        """Z = Phi z0 + Gamma U + Psi C for the stacked states Z = [z_0..z_N] (per yaw)."""
+        N, nz, nu = self.N, self.nz, self.nu
+        pw = [np.eye(nz)]
+        for _ in range(N):
+            pw.append(az @ pw[-1])
+        phi = np.stack(pw)                                 # (N+1, nz, nz)
+        gam = np.zeros((N + 1, nz, N, nu))
+        psi = np.zeros((N + 1, nz, N, nz))
+        for k in range(1, N + 1):
+            for j in range(k):
+                gam[k, :, j, :] = pw[k - 1 - j] @ bz
+                psi[k, :, j, :] = pw[k - 1 - j]
+        self._phi = phi.reshape((N + 1) * nz, nz)
+        self._gam = gam.reshape((N + 1) * nz, N * nu)
+        self._psim = psi.reshape((N + 1) * nz, N * nz)
+        qbar = np.concatenate([np.tile(self._qd, N), np.zeros(nz)])
+        gq = self._gam.T * qbar
+        pn = self.p_terminal
+        g_n = self._gam[N * nz:]
+        self._h_uu = 2.0 * (gq @ self._gam + g_n.T @ pn @ g_n + np.diag(np.tile(self._rd, N)))
+        g3 = gam[1:]                                       # stages 1..N
+        self._g_pos = g3[:, 0:2].reshape(N, 2, N * nu)
+        self._g_soft = g3[:, 0:8].reshape(N, 8, N * nu)
+
+    def _dense_rows(self, zf: F64) -> tuple[F64, F64, F64]:
+        """Every inequality row of the condensed QP: (A, lower, upper) over [U, sigma, eps]."""
+        N, M = self.N, self.M
+        nU = N * self.nu
+        n = nU + M + self.N_SOFT
+        a, b, active = self._obs
+        blocks, los, his = [], [], []
+        act = np.nonzero(active)[0]
+        if len(act):
+            coef = np.einsum("mki,kin->mkn", a[act], self._g_pos)        # (m, N, nU)
+            blk = np.zeros((len(act), N, n))
+            blk[:, :, :nU] = coef
+            blk[np.arange(len(act)), :, nU + act] = 1.0
+            blocks.append(blk.reshape(-1, n))
+            los.append((b[act] - np.einsum("mki,ki->mk", a[act], zf[:, 0:2])).ravel())
+            his.append(np.full(len(act) * N, 1e30))
+        lo, hi = self._soft
+        g = self._g_soft.transpose(1, 0, 2)                                # (8, N, nU)
+        cat = np.array([0, 0, 0, 1, 1, 1, 2, 2])
+        for sign, bound in ((1.0, lo), (-1.0, hi)):
+            blk = np.zeros((8, N, n))
+            blk[:, :, :nU] = g
+            blk[np.arange(8), :, nU + M + cat] = sign
+            blocks.append(blk.reshape(-1, n))
+            rhs = (bound - zf[:, 0:8]).T.ravel()
+            los.append(rhs if sign > 0 else np.full(8 * N, -1e30))
+            his.append(np.full(8 * N, 1e30) if sign > 0 else rhs)
+        return np.vstack(blocks), np.concatenate(los), np.concatenate(his)
+
+    def _solve_dense(self) -> QpSolution:
+        """Condensed QP with only the rows that can bind: rows out of reach within the horizon
+        are left out, then every row is checked and violated ones are added back (exact)."""
+        N, M, nz, nu = self.N, self.M, self.nz, self.nu
+        nU, ns = N * nu, M + self.N_SOFT
+        n = nU + ns
+        z0, zr, ur = self._z0, self._zr, self._ur
+        zfree = self._phi @ z0 + self._psim @ self._c.ravel()          # states with U = 0
+        dz = zfree - zr.ravel()
+        qbar = np.concatenate([np.tile(self._qd, N), np.zeros(nz)])
+        f_u = 2.0 * (self._gam.T @ (qbar * dz)) + 2.0 * (self._gam[N * nz:].T @ (self.p_terminal @ dz[N * nz:]))
+        f_u -= 2.0 * (np.tile(self._rd, N) * ur.ravel())
+        h = np.zeros((n, n))
+        h[:nU, :nU] = self._h_uu
+        h[nU:, nU:] = 2.0 * self.w.slack_quadratic * np.eye(ns)
+        f = np.concatenate([f_u, np.full(M, self.w.rho_obstacle), np.full(self.N_SOFT, self.w.rho_soft)])
+        zf = zfree.reshape(N + 1, nz)[1:]
+        a_all, lo_all, hi_all = self._dense_rows(zf)
+        # start from the rows nearly active at the previous solution shifted one stage (or at
+        # U = 0), then add back any row the solution violates: exact, usually one round
+        w_guess = np.zeros(n)
+        prev = getattr(self, "_w_prev", None)
+        if prev is not None and len(prev) == n:
+            w_guess[:nU - nu], w_guess[nU - nu:nU] = prev[nu:nU], prev[nU - nu:nU]
+        v0 = a_all @ w_guess
+        keep = (v0 - lo_all < 1.0) | (hi_all - v0 < 1.0)
+        lo_u, hi_u = self.input_bounds()
+        bl0 = np.concatenate([np.tile(lo_u, N), np.zeros(ns)])
+        bu0 = np.concatenate([np.tile(hi_u, N), np.full(ns, 1e30)])
+        total_t, total_it = 0.0, 0
+        for _round in range(4):
+            idx = np.nonzero(keep)[0]
+            w, ok, status, iters, tt = self.backend.solve_dense(  # type: ignore[attr-defined]
+                h, f, a_all[idx], np.concatenate([bu0, hi_all[idx]]), np.concatenate([bl0, lo_all[idx]]))
+            total_t += tt
+            total_it += iters
+            if not ok or w is None:
+                return QpSolution(None, False, status, total_it, total_t, np.nan)
+            v = a_all @ w
+            viol = ((v < lo_all - 1e-7) | (v > hi_all + 1e-7)) & ~keep
+            if not np.any(viol):
+                break
+            keep |= viol
+        self.dense_rows_used = int(keep.sum())
+        self._w_prev = w.copy()
+        x = np.zeros(self.nvar)
+        x[:(N + 1) * nz] = zfree + self._gam @ w[:nU]
+        x[self.ou:self.ou + nU] = w[:nU]
+        x[self.os:self.os + ns] = w[nU:]
+        obj = float(0.5 * x @ (self.P @ x + self.P.T @ x - self.P.diagonal() * x) + self.qvec @ x)
+        return QpSolution(x, True, status, total_it, total_t, obj)
 
     def solve(self, warm_x: F64 | None = None) -> QpSolution:
+        if getattr(self.backend, "dense", False):
+            return self._solve_dense()
         self.backend.update(self.qvec, self.l, self.u,
                             self.A.data if self._dirty_a else None,
                             self.P.data if self._dirty_p else None)
@@ -446,7 +603,7 @@ class SmpcQp:
         return x[self.ou:self.ou + self.N * self.nu].reshape(self.N, self.nu)
 
     def obstacle_slacks(self, x: F64) -> F64:
-        return x[self.os:self.os + self.M * self.N].reshape(self.M, self.N)
+        return x[self.os:self.os + self.M]
 
     def soft_slacks(self, x: F64) -> F64:
-        return x[self.oe:].reshape(self.N, self.N_SOFT)
+        return x[self.oe:self.oe + self.N_SOFT]

@@ -57,3 +57,16 @@ def test_side_hysteresis() -> None:
     assert s == 1.0
     assert chance.choose_side(np.array([-5.0, -0.5]), d, s, 1.0) == 1.0   # within hysteresis
     assert chance.choose_side(np.array([-5.0, -1.5]), d, s, 1.0) == -1.0  # clearly the other side
+
+
+def test_vectorized_steering_equals_per_obstacle() -> None:
+    rng = np.random.default_rng(0)
+    lin = rng.normal(size=(8, 2)) * 5
+    mus = rng.normal(size=(4, 8, 2)) * 5
+    d = np.array([0.8, 0.6])
+    sides = np.array([1.0, -1.0, 1.0, -1.0])
+    a = chance.normals(lin[None], mus)
+    many = chance.steer_dead_ahead_many(a, lin, mus, d, sides, 0.6)
+    one = np.stack([chance.steer_dead_ahead(a[k], lin, mus[k], d, sides[k], 0.6) for k in range(4)])
+    np.testing.assert_allclose(many, one)
+    assert not np.allclose(many, a)  # some normals were turned: the case is exercised

@@ -7,7 +7,7 @@ import pytest
 from smpc_offboard.controller import ControllerConfig, SmpcController
 from smpc_offboard.missions import Mission
 from smpc_offboard.model import PredictionModel, QuadParams
-from smpc_offboard.qp import ClarabelBackend, OsqpBackend, QpBounds, QpSolution, QpWeights, SmpcQp
+from smpc_offboard.qp import ClarabelBackend, DaqpBackend, OsqpBackend, QpBounds, QpSolution, QpWeights, SmpcQp
 from smpc_offboard.scenario import MissionSpec, load_scenario
 from smpc_offboard.types import ObstaclePrediction, VehicleState
 from tools.closed_loop_demo import config_for, run
@@ -29,9 +29,12 @@ def _free_qp(kind: str, backend: object) -> SmpcQp:
 
 @pytest.mark.parametrize("kind", ["attitude", "full"])
 @pytest.mark.parametrize("psi", [0.0, 0.9])
-def test_unconstrained_mpc_is_lqr(kind: str, psi: float) -> None:
+@pytest.mark.parametrize("solver", ["osqp", "daqp"])
+def test_unconstrained_mpc_is_lqr(kind: str, psi: float, solver: str) -> None:
     """Constant reference, no active bound: u0 = -K e0 and cost = e0' P e0 (Riccati)."""
-    qp = _free_qp(kind, OsqpBackend(eps_abs=1e-9, eps_rel=1e-9, max_iter=200000, polish=True))
+    backend = (OsqpBackend(eps_abs=1e-9, eps_rel=1e-9, max_iter=200000, polish=True) if solver == "osqp"
+               else DaqpBackend(primal_tol=1e-10))
+    qp = _free_qp(kind, backend)
     qp.set_yaw(psi)
     rng = np.random.default_rng(7)
     e0 = rng.normal(0, 0.5, qp.nz)
@@ -58,12 +61,17 @@ def _problem_step(backend: object, seed: int = 2) -> tuple[SmpcController, QpSol
     return ctl, sol
 
 
-def test_qp_matches_an_independent_solver() -> None:
-    ctl_o, sol_o = _problem_step(OsqpBackend(eps_abs=1e-7, eps_rel=1e-7, max_iter=100000, polish=True))
-    ctl_c, sol_c = _problem_step(ClarabelBackend())
-    assert sol_o.ok and sol_c.ok
+@pytest.mark.parametrize("seed", [2, 3])
+def test_qp_matches_an_independent_solver(seed: int) -> None:
+    """Sparse OSQP (polished), condensed DAQP and Clarabel agree on the same SMPC QP."""
+    ctl_o, sol_o = _problem_step(OsqpBackend(eps_abs=1e-7, eps_rel=1e-7, max_iter=100000, polish=True), seed)
+    ctl_d, sol_d = _problem_step(DaqpBackend(primal_tol=1e-9), seed)
+    ctl_c, sol_c = _problem_step(ClarabelBackend(), seed)
+    assert sol_o.ok and sol_c.ok and sol_d.ok
     assert sol_o.objective == pytest.approx(sol_c.objective, rel=1e-4, abs=1e-4)
-    for ctl, sol in ((ctl_o, sol_o), (ctl_c, sol_c)):
+    assert sol_d.objective == pytest.approx(sol_c.objective, rel=1e-4, abs=1e-4)
+    assert ctl_d.qp.dense_rows_used < ctl_d.qp.nrow  # the condensed solve used a subset of rows...
+    for ctl, sol in ((ctl_o, sol_o), (ctl_d, sol_d), (ctl_c, sol_c)):  # ...and still satisfies them all
         ax = ctl.qp.A @ sol.x
         viol = np.maximum(ctl.qp.l - ax, 0) + np.maximum(ax - ctl.qp.u, 0)
         assert float(np.max(viol)) < 1e-4

@@ -1,0 +1,198 @@
+"""Benchmark of the whole SMPC control step (constraint build, update, solve) and peer solvers.
+
+    python -m tools.bench_solver [--steps 200] [--json] [--quick] [--no-ipopt]
+
+For each model (attitude, full), horizon N in {20, 30, 50} and obstacle count in
+{0, 3, 10, 30}, a closed-loop-like sequence of states and obstacle predictions is recorded
+from the in-process simulator (eq. 3 plant) and replayed through a fresh controller per
+solver: DAQP on the condensed QP (the default), OSQP on the sparse QP, and as peers on the
+very same QPs Clarabel (interior point) and CasADi + IPOPT (the paper's toolchain; its solver
+object built once, parameters updated each step). Times are the controller's whole step for
+the project's solvers and the solver call alone for the peers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from smpc_offboard.controller import SmpcController
+from smpc_offboard.missions import Mission
+from smpc_offboard.qp import ClarabelBackend, QpSolution
+from smpc_offboard.scenario import ObstacleSpec, load_scenario
+from smpc_offboard.types import ObstaclePrediction, VehicleState
+from tools.closed_loop_demo import config_for, run
+
+DEFAULT = {"model": "attitude", "N": 30, "obstacles": 10}
+
+
+def _scenario(n_obs: int, seed: int) -> Any:
+    sc = load_scenario("scenarios/env1.toml")
+    rng = np.random.default_rng(seed)
+    obs = []
+    for i in range(n_obs):
+        x = -30.0 + 80.0 * (i + 0.5) / max(n_obs, 1) + rng.normal(0, 2.0)
+        y = 25.0 + rng.choice([-1.0, 1.0]) * rng.uniform(0.5, 12.0)
+        obs.append(ObstacleSpec(id=f"b{i}", center_enu_m=(float(x), float(y)), radius_m=float(rng.uniform(1.5, 3.0)),
+                                covariance_m2=((0.5, 0.0), (0.0, 0.5))))
+    return replace(sc, obstacles=tuple(obs))
+
+
+def record(model: str, n: int, n_obs: int, steps: int, seed: int = 0) -> tuple[Any, Any, list[Any]]:
+    """States and predictions of a closed-loop run (the sequence every solver replays)."""
+    sc = _scenario(n_obs, seed)
+    cfg = config_for(sc, model=model, horizon=n, max_obstacles=max(n_obs, 1))
+    seconds = 7.0 + steps / 50.0
+    res = run(sc, cfg, seconds, seed, keep_diag=False)
+    start = int(7.0 * 50)  # skip the take-off: the sequence flies among the obstacles
+    seq = []
+    for i in range(start, min(start + steps, len(res.t))):
+        p = res.pos[i]
+        v = (res.pos[min(i + 1, len(res.t) - 1)] - res.pos[i]) * 50.0
+        st = VehicleState(float(res.t[i]), p, v, [1, 0, 0, 0], armed=True)
+        preds = [ObstaclePrediction(o.id, o.radius_m, np.tile(o.center_enu_m, (n, 1)),
+                                    np.tile(np.asarray(o.covariance_m2), (n, 1, 1))) for o in sc.obstacles]
+        seq.append((st, preds))
+    return sc, cfg, seq
+
+
+class _Capture:
+    """A backend wrapper that records each QP (for the peers) while the real one solves."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self.name = inner.name
+        self.dense = getattr(inner, "dense", False)
+        self.qps: list[tuple[Any, ...]] = []
+
+    def setup(self, *a: Any) -> None:
+        self.inner.setup(*a)
+        self._last = a
+
+    def update(self, q: Any, l: Any, u: Any, a_data: Any, p_data: Any) -> None:
+        self.inner.update(q, l, u, a_data, p_data)
+
+    def solve(self, warm_x: Any) -> QpSolution:
+        return self.inner.solve(warm_x)
+
+
+def replay(sc: Any, cfg: Any, seq: list[Any], solver: str) -> tuple[np.ndarray, list[tuple[Any, ...]]]:
+    ctl = SmpcController(replace(cfg, solver=solver), Mission(sc.mission, sc.vehicle.start_enu_m))
+    times, qps = [], []
+    for st, preds in seq:
+        t0 = time.perf_counter()
+        r = ctl.step(st.t, st, preds)
+        times.append(time.perf_counter() - t0)
+        if not r.diagnostics.ok:
+            times[-1] = np.nan
+        if solver == "osqp":  # keep the sparse QP for the peers (same matrices, same step)
+            q = ctl.qp
+            qps.append((q.P.copy(), q.qvec.copy(), q.A.copy(), q.l.copy(), q.u.copy()))
+    return np.asarray(times) * 1e3, qps
+
+
+def peer_clarabel(qps: list[tuple[Any, ...]]) -> np.ndarray:
+    out = []
+    b = ClarabelBackend(tol=1e-8)
+    for p, q, a, l, u in qps:
+        b.setup(p, q, a, l, u)
+        t0 = time.perf_counter()
+        s = b.solve(None)
+        out.append((time.perf_counter() - t0) * 1e3 if s.ok else np.nan)
+    return np.asarray(out)
+
+
+def peer_ipopt(qps: list[tuple[Any, ...]]) -> np.ndarray:
+    import casadi as ca
+
+    p0, _q0, a0, _l0, _u0 = qps[0]
+    n = p0.shape[0]
+    pu = p0.tocsc()
+    full_p = (pu + pu.T).toarray() - np.diag(pu.diagonal())
+    a0 = a0.tocsc()
+    sp = ca.Sparsity(a0.shape[0], a0.shape[1], a0.indptr.tolist(), a0.indices.tolist())
+    x = ca.SX.sym("x", n)
+    qpar = ca.SX.sym("q", n)
+    apar = ca.SX.sym("a", a0.nnz)
+    amat = ca.SX(sp)
+    for i in range(a0.nnz):
+        amat.nz[i] = apar[i]
+    f = 0.5 * ca.mtimes([x.T, ca.DM(full_p), x]) + ca.dot(qpar, x)
+    g = ca.mtimes(amat, x)
+    solver = ca.nlpsol("s", "ipopt", {"x": x, "p": ca.vertcat(qpar, apar), "f": f, "g": g},
+                       {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes", "ipopt.tol": 1e-8})
+    out = []
+    for _p, q, a, l, u in qps:
+        lbg, ubg = np.where(np.isfinite(l), l, -1e20), np.where(np.isfinite(u), u, 1e20)
+        t0 = time.perf_counter()
+        r = solver(p=np.concatenate([q, a.tocsc().data]), lbg=lbg, ubg=ubg)
+        out.append((time.perf_counter() - t0) * 1e3)
+        del r
+    return np.asarray(out)
+
+
+def stats(ms: np.ndarray) -> tuple[float, float]:
+    ok = ms[np.isfinite(ms)]
+    if len(ok) == 0:
+        return float("nan"), float("nan")
+    return float(np.median(ok)), float(np.percentile(ok, 99))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="tools.bench_solver", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--json", action="store_true", help="one JSON object per line")
+    ap.add_argument("--quick", action="store_true", help="only the default configuration")
+    ap.add_argument("--no-ipopt", action="store_true")
+    ap.add_argument("--ipopt-steps", type=int, default=0, help="IPOPT on the first K QPs (default: all)")
+    a = ap.parse_args(argv)
+    configs = [(m, n, k) for m in ("attitude", "full") for n in (20, 30, 50) for k in (0, 3, 10, 30)]
+    if a.quick:
+        configs = [(DEFAULT["model"], DEFAULT["N"], DEFAULT["obstacles"])]
+    rows = []
+    for model, n, k in configs:
+        sc, cfg, seq = record(model, n, k, a.steps)
+        is_default = (model, n, k) == (DEFAULT["model"], DEFAULT["N"], DEFAULT["obstacles"])
+        res: dict[str, tuple[float, float]] = {}
+        daqp_ms, _ = replay(sc, cfg, seq, "daqp")
+        osqp_ms, qps = replay(sc, cfg, seq, "osqp")
+        res["daqp"], res["osqp"] = stats(daqp_ms), stats(osqp_ms)
+        res["clarabel"] = stats(peer_clarabel(qps))
+        if not a.no_ipopt:
+            lim = a.ipopt_steps or len(qps)
+            res["ipopt"] = stats(peer_ipopt(qps[:lim]))
+        base = res["daqp"][0]
+        for solver, (med, p99) in res.items():
+            row = {"model": model, "N": n, "obstacles": k, "solver": solver, "median_ms": round(med, 4),
+                   "p99_ms": round(p99, 4), "steps": len(seq), "ratio_to_default": round(med / base, 2),
+                   "what": "whole step" if solver in ("daqp", "osqp") else "solver call"}
+            if is_default and solver == "daqp":
+                row["default"] = True
+            rows.append(row)
+            if a.json:
+                print(json.dumps(row), flush=True)
+        if not a.json:
+            line = "  ".join(f"{s}: {m:7.3f}/{p:7.3f}" for s, (m, p) in res.items())
+            print(f"{model:8s} N={n:2d} obstacles={k:2d}  median/p99 ms  {line}", flush=True)
+    if not a.json:
+        d = [r for r in rows if r.get("default")]
+        if d:
+            med = d[0]["median_ms"]
+            peers = {r["solver"]: r["median_ms"] for r in rows if (r["model"], r["N"], r["obstacles"]) ==
+                     (DEFAULT["model"], DEFAULT["N"], DEFAULT["obstacles"])}
+            print(f"\ndefault (attitude, N=30, 10 obstacles, DAQP): median {med:.3f} ms, p99 {d[0]['p99_ms']:.3f} ms")
+            for s, m in peers.items():
+                if s != "daqp":
+                    print(f"  {s}: median {m:.3f} ms = {m / med:.1f} x the default step")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
