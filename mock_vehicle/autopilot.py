@@ -255,7 +255,9 @@ class Autopilot:
     def command(self, command_id: int, params: tuple[float, ...]) -> int:
         """A COMMAND_LONG / COMMAND_INT; returns the MAV_RESULT."""
         self.counters.commands += 1
-        p = list(params) + [0.0] * (7 - len(params))
+        # MAVLink clients (MAVSDK) send NaN for unused parameters: treat as unset (0)
+        p = [float(v) if np.isfinite(v) else 0.0 for v in params] + [0.0] * (7 - len(params))
+        raw7 = float(params[6]) if len(params) > 6 else float("nan")
         if command_id == CMD_ARM:
             return self._arm(p[0] >= 0.5, int(round(p[1])) == FORCE_MAGIC)
         if command_id == CMD_DO_SET_MODE:
@@ -283,8 +285,8 @@ class Autopilot:
             if not self.armed:
                 return RESULT_DENIED
             self.set_mode(Mode.AUTO_TAKEOFF, "NAV_TAKEOFF")
-            if np.isfinite(p[6]) and p[6] > 0:
-                self._takeoff_alt = p[6] - self.origin_enu_m[2]
+            if np.isfinite(raw7) and raw7 > 0:
+                self._takeoff_alt = raw7 - self.origin_enu_m[2]
             return RESULT_ACCEPTED
         if command_id == CMD_NAV_RTL:
             self.set_mode(Mode.AUTO_RTL, "NAV_RETURN_TO_LAUNCH")

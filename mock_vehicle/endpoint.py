@@ -24,6 +24,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from .autopilot import (  # noqa: E402
     RESULT_ACCEPTED,
     RESULT_DENIED,
+    RESULT_FAILED,
     RESULT_UNSUPPORTED,
     Autopilot,
     Mode,
@@ -246,7 +247,11 @@ class Endpoint:
                 params = (m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z)
             cmd = int(m.command)
             self.commands_received.append(cmd)
-            result = self._command(ln, cmd, params)
+            try:
+                result = self._command(ln, cmd, params)
+            except Exception as e:  # PX4 answers every command: FAILED, never silence
+                log.warning("command %d failed: %s", cmd, e)
+                result = RESULT_FAILED
             ln.mav.command_ack_send(cmd, result, 0, 0, m.get_srcSystem(), m.get_srcComponent())
             if self.on_command:
                 self.on_command(cmd, result)
