@@ -35,7 +35,7 @@ class ControllerConfig:
     mpc_dt_s: float = spec(0.1, gt=0.0, le=1.0, doc="MPC step")
     horizon: int = spec(30, ge=2, le=200, doc="N stages")
     max_obstacles: int = spec(10, ge=0, le=100, doc="M obstacle slots in the QP")
-    delta: float = spec(0.15, gt=0.0, le=0.5, doc="allowed violation probability per row")
+    delta: float = spec(0.05, gt=0.0, le=0.5, doc="allowed violation probability per row (paper: 0.05-0.35)")
     r_safe_m: float = spec(0.5, ge=0.0, doc="drone radius added to each obstacle")
     covariance_source: Literal["predictions", "fixed"] = spec("predictions")
     fixed_covariance_m2: tuple[tuple[float, float], tuple[float, float]] = spec(
