@@ -1,8 +1,9 @@
 """Dryden turbulence (the paper names it) as discrete shaping filters, seeded, no clock.
 
 Longitudinal: H_u(s) = sigma_u sqrt(2 L_u / (pi V)) / (1 + (L_u/V) s); lateral and vertical:
-H(s) = sigma sqrt(L / (pi V)) (1 + sqrt(3) (L/V) s) / (1 + (L/V) s)^2, driven by unit white
-noise, discretized by zero-order hold at the plant step. V is a nominal airspeed.
+H(s) = sigma sqrt(L / (pi V)) (1 + sqrt(3) (L/V) s) / (1 + (L/V) s)^2, driven by white noise of
+PSD pi (so each axis has standard deviation sigma), discretized by zero-order hold at the
+plant step. V is a nominal airspeed.
 """
 
 from __future__ import annotations
@@ -40,7 +41,9 @@ class DrydenWind:
         out = np.empty(3)
         for i, f in enumerate(self.filters):
             ad, bd, cd, dd, x = f
-            n = self.rng.normal() / np.sqrt(self.dt)  # unit-PSD white noise
+            # The Dryden forms assume a one-sided spectrum: driving noise of PSD pi gives
+            # variance sigma^2 (unit PSD would give sigma^2 / pi).
+            n = self.rng.normal() * np.sqrt(np.pi / self.dt)
             out[i] = float((cd @ x)[0] + dd[0, 0] * n)
             f[4] = ad @ x + bd[:, 0] * n
         return self.mean + out

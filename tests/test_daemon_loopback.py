@@ -13,6 +13,7 @@ import pytest
 import zenoh
 
 from smpc_offboard.flightlog import read_log
+from smpc_offboard.plots import plot_log
 from smpc_offboard.zenoh_io import make_config
 from tests.flight import Flight
 from tests.mavclient import Client
@@ -48,6 +49,9 @@ def test_handshake_then_flight_through_obstacles(tmp_path: Path) -> None:
     assert summary["goal_reached"] and summary["feed"]["rejected"] == {}
     recs = list(read_log(f.log))
     assert len(recs) > 200 and any("diag" in r for r in recs)
+    files = plot_log(f.log, tmp_path / "plots")
+    assert [p.name for p in files] == ["path_2d.png", "path_3d.png", "distance.png", "solve_time.png"]
+    assert all(p.stat().st_size > 10_000 for p in files)
 
 
 def test_daemon_killed_mid_flight_mock_holds(tmp_path: Path) -> None:

@@ -214,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=50.0)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--model", choices=["attitude", "full"], default="attitude")
-    ap.add_argument("--delta", type=float, default=0.15)
+    ap.add_argument("--delta", type=float, default=0.05)
     ap.add_argument("--out", default="runs/closed_loop_demo.png")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
