@@ -57,6 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="set an autopilot parameter at start (e.g. COM_OBL_RC_ACT=5)")
     ap.add_argument("--refuse-mode", action="append", default=[], metavar="MODE",
                     help="fault injection: answer DENIED to a switch to this PX4 mode (e.g. OFFBOARD)")
+    ap.add_argument("--telemetry-gap", action="append", default=[], metavar="START:SECONDS",
+                    help="fault injection: send nothing from START s (autopilot time) for SECONDS")
     ap.add_argument("--duration", type=float, default=0.0, help="exit after this many seconds (0: run)")
     return ap
 
@@ -115,6 +117,13 @@ def main(argv: list[str] | None = None) -> int:
                 (args.remote_host, args.gcs_remote_port or 14550 + i), sysid, bind_host=args.bind),
     ]
     ep = Endpoint(ap, links)
+    for gap in args.telemetry_gap:
+        try:
+            s0, d0 = (float(v) for v in gap.split(":"))
+        except ValueError:
+            print(f"mock-vehicle: --telemetry-gap wants START:SECONDS, got {gap!r}", file=sys.stderr)
+            return 2
+        ep.telemetry_gaps.append((s0, d0))
     try:
         ep.open()
     except OSError as e:

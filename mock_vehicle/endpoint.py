@@ -199,6 +199,7 @@ class Endpoint:
         self._events_sent = 0
         self.statustext = statustext
         self.on_command: Callable[[int, int], None] | None = None
+        self.telemetry_gaps: list[tuple[float, float]] = []  # (start, seconds): fault injection
 
     def open(self) -> None:
         for ln in self.links:
@@ -319,6 +320,8 @@ class Endpoint:
     def tick(self) -> None:
         """Send whatever telemetry is due at the autopilot's time."""
         t = self.ap.t
+        if any(s <= t < s + d for s, d in self.telemetry_gaps):
+            return  # silent (fault injection): the vehicle flies on, nothing is sent
         for ln in self.links:
             for mid, hz in list(ln.rates_hz.items()):
                 if hz <= 0:

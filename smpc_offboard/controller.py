@@ -54,6 +54,8 @@ class ControllerConfig:
     bounds_min_enu_m: tuple[float, float, float] = spec((-1e4, -1e4, 0.0))
     bounds_max_enu_m: tuple[float, float, float] = spec((1e4, 1e4, 120.0))
     altitude_floor_m: float = spec(1.0, ge=0.0)
+    full_setpoint_lead_s: float = spec(0.2, ge=0.0, le=1.0,
+                                       doc="full model: send the attitude planned this far ahead (the autopilot's lag)")
     solver: Literal["daqp", "osqp", "clarabel"] = spec("daqp", doc="daqp (condensed, fastest), osqp (sparse)")
     solver_eps: float = spec(1e-3, gt=0.0, le=1e-1)
     max_failures: int = spec(5, ge=1, doc="consecutive failures before braking hover")
@@ -312,10 +314,16 @@ class SmpcController:
             thrust = m * (g + az) / max(np.cos(phi) * np.cos(theta), 0.5)
             sp = self._setpoint(phi, theta, yaw, thrust)
         else:
-            phi = float(np.clip(zs[1, 6], -tilt, tilt))
-            theta = float(np.clip(zs[1, 7], -tilt, tilt))
+            # the plan's attitude one attitude-loop lag ahead: the autopilot needs that long to get there
+            s = float(np.clip(cfg.full_setpoint_lead_s / cfg.mpc_dt_s, 1.0, cfg.horizon))
+            i0 = int(np.floor(s))
+            i1 = min(i0 + 1, cfg.horizon)
+            w1 = s - i0
+            att = (1 - w1) * zs[i0, 6:9] + w1 * zs[i1, 6:9]
+            phi = float(np.clip(att[0], -tilt, tilt))
+            theta = float(np.clip(att[1], -tilt, tilt))
             thrust = (m * g + float(us[0, 0])) / max(np.cos(phi) * np.cos(theta), 0.5)
-            sp = self._setpoint(phi, theta, yaw + float(zs[1, 8]), thrust, zs[1, 9:12].copy())
+            sp = self._setpoint(phi, theta, yaw + float(att[2]), thrust)
         plan = Plan(t, cfg.mpc_dt_s, pos, zs[:, 3:6].copy(), us.copy())
         mem.plan, mem.plan_t = plan, t
         mem.failures = 0

@@ -198,3 +198,12 @@ def test_controller_config_rejects_bad_values() -> None:
         load_section(ControllerConfig, {"delta": 0.9, "horizon": 1, "modle": "x"})
     keys = {k for k, _ in e.value.problems}
     assert {"delta", "horizon", "modle"} <= keys
+
+
+def test_full_model_flies_the_short_scenario() -> None:
+    """The paper's 12-state model, setpoint led by the attitude loop's lag: goal, no collision."""
+    res = run(SHORT, config_for(SHORT, model="full"), 20.0, seed=2)
+    assert res.goal_reached and res.collisions == 0 and res.fallbacks == 0
+    far = np.abs(res.pos[:, 0] - 15.0) > 6.0
+    airborne = res.pos[:, 2] > 4.0
+    assert float(np.max(np.abs(res.pos[far & airborne, 1]))) < 0.6  # no weaving away from the obstacle

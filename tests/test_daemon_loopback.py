@@ -176,3 +176,20 @@ def test_no_arm_waits_for_the_pilot_then_flies(tmp_path: Path) -> None:
             pilot.close()
     assert code == 0
     assert tr["mode"][-1] == "OFFBOARD"
+
+
+def test_stale_telemetry_hover_then_stop_commanding(tmp_path: Path) -> None:
+    """Telemetry stops: a level hover for a short while, then no setpoints; PX4's offboard-loss
+    failsafe takes over, and the daemon does not fight it when telemetry returns."""
+    with Flight(tmp_path, mock_args=["--telemetry-gap", "9:4"]) as f:
+        f.mock.wait_for("failsafe: offboard lost", 15.0)  # type: ignore[union-attr]
+        code = f.wait_daemon_exit(20.0)
+    out = f.daemon.output()  # type: ignore[union-attr]
+    assert "vehicle telemetry stale" in out and "stopped commanding: telemetry stale" in out
+    assert code == 3 and "the vehicle left OFFBOARD (now POSCTL)" in out
+    line = f.mock.output()  # type: ignore[union-attr]
+    t_fs = float(re.search(r"t=([\d.]+) failsafe: offboard lost", line).group(1))  # type: ignore[union-attr]
+    # stale after 0.3 s, hover 0.5 s, then 1.0 s without setpoints: about 1.8 s after the gap began
+    assert 9.0 + 1.0 < t_fs < 9.0 + 3.0
+    tr = f.truth()
+    assert float(np.min(tr["z_enu_m"][tr["t_unix_s"] > tr["t_unix_s"][0] + 10])) > 1.0  # never fell
