@@ -56,7 +56,8 @@ class ControllerConfig:
     altitude_floor_m: float = spec(1.0, ge=0.0)
     full_setpoint_lead_s: float = spec(0.2, ge=0.0, le=1.0,
                                        doc="full model: send the attitude planned this far ahead (the autopilot's lag)")
-    solver: Literal["daqp", "osqp", "clarabel"] = spec("daqp", doc="daqp (condensed, fastest), osqp (sparse)")
+    solver: Literal["auto", "daqp", "osqp", "clarabel"] = spec(
+        "auto", doc="auto: daqp (condensed) up to N*nu = 120 inputs, osqp (sparse) beyond (see docs/benchmarks.md)")
     solver_eps: float = spec(1e-3, gt=0.0, le=1e-1)
     max_failures: int = spec(5, ge=1, doc="consecutive failures before braking hover")
     weights: QpWeights = spec(QpWeights())
@@ -104,10 +105,21 @@ class StepResult:
     diagnostics: Diagnostics
 
 
+DENSE_MAX_INPUTS = 120  # condensed QP wins below this many decision inputs, sparse above (benchmark)
+
+
+def resolve_solver(cfg: ControllerConfig) -> str:
+    if cfg.solver != "auto":
+        return cfg.solver
+    nu = 3 if cfg.model == "attitude" else 4
+    return "daqp" if cfg.horizon * nu <= DENSE_MAX_INPUTS else "osqp"
+
+
 def make_backend(cfg: ControllerConfig) -> QpBackend:
-    if cfg.solver == "clarabel":
+    solver = resolve_solver(cfg)
+    if solver == "clarabel":
         return ClarabelBackend()
-    if cfg.solver == "daqp":
+    if solver == "daqp":
         return DaqpBackend()
     return OsqpBackend(eps_abs=cfg.solver_eps, eps_rel=cfg.solver_eps)
 

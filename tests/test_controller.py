@@ -207,3 +207,13 @@ def test_full_model_flies_the_short_scenario() -> None:
     far = np.abs(res.pos[:, 0] - 15.0) > 6.0
     airborne = res.pos[:, 2] > 4.0
     assert float(np.max(np.abs(res.pos[far & airborne, 1]))) < 0.6  # no weaving away from the obstacle
+
+
+def test_auto_solver_choice() -> None:
+    from smpc_offboard.controller import resolve_solver
+
+    assert resolve_solver(ControllerConfig()) == "daqp"                        # attitude, N = 30: 90 inputs
+    assert resolve_solver(ControllerConfig(horizon=50)) == "osqp"              # 150 inputs
+    assert resolve_solver(ControllerConfig(model="full", horizon=30)) == "daqp"  # 120 inputs
+    assert resolve_solver(ControllerConfig(model="full", horizon=50)) == "osqp"
+    assert resolve_solver(ControllerConfig(solver="osqp")) == "osqp"

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from smpc_offboard.controller import SmpcController
+from smpc_offboard.controller import SmpcController, resolve_solver
 from smpc_offboard.missions import Mission
 from smpc_offboard.qp import ClarabelBackend, QpSolution
 from smpc_offboard.scenario import ObstacleSpec, load_scenario
@@ -160,6 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     for model, n, k in configs:
         sc, cfg, seq = record(model, n, k, a.steps)
         is_default = (model, n, k) == (DEFAULT["model"], DEFAULT["N"], DEFAULT["obstacles"])
+        auto = resolve_solver(cfg)
         res: dict[str, tuple[float, float]] = {}
         daqp_ms, _ = replay(sc, cfg, seq, "daqp")
         osqp_ms, qps = replay(sc, cfg, seq, "osqp")
@@ -173,7 +174,9 @@ def main(argv: list[str] | None = None) -> int:
             row = {"model": model, "N": n, "obstacles": k, "solver": solver, "median_ms": round(med, 4),
                    "p99_ms": round(p99, 4), "steps": len(seq), "ratio_to_default": round(med / base, 2),
                    "what": "whole step" if solver in ("daqp", "osqp") else "solver call"}
-            if is_default and solver == "daqp":
+            if solver == auto:
+                row["auto_choice"] = True  # what solver = "auto" uses for this configuration
+            if is_default and solver == auto:
                 row["default"] = True
             rows.append(row)
             if a.json:
