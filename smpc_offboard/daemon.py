@@ -67,6 +67,7 @@ class Daemon:
         self.stats: dict[str, Any] = {"ticks": 0, "overruns": 0, "fallbacks": 0, "stale_events": 0,
                                       "sent": 0, "solve_ms": [], "tick_ms": [], "latency_ms": []}
         self._stale_since: float | None = None
+        self._feed_silent = False
         self._stale_logged = False
         self._last_yaw = 0.0
         self._last_result: StepResult | None = None
@@ -413,7 +414,13 @@ class Daemon:
             last = self.feed.stats.last_accept_mono
         age = now_mono - last
         if age <= f.feed_timeout_s:
+            if self._feed_silent:
+                self._feed_silent = False
+                self.event("obstacle feed back: mission speed restored")
             return 1.0
+        if not self._feed_silent:
+            self._feed_silent = True
+            self.event(f"obstacle feed silent for {age:.1f} s: slowing the mission to a stop", logging.WARNING)
         return float(max(0.0, 1.0 - (age - f.feed_timeout_s) / f.feed_stop_s))
 
     def _tick(self, k: int, t0: float, last_pub: float) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -81,8 +80,3 @@ class Flight:
         sc = load_scenario(ROOT / self.scenario if not Path(self.scenario).is_absolute() else self.scenario)
         goal = Mission(sc.mission, np.asarray(sc.vehicle.start_enu_m)).goal_enu_m
         return score(self.vt, self.ot, goal, sc.mission.goal_tolerance_m)
-
-    def mock_count(self, key: str) -> int:
-        assert self.mock is not None
-        m = re.search(rf"'{key}': (\d+)", self.mock.output())
-        return int(m.group(1)) if m else 0

@@ -86,7 +86,7 @@ def test_sensor_outage_vehicle_slows_and_stops(tmp_path: Path) -> None:
     assert float(np.max(tr["x_enu_m"][window])) < 15.0 - 2.0  # stopped short of the unseen obstacle
     assert f.score().collisions == 0
     assert code == 0
-    assert "slow" in f.daemon.output() or True  # the speed is the assertion; the log line is informative
+    assert "obstacle feed silent" in f.daemon.output()  # type: ignore[union-attr]
 
 
 def test_sigterm_switches_to_hold_and_exits_zero(tmp_path: Path) -> None:

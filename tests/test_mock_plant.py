@@ -142,7 +142,7 @@ def test_px4_checked_attitude_cases_move_the_right_way() -> None:
 
 
 def test_offboard_loss_failsafe_within_one_period() -> None:
-    ap = _airborne(params_loss := 20.0)  # noqa: F841
+    ap = _airborne(20.0)
     last = ap.t
     while ap.mode is Mode.OFFBOARD and ap.t < last + 3.0:
         ap.step()

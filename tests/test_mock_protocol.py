@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import re
 import socket
 import struct
@@ -189,4 +188,3 @@ def test_sigterm_exits_cleanly(mock: tuple[Child, Client, int]) -> None:
     child, _, _ = mock
     assert child.stop() == 0
     assert "exit:" in child.output()
-    assert os.environ.get("MAVLINK20") == "1"
