@@ -534,6 +534,15 @@ class SmpcQp:
             his.append(np.full(8 * N, 1e30) if sign > 0 else rhs)
         return np.vstack(blocks), np.concatenate(los), np.concatenate(his)
 
+    def _row_margins(self, n_rows: int) -> F64:
+        """How close to its bound a row must be to start in the active-set guess, in its own
+        units: 1 m for obstacle and position rows, 0.5 m/s for velocity, 0.1 rad for tilt."""
+        N = self.N
+        per_comp = np.array([1.0, 1.0, 1.0, 0.5, 0.5, 0.5, 0.1, 0.1])
+        soft = np.tile(np.repeat(per_comp, N), 2)
+        n_obs = n_rows - len(soft)
+        return np.concatenate([np.full(n_obs, 1.0), soft])
+
     def _solve_dense(self) -> QpSolution:
         """Condensed QP with only the rows that can bind: rows out of reach within the horizon
         are left out, then every row is checked and violated ones are added back (exact)."""
@@ -559,7 +568,8 @@ class SmpcQp:
         if prev is not None and len(prev) == n:
             w_guess[:nU - nu], w_guess[nU - nu:nU] = prev[nu:nU], prev[nU - nu:nU]
         v0 = a_all @ w_guess
-        keep = (v0 - lo_all < 1.0) | (hi_all - v0 < 1.0)
+        margin = self._row_margins(len(lo_all))
+        keep = (v0 - lo_all < margin) | (hi_all - v0 < margin)
         lo_u, hi_u = self.input_bounds()
         bl0 = np.concatenate([np.tile(lo_u, N), np.zeros(ns)])
         bu0 = np.concatenate([np.tile(hi_u, N), np.full(ns, 1e30)])
