@@ -24,7 +24,6 @@ from smpc_offboard.tomlconf import ConfigError
 
 from .autopilot import Autopilot, Mode
 from .endpoint import Endpoint, UdpLink
-from .frames import enu_ned  # noqa: F401  (frames used by the endpoint; kept for clarity)
 
 TRUTH_HEADER = ["t_unix_s", "x_enu_m", "y_enu_m", "z_enu_m", "vx_enu_m_s", "vy_enu_m_s", "vz_enu_m_s",
                 "qw", "qx", "qy", "qz", "p_rad_s", "q_rad_s", "r_rad_s", "f1_n", "f2_n", "f3_n", "f4_n",
@@ -152,7 +151,6 @@ def main(argv: list[str] | None = None) -> int:
     steps = 0
     truth_every = max(1, int(round(args.rate / args.truth_rate)))
     lag_events = 0
-    n_events = 0
     while running:
         now = time.monotonic()
         due = int((now - t0) / dt) + 1 - steps
@@ -168,9 +166,6 @@ def main(argv: list[str] | None = None) -> int:
                 ep.tick()
                 if truth and steps % truth_every == 0:
                     truth.write(wall0 + (time.monotonic() - t0), ap)
-            ev = ap.counters.events
-            while n_events < len(ev):
-                n_events += 1
             if args.duration and steps * dt >= args.duration:
                 break
             continue

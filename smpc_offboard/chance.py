@@ -55,19 +55,8 @@ def steer_dead_ahead(a: F64, lin_points: F64, means: F64, direction_xy: F64, sid
     point, the normal is rotated toward the chosen side (+1 left, -1 right of travel) until
     it makes at least min_angle_rad with the backward direction.
     """
-    d = direction_xy / max(float(np.linalg.norm(direction_xy)), 1e-12)
-    n = side * np.array([-d[1], d[0]])
-    back = -d
-    ahead = (lin_points - means) @ d < 0.0
-    along = a @ back
-    lat = a @ n
-    alpha = np.arctan2(lat, along)
-    fix = ahead & (alpha < min_angle_rad)
-    if not np.any(fix):
-        return a
-    out = a.copy()
-    out[fix] = np.cos(min_angle_rad) * back + np.sin(min_angle_rad) * n
-    return out
+    return steer_dead_ahead_many(a[None], lin_points, means[None], direction_xy, np.array([side]),
+                                 min_angle_rad)[0]
 
 
 def steer_dead_ahead_many(a: F64, lin_points: F64, means: F64, direction_xy: F64, sides: F64,

@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from . import chance, frames
 from .missions import Mission, Reference
 from .model import GRAVITY_M_S2, PredictionModel, QuadParams, euler_zxy_from_matrix, matrix_from_quat, quat_zxy
-from .qp import ClarabelBackend, DaqpBackend, OsqpBackend, QpBackend, QpBounds, QpWeights, SmpcQp
+from .qp import ClarabelBackend, DaqpBackend, OsqpBackend, QpBackend, QpBounds, QpSolution, QpWeights, SmpcQp
 from .tomlconf import ConfigError, spec
 from .types import ObstaclePrediction, Setpoint, VehicleState
 
@@ -311,10 +311,8 @@ class SmpcController:
         return Setpoint(quat_zxy(phi, theta, yaw), thrust_n, norm, rates)
 
     def _accept(self, t: float, state: VehicleState, p0: F64, yaw: float, tau: float, r0: F64,
-                frozen: bool, ids: tuple[str, ...], a: F64, b: F64, sol: object) -> StepResult:
-        from .qp import QpSolution
-
-        assert isinstance(sol, QpSolution) and sol.x is not None
+                frozen: bool, ids: tuple[str, ...], a: F64, b: F64, sol: QpSolution) -> StepResult:
+        assert sol.x is not None
         cfg, qp, mem = self.cfg, self.qp, self.mem
         zs, us = qp.states(sol.x), qp.inputs(sol.x)
         pos = zs[:, 0:3] + p0
@@ -358,11 +356,8 @@ class SmpcController:
         return StepResult(sp, plan, diag)
 
     def _fallback(self, t: float, state: VehicleState, p0: F64, yaw: float, tau: float, r0: F64,
-                  frozen: bool, ids: tuple[str, ...], sol: object) -> StepResult:
+                  frozen: bool, ids: tuple[str, ...], sol: QpSolution) -> StepResult:
         """Solver failure: the previous plan shifted, then a braking hover. Never NaN."""
-        from .qp import QpSolution
-
-        assert isinstance(sol, QpSolution)
         cfg, mem, N = self.cfg, self.mem, self.cfg.horizon
         mem.failures += 1
         plan = mem.plan

@@ -497,6 +497,7 @@ class SmpcQp:
         self._gam = gam.reshape((N + 1) * nz, N * nu)
         self._psim = psi.reshape((N + 1) * nz, N * nz)
         qbar = np.concatenate([np.tile(self._qd, N), np.zeros(nz)])
+        self._qbar, self._rbar = qbar, np.tile(self._rd, N)
         gq = self._gam.T * qbar
         pn = self.p_terminal
         g_n = self._gam[N * nz:]
@@ -552,9 +553,8 @@ class SmpcQp:
         z0, zr, ur = self._z0, self._zr, self._ur
         zfree = self._phi @ z0 + self._psim @ self._c.ravel()          # states with U = 0
         dz = zfree - zr.ravel()
-        qbar = np.concatenate([np.tile(self._qd, N), np.zeros(nz)])
-        f_u = 2.0 * (self._gam.T @ (qbar * dz)) + 2.0 * (self._gam[N * nz:].T @ (self.p_terminal @ dz[N * nz:]))
-        f_u -= 2.0 * (np.tile(self._rd, N) * ur.ravel())
+        f_u = 2.0 * (self._gam.T @ (self._qbar * dz)) + 2.0 * (self._gam[N * nz:].T @ (self.p_terminal @ dz[N * nz:]))
+        f_u -= 2.0 * (self._rbar * ur.ravel())
         h = np.zeros((n, n))
         h[:nU, :nU] = self._h_uu
         h[nU:, nU:] = 2.0 * self.w.slack_quadratic * np.eye(ns)

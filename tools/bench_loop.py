@@ -10,6 +10,8 @@ send), overruns, and the latency from the LOCAL_POSITION_NED the tick used to it
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import sys
 import tempfile
@@ -32,9 +34,6 @@ def main(argv: list[str] | None = None) -> int:
             base = free_ports(1, "udp")[0]
             base = max(20000, min(base, 60000))
             out = Path(tmp)
-            import contextlib
-            import io
-
             buf = io.StringIO()
             with contextlib.redirect_stdout(buf):
                 demo.main([a.scenario, "--base-port", str(base), "--out", str(out), "--json", "--quiet",

@@ -31,7 +31,7 @@ import numpy as np
 
 from smpc_offboard.controller import SmpcController, resolve_solver
 from smpc_offboard.missions import Mission
-from smpc_offboard.qp import ClarabelBackend, QpSolution
+from smpc_offboard.qp import ClarabelBackend
 from smpc_offboard.scenario import ObstacleSpec, load_scenario
 from smpc_offboard.types import ObstaclePrediction, VehicleState
 from tools.closed_loop_demo import config_for, run
@@ -67,26 +67,6 @@ def record(model: str, n: int, n_obs: int, steps: int, seed: int = 0) -> tuple[A
                                     np.tile(np.asarray(o.covariance_m2), (n, 1, 1))) for o in sc.obstacles]
         seq.append((st, preds))
     return sc, cfg, seq
-
-
-class _Capture:
-    """A backend wrapper that records each QP (for the peers) while the real one solves."""
-
-    def __init__(self, inner: Any) -> None:
-        self.inner = inner
-        self.name = inner.name
-        self.dense = getattr(inner, "dense", False)
-        self.qps: list[tuple[Any, ...]] = []
-
-    def setup(self, *a: Any) -> None:
-        self.inner.setup(*a)
-        self._last = a
-
-    def update(self, q: Any, l: Any, u: Any, a_data: Any, p_data: Any) -> None:
-        self.inner.update(q, l, u, a_data, p_data)
-
-    def solve(self, warm_x: Any) -> QpSolution:
-        return self.inner.solve(warm_x)
 
 
 def replay(sc: Any, cfg: Any, seq: list[Any], solver: str) -> tuple[np.ndarray, list[tuple[Any, ...]]]:
