@@ -12,6 +12,8 @@ with probability 1 - delta.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 from scipy.special import erfinv
@@ -29,10 +31,12 @@ def tightening_factor(delta: float) -> float:
 def normals(lin_points: F64, means: F64) -> F64:
     """Unit normals a_k = (pbar_k - mu_k)/|.| for arrays (..., 2); a safe default when equal."""
     d = lin_points - means
-    n = np.linalg.norm(d, axis=-1, keepdims=True)
-    fallback = np.zeros_like(d)
-    fallback[..., 1] = 1.0
-    return np.where(n > 1e-9, d / np.maximum(n, 1e-12), fallback)
+    n = np.sqrt(np.einsum("...i,...i->...", d, d))[..., None]
+    out = d / np.maximum(n, 1e-12)
+    degenerate = n[..., 0] <= 1e-9
+    if np.any(degenerate):
+        out[degenerate] = (0.0, 1.0)
+    return out
 
 
 def half_space_offsets(a: F64, means: F64, covs: F64, radius_m: float | F64,
@@ -62,7 +66,7 @@ def steer_dead_ahead(a: F64, lin_points: F64, means: F64, direction_xy: F64, sid
 def steer_dead_ahead_many(a: F64, lin_points: F64, means: F64, direction_xy: F64, sides: F64,
                           min_angle_rad: float) -> F64:
     """`steer_dead_ahead` for K obstacles at once: a, means (K, N, 2), sides (K,)."""
-    d = direction_xy / max(float(np.linalg.norm(direction_xy)), 1e-12)
+    d = direction_xy / max(math.hypot(direction_xy[0], direction_xy[1]), 1e-12)
     left = np.array([-d[1], d[0]])
     n = sides[:, None, None] * left                                  # (K, 1, 2)
     back = -d
@@ -78,13 +82,17 @@ def steer_dead_ahead_many(a: F64, lin_points: F64, means: F64, direction_xy: F64
 def choose_side(rel_xy: F64, direction_xy: F64, previous: float | None, hysteresis_m: float) -> float:
     """Which side (+1 left, -1 right) to pass an obstacle, given the vehicle's position
     relative to the obstacle; keeps the previous choice unless clearly on the other side."""
-    d = direction_xy / max(float(np.linalg.norm(direction_xy)), 1e-12)
-    lateral = float(rel_xy @ np.array([-d[1], d[0]]))
-    if previous is None:
-        return 1.0 if lateral >= 0.0 else -1.0
-    if lateral * previous < -hysteresis_m:
-        return -previous
-    return previous
+    prev = np.array([0.0 if previous is None else previous])
+    return float(choose_sides(np.asarray(rel_xy, float)[None], direction_xy, prev, hysteresis_m)[0])
+
+
+def choose_sides(rel_xy: F64, direction_xy: F64, previous: F64, hysteresis_m: float) -> F64:
+    """`choose_side` for K obstacles: rel_xy (K, 2), previous (K,) with 0 for no choice yet."""
+    d = direction_xy / max(math.hypot(direction_xy[0], direction_xy[1]), 1e-12)
+    lateral = rel_xy[:, 1] * d[0] - rel_xy[:, 0] * d[1]
+    fresh = np.where(lateral >= 0.0, 1.0, -1.0)
+    flip = lateral * previous < -hysteresis_m
+    return np.where(previous == 0.0, fresh, np.where(flip, -previous, previous))
 
 
 def violation_rate(x: F64, a: F64, samples: F64, radius_total_m: float) -> float:

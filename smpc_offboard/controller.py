@@ -9,6 +9,7 @@ start and re-linearization), the side chosen per obstacle, the failure count.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -18,7 +19,7 @@ from numpy.typing import NDArray
 
 from . import chance, frames
 from .missions import Mission, Reference
-from .model import GRAVITY_M_S2, PredictionModel, QuadParams, euler_zxy_from_matrix, matrix_from_quat, quat_zxy
+from .model import GRAVITY_M_S2, PredictionModel, QuadParams, euler_zxy_from_quat, quat_zxy
 from .qp import ClarabelBackend, DaqpBackend, OsqpBackend, QpBackend, QpBounds, QpSolution, QpWeights, SmpcQp
 from .tomlconf import ConfigError, spec
 from .types import ObstaclePrediction, Setpoint, VehicleState
@@ -105,6 +106,11 @@ class StepResult:
     diagnostics: Diagnostics
 
 
+def _clamp(x: float, lo: float, hi: float) -> float:
+    """np.clip for one float (a tenth of its cost); NaN goes to lo, never through."""
+    return lo if not x >= lo else (hi if x > hi else x)
+
+
 DENSE_MAX_INPUTS = 120  # condensed QP wins below this many decision inputs, sparse above (benchmark)
 
 
@@ -152,6 +158,8 @@ class SmpcController:
         self.mem = _Memory()
         self._stage_t: F64 = config.mpc_dt_s * np.arange(config.horizon + 1, dtype=np.float64)
         self._kfac = chance.tightening_factor(config.delta)
+        self._stage_idx: F64 = np.arange(config.horizon + 1, dtype=np.float64)
+        self._min_angle_rad = math.radians(config.dead_ahead_min_angle_deg)
 
     @property
     def stage_offsets_s(self) -> F64:
@@ -167,16 +175,15 @@ class SmpcController:
         """One control step. speed_scale in [0, 1] slows the mission's clock (0: stop where
         the reference is), for a silent obstacle feed."""
         cfg, mem, N = self.cfg, self.mem, self.cfg.horizon
-        sc = float(np.clip(speed_scale, 0.0, 1.0))
-        dt_tick = 0.0 if mem.t is None else float(np.clip(t - mem.t, 0.0, 1.0))
+        sc = _clamp(float(speed_scale), 0.0, 1.0)
+        dt_tick = 0.0 if mem.t is None else _clamp(t - mem.t, 0.0, 1.0)
         mem.t = t
         p0 = np.asarray(state.pos_enu_m, dtype=float)
 
         # progress along the mission: advances in time, never far from the vehicle
         tau_proj = self.mission.project(p0, 0.0 if mem.tau is None else mem.tau)
         tau = tau_proj if mem.tau is None else mem.tau + dt_tick * sc
-        mem.tau = tau = float(np.clip(tau, tau_proj - cfg.reference_lead_s,
-                                      tau_proj + max(cfg.reference_lead_s * sc, 0.05)))
+        mem.tau = tau = _clamp(tau, tau_proj - cfg.reference_lead_s, tau_proj + max(cfg.reference_lead_s * sc, 0.05))
         ref = self.mission.sample(tau + self._stage_t * sc)
         if sc < 1.0:
             ref = Reference(ref.pos_enu_m, ref.vel_enu_m_s * sc, ref.acc_enu_m_s2 * sc * sc)
@@ -184,13 +191,13 @@ class SmpcController:
         yaw = self._yaw(tau, dt_tick)
         self.qp.set_yaw(yaw)
 
-        phi, theta, psi_meas = euler_zxy_from_matrix(matrix_from_quat(state.q_enu_flu))
+        phi, theta, psi_meas = euler_zxy_from_quat(state.q_enu_flu)
         psi_dev = frames.wrap_pi(psi_meas - yaw)
 
         # integral action, frozen while held off the reference or on the ground
         err = p0 - ref.pos_enu_m[0]
         airborne = state.armed and state.landed is not True
-        frozen = (not airborne) or mem.held or float(np.linalg.norm(err)) > cfg.integral_freeze_distance_m
+        frozen = (not airborne) or mem.held or math.sqrt(float(err @ err)) > cfg.integral_freeze_distance_m
         if not frozen:
             mem.integral = np.clip(mem.integral + dt_tick * err, -cfg.integral_limit, cfg.integral_limit)
 
@@ -236,12 +243,12 @@ class SmpcController:
             want = cfg.yaw_enu_rad
         else:
             d = self.mission.direction_xy(tau)
-            want = float(np.arctan2(d[1], d[0]))
+            want = math.atan2(d[1], d[0])
         if mem.yaw is None:
             mem.yaw = want
         else:
             step = cfg.yaw_rate_limit_rad_s * dt_tick
-            mem.yaw = frames.wrap_pi(mem.yaw + float(np.clip(frames.wrap_pi(want - mem.yaw), -step, step)))
+            mem.yaw = frames.wrap_pi(mem.yaw + _clamp(frames.wrap_pi(want - mem.yaw), -step, step))
         return mem.yaw
 
     def _lin_points(self, t: float, p0: F64) -> F64:
@@ -252,8 +259,11 @@ class SmpcController:
             return np.tile(p0[:2], (N, 1))
         # previous plan, shifted by the time since it was made
         shift = (t - plan.t) / plan.dt_s
-        idx = np.clip(np.arange(1, N + 1) + shift, 0, N)
-        return np.stack([np.interp(idx, np.arange(N + 1), plan.positions_enu_m[:, i]) for i in (0, 1)], 1)
+        idx = np.clip(self._stage_idx[1:] + shift, 0.0, float(N))
+        i0 = np.minimum(idx.astype(np.int64), N - 1)
+        frac = (idx - i0)[:, None]
+        xy = plan.positions_enu_m[:, 0:2]
+        return xy[i0] + frac * (xy[i0 + 1] - xy[i0])
 
     def _obstacle_rows(self, t: float, p0: F64, tau: float,
                        predictions: Sequence[ObstaclePrediction]) -> tuple[tuple[str, ...], F64, F64]:
@@ -265,49 +275,41 @@ class SmpcController:
             self.qp.set_obstacles(a_all, b_all, active)
             return (), a_all, b_all
         lin = self._lin_points(t, p0)
-        means, covs, radii, names = [], [], [], []
-        for pr in predictions:
-            m = pr.means_enu_m
-            cv = pr.covs_enu_m2
-            if pr.stages != N:  # hold the last prediction if the horizon differs
+        n_pred = len(predictions)
+        mu = np.empty((n_pred, N, 2))
+        sig = np.empty((n_pred, N, 2, 2))
+        for i, pr in enumerate(predictions):
+            if pr.stages == N:
+                mu[i], sig[i] = pr.means_enu_m, pr.covs_enu_m2
+            else:  # hold the last prediction if the horizon differs
                 idx = np.minimum(np.arange(N), pr.stages - 1)
-                m, cv = m[idx], cv[idx]
-            if cfg.covariance_source == "fixed":
-                cv = np.broadcast_to(np.asarray(cfg.fixed_covariance_m2), (N, 2, 2))
-            means.append(m)
-            covs.append(cv)
-            radii.append(pr.radius_m)
-            names.append(pr.obstacle_id)
-        mu = np.asarray(means)
-        sig = np.asarray(covs)
-        rad = np.asarray(radii)
-        clearance = np.min(np.linalg.norm(lin[None] - mu, axis=2), axis=1) - rad
-        order = np.argsort(clearance)[:M]
+                mu[i], sig[i] = pr.means_enu_m[idx], pr.covs_enu_m2[idx]
+        if cfg.covariance_source == "fixed":
+            sig[:] = np.asarray(cfg.fixed_covariance_m2)
+        rad = np.array([pr.radius_m for pr in predictions])
+        d = lin[None] - mu
+        clearance = np.sqrt(np.min(np.einsum("kni,kni->kn", d, d), axis=1)) - rad
+        sel = np.argsort(clearance)[:M]
         direction = self.mission.direction_xy(tau)
-        min_ang = np.deg2rad(cfg.dead_ahead_min_angle_deg)
-        sel = order
         mu_s, sig_s, rad_s = mu[sel], sig[sel], rad[sel]                      # (K, N, 2), (K, N, 2, 2), (K,)
-        ids = [names[j] for j in sel]
-        sides = np.array([chance.choose_side(p0[:2] - mu_s[i, 0], direction, self.mem.sides.get(oid),
-                                             cfg.side_hysteresis_m) for i, oid in enumerate(ids)])
-        self.mem.sides.update(zip(ids, sides.tolist(), strict=True))
+        ids = [predictions[j].obstacle_id for j in sel]
+        prev_sides = np.array([self.mem.sides.get(oid, 0.0) for oid in ids])
+        sides = chance.choose_sides(p0[:2] - mu_s[:, 0], direction, prev_sides, cfg.side_hysteresis_m)
+        # remember the sides of the obstacles considered now, forget the others
+        self.mem.sides = dict(zip(ids, sides.tolist(), strict=True))
         a = chance.normals(lin[None], mu_s)                                    # all obstacles at once
-        a = chance.steer_dead_ahead_many(a, lin, mu_s, direction, sides, min_ang)
+        a = chance.steer_dead_ahead_many(a, lin, mu_s, direction, sides, self._min_angle_rad)
         b = chance.half_space_offsets(a, mu_s, sig_s, rad_s[:, None], cfg.r_safe_m, cfg.delta)
         k = len(ids)
         a_all[:k], b_all[:k], active[:k] = a, b - a @ p0[:2], True
-        # forget sides of obstacles no longer considered
-        for oid in list(self.mem.sides):
-            if oid not in ids:
-                del self.mem.sides[oid]
-        self.qp.set_obstacles(a_all, b_all, active)
+        self.qp.set_obstacles(a_all, b_all, active, ids)
         return tuple(ids), a_all[:len(ids)], b_all[:len(ids)]
 
     def _setpoint(self, phi: float, theta: float, yaw: float, thrust_n: float,
                   rates: F64 | None = None) -> Setpoint:
         p = self.cfg.params
-        thrust_n = float(np.clip(thrust_n, 0.0, p.max_thrust_n))
-        norm = float(np.clip(self.cfg.hover_thrust * thrust_n / p.hover_thrust_n, 0.0, 1.0))
+        thrust_n = _clamp(thrust_n, 0.0, p.max_thrust_n)
+        norm = _clamp(self.cfg.hover_thrust * thrust_n / p.hover_thrust_n, 0.0, 1.0)
         return Setpoint(quat_zxy(phi, theta, yaw), thrust_n, norm, rates)
 
     def _accept(self, t: float, state: VehicleState, p0: F64, yaw: float, tau: float, r0: F64,
@@ -319,9 +321,8 @@ class SmpcController:
         m, g = cfg.params.mass_kg, GRAVITY_M_S2
         tilt = cfg.bounds.max_tilt_rad
         if cfg.model == "attitude":
-            phi, theta, az = (float(np.clip(us[0, 0], -tilt, tilt)), float(np.clip(us[0, 1], -tilt, tilt)),
-                              float(us[0, 2]))
-            thrust = m * (g + az) / max(np.cos(phi) * np.cos(theta), 0.5)
+            phi, theta, az = _clamp(float(us[0, 0]), -tilt, tilt), _clamp(float(us[0, 1]), -tilt, tilt), float(us[0, 2])
+            thrust = m * (g + az) / max(math.cos(phi) * math.cos(theta), 0.5)
             sp = self._setpoint(phi, theta, yaw, thrust)
         else:
             # the plan's attitude one attitude-loop lag ahead: the autopilot needs that long to get there

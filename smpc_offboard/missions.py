@@ -98,14 +98,18 @@ class Mission:
                 nxt = d[i] / n[i]
             dirs[i] = nxt
         self._dirs = dirs
+        # per segment, for sampling without np.interp's per-axis passes
+        self._seg_dt = np.maximum(np.diff(self.times), 1e-12)
+        self._seg_d = np.diff(all_pts, axis=0)
+        self._seg_vel = self._seg_d / self._seg_dt[:, None]
 
     def sample(self, tau: F64) -> Reference:
         """Positions, velocities and accelerations at progress times tau (K,)."""
         tau = np.clip(np.asarray(tau, dtype=float), 0.0, self.duration_s)
-        pos = np.stack([np.interp(tau, self.times, self.points[:, i]) for i in range(3)], axis=1)
         idx = np.clip(np.searchsorted(self.times, tau, side="right") - 1, 0, len(self.times) - 2)
-        dt = self.times[idx + 1] - self.times[idx]
-        vel = (self.points[idx + 1] - self.points[idx]) / dt[:, None]
+        frac = (tau - self.times[idx]) / self._seg_dt[idx]
+        pos = self.points[idx] + frac[:, None] * self._seg_d[idx]
+        vel = self._seg_vel[idx]
         vel[tau >= self.duration_s - 1e-9] = 0.0
         acc = np.zeros_like(vel)
         if len(tau) > 1:
@@ -124,14 +128,14 @@ class Mission:
         lo = int(np.searchsorted(self.times, tau_hint + window_s[0]))
         hi = max(lo + 2, int(np.searchsorted(self.times, tau_hint + window_s[1])) + 1)
         hi = min(hi, len(self.times))
-        a, b = self.points[lo:hi - 1], self.points[lo + 1:hi]
+        a = self.points[lo:hi - 1]
         if len(a) == 0:
             return float(np.clip(tau_hint, 0.0, self.duration_s))
-        ab = b - a
+        ab = self._seg_d[lo:hi - 1]
         denom = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
         f = np.clip(np.einsum("ij,ij->i", p - a, ab) / denom, 0.0, 1.0)
-        d = np.linalg.norm(a + f[:, None] * ab - p, axis=1)
-        i = int(np.argmin(d))
+        off = a + f[:, None] * ab - p
+        i = int(np.argmin(np.einsum("ij,ij->i", off, off)))
         t0, t1 = self.times[lo + i], self.times[lo + i + 1]
         return float(t0 + f[i] * (t1 - t0))
 

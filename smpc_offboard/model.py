@@ -13,6 +13,7 @@ zero-order hold at the MPC step:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -58,13 +59,26 @@ def rotation_zxy(phi: float, theta: float, psi: float) -> F64:
 
 
 def quat_zxy(phi: float, theta: float, psi: float) -> F64:
-    """(w, x, y, z) of Rz(psi) Rx(phi) Ry(theta), w >= 0 (the product of the three halves)."""
-    cz, sz = np.cos(psi / 2), np.sin(psi / 2)
-    cx, sx = np.cos(phi / 2), np.sin(phi / 2)
-    cy, sy = np.cos(theta / 2), np.sin(theta / 2)
+    """(w, x, y, z) of Rz(psi) Rx(phi) Ry(theta), w >= 0 (the product of the three halves).
+
+    Scalar math on purpose: this runs every control tick, where numpy's per-call overhead
+    on scalars costs more than the arithmetic."""
+    cz, sz = math.cos(psi / 2), math.sin(psi / 2)
+    cx, sx = math.cos(phi / 2), math.sin(phi / 2)
+    cy, sy = math.cos(theta / 2), math.sin(theta / 2)
     q = np.array([cz * cx * cy - sz * sx * sy, cz * sx * cy - sz * cx * sy,
                   cz * cx * sy + sz * sx * cy, sz * cx * cy + cz * sx * sy])
     return q if q[0] >= 0 else -q
+
+
+def euler_zxy_from_quat(q: F64) -> tuple[float, float, float]:
+    """(phi, theta, psi) of the unit quaternion (w, x, y, z): euler_zxy_from_matrix of its
+    rotation matrix, element by element."""
+    w, x, y, z = (float(v) for v in q)
+    phi = math.asin(min(max(2.0 * (y * z + w * x), -1.0), 1.0))
+    theta = math.atan2(-2.0 * (x * z - w * y), 1.0 - 2.0 * (x * x + y * y))
+    psi = math.atan2(-2.0 * (x * y - w * z), 1.0 - 2.0 * (x * x + z * z))
+    return phi, theta, psi
 
 
 def matrix_from_quat(q: F64) -> F64:

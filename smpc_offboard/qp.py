@@ -15,6 +15,7 @@ The solver sits behind `QpBackend` (OSQP by default; Clarabel for tests and benc
 
 from __future__ import annotations
 
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -138,8 +139,20 @@ class ClarabelBackend:
                           float(r.obj_val) if ok else np.nan)
 
 
+DAQP_STATUS = {1: "solved", 2: "solved soft", -1: "primal infeasible", -2: "cycling", -3: "unbounded",
+               -4: "iteration limit", -5: "nonconvex", -6: "overdetermined initial set"}
+DENSE_INF = 1e30  # DAQP's infinity
+DAQP_UPPER, DAQP_LOWER = 1, 3  # DAQP's sense flags of an active upper / lower bound
+
+
 class DaqpBackend:
-    """Dual active-set (DAQP) on the condensed QP: inputs and slacks only."""
+    """Dual active-set (DAQP) on the condensed QP: inputs and slacks only.
+
+    The Hessian changes only with the yaw, so DAQP's workspaces are kept and only the rows,
+    bounds and linear cost are updated: its Cholesky factor is computed once per yaw. A
+    workspace has a fixed row count, so there is one per power of two (8, 16, 32, ...) and a
+    problem's rows are padded with free rows up to its size.
+    """
 
     name = "daqp"
     dense = True
@@ -149,9 +162,12 @@ class DaqpBackend:
 
         self._daqp = daqp
         self.primal_tol, self.iter_limit = primal_tol, iter_limit
+        self._h: F64 | None = None
+        self._h_version = 0
+        self._slots: dict[int, _DaqpSlot] = {}
 
     def setup(self, p: sp.csc_matrix, q: F64, a: sp.csc_matrix, l: F64, u: F64) -> None:
-        pass  # the condensed problem is rebuilt by SmpcQp each step
+        pass  # the condensed problem is fed by SmpcQp through set_hessian and solve_dense
 
     def update(self, q: F64, l: F64, u: F64, a_data: F64 | None, p_data: F64 | None) -> None:
         pass
@@ -159,14 +175,60 @@ class DaqpBackend:
     def solve(self, warm_x: F64 | None) -> QpSolution:  # the sparse path is never used
         raise NotImplementedError("DaqpBackend solves condensed problems: SmpcQp.solve() calls solve_dense")
 
-    def solve_dense(self, h: F64, f: F64, a: F64, bu: F64, bl: F64) -> tuple[F64 | None, bool, str, int, float]:
-        x, _fval, flag, info = self._daqp.solve(h, f, a, bu, bl, None, primal_tol=self.primal_tol,
-                                                iter_limit=self.iter_limit)
+    def set_hessian(self, h: F64) -> None:
+        self._h = np.ascontiguousarray(h, dtype=np.float64)
+        self._h_version += 1
+
+    def solve_dense(self, f: F64, a: F64, bu: F64, bl: F64,
+                    active_guess: NDArray[np.int32] | None = None) -> tuple[F64 | None, bool, str, int, float]:
+        """min 1/2 w'Hw + f'w s.t. bl <= [w; a w] <= bu (the first len(w) bounds are simple).
+
+        active_guess: per bound (simple ones first, then the rows), 0 free, DAQP_UPPER or
+        DAQP_LOWER to start it active (a wrong guess costs an iteration, a right one saves one)."""
+        h = self._h
+        if h is None:
+            raise RuntimeError("set_hessian() first")
+        n, k = h.shape[0], a.shape[0]
+        cap = 8
+        while cap < k:
+            cap *= 2
+        slot = self._slots.get(cap)
+        if slot is None:
+            model = self._daqp.Model()
+            model.settings = {"primal_tol": self.primal_tol, "iter_limit": self.iter_limit}
+            slot = self._slots[cap] = _DaqpSlot(model, n, cap)
+        slot.a[:k] = a
+        slot.a[k:] = 0.0
+        slot.bu[:n + k], slot.bu[n + k:] = bu, DENSE_INF
+        slot.bl[:n + k], slot.bl[n + k:] = bl, -DENSE_INF
+        slot.sense[:] = 0
+        if active_guess is not None:
+            slot.sense[:len(active_guess)] = active_guess
+        if slot.h_version == 0:
+            flag, _ = slot.model.setup(h, f, slot.a, slot.bu, slot.bl, slot.sense)
+            if flag < 0:
+                return None, False, f"daqp setup {flag}", 0, 0.0
+        elif slot.h_version != self._h_version:
+            slot.model.update(H=h, f=f, A=slot.a, bupper=slot.bu, blower=slot.bl, sense=slot.sense)
+        else:
+            slot.model.update(f=f, A=slot.a, bupper=slot.bu, blower=slot.bl, sense=slot.sense)
+        slot.h_version = self._h_version
+        x, _fval, flag, info = slot.model.solve()
         ok = flag in (1, 2) and x is not None and bool(np.all(np.isfinite(x)))
-        names = {1: "solved", 2: "solved soft", -1: "primal infeasible", -2: "cycling", -3: "unbounded",
-                 -4: "iteration limit", -5: "nonconvex", -6: "overdetermined initial set"}
-        return (np.asarray(x) if ok else None, ok, names.get(int(flag), f"daqp {flag}"),
+        return (np.array(x) if ok else None, ok, DAQP_STATUS.get(int(flag), f"daqp {flag}"),
                 int(info.get("iterations", 0)), float(info.get("solve_time", 0.0)))
+
+
+class _DaqpSlot:
+    """One DAQP workspace with room for `rows` general rows, and its padded buffers."""
+
+    def __init__(self, model: Any, n: int, rows: int) -> None:
+        self.model = model
+        self.a = np.zeros((rows, n))
+        self.bu = np.full(n + rows, DENSE_INF)
+        self.bl = np.full(n + rows, -DENSE_INF)
+        self.sense = np.zeros(n + rows, dtype=np.int32)  # cold start: no active-set guess
+        self.h_version = 0
 
 
 def _csc_with_slots(rows: F64, cols: F64, vals: F64, shape: tuple[int, int]) -> tuple[sp.csc_matrix, NDArray[np.int64]]:
@@ -235,6 +297,10 @@ class SmpcQp:
     """The QP of one SMPC configuration; `stage` methods set the per-step values."""
 
     N_SOFT = 3  # position, velocity, attitude slack per stage
+    # condensed solve: how near its bound (at the previous solution shifted) a row must be to
+    # be in the first guess of the rows that bind; a missed row costs one more DAQP round
+    ROW_MARGIN_OBSTACLE_M = 0.3
+    ROW_MARGIN_SOFT = (0.3, 0.3, 0.05)  # position m, velocity m/s, tilt rad
 
     def __init__(self, model: PredictionModel, n_stages: int, dt_s: float, max_obstacles: int,
                  weights: QpWeights, bounds: QpBounds, backend: QpBackend) -> None:
@@ -250,6 +316,11 @@ class SmpcQp:
         self.oe = self.os + M
         self.nvar = self.oe + self.N_SOFT
         self._psi = np.nan
+        self._w_prev: F64 | None = None
+        self._obs_keys: tuple[Hashable, ...] = ()
+        self._active_prev_obs: dict[Hashable, NDArray[np.bool_]] = {}
+        self._active_prev_soft = (np.zeros(n_stages * 8, dtype=bool), np.zeros(n_stages * 8, dtype=bool))
+        self.dense_rows_used = 0
         self._build()
 
     # --- indices -------------------------------------------------------------------------
@@ -431,9 +502,11 @@ class SmpcQp:
         if getattr(self.backend, "dense", False):
             self._condense_matrices(az, bz)
 
-    def set_obstacles(self, a: F64, b: F64, active: NDArray[np.bool_]) -> None:
-        """a: (M, N, 2) normals, b: (M, N) offsets in the QP frame, active: (M,)."""
+    def set_obstacles(self, a: F64, b: F64, active: NDArray[np.bool_], keys: Sequence[Hashable] = ()) -> None:
+        """a: (M, N, 2) normals, b: (M, N) offsets in the QP frame, active: (M,); keys name
+        the obstacle in each slot (slots are re-sorted each step) for the solver's warm start."""
         self._obs = (a, b, active)
+        self._obs_keys = tuple(keys)
         self.A.data[self._a_pos[self._obs_x]] = np.where(active[:, None], a[..., 0], 0.0)
         self.A.data[self._a_pos[self._obs_y]] = np.where(active[:, None], a[..., 1], 0.0)
         lo = np.where(active[:, None], b, -INF)
@@ -481,119 +554,166 @@ class SmpcQp:
 
     # --- condensed form (dense backends) ------------------------------------------------
     def _condense_matrices(self, az: F64, bz: F64) -> None:
-        """Z = Phi z0 + Gamma U + Psi C for the stacked states Z = [z_0..z_N] (per yaw)."""
-        N, nz, nu = self.N, self.nz, self.nu
-        pw = [np.eye(nz)]
-        for _ in range(N):
-            pw.append(az @ pw[-1])
-        phi = np.stack(pw)                                 # (N+1, nz, nz)
-        gam = np.zeros((N + 1, nz, N, nu))
-        psi = np.zeros((N + 1, nz, N, nz))
-        for k in range(1, N + 1):
-            for j in range(k):
-                gam[k, :, j, :] = pw[k - 1 - j] @ bz
-                psi[k, :, j, :] = pw[k - 1 - j]
-        self._phi = phi.reshape((N + 1) * nz, nz)
-        self._gam = gam.reshape((N + 1) * nz, N * nu)
-        self._psim = psi.reshape((N + 1) * nz, N * nz)
+        """Per yaw: Z = Phi z0 + Gamma U + Psi C for the stacked states Z = [z_0..z_N], the
+        condensed Hessian, the linear-cost map and the rows of every soft bound."""
+        N, nz, nu, M = self.N, self.nz, self.nu, self.M
+        nU, ns = N * nu, M + self.N_SOFT
+        pw = np.empty((N + 1, nz, nz))
+        pw[0] = np.eye(nz)
+        for k in range(N):
+            pw[k + 1] = az @ pw[k]
+        pb = pw[:N] @ bz                                                   # (N, nz, nu)
+        # block (k, j) of Gamma is Az^(k-1-j) Bz below the diagonal: one gather, not N^2 products
+        kk, jj = np.meshgrid(np.arange(N + 1), np.arange(N), indexing="ij")
+        lag = kk - 1 - jj
+        below = (lag >= 0)[:, :, None, None]
+        gam = np.where(below, pb[np.clip(lag, 0, N - 1)], 0.0)             # (N+1, N, nz, nu)
+        psi = np.where(below, pw[np.clip(lag, 0, N)], 0.0)                 # (N+1, N, nz, nz)
+        self._phi = pw.reshape((N + 1) * nz, nz)
+        self._gam = np.ascontiguousarray(gam.transpose(0, 2, 1, 3).reshape((N + 1) * nz, nU))
+        self._psim = np.ascontiguousarray(psi.transpose(0, 2, 1, 3).reshape((N + 1) * nz, N * nz))
+        # the stacked state cost: stage weights for k < N, the Riccati matrix at k = N
         qbar = np.concatenate([np.tile(self._qd, N), np.zeros(nz)])
+        qfull = np.diag(qbar)
+        qfull[N * nz:, N * nz:] = self.p_terminal
         self._qbar, self._rbar = qbar, np.tile(self._rd, N)
-        gq = self._gam.T * qbar
-        pn = self.p_terminal
-        g_n = self._gam[N * nz:]
-        self._h_uu = 2.0 * (gq @ self._gam + g_n.T @ pn @ g_n + np.diag(np.tile(self._rd, N)))
-        g3 = gam[1:]                                       # stages 1..N
-        self._g_pos = g3[:, 0:2].reshape(N, 2, N * nu)
-        self._g_soft = g3[:, 0:8].reshape(N, 8, N * nu)
+        self._gq2 = 2.0 * (self._gam.T @ qfull)                            # f_u = gq2 dz - 2 R ur
+        h = np.zeros((nU + ns, nU + ns))
+        h[:nU, :nU] = self._gam.T @ self._gq2.T + 2.0 * np.diag(self._rbar)
+        h[nU:, nU:] = 2.0 * self.w.slack_quadratic * np.eye(ns)
+        self._h_dense = 0.5 * (h + h.T)
+        g8 = self._gam.reshape(N + 1, nz, nU)[1:, 0:8]                     # stages 1..N, [p v att]
+        self._g8 = np.ascontiguousarray(g8.reshape(N * 8, nU))
+        self._g_pos = np.ascontiguousarray(g8[:, 0:2])                    # (N, 2, nU)
+        # soft rows over w = [U, sigma, eps]: lower rows s + eps >= lo, upper rows s - eps <= hi
+        cat = np.tile(np.array([0, 0, 0, 1, 1, 1, 2, 2]), N)
+        w_soft = np.zeros((2, N * 8, nU + ns))
+        w_soft[:, :, :nU] = self._g8
+        w_soft[0, np.arange(N * 8), nU + M + cat] = 1.0
+        w_soft[1, np.arange(N * 8), nU + M + cat] = -1.0
+        self._w_soft = w_soft
+        self._soft_cat = cat
+        self._soft_margin = np.tile(np.repeat(self.ROW_MARGIN_SOFT, [3, 3, 2]), N)
+        lo_u, hi_u = self.input_bounds()
+        self._dense_bl = np.concatenate([np.tile(lo_u, N), np.zeros(ns)])
+        self._dense_bu = np.concatenate([np.tile(hi_u, N), np.full(ns, DENSE_INF)])
+        self._dense_f_slack = np.concatenate([np.full(M, self.w.rho_obstacle), np.full(self.N_SOFT, self.w.rho_soft)])
+        self.backend.set_hessian(self._h_dense)  # type: ignore[attr-defined]
 
-    def _dense_rows(self, zf: F64) -> tuple[F64, F64, F64]:
-        """Every inequality row of the condensed QP: (A, lower, upper) over [U, sigma, eps]."""
-        N, M = self.N, self.M
-        nU = N * self.nu
-        n = nU + M + self.N_SOFT
-        a, b, active = self._obs
-        blocks, los, his = [], [], []
-        act = np.nonzero(active)[0]
-        if len(act):
-            coef = np.einsum("mki,kin->mkn", a[act], self._g_pos)        # (m, N, nU)
-            blk = np.zeros((len(act), N, n))
-            blk[:, :, :nU] = coef
-            blk[np.arange(len(act)), :, nU + act] = 1.0
-            blocks.append(blk.reshape(-1, n))
-            los.append((b[act] - np.einsum("mki,ki->mk", a[act], zf[:, 0:2])).ravel())
-            his.append(np.full(len(act) * N, 1e30))
-        lo, hi = self._soft
-        g = self._g_soft.transpose(1, 0, 2)                                # (8, N, nU)
-        cat = np.array([0, 0, 0, 1, 1, 1, 2, 2])
-        for sign, bound in ((1.0, lo), (-1.0, hi)):
-            blk = np.zeros((8, N, n))
-            blk[:, :, :nU] = g
-            blk[np.arange(8), :, nU + M + cat] = sign
-            blocks.append(blk.reshape(-1, n))
-            rhs = (bound - zf[:, 0:8]).T.ravel()
-            los.append(rhs if sign > 0 else np.full(8 * N, -1e30))
-            his.append(np.full(8 * N, 1e30) if sign > 0 else rhs)
-        return np.vstack(blocks), np.concatenate(los), np.concatenate(his)
+    def _state_cost(self, z: F64) -> float:
+        """z' Qfull z of stacked states (stage weights, the Riccati matrix at the end)."""
+        zn = z[self.N * self.nz:]
+        return float(self._qbar @ (z * z) + zn @ self.p_terminal @ zn)
 
-    def _row_margins(self, n_rows: int) -> F64:
-        """How close to its bound a row must be to start in the active-set guess, in its own
-        units: 1 m for obstacle and position rows, 0.5 m/s for velocity, 0.1 rad for tilt."""
-        N = self.N
-        per_comp = np.array([1.0, 1.0, 1.0, 0.5, 0.5, 0.5, 0.1, 0.1])
-        soft = np.tile(np.repeat(per_comp, N), 2)
-        n_obs = n_rows - len(soft)
-        return np.concatenate([np.full(n_obs, 1.0), soft])
+    def _shift_soft(self, mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
+        """Soft-row mask (N*8,) one stage on: stage k takes stage k+1's."""
+        out = np.zeros_like(mask)
+        out[:-8] = mask[8:]
+        return out
 
     def _solve_dense(self) -> QpSolution:
-        """Condensed QP with only the rows that can bind: rows out of reach within the horizon
-        are left out, then every row is checked and violated ones are added back (exact)."""
+        """Condensed QP over w = [U, sigma, eps] with only the rows that can bind.
+
+        Rows are judged on the predicted states, never built in full: the guess keeps the
+        rows within a margin of their bound at the previous solution shifted one stage
+        (1 m for obstacle and position rows, 0.5 m/s for velocity, 0.1 rad for tilt); after
+        each solve any violated row is added and the QP re-solved, so the result is exact.
+        """
         N, M, nz, nu = self.N, self.M, self.nz, self.nu
-        nU, ns = N * nu, M + self.N_SOFT
-        n = nU + ns
+        nU = N * nu
         z0, zr, ur = self._z0, self._zr, self._ur
-        zfree = self._phi @ z0 + self._psim @ self._c.ravel()          # states with U = 0
+        zfree = self._phi @ z0 + self._psim @ self._c.ravel()             # states with U = 0
         dz = zfree - zr.ravel()
-        f_u = 2.0 * (self._gam.T @ (self._qbar * dz)) + 2.0 * (self._gam[N * nz:].T @ (self.p_terminal @ dz[N * nz:]))
-        f_u -= 2.0 * (self._rbar * ur.ravel())
-        h = np.zeros((n, n))
-        h[:nU, :nU] = self._h_uu
-        h[nU:, nU:] = 2.0 * self.w.slack_quadratic * np.eye(ns)
-        f = np.concatenate([f_u, np.full(M, self.w.rho_obstacle), np.full(self.N_SOFT, self.w.rho_soft)])
-        zf = zfree.reshape(N + 1, nz)[1:]
-        a_all, lo_all, hi_all = self._dense_rows(zf)
-        # start from the rows nearly active at the previous solution shifted one stage (or at
-        # U = 0), then add back any row the solution violates: exact, usually one round
-        w_guess = np.zeros(n)
-        prev = getattr(self, "_w_prev", None)
-        if prev is not None and len(prev) == n:
+        f = np.concatenate([self._gq2 @ dz - 2.0 * (self._rbar * ur.ravel()), self._dense_f_slack])
+        zf8 = zfree.reshape(N + 1, nz)[1:, 0:8].ravel()                   # (N*8,)
+        a_obs, b_obs, active = self._obs
+        act = np.flatnonzero(active)
+        a_act = a_obs[act]                                                 # (m, N, 2)
+        lo_obs = b_obs[act] - np.einsum("mki,ki->mk", a_act, zf8.reshape(N, 8)[:, 0:2])
+        lo_s, hi_s = self._soft
+        lo_soft = lo_s.ravel() - zf8
+        hi_soft = hi_s.ravel() - zf8
+
+        def values(w: F64) -> tuple[F64, F64, F64]:
+            s = self._g8 @ w[:nU]                                          # state offsets by U
+            e = w[nU + M:][self._soft_cat]
+            v_obs = np.einsum("mki,ki->mk", a_act, s.reshape(N, 8)[:, 0:2]) + w[nU + act][:, None]
+            return v_obs, s + e, s - e
+
+        w_guess = np.zeros(nU + M + self.N_SOFT)
+        prev = self._w_prev
+        if prev is not None:
             w_guess[:nU - nu], w_guess[nU - nu:nU] = prev[nu:nU], prev[nU - nu:nU]
-        v0 = a_all @ w_guess
-        margin = self._row_margins(len(lo_all))
-        keep = (v0 - lo_all < margin) | (hi_all - v0 < margin)
-        lo_u, hi_u = self.input_bounds()
-        bl0 = np.concatenate([np.tile(lo_u, N), np.zeros(ns)])
-        bu0 = np.concatenate([np.tile(hi_u, N), np.full(ns, 1e30)])
+        # warm start: simple bounds active in the guess start active (slack bounds above all,
+        # which the L1 cost otherwise activates one DAQP iteration at a time)
+        guess = np.zeros(len(w_guess), dtype=np.int32)
+        guess[:nU][w_guess[:nU] <= self._dense_bl[:nU] + 1e-9] = DAQP_LOWER
+        guess[:nU][w_guess[:nU] >= self._dense_bu[:nU] - 1e-9] = DAQP_UPPER
+        guess[nU:] = DAQP_LOWER if prev is None else np.where(prev[nU:] <= 1e-9, DAQP_LOWER, 0)
+        v_o, v_lo, v_hi = values(w_guess)
+        # rows that bound the previous solution, one stage on, start in DAQP's working set
+        keys = self._obs_keys
+        was_o = np.zeros((len(act), N), dtype=bool)
+        for r, j in enumerate(act):
+            hit = self._active_prev_obs.get(keys[j]) if j < len(keys) else None
+            if hit is not None:
+                was_o[r, :-1] = hit[1:]
+        was_lo, was_hi = self._active_prev_soft
+        keep_o = (v_o - lo_obs < self.ROW_MARGIN_OBSTACLE_M)
+        keep_lo = (v_lo - lo_soft < self._soft_margin)
+        keep_hi = (hi_soft - v_hi < self._soft_margin)
         total_t, total_it = 0.0, 0
-        for _round in range(4):
-            idx = np.nonzero(keep)[0]
-            w, ok, status, iters, tt = self.backend.solve_dense(  # type: ignore[attr-defined]
-                h, f, a_all[idx], np.concatenate([bu0, hi_all[idx]]), np.concatenate([bl0, lo_all[idx]]))
+        warm = True
+        for _round in range(8):
+            ro, ko = np.nonzero(keep_o)
+            rl, rh = np.flatnonzero(keep_lo), np.flatnonzero(keep_hi)
+            sense = np.zeros(len(w_guess) + len(ro) + len(rl) + len(rh), dtype=np.int32)
+            sense[:len(w_guess)] = guess
+            if warm:
+                sense[len(w_guess):] = np.concatenate([np.where(was_o[ro, ko], DAQP_LOWER, 0),
+                                                       np.where(was_lo[rl], DAQP_LOWER, 0),
+                                                       np.where(was_hi[rh], DAQP_UPPER, 0)])
+            a_rows = np.zeros((len(ro) + len(rl) + len(rh), len(w_guess)))
+            n_o = len(ro)
+            if n_o:
+                a_rows[:n_o, :nU] = np.einsum("ri,rin->rn", a_act[ro, ko], self._g_pos[ko])
+                a_rows[np.arange(n_o), nU + act[ro]] = 1.0
+            a_rows[n_o:n_o + len(rl)] = self._w_soft[0, rl]
+            a_rows[n_o + len(rl):] = self._w_soft[1, rh]
+            bl = np.concatenate([self._dense_bl, lo_obs[ro, ko], lo_soft[rl], np.full(len(rh), -DENSE_INF)])
+            bu = np.concatenate([self._dense_bu, np.full(n_o + len(rl), DENSE_INF), hi_soft[rh]])
+            w, ok, status, iters, tt = self.backend.solve_dense(f, a_rows, bu, bl, sense)  # type: ignore[attr-defined]
             total_t += tt
             total_it += iters
             if not ok or w is None:
+                if warm:  # a stale working set can be degenerate: retry cold once
+                    warm = False
+                    guess[:] = 0
+                    continue
                 return QpSolution(None, False, status, total_it, total_t, np.nan)
-            v = a_all @ w
-            viol = ((v < lo_all - 1e-7) | (v > hi_all + 1e-7)) & ~keep
-            if not np.any(viol):
+            v_o, v_lo, v_hi = values(w)
+            add_o = (v_o < lo_obs - 1e-7) & ~keep_o
+            add_lo = (v_lo < lo_soft - 1e-7) & ~keep_lo
+            add_hi = (v_hi > hi_soft + 1e-7) & ~keep_hi
+            if not (add_o.any() or add_lo.any() or add_hi.any()):
                 break
-            keep |= viol
-        self.dense_rows_used = int(keep.sum())
-        self._w_prev = w.copy()
+            keep_o |= add_o
+            keep_lo |= add_lo
+            keep_hi |= add_hi
+        else:
+            return QpSolution(None, False, "row generation did not converge", total_it, total_t, np.nan)
+        self.dense_rows_used = int(keep_o.sum() + keep_lo.sum() + keep_hi.sum())
+        self._w_prev = w
+        tight_o = keep_o & (v_o - lo_obs < 1e-7)
+        self._active_prev_obs = {keys[j]: tight_o[r] for r, j in enumerate(act) if j < len(keys)}
+        self._active_prev_soft = (self._shift_soft(keep_lo & (v_lo - lo_soft < 1e-7)),
+                                  self._shift_soft(keep_hi & (hi_soft - v_hi < 1e-7)))
         x = np.zeros(self.nvar)
         x[:(N + 1) * nz] = zfree + self._gam @ w[:nU]
         x[self.ou:self.ou + nU] = w[:nU]
-        x[self.os:self.os + ns] = w[nU:]
-        obj = float(0.5 * x @ (self.P @ x + self.P.T @ x - self.P.diagonal() * x) + self.qvec @ x)
+        x[self.os:] = w[nU:]
+        # the sparse form's objective, which leaves out the reference's constant cost
+        obj = float(0.5 * w @ (self._h_dense @ w) + f @ w + self._state_cost(dz) - self._state_cost(zr.ravel()))
         return QpSolution(x, True, status, total_it, total_t, obj)
 
     def solve(self, warm_x: F64 | None = None) -> QpSolution:
