@@ -31,10 +31,10 @@ def tightening_factor(delta: float) -> float:
 def normals(lin_points: F64, means: F64) -> F64:
     """Unit normals a_k = (pbar_k - mu_k)/|.| for arrays (..., 2); a safe default when equal."""
     d = lin_points - means
-    n = np.sqrt(np.einsum("...i,...i->...", d, d))[..., None]
-    out = d / np.maximum(n, 1e-12)
-    degenerate = n[..., 0] <= 1e-9
-    if np.any(degenerate):
+    n = np.hypot(d[..., 0], d[..., 1])
+    out = d / np.maximum(n, 1e-12)[..., None]
+    degenerate = n <= 1e-9
+    if degenerate.any():
         out[degenerate] = (0.0, 1.0)
     return out
 
@@ -45,9 +45,10 @@ def half_space_offsets(a: F64, means: F64, covs: F64, radius_m: float | F64,
 
     a, means: (..., 2); covs: (..., 2, 2); radius_m broadcasts over the leading axes.
     """
-    spread = np.einsum("...i,...ij,...j->...", a, covs, a)
-    back_off = tightening_factor(delta) * np.sqrt(2.0 * np.maximum(spread, 0.0))
-    return np.einsum("...i,...i->...", a, means) + radius_m + r_safe_m + back_off
+    ax, ay = a[..., 0], a[..., 1]
+    spread = ax * ax * covs[..., 0, 0] + ax * ay * (covs[..., 0, 1] + covs[..., 1, 0]) + ay * ay * covs[..., 1, 1]
+    back_off = (tightening_factor(delta) * math.sqrt(2.0)) * np.sqrt(np.maximum(spread, 0.0))
+    return ax * means[..., 0] + ay * means[..., 1] + (radius_m + r_safe_m) + back_off
 
 
 def steer_dead_ahead(a: F64, lin_points: F64, means: F64, direction_xy: F64, side: float,
@@ -66,16 +67,20 @@ def steer_dead_ahead(a: F64, lin_points: F64, means: F64, direction_xy: F64, sid
 def steer_dead_ahead_many(a: F64, lin_points: F64, means: F64, direction_xy: F64, sides: F64,
                           min_angle_rad: float) -> F64:
     """`steer_dead_ahead` for K obstacles at once: a, means (K, N, 2), sides (K,)."""
-    d = direction_xy / max(math.hypot(direction_xy[0], direction_xy[1]), 1e-12)
-    left = np.array([-d[1], d[0]])
-    n = sides[:, None, None] * left                                  # (K, 1, 2)
-    back = -d
-    ahead = np.einsum("kni,i->kn", lin_points[None] - means, d) < 0.0
-    alpha = np.arctan2(np.einsum("kni,kmi->kn", a, n), a @ back)
-    fix = ahead & (alpha < min_angle_rad)
-    if not np.any(fix):
+    norm = max(math.hypot(direction_xy[0], direction_xy[1]), 1e-12)
+    dx, dy = float(direction_xy[0]) / norm, float(direction_xy[1]) / norm
+    ahead = (lin_points[..., 0] - means[..., 0]) * dx + (lin_points[..., 1] - means[..., 1]) * dy < 0.0
+    if not ahead.any():
         return a
-    turned = np.cos(min_angle_rad) * back + np.sin(min_angle_rad) * n  # (K, 1, 2)
+    # angle of the normal from the backward direction, positive toward the chosen side
+    toward_side = sides[:, None] * (a[..., 1] * dx - a[..., 0] * dy)
+    alpha = np.arctan2(toward_side, -(a[..., 0] * dx + a[..., 1] * dy))
+    fix = ahead & (alpha < min_angle_rad)
+    if not fix.any():
+        return a
+    c, s = math.cos(min_angle_rad), math.sin(min_angle_rad)
+    left = np.array([-dy, dx])
+    turned = c * np.array([-dx, -dy]) + s * sides[:, None, None] * left   # (K, 1, 2)
     return np.where(fix[..., None], turned, a)
 
 

@@ -36,6 +36,8 @@ class ControllerConfig:
     mpc_dt_s: float = spec(0.1, gt=0.0, le=1.0, doc="MPC step")
     horizon: int = spec(30, ge=2, le=200, doc="N stages")
     max_obstacles: int = spec(10, ge=0, le=100, doc="M obstacle slots in the QP")
+    input_blocks: tuple[int, ...] = spec(
+        (), ge=1, doc="move blocking: stages per held input, near to far (fitted to the horizon); [] = none")
     delta: float = spec(0.05, gt=0.0, le=0.5, doc="allowed violation probability per row (paper: 0.05-0.35)")
     r_safe_m: float = spec(0.5, ge=0.0, doc="drone radius added to each obstacle")
     covariance_source: Literal["predictions", "fixed"] = spec("predictions")
@@ -154,7 +156,7 @@ class SmpcController:
         self.model = PredictionModel(config.model, config.params, config.roll_time_constant_s,
                                      config.pitch_time_constant_s)
         self.qp = SmpcQp(self.model, config.horizon, config.mpc_dt_s, config.max_obstacles,
-                         config.weights, config.bounds, backend or make_backend(config))
+                         config.weights, config.bounds, backend or make_backend(config), config.input_blocks)
         self.mem = _Memory()
         self._stage_t: F64 = config.mpc_dt_s * np.arange(config.horizon + 1, dtype=np.float64)
         self._kfac = chance.tightening_factor(config.delta)

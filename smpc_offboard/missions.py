@@ -9,6 +9,7 @@ vehicle detours) and samples positions, velocities and accelerations for each st
 
 from __future__ import annotations
 
+import bisect
 from dataclasses import dataclass
 
 import numpy as np
@@ -102,38 +103,41 @@ class Mission:
         self._seg_dt = np.maximum(np.diff(self.times), 1e-12)
         self._seg_d = np.diff(all_pts, axis=0)
         self._seg_vel = self._seg_d / self._seg_dt[:, None]
+        self._seg_dd = np.einsum("ij,ij->i", self._seg_d, self._seg_d)
+        self._times_list = self.times.tolist()  # bisect on scalars: a tick-rate lookup
 
     def sample(self, tau: F64) -> Reference:
         """Positions, velocities and accelerations at progress times tau (K,)."""
-        tau = np.clip(np.asarray(tau, dtype=float), 0.0, self.duration_s)
-        idx = np.clip(np.searchsorted(self.times, tau, side="right") - 1, 0, len(self.times) - 2)
+        tau = np.minimum(np.maximum(np.asarray(tau, dtype=float), 0.0), self.duration_s)
+        idx = np.minimum(np.maximum(np.searchsorted(self.times, tau, side="right") - 1, 0), len(self.times) - 2)
         frac = (tau - self.times[idx]) / self._seg_dt[idx]
         pos = self.points[idx] + frac[:, None] * self._seg_d[idx]
         vel = self._seg_vel[idx]
         vel[tau >= self.duration_s - 1e-9] = 0.0
         acc = np.zeros_like(vel)
         if len(tau) > 1:
-            dtau = np.diff(tau)
+            dtau = tau[1:] - tau[:-1]
             ok = dtau > 1e-9
-            acc[:-1][ok] = np.diff(vel, axis=0)[ok] / dtau[ok, None]
+            acc[:-1] = (vel[1:] - vel[:-1]) / np.where(ok, dtau, 1.0)[:, None]
+            acc[:-1][~ok] = 0.0
             acc[-1] = acc[-2]
         # bounded: corners are not infinitely sharp for the vehicle
-        acc = np.clip(acc, -3.0, 3.0)
+        acc = np.minimum(np.maximum(acc, -3.0), 3.0)
         return Reference(pos, vel, acc)
 
     def project(self, pos_enu_m: ArrayLike, tau_hint: float, window_s: tuple[float, float] = (
             -3.0, 6.0)) -> float:
         """Progress time of the path point nearest the position, near tau_hint."""
         p = np.asarray(pos_enu_m, dtype=float)
-        lo = int(np.searchsorted(self.times, tau_hint + window_s[0]))
-        hi = max(lo + 2, int(np.searchsorted(self.times, tau_hint + window_s[1])) + 1)
+        lo = bisect.bisect_left(self._times_list, tau_hint + window_s[0])
+        hi = max(lo + 2, bisect.bisect_left(self._times_list, tau_hint + window_s[1]) + 1)
         hi = min(hi, len(self.times))
         a = self.points[lo:hi - 1]
         if len(a) == 0:
-            return float(np.clip(tau_hint, 0.0, self.duration_s))
+            return min(max(float(tau_hint), 0.0), self.duration_s)
         ab = self._seg_d[lo:hi - 1]
-        denom = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
-        f = np.clip(np.einsum("ij,ij->i", p - a, ab) / denom, 0.0, 1.0)
+        denom = np.maximum(self._seg_dd[lo:hi - 1], 1e-12)
+        f = np.minimum(np.maximum(np.einsum("ij,ij->i", p - a, ab) / denom, 0.0), 1.0)
         off = a + f[:, None] * ab - p
         i = int(np.argmin(np.einsum("ij,ij->i", off, off)))
         t0, t1 = self.times[lo + i], self.times[lo + i + 1]
@@ -141,7 +145,7 @@ class Mission:
 
     def direction_xy(self, tau: float) -> F64:
         """Unit horizontal direction of travel at tau (vertical legs look ahead to the next)."""
-        i = int(np.clip(np.searchsorted(self.times, tau, side="right") - 1, 0, len(self._dirs) - 1))
+        i = min(max(bisect.bisect_right(self._times_list, tau) - 1, 0), len(self._dirs) - 1)
         return self._dirs[i].copy()
 
     def at_goal(self, pos_enu_m: ArrayLike) -> bool:

@@ -197,14 +197,16 @@ class PredictionModel:
         """
         g = GRAVITY_M_S2
         need = acc_enu + (self.params.drag_coefficient / self.params.mass_kg) * vel_enu
-        c, s = np.cos(psi), np.sin(psi)
-        theta = (c * need[:, 0] + s * need[:, 1]) / g
-        phi = (s * need[:, 0] - c * need[:, 1]) / g
-        att = np.stack([phi, theta], axis=1)
+        c, s = math.cos(psi) / g, math.sin(psi) / g
+        att = np.empty((len(need), 2))
+        att[:, 1] = c * need[:, 0] + s * need[:, 1]   # theta
+        att[:, 0] = s * need[:, 0] - c * need[:, 1]   # phi
         if self.kind == "attitude":
-            u = np.stack([phi, theta, need[:, 2]], axis=1)
+            u = np.empty((len(need), 3))
+            u[:, 0:2] = att
+            u[:, 2] = need[:, 2]
         else:
-            u = np.zeros((len(phi), 4))
+            u = np.zeros((len(need), 4))
             u[:, 0] = self.params.mass_kg * need[:, 2]
         return att, u
 

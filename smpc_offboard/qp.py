@@ -231,6 +231,25 @@ class _DaqpSlot:
         self.h_version = 0
 
 
+def resolve_blocks(lengths: Sequence[int], n_stages: int) -> tuple[int, ...]:
+    """Move-blocking lengths fitted to the horizon: taken in order until they cover it (the
+    last one cut), the last stretched if they fall short; () holds no input (all length 1)."""
+    if not lengths:
+        return (1,) * n_stages
+    out: list[int] = []
+    left = n_stages
+    for n in lengths:
+        if n < 1:
+            raise ValueError(f"input block lengths must be >= 1, got {n}")
+        if left == 0:
+            break
+        out.append(min(n, left))
+        left -= out[-1]
+    if left:
+        out[-1] += left
+    return tuple(out)
+
+
 def _csc_with_slots(rows: F64, cols: F64, vals: F64, shape: tuple[int, int]) -> tuple[sp.csc_matrix, NDArray[np.int64]]:
     """CSC matrix keeping every triplet as a stored entry (zeros too), and where each went."""
     n = len(rows)
@@ -303,9 +322,12 @@ class SmpcQp:
     ROW_MARGIN_SOFT = (0.3, 0.3, 0.05)  # position m, velocity m/s, tilt rad
 
     def __init__(self, model: PredictionModel, n_stages: int, dt_s: float, max_obstacles: int,
-                 weights: QpWeights, bounds: QpBounds, backend: QpBackend) -> None:
+                 weights: QpWeights, bounds: QpBounds, backend: QpBackend,
+                 input_blocks: Sequence[int] = ()) -> None:
         self.model, self.N, self.dt, self.M = model, n_stages, dt_s, max_obstacles
         self.w, self.bounds, self.backend = weights, bounds, backend
+        self.blocks = resolve_blocks(input_blocks, n_stages)
+        self.block_of_stage = np.repeat(np.arange(len(self.blocks)), self.blocks)
         nx, nu, N, M = model.nx, model.nu, n_stages, max_obstacles
         nz = nx + 3
         self.nx, self.nu, self.nz = nx, nu, nz
@@ -319,9 +341,14 @@ class SmpcQp:
         self._w_prev: F64 | None = None
         self._obs_keys: tuple[Hashable, ...] = ()
         self._active_prev_obs: dict[Hashable, NDArray[np.bool_]] = {}
-        self._active_prev_soft = (np.zeros(n_stages * 8, dtype=bool), np.zeros(n_stages * 8, dtype=bool))
+        self._active_prev_soft = np.zeros(2 * n_stages * 8, dtype=bool)
         self.dense_rows_used = 0
         self._build()
+
+    @property
+    def n_moves(self) -> int:
+        """Input blocks: the number of distinct inputs over the horizon."""
+        return len(self.blocks)
 
     # --- indices -------------------------------------------------------------------------
     def zi(self, k: int, j: int | NDArray[np.int64] = 0) -> NDArray[np.int64]:
@@ -421,6 +448,13 @@ class SmpcQp:
         for k in range(N):
             ta.add(row + k * nu + np.arange(nu), self.ui(k, np.arange(nu)), 1.0)
         row += N * nu
+        # move blocking: u_k = u_{k-1} inside a block
+        self.r_blk = row
+        for k in np.flatnonzero(np.diff(self.block_of_stage) == 0) + 1:
+            ta.add(row + np.arange(nu), self.ui(int(k), np.arange(nu)), 1.0)
+            ta.add(row + np.arange(nu), self.ui(int(k) - 1, np.arange(nu)), -1.0)
+            row += nu
+        self.r_blk_end = row
         # obstacles: a_x x_k + a_y y_k + sigma_jk >= b   (k = 1..N)
         self.r_obs = row
         obs_x, obs_y = np.zeros((M, N), np.int64), np.zeros((M, N), np.int64)
@@ -459,6 +493,8 @@ class SmpcQp:
         self.u = np.full(row, INF)
         self.l[self.r_sig:self.r_soft] = 0.0
         self.l[self.r_eps:] = 0.0
+        self.l[self.r_blk:self.r_blk_end] = 0.0
+        self.u[self.r_blk:self.r_blk_end] = 0.0
         # hard input bounds
         lo_u, hi_u = self.input_bounds()
         self.l[self.r_u:self.r_u + N * nu] = np.tile(lo_u, N)
@@ -466,6 +502,7 @@ class SmpcQp:
         self._obs = (np.zeros((M, N, 2)), np.zeros((M, N)), np.zeros(M, dtype=bool))
         self._z0 = np.zeros(nz)
         self._c = np.zeros((N, nz))
+        self._c_int_only = True
         self._zr, self._ur = np.zeros((N + 1, nz)), np.zeros((N, nu))
         self._soft = (np.full((N, 8), -INF), np.full((N, 8), INF))
         self.set_yaw(0.0)
@@ -522,6 +559,7 @@ class SmpcQp:
         """c: (N, nz), the known terms of the dynamics (the reference in the integrator)."""
         r = slice(self.r_dyn, self.r_dyn + self.N * self.nz)
         self._c = np.asarray(c, float).copy()
+        self._c_int_only = not np.any(self._c[:, :self.nx])
         self.l[r] = c.ravel()
         self.u[r] = c.ravel()
 
@@ -557,7 +595,7 @@ class SmpcQp:
         """Per yaw: Z = Phi z0 + Gamma U + Psi C for the stacked states Z = [z_0..z_N], the
         condensed Hessian, the linear-cost map and the rows of every soft bound."""
         N, nz, nu, M = self.N, self.nz, self.nu, self.M
-        nU, ns = N * nu, M + self.N_SOFT
+        nU, ns = self.n_moves * nu, M + self.N_SOFT   # decision inputs: one per block
         pw = np.empty((N + 1, nz, nz))
         pw[0] = np.eye(nz)
         for k in range(N):
@@ -570,34 +608,45 @@ class SmpcQp:
         gam = np.where(below, pb[np.clip(lag, 0, N - 1)], 0.0)             # (N+1, N, nz, nu)
         psi = np.where(below, pw[np.clip(lag, 0, N)], 0.0)                 # (N+1, N, nz, nz)
         self._phi = pw.reshape((N + 1) * nz, nz)
-        self._gam = np.ascontiguousarray(gam.transpose(0, 2, 1, 3).reshape((N + 1) * nz, nU))
+        # U = T v: each block's input held over its stages
+        t_blk = np.kron(np.eye(self.n_moves)[self.block_of_stage], np.eye(nu))  # (N nu, nU)
+        self._t_blk = t_blk
+        self._t_avg = np.linalg.solve(t_blk.T @ t_blk, t_blk.T)            # v of the nearest U
+        self._gam = np.ascontiguousarray(gam.transpose(0, 2, 1, 3).reshape((N + 1) * nz, N * nu) @ t_blk)
         self._psim = np.ascontiguousarray(psi.transpose(0, 2, 1, 3).reshape((N + 1) * nz, N * nz))
+        # the controller's known terms enter the integrators only: a quarter of Psi, which
+        # keeps the per-step working set in cache
+        self._psim_int = np.ascontiguousarray(self._psim.reshape(-1, N, nz)[:, :, self.nx:].reshape(-1, N * 3))
         # the stacked state cost: stage weights for k < N, the Riccati matrix at k = N
         qbar = np.concatenate([np.tile(self._qd, N), np.zeros(nz)])
         qfull = np.diag(qbar)
         qfull[N * nz:, N * nz:] = self.p_terminal
         self._qbar, self._rbar = qbar, np.tile(self._rd, N)
-        self._gq2 = 2.0 * (self._gam.T @ qfull)                            # f_u = gq2 dz - 2 R ur
+        self._gq2 = 2.0 * (self._gam.T @ qfull)                            # f_v = gq2 dz - 2 T' R ur
+        self._tr2 = 2.0 * t_blk.T * self._rbar                              # (nU, N nu)
         h = np.zeros((nU + ns, nU + ns))
-        h[:nU, :nU] = self._gam.T @ self._gq2.T + 2.0 * np.diag(self._rbar)
+        h[:nU, :nU] = self._gam.T @ self._gq2.T + self._tr2 @ t_blk
         h[nU:, nU:] = 2.0 * self.w.slack_quadratic * np.eye(ns)
         self._h_dense = 0.5 * (h + h.T)
         g8 = self._gam.reshape(N + 1, nz, nU)[1:, 0:8]                     # stages 1..N, [p v att]
         self._g8 = np.ascontiguousarray(g8.reshape(N * 8, nU))
-        self._g_pos = np.ascontiguousarray(g8[:, 0:2])                    # (N, 2, nU)
         # soft rows over w = [U, sigma, eps]: lower rows s + eps >= lo, upper rows s - eps <= hi
         cat = np.tile(np.array([0, 0, 0, 1, 1, 1, 2, 2]), N)
         w_soft = np.zeros((2, N * 8, nU + ns))
         w_soft[:, :, :nU] = self._g8
         w_soft[0, np.arange(N * 8), nU + M + cat] = 1.0
         w_soft[1, np.arange(N * 8), nU + M + cat] = -1.0
-        self._w_soft = w_soft
+        self._w_soft_all = np.ascontiguousarray(w_soft.reshape(2 * N * 8, nU + ns))
+        self._g_px = np.ascontiguousarray(g8[:, 0])                       # (N, nU)
+        self._g_py = np.ascontiguousarray(g8[:, 1])
+        self._f_buf = np.zeros(nU + ns)
+        self._f_buf[nU:] = np.concatenate([np.full(M, self.w.rho_obstacle), np.full(self.N_SOFT, self.w.rho_soft)])
+        self._row_layout_cache: dict[int, tuple[F64, NDArray[np.int32]]] = {}
         self._soft_cat = cat
         self._soft_margin = np.tile(np.repeat(self.ROW_MARGIN_SOFT, [3, 3, 2]), N)
         lo_u, hi_u = self.input_bounds()
-        self._dense_bl = np.concatenate([np.tile(lo_u, N), np.zeros(ns)])
-        self._dense_bu = np.concatenate([np.tile(hi_u, N), np.full(ns, DENSE_INF)])
-        self._dense_f_slack = np.concatenate([np.full(M, self.w.rho_obstacle), np.full(self.N_SOFT, self.w.rho_soft)])
+        self._dense_bl = np.concatenate([np.tile(lo_u, self.n_moves), np.zeros(ns)])
+        self._dense_bu = np.concatenate([np.tile(hi_u, self.n_moves), np.full(ns, DENSE_INF)])
         self.backend.set_hessian(self._h_dense)  # type: ignore[attr-defined]
 
     def _state_cost(self, z: F64) -> float:
@@ -605,115 +654,129 @@ class SmpcQp:
         zn = z[self.N * self.nz:]
         return float(self._qbar @ (z * z) + zn @ self.p_terminal @ zn)
 
-    def _shift_soft(self, mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
-        """Soft-row mask (N*8,) one stage on: stage k takes stage k+1's."""
-        out = np.zeros_like(mask)
-        out[:-8] = mask[8:]
-        return out
+    def _row_layout(self, m: int) -> tuple[F64, NDArray[np.int32]]:
+        """For m active obstacles, per candidate row (obstacle rows, soft lower, soft upper):
+        its margin for the first guess and its DAQP sense when warm-started."""
+        hit = self._row_layout_cache.get(m)
+        if hit is None:
+            n8 = self.N * 8
+            margin = np.concatenate([np.full(m * self.N, self.ROW_MARGIN_OBSTACLE_M), self._soft_margin,
+                                     self._soft_margin])
+            flag = np.concatenate([np.full(m * self.N + n8, DAQP_LOWER, np.int32), np.full(n8, DAQP_UPPER, np.int32)])
+            hit = self._row_layout_cache[m] = (margin, flag)
+        return hit
 
     def _solve_dense(self) -> QpSolution:
-        """Condensed QP over w = [U, sigma, eps] with only the rows that can bind.
+        """Condensed QP over w = [v, sigma, eps] (v: one input per block) with only the rows
+        that can bind.
 
-        Rows are judged on the predicted states, never built in full: the guess keeps the
-        rows within a margin of their bound at the previous solution shifted one stage
-        (1 m for obstacle and position rows, 0.5 m/s for velocity, 0.1 rad for tilt); after
-        each solve any violated row is added and the QP re-solved, so the result is exact.
+        Candidate rows (obstacle half-spaces, soft lower and upper bounds, per stage) are judged
+        on the predicted states, never built in full: the first guess keeps the rows within
+        a margin of their bound at the previous solution shifted one stage; after each solve
+        any violated row is added and the QP re-solved, so the result is exact. Rows and
+        bounds that bound the previous solution start in DAQP's working set.
         """
-        N, M, nz, nu = self.N, self.M, self.nz, self.nu
-        nU = N * nu
-        z0, zr, ur = self._z0, self._zr, self._ur
-        zfree = self._phi @ z0 + self._psim @ self._c.ravel()             # states with U = 0
-        dz = zfree - zr.ravel()
-        f = np.concatenate([self._gq2 @ dz - 2.0 * (self._rbar * ur.ravel()), self._dense_f_slack])
-        zf8 = zfree.reshape(N + 1, nz)[1:, 0:8].ravel()                   # (N*8,)
+        N, M, nz, nu, nx = self.N, self.M, self.nz, self.nu, self.nx
+        nU = self.n_moves * nu
+        nw = nU + M + self.N_SOFT
+        z0, zr, ur, c = self._z0, self._zr.ravel(), self._ur.ravel(), self._c
+        if self._c_int_only:                                               # states with U = 0
+            zfree = self._phi @ z0 + self._psim_int @ c[:, nx:].ravel()
+        else:
+            zfree = self._phi @ z0 + self._psim @ c.ravel()
+        dz = zfree - zr
+        f = self._f_buf
+        f[:nU] = self._gq2 @ dz - self._tr2 @ ur
+        zf8 = zfree.reshape(N + 1, nz)[1:, 0:8]                            # (N, 8)
         a_obs, b_obs, active = self._obs
         act = np.flatnonzero(active)
-        a_act = a_obs[act]                                                 # (m, N, 2)
-        lo_obs = b_obs[act] - np.einsum("mki,ki->mk", a_act, zf8.reshape(N, 8)[:, 0:2])
+        m = len(act)
+        ax, ay = a_obs[act, :, 0], a_obs[act, :, 1]                        # (m, N)
         lo_s, hi_s = self._soft
-        lo_soft = lo_s.ravel() - zf8
-        hi_soft = hi_s.ravel() - zf8
+        # bounds of every candidate row in w (the free response moved to the right side)
+        lo_all = np.concatenate([(b_obs[act] - ax * zf8[:, 0] - ay * zf8[:, 1]).ravel(),
+                                 (lo_s - zf8).ravel(), np.full(N * 8, -DENSE_INF)])
+        hi_all = np.concatenate([np.full(m * N + N * 8, DENSE_INF), (hi_s - zf8).ravel()])
+        margin, flag = self._row_layout(m)
+        cat = self._soft_cat
 
-        def values(w: F64) -> tuple[F64, F64, F64]:
-            s = self._g8 @ w[:nU]                                          # state offsets by U
-            e = w[nU + M:][self._soft_cat]
-            v_obs = np.einsum("mki,ki->mk", a_act, s.reshape(N, 8)[:, 0:2]) + w[nU + act][:, None]
-            return v_obs, s + e, s - e
+        def values(w: F64) -> F64:
+            s = self._g8 @ w[:nU]                                          # state offsets by v
+            e = w[nU + M:][cat]
+            s2 = s.reshape(N, 8)
+            v_obs = ax * s2[:, 0] + ay * s2[:, 1] + w[nU + act][:, None]
+            return np.concatenate([v_obs.ravel(), s + e, s - e])
 
-        w_guess = np.zeros(nU + M + self.N_SOFT)
         prev = self._w_prev
-        if prev is not None:
-            w_guess[:nU - nu], w_guess[nU - nu:nU] = prev[nu:nU], prev[nU - nu:nU]
-        # warm start: simple bounds active in the guess start active (slack bounds above all,
-        # which the L1 cost otherwise activates one DAQP iteration at a time)
-        guess = np.zeros(len(w_guess), dtype=np.int32)
-        guess[:nU][w_guess[:nU] <= self._dense_bl[:nU] + 1e-9] = DAQP_LOWER
-        guess[:nU][w_guess[:nU] >= self._dense_bu[:nU] - 1e-9] = DAQP_UPPER
-        guess[nU:] = DAQP_LOWER if prev is None else np.where(prev[nU:] <= 1e-9, DAQP_LOWER, 0)
-        v_o, v_lo, v_hi = values(w_guess)
-        # rows that bound the previous solution, one stage on, start in DAQP's working set
+        w_guess = np.zeros(nw)
+        guess = np.zeros(nw, dtype=np.int32)
+        if prev is not None:  # the previous plan one stage on, last input held
+            u_prev = self._t_blk @ prev[:nU]
+            w_guess[:nU] = self._t_avg @ np.concatenate([u_prev[nu:], u_prev[-nu:]])
+            guess[:nU][w_guess[:nU] <= self._dense_bl[:nU] + 1e-9] = DAQP_LOWER
+            guess[:nU][w_guess[:nU] >= self._dense_bu[:nU] - 1e-9] = DAQP_UPPER
+            guess[nU:][prev[nU:] <= 1e-9] = DAQP_LOWER
+        else:  # slacks start at zero: the L1 cost would add them one DAQP iteration at a time
+            guess[nU:] = DAQP_LOWER
+        v = values(w_guess)
+        keep = (v - lo_all < margin) | (hi_all - v < margin)
+        # rows binding at the previous solution, one stage on
+        was = np.zeros(len(v), dtype=bool)
         keys = self._obs_keys
-        was_o = np.zeros((len(act), N), dtype=bool)
+        was2 = was[:m * N].reshape(m, N)
         for r, j in enumerate(act):
             hit = self._active_prev_obs.get(keys[j]) if j < len(keys) else None
             if hit is not None:
-                was_o[r, :-1] = hit[1:]
-        was_lo, was_hi = self._active_prev_soft
-        keep_o = (v_o - lo_obs < self.ROW_MARGIN_OBSTACLE_M)
-        keep_lo = (v_lo - lo_soft < self._soft_margin)
-        keep_hi = (hi_soft - v_hi < self._soft_margin)
+                was2[r, :-1] = hit[1:]
+        was[m * N:] = self._active_prev_soft
+        n_obs_rows = m * N
+        g_px, g_py = self._g_px, self._g_py
         total_t, total_it = 0.0, 0
         warm = True
         for _round in range(8):
-            ro, ko = np.nonzero(keep_o)
-            rl, rh = np.flatnonzero(keep_lo), np.flatnonzero(keep_hi)
-            sense = np.zeros(len(w_guess) + len(ro) + len(rl) + len(rh), dtype=np.int32)
-            sense[:len(w_guess)] = guess
-            if warm:
-                sense[len(w_guess):] = np.concatenate([np.where(was_o[ro, ko], DAQP_LOWER, 0),
-                                                       np.where(was_lo[rl], DAQP_LOWER, 0),
-                                                       np.where(was_hi[rh], DAQP_UPPER, 0)])
-            a_rows = np.zeros((len(ro) + len(rl) + len(rh), len(w_guess)))
-            n_o = len(ro)
-            if n_o:
-                a_rows[:n_o, :nU] = np.einsum("ri,rin->rn", a_act[ro, ko], self._g_pos[ko])
-                a_rows[np.arange(n_o), nU + act[ro]] = 1.0
-            a_rows[n_o:n_o + len(rl)] = self._w_soft[0, rl]
-            a_rows[n_o + len(rl):] = self._w_soft[1, rh]
-            bl = np.concatenate([self._dense_bl, lo_obs[ro, ko], lo_soft[rl], np.full(len(rh), -DENSE_INF)])
-            bu = np.concatenate([self._dense_bu, np.full(n_o + len(rl), DENSE_INF), hi_soft[rh]])
-            w, ok, status, iters, tt = self.backend.solve_dense(f, a_rows, bu, bl, sense)  # type: ignore[attr-defined]
+            idx = np.flatnonzero(keep)
+            io = idx[idx < n_obs_rows]
+            isoft = idx[len(io):] - n_obs_rows
+            r_obs, k_obs = np.divmod(io, N)
+            a_rows = np.empty((len(idx), nw))
+            a_rows[:len(io), :nU] = (ax.ravel()[io, None] * g_px[k_obs] + ay.ravel()[io, None] * g_py[k_obs])
+            a_rows[:len(io), nU:] = 0.0
+            a_rows[np.arange(len(io)), nU + act[r_obs]] = 1.0
+            a_rows[len(io):] = self._w_soft_all[isoft]
+            sense = np.concatenate([guess, np.where(was[idx], flag[idx], 0)]) if warm else \
+                np.zeros(nw + len(idx), dtype=np.int32)
+            w, ok, status, iters, tt = self.backend.solve_dense(  # type: ignore[attr-defined]
+                f, a_rows, np.concatenate([self._dense_bu, hi_all[idx]]),
+                np.concatenate([self._dense_bl, lo_all[idx]]), sense)
             total_t += tt
             total_it += iters
             if not ok or w is None:
                 if warm:  # a stale working set can be degenerate: retry cold once
                     warm = False
-                    guess[:] = 0
                     continue
                 return QpSolution(None, False, status, total_it, total_t, np.nan)
-            v_o, v_lo, v_hi = values(w)
-            add_o = (v_o < lo_obs - 1e-7) & ~keep_o
-            add_lo = (v_lo < lo_soft - 1e-7) & ~keep_lo
-            add_hi = (v_hi > hi_soft + 1e-7) & ~keep_hi
-            if not (add_o.any() or add_lo.any() or add_hi.any()):
+            v = values(w)
+            add = ((v < lo_all - 1e-7) | (v > hi_all + 1e-7)) & ~keep
+            if not add.any():
                 break
-            keep_o |= add_o
-            keep_lo |= add_lo
-            keep_hi |= add_hi
+            keep |= add
         else:
             return QpSolution(None, False, "row generation did not converge", total_it, total_t, np.nan)
-        self.dense_rows_used = int(keep_o.sum() + keep_lo.sum() + keep_hi.sum())
+        self.dense_rows_used = len(idx)
         self._w_prev = w
-        tight_o = keep_o & (v_o - lo_obs < 1e-7)
+        tight = keep & ((v - lo_all < 1e-7) | (hi_all - v < 1e-7))
+        tight_o = tight[:n_obs_rows].reshape(m, N)
         self._active_prev_obs = {keys[j]: tight_o[r] for r, j in enumerate(act) if j < len(keys)}
-        self._active_prev_soft = (self._shift_soft(keep_lo & (v_lo - lo_soft < 1e-7)),
-                                  self._shift_soft(keep_hi & (hi_soft - v_hi < 1e-7)))
+        soft_next = np.zeros(2 * N * 8, dtype=bool)        # one stage on: stage k takes k+1's
+        t_lo, t_hi = tight[n_obs_rows:n_obs_rows + N * 8], tight[n_obs_rows + N * 8:]
+        soft_next[:N * 8 - 8], soft_next[N * 8:-8] = t_lo[8:], t_hi[8:]
+        self._active_prev_soft = soft_next
         x = np.zeros(self.nvar)
         x[:(N + 1) * nz] = zfree + self._gam @ w[:nU]
-        x[self.ou:self.ou + nU] = w[:nU]
+        x[self.ou:self.ou + N * nu] = self._t_blk @ w[:nU]
         x[self.os:] = w[nU:]
         # the sparse form's objective, which leaves out the reference's constant cost
-        obj = float(0.5 * w @ (self._h_dense @ w) + f @ w + self._state_cost(dz) - self._state_cost(zr.ravel()))
+        obj = float(0.5 * w @ (self._h_dense @ w) + f @ w + self._state_cost(dz) - self._state_cost(zr))
         return QpSolution(x, True, status, total_it, total_t, obj)
 
     def solve(self, warm_x: F64 | None = None) -> QpSolution:

@@ -6,6 +6,7 @@ controller cannot change under it. World ENU / body FLU, SI units; quaternions a
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -89,9 +90,14 @@ class Setpoint:
     rates_flu_rad_s: FloatArray | None = None
 
     def __post_init__(self) -> None:
-        q = frozen_array(self.q_enu_flu, (4,), "q_enu_flu")
-        _set(self, "q_enu_flu", frozen_array(q / np.linalg.norm(q), (4,), "q_enu_flu"))
-        if not (np.isfinite(self.thrust_n) and np.isfinite(self.thrust_normalized)):
+        q = np.array(self.q_enu_flu, dtype=np.float64)
+        n = math.sqrt(float(q @ q)) if q.shape == (4,) else 0.0
+        if not (math.isfinite(n) and n > 0.0):
+            raise ValueError(f"q_enu_flu: expected a finite nonzero 4-vector, got {self.q_enu_flu!r}")
+        q /= n
+        q.setflags(write=False)
+        _set(self, "q_enu_flu", q)
+        if not (math.isfinite(self.thrust_n) and math.isfinite(self.thrust_normalized)):
             raise ValueError("thrust: non-finite")
         if not 0.0 <= self.thrust_normalized <= 1.0:
             raise ValueError(f"thrust_normalized: must be in [0, 1], got {self.thrust_normalized}")
