@@ -69,18 +69,18 @@ def steer_dead_ahead_many(a: F64, lin_points: F64, means: F64, direction_xy: F64
     """`steer_dead_ahead` for K obstacles at once: a, means (K, N, 2), sides (K,)."""
     norm = max(math.hypot(direction_xy[0], direction_xy[1]), 1e-12)
     dx, dy = float(direction_xy[0]) / norm, float(direction_xy[1]) / norm
-    ahead = (lin_points[..., 0] - means[..., 0]) * dx + (lin_points[..., 1] - means[..., 1]) * dy < 0.0
+    ahead = (lin_points - means) @ np.array([dx, dy]) < 0.0
     if not ahead.any():
         return a
     # angle of the normal from the backward direction, positive toward the chosen side
-    toward_side = sides[:, None] * (a[..., 1] * dx - a[..., 0] * dy)
-    alpha = np.arctan2(toward_side, -(a[..., 0] * dx + a[..., 1] * dy))
+    frame = np.array([[-dx, -dy], [-dy, dx]]).T                      # columns: back, left
+    along = a @ frame                                                 # (K, N, 2)
+    alpha = np.arctan2(sides[:, None] * along[..., 1], along[..., 0])
     fix = ahead & (alpha < min_angle_rad)
     if not fix.any():
         return a
     c, s = math.cos(min_angle_rad), math.sin(min_angle_rad)
-    left = np.array([-dy, dx])
-    turned = c * np.array([-dx, -dy]) + s * sides[:, None, None] * left   # (K, 1, 2)
+    turned = c * np.array([-dx, -dy]) + s * sides[:, None, None] * np.array([-dy, dx])   # (K, 1, 2)
     return np.where(fix[..., None], turned, a)
 
 
@@ -93,8 +93,8 @@ def choose_side(rel_xy: F64, direction_xy: F64, previous: float | None, hysteres
 
 def choose_sides(rel_xy: F64, direction_xy: F64, previous: F64, hysteresis_m: float) -> F64:
     """`choose_side` for K obstacles: rel_xy (K, 2), previous (K,) with 0 for no choice yet."""
-    d = direction_xy / max(math.hypot(direction_xy[0], direction_xy[1]), 1e-12)
-    lateral = rel_xy[:, 1] * d[0] - rel_xy[:, 0] * d[1]
+    norm = max(math.hypot(direction_xy[0], direction_xy[1]), 1e-12)
+    lateral = rel_xy @ np.array([-direction_xy[1] / norm, direction_xy[0] / norm])
     fresh = np.where(lateral >= 0.0, 1.0, -1.0)
     flip = lateral * previous < -hysteresis_m
     return np.where(previous == 0.0, fresh, np.where(flip, -previous, previous))

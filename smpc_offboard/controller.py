@@ -20,7 +20,17 @@ from numpy.typing import NDArray
 from . import chance, frames
 from .missions import Mission, Reference
 from .model import GRAVITY_M_S2, PredictionModel, QuadParams, euler_zxy_from_quat, quat_zxy
-from .qp import ClarabelBackend, DaqpBackend, OsqpBackend, QpBackend, QpBounds, QpSolution, QpWeights, SmpcQp
+from .qp import (
+    ClarabelBackend,
+    DaqpBackend,
+    OsqpBackend,
+    QpBackend,
+    QpBounds,
+    QpSolution,
+    QpWeights,
+    SmpcQp,
+    resolve_blocks,
+)
 from .tomlconf import ConfigError, spec
 from .types import ObstaclePrediction, Setpoint, VehicleState
 
@@ -37,7 +47,8 @@ class ControllerConfig:
     horizon: int = spec(30, ge=2, le=200, doc="N stages")
     max_obstacles: int = spec(10, ge=0, le=100, doc="M obstacle slots in the QP")
     input_blocks: tuple[int, ...] = spec(
-        (), ge=1, doc="move blocking: stages per held input, near to far (fitted to the horizon); [] = none")
+        (1, 1, 2, 3, 5, 8, 10), ge=1,
+        doc="move blocking: stages per held input, near to far, fitted to the horizon; [] = an input per stage")
     delta: float = spec(0.05, gt=0.0, le=0.5, doc="allowed violation probability per row (paper: 0.05-0.35)")
     r_safe_m: float = spec(0.5, ge=0.0, doc="drone radius added to each obstacle")
     covariance_source: Literal["predictions", "fixed"] = spec("predictions")
@@ -113,14 +124,14 @@ def _clamp(x: float, lo: float, hi: float) -> float:
     return lo if not x >= lo else (hi if x > hi else x)
 
 
-DENSE_MAX_INPUTS = 120  # condensed QP wins below this many decision inputs, sparse above (benchmark)
+DENSE_MAX_INPUTS = 120  # condensed QP wins below this many decision inputs (after blocking), sparse above
 
 
 def resolve_solver(cfg: ControllerConfig) -> str:
     if cfg.solver != "auto":
         return cfg.solver
     nu = 3 if cfg.model == "attitude" else 4
-    return "daqp" if cfg.horizon * nu <= DENSE_MAX_INPUTS else "osqp"
+    return "daqp" if len(resolve_blocks(cfg.input_blocks, cfg.horizon)) * nu <= DENSE_MAX_INPUTS else "osqp"
 
 
 def make_backend(cfg: ControllerConfig) -> QpBackend:
@@ -160,7 +171,12 @@ class SmpcController:
         self.mem = _Memory()
         self._stage_t: F64 = config.mpc_dt_s * np.arange(config.horizon + 1, dtype=np.float64)
         self._kfac = chance.tightening_factor(config.delta)
-        self._stage_idx: F64 = np.arange(config.horizon + 1, dtype=np.float64)
+        self._stages_ahead = np.arange(1, config.horizon + 1)
+        self._near_stages = max(1, int(round(1.0 / config.mpc_dt_s)))
+        vb, tilt = config.bounds.max_vel_m_s, config.bounds.max_tilt_rad
+        hi8 = np.array([*config.bounds_max_enu_m, vb[0], vb[0], vb[1], tilt, tilt])
+        lo8 = np.array([*config.bounds_min_enu_m, -vb[0], -vb[0], -vb[1], -tilt, -tilt])
+        self._soft_lo, self._soft_hi = np.tile(lo8, (config.horizon, 1)), np.tile(hi8, (config.horizon, 1))
         self._min_angle_rad = math.radians(config.dead_ahead_min_angle_deg)
 
     @property
@@ -220,16 +236,11 @@ class SmpcController:
         self.qp.set_affine(c)
 
         # soft bounds: environment box, altitude floor (below the reference), speed, tilt
-        lo = np.empty((N, 8))
-        hi = np.empty((N, 8))
-        bmin, bmax = np.asarray(cfg.bounds_min_enu_m), np.asarray(cfg.bounds_max_enu_m)
-        lo[:, 0:3] = bmin - p0
-        hi[:, 0:3] = bmax - p0
+        lo, hi = self._soft_lo.copy(), self._soft_hi.copy()   # world bounds; speed and tilt set
+        lo[:, 0:3] -= p0
+        hi[:, 0:3] -= p0
         floor = np.minimum(cfg.altitude_floor_m, ref.pos_enu_m[1:, 2] - 0.5)
         lo[:, 2] = np.maximum(lo[:, 2], floor - p0[2])
-        vb = cfg.bounds.max_vel_m_s
-        lo[:, 3:6], hi[:, 3:6] = -np.array([vb[0], vb[0], vb[1]]), np.array([vb[0], vb[0], vb[1]])
-        lo[:, 6:8], hi[:, 6:8] = -cfg.bounds.max_tilt_rad, cfg.bounds.max_tilt_rad
         self.qp.set_soft_bounds(lo, hi)
 
         ids, a, b = self._obstacle_rows(t, p0, tau, predictions)
@@ -260,12 +271,13 @@ class SmpcController:
         if self.cfg.linearization == "current" or plan is None or t - self.mem.plan_t > 1.0:
             return np.tile(p0[:2], (N, 1))
         # previous plan, shifted by the time since it was made
-        shift = (t - plan.t) / plan.dt_s
-        idx = np.clip(self._stage_idx[1:] + shift, 0.0, float(N))
-        i0 = np.minimum(idx.astype(np.int64), N - 1)
-        frac = (idx - i0)[:, None]
-        xy = plan.positions_enu_m[:, 0:2]
-        return xy[i0] + frac * (xy[i0 + 1] - xy[i0])
+        shift = max((t - plan.t) / plan.dt_s, 0.0)
+        whole = int(shift)
+        frac = shift - whole
+        i0 = np.minimum(self._stages_ahead + whole, N)                  # stages 1..N, shifted
+        i1 = np.minimum(i0 + 1, N)
+        xy = plan.positions_enu_m
+        return (1.0 - frac) * xy[i0, 0:2] + frac * xy[i1, 0:2]
 
     def _obstacle_rows(self, t: float, p0: F64, tau: float,
                        predictions: Sequence[ObstaclePrediction]) -> tuple[tuple[str, ...], F64, F64]:
@@ -289,8 +301,9 @@ class SmpcController:
         if cfg.covariance_source == "fixed":
             sig[:] = np.asarray(cfg.fixed_covariance_m2)
         rad = np.array([pr.radius_m for pr in predictions])
-        d = lin[None] - mu
-        clearance = np.sqrt(np.min(np.einsum("kni,kni->kn", d, d), axis=1)) - rad
+        d = lin - mu
+        d *= d
+        clearance = np.sqrt((d[..., 0] + d[..., 1]).min(axis=1)) - rad
         sel = np.argsort(clearance)[:M]
         direction = self.mission.direction_xy(tau)
         mu_s, sig_s, rad_s = mu[sel], sig[sel], rad[sel]                      # (K, N, 2), (K, N, 2, 2), (K,)
@@ -344,11 +357,10 @@ class SmpcController:
         slack_o = qp.obstacle_slacks(sol.x)[:n]
         rows_active = 0
         if n:
-            resid = np.einsum("mki,ki->mk", a, zs[1:, 0:2]) - b
-            rows_active = int(np.sum(resid < 1e-3))
+            resid = a[..., 0] * zs[1:, 0] + a[..., 1] * zs[1:, 1] - b
+            rows_active = int(np.count_nonzero(resid < 1e-3))
             # held off the reference by an obstacle in the near future: freeze integrators
-            near = max(1, int(round(1.0 / cfg.mpc_dt_s)))
-            mem.held = bool(np.any(resid[:, :near] < 0.05))
+            mem.held = bool((resid[:, :self._near_stages] < 0.05).any())
         else:
             mem.held = False
         soft = qp.soft_slacks(sol.x)

@@ -15,7 +15,8 @@ The solver sits behind `QpBackend` (OSQP by default; Clarabel for tests and benc
 
 from __future__ import annotations
 
-from collections.abc import Hashable, Sequence
+import math
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -37,7 +38,13 @@ class QpSolution:
     status: str
     iterations: int
     solve_time_s: float
-    objective: float
+    objective_value: float | Callable[[], float]  # a callable is evaluated when read
+
+    @property
+    def objective(self) -> float:
+        """1/2 x'Px + q'x of the sparse form (nan when not solved)."""
+        v = self.objective_value
+        return float(v()) if callable(v) else float(v)
 
 
 class QpBackend(Protocol):
@@ -214,7 +221,7 @@ class DaqpBackend:
             slot.model.update(f=f, A=slot.a, bupper=slot.bu, blower=slot.bl, sense=slot.sense)
         slot.h_version = self._h_version
         x, _fval, flag, info = slot.model.solve()
-        ok = flag in (1, 2) and x is not None and bool(np.all(np.isfinite(x)))
+        ok = flag in (1, 2) and x is not None and math.isfinite(float(np.dot(x, x)))  # NaN and inf spread
         return (np.array(x) if ok else None, ok, DAQP_STATUS.get(int(flag), f"daqp {flag}"),
                 int(info.get("iterations", 0)), float(info.get("solve_time", 0.0)))
 
@@ -339,6 +346,8 @@ class SmpcQp:
         self.nvar = self.oe + self.N_SOFT
         self._psi = np.nan
         self._w_prev: F64 | None = None
+        self._stale: set[str] = set()  # sparse-form values set but not yet written
+        self.last_solution: QpSolution | None = None
         self._obs_keys: tuple[Hashable, ...] = ()
         self._active_prev_obs: dict[Hashable, NDArray[np.bool_]] = {}
         self._active_prev_soft = np.zeros(2 * n_stages * 8, dtype=bool)
@@ -422,10 +431,10 @@ class SmpcQp:
         ns = M + self.N_SOFT
         tp.add(self.os + np.arange(ns), self.os + np.arange(ns), 2.0 * self.w.slack_quadratic)
         pr, pc, pv = tp.arrays()
-        self.P, self._p_pos = _csc_with_slots(pr, pc, pv, (self.nvar, self.nvar))
-        self.qvec = np.zeros(self.nvar)
-        self.qvec[self.os:self.os + M] = self.w.rho_obstacle
-        self.qvec[self.oe:] = self.w.rho_soft
+        self._P, self._p_pos = _csc_with_slots(pr, pc, pv, (self.nvar, self.nvar))
+        self._qvec = np.zeros(self.nvar)
+        self._qvec[self.os:self.os + M] = self.w.rho_obstacle
+        self._qvec[self.oe:] = self.w.rho_soft
         self._qd, self._rd = qd, rd
 
         # constraints
@@ -450,9 +459,9 @@ class SmpcQp:
         row += N * nu
         # move blocking: u_k = u_{k-1} inside a block
         self.r_blk = row
-        for k in np.flatnonzero(np.diff(self.block_of_stage) == 0) + 1:
-            ta.add(row + np.arange(nu), self.ui(int(k), np.arange(nu)), 1.0)
-            ta.add(row + np.arange(nu), self.ui(int(k) - 1, np.arange(nu)), -1.0)
+        for k in (np.flatnonzero(np.diff(self.block_of_stage) == 0) + 1).tolist():
+            ta.add(row + np.arange(nu), self.ui(k, np.arange(nu)), 1.0)
+            ta.add(row + np.arange(nu), self.ui(k - 1, np.arange(nu)), -1.0)
             row += nu
         self.r_blk_end = row
         # obstacles: a_x x_k + a_y y_k + sigma_jk >= b   (k = 1..N)
@@ -488,17 +497,17 @@ class SmpcQp:
         row += self.N_SOFT
         self.nrow = row
         ar, ac, av = ta.arrays()
-        self.A, self._a_pos = _csc_with_slots(ar, ac, av, (row, self.nvar))
-        self.l = np.full(row, -INF)
-        self.u = np.full(row, INF)
-        self.l[self.r_sig:self.r_soft] = 0.0
-        self.l[self.r_eps:] = 0.0
-        self.l[self.r_blk:self.r_blk_end] = 0.0
-        self.u[self.r_blk:self.r_blk_end] = 0.0
+        self._A, self._a_pos = _csc_with_slots(ar, ac, av, (row, self.nvar))
+        self._l = np.full(row, -INF)
+        self._u = np.full(row, INF)
+        self._l[self.r_sig:self.r_soft] = 0.0
+        self._l[self.r_eps:] = 0.0
+        self._l[self.r_blk:self.r_blk_end] = 0.0
+        self._u[self.r_blk:self.r_blk_end] = 0.0
         # hard input bounds
         lo_u, hi_u = self.input_bounds()
-        self.l[self.r_u:self.r_u + N * nu] = np.tile(lo_u, N)
-        self.u[self.r_u:self.r_u + N * nu] = np.tile(hi_u, N)
+        self._l[self.r_u:self.r_u + N * nu] = np.tile(lo_u, N)
+        self._u[self.r_u:self.r_u + N * nu] = np.tile(hi_u, N)
         self._obs = (np.zeros((M, N, 2)), np.zeros((M, N)), np.zeros(M, dtype=bool))
         self._z0 = np.zeros(nz)
         self._c = np.zeros((N, nz))
@@ -506,7 +515,8 @@ class SmpcQp:
         self._zr, self._ur = np.zeros((N + 1, nz)), np.zeros((N, nu))
         self._soft = (np.full((N, 8), -INF), np.full((N, 8), INF))
         self.set_yaw(0.0)
-        self.backend.setup(self.P, self.qvec, self.A, self.l, self.u)
+        self._sync_sparse()
+        self.backend.setup(self._P, self._qvec, self._A, self._l, self._u)
         self._dirty_a = self._dirty_p = False
 
     def input_bounds(self) -> tuple[F64, F64]:
@@ -529,11 +539,12 @@ class SmpcQp:
         azv = -az[self._az_pat]
         bzv = -bz[self._bz_pat]
         for s in self._az_slots:
-            self.A.data[self._a_pos[s]] = azv
+            self._A.data[self._a_pos[s]] = azv
         for s in self._bz_slots:
-            self.A.data[self._a_pos[s]] = bzv
+            self._A.data[self._a_pos[s]] = bzv
         pt = self.terminal_cost(psi)
-        self.P.data[self._p_pos[self._p_term_slots]] = 2.0 * pt[self._p_term_iu]
+        self._P.data[self._p_pos[self._p_term_slots]] = 2.0 * pt[self._p_term_iu]
+        self._stale.add("reference")  # its terminal part uses the Riccati matrix
         self.p_terminal = pt
         self._dirty_a = self._dirty_p = True
         if getattr(self.backend, "dense", False):
@@ -544,33 +555,22 @@ class SmpcQp:
         the obstacle in each slot (slots are re-sorted each step) for the solver's warm start."""
         self._obs = (a, b, active)
         self._obs_keys = tuple(keys)
-        self.A.data[self._a_pos[self._obs_x]] = np.where(active[:, None], a[..., 0], 0.0)
-        self.A.data[self._a_pos[self._obs_y]] = np.where(active[:, None], a[..., 1], 0.0)
-        lo = np.where(active[:, None], b, -INF)
-        self.l[self.r_obs:self.r_obs + self.M * self.N] = lo.ravel()
-        self._dirty_a = True
+        self._stale.add("obstacles")
 
     def set_initial(self, z0: F64) -> None:
-        self._z0 = np.asarray(z0, float).copy()
-        self.l[:self.nz] = z0
-        self.u[:self.nz] = z0
+        self._z0 = np.array(z0, dtype=float)
+        self._stale.add("initial")
 
     def set_affine(self, c: F64) -> None:
         """c: (N, nz), the known terms of the dynamics (the reference in the integrator)."""
-        r = slice(self.r_dyn, self.r_dyn + self.N * self.nz)
-        self._c = np.asarray(c, float).copy()
-        self._c_int_only = not np.any(self._c[:, :self.nx])
-        self.l[r] = c.ravel()
-        self.u[r] = c.ravel()
+        self._c = np.array(c, dtype=float)
+        self._c_int_only = not self._c[:, :self.nx].any()
+        self._stale.add("affine")
 
     def set_reference(self, z_ref: F64, u_ref: F64) -> None:
         """z_ref: (N+1, nz), u_ref: (N, nu) in the QP frame."""
-        nz, nu, N = self.nz, self.nu, self.N
-        q = self.qvec
-        q[:N * nz] = (-2.0 * self._qd * z_ref[:N]).ravel()
-        q[N * nz:(N + 1) * nz] = -2.0 * self.p_terminal @ z_ref[N]
-        q[self.ou:self.ou + N * nu] = (-2.0 * self._rd * u_ref).ravel()
         self._zr, self._ur = z_ref, u_ref
+        self._stale.add("reference")
 
     def constant_cost(self) -> float:
         zr, ur, N = self._zr, self._ur, self.N
@@ -579,16 +579,70 @@ class SmpcQp:
 
     def set_soft_bounds(self, lo: F64, hi: F64) -> None:
         """lo, hi: (N, 8) bounds on [p(3), v(3), att(2)] per stage k = 1..N (QP frame)."""
-        self._soft = (np.asarray(lo, float).copy(), np.asarray(hi, float).copy())
-        if not hasattr(self, "_soft_lo_idx"):
-            lo_i: list[int] = []
-            hi_i: list[int] = []
-            for row, n in self._soft_rows:
-                lo_i.extend(range(row, row + n))
-                hi_i.extend(range(row + n, row + 2 * n))
-            self._soft_lo_idx, self._soft_hi_idx = np.array(lo_i), np.array(hi_i)
-        self.l[self._soft_lo_idx] = np.asarray(lo).ravel()
-        self.u[self._soft_hi_idx] = np.asarray(hi).ravel()
+        self._soft = (np.asarray(lo, dtype=float), np.asarray(hi, dtype=float))
+        self._stale.add("soft")
+
+    # --- the sparse form's vectors, written when someone reads or solves them ----------
+    # (the condensed path never reads them: writing them every step would cost it a tenth)
+    @property
+    def A(self) -> sp.csc_matrix:
+        self._sync_sparse()
+        return self._A
+
+    @property
+    def P(self) -> sp.csc_matrix:
+        self._sync_sparse()
+        return self._P
+
+    @property
+    def l(self) -> F64:  # noqa: E743 (OSQP's name)
+        self._sync_sparse()
+        return self._l
+
+    @property
+    def u(self) -> F64:
+        self._sync_sparse()
+        return self._u
+
+    @property
+    def qvec(self) -> F64:
+        self._sync_sparse()
+        return self._qvec
+
+    def _sync_sparse(self) -> None:
+        stale = self._stale
+        if not stale:
+            return
+        N, nz, nu, M = self.N, self.nz, self.nu, self.M
+        A, l, u = self._A, self._l, self._u
+        if "obstacles" in stale:
+            a, b, active = self._obs
+            A.data[self._a_pos[self._obs_x]] = np.where(active[:, None], a[..., 0], 0.0)
+            A.data[self._a_pos[self._obs_y]] = np.where(active[:, None], a[..., 1], 0.0)
+            l[self.r_obs:self.r_obs + M * N] = np.where(active[:, None], b, -INF).ravel()
+            self._dirty_a = True
+        if "initial" in stale:
+            l[:nz] = u[:nz] = self._z0
+        if "affine" in stale:
+            r = slice(self.r_dyn, self.r_dyn + N * nz)
+            l[r] = u[r] = self._c.ravel()
+        if "reference" in stale:
+            q, z_ref, u_ref = self._qvec, self._zr, self._ur
+            q[:N * nz] = (-2.0 * self._qd * z_ref[:N]).ravel()
+            q[N * nz:(N + 1) * nz] = -2.0 * self.p_terminal @ z_ref[N]
+            q[self.ou:self.ou + N * nu] = (-2.0 * self._rd * u_ref).ravel()
+        if "soft" in stale:
+            if not hasattr(self, "_soft_lo_idx"):
+                lo_i: list[int] = []
+                hi_i: list[int] = []
+                for row, n in self._soft_rows:
+                    lo_i.extend(range(row, row + n))
+                    hi_i.extend(range(row + n, row + 2 * n))
+                self._soft_lo_idx, self._soft_hi_idx = np.array(lo_i), np.array(hi_i)
+            lo, hi = self._soft
+            l[self._soft_lo_idx] = lo.ravel()
+            u[self._soft_hi_idx] = hi.ravel()
+        stale.clear()
 
     # --- condensed form (dense backends) ------------------------------------------------
     def _condense_matrices(self, az: F64, bz: F64) -> None:
@@ -639,10 +693,12 @@ class SmpcQp:
         self._w_soft_all = np.ascontiguousarray(w_soft.reshape(2 * N * 8, nU + ns))
         self._g_px = np.ascontiguousarray(g8[:, 0])                       # (N, nU)
         self._g_py = np.ascontiguousarray(g8[:, 1])
-        self._f_buf = np.zeros(nU + ns)
-        self._f_buf[nU:] = np.concatenate([np.full(M, self.w.rho_obstacle), np.full(self.N_SOFT, self.w.rho_soft)])
-        self._row_layout_cache: dict[int, tuple[F64, NDArray[np.int32]]] = {}
-        self._soft_cat = cat
+        self._f_slack = np.zeros(nU + ns)
+        self._f_slack[nU:] = np.concatenate([np.full(M, self.w.rho_obstacle), np.full(self.N_SOFT, self.w.rho_soft)])
+        self._row_layout_cache: dict[int, tuple[F64, NDArray[np.int32], F64, F64]] = {}
+        self._rows_cache: dict[int, F64] = {}  # per yaw: its soft rows are in it
+        self._g_px = self._g_px.reshape(1, N, nU)
+        self._g_py = self._g_py.reshape(1, N, nU)
         self._soft_margin = np.tile(np.repeat(self.ROW_MARGIN_SOFT, [3, 3, 2]), N)
         lo_u, hi_u = self.input_bounds()
         self._dense_bl = np.concatenate([np.tile(lo_u, self.n_moves), np.zeros(ns)])
@@ -654,16 +710,27 @@ class SmpcQp:
         zn = z[self.N * self.nz:]
         return float(self._qbar @ (z * z) + zn @ self.p_terminal @ zn)
 
-    def _row_layout(self, m: int) -> tuple[F64, NDArray[np.int32]]:
+    def _rows_buf(self, m: int) -> F64:
+        """Candidate-row matrix for m obstacles: obstacle rows (filled per step) on top of the
+        soft rows of the current yaw."""
+        buf = self._rows_cache.get(m)
+        if buf is None:
+            soft = self._w_soft_all
+            buf = self._rows_cache[m] = np.concatenate([np.zeros((m * self.N, soft.shape[1])), soft])
+        return buf
+
+    def _row_layout(self, m: int) -> tuple[F64, NDArray[np.int32], F64, F64]:
         """For m active obstacles, per candidate row (obstacle rows, soft lower, soft upper):
-        its margin for the first guess and its DAQP sense when warm-started."""
+        its margin for the first guess, its DAQP sense when warm-started, and buffers for its
+        lower and upper bounds with the absent sides already at DAQP's infinity."""
         hit = self._row_layout_cache.get(m)
         if hit is None:
-            n8 = self.N * 8
-            margin = np.concatenate([np.full(m * self.N, self.ROW_MARGIN_OBSTACLE_M), self._soft_margin,
-                                     self._soft_margin])
-            flag = np.concatenate([np.full(m * self.N + n8, DAQP_LOWER, np.int32), np.full(n8, DAQP_UPPER, np.int32)])
-            hit = self._row_layout_cache[m] = (margin, flag)
+            n8, n_o = self.N * 8, m * self.N
+            margin = np.concatenate([np.full(n_o, self.ROW_MARGIN_OBSTACLE_M), self._soft_margin, self._soft_margin])
+            flag = np.concatenate([np.full(n_o + n8, DAQP_LOWER, np.int32), np.full(n8, DAQP_UPPER, np.int32)])
+            lo = np.full(n_o + 2 * n8, -DENSE_INF)
+            hi = np.full(n_o + 2 * n8, DENSE_INF)
+            hit = self._row_layout_cache[m] = (margin, flag, lo, hi)
         return hit
 
     def _solve_dense(self) -> QpSolution:
@@ -685,7 +752,7 @@ class SmpcQp:
         else:
             zfree = self._phi @ z0 + self._psim @ c.ravel()
         dz = zfree - zr
-        f = self._f_buf
+        f = self._f_slack.copy()
         f[:nU] = self._gq2 @ dz - self._tr2 @ ur
         zf8 = zfree.reshape(N + 1, nz)[1:, 0:8]                            # (N, 8)
         a_obs, b_obs, active = self._obs
@@ -694,18 +761,18 @@ class SmpcQp:
         ax, ay = a_obs[act, :, 0], a_obs[act, :, 1]                        # (m, N)
         lo_s, hi_s = self._soft
         # bounds of every candidate row in w (the free response moved to the right side)
-        lo_all = np.concatenate([(b_obs[act] - ax * zf8[:, 0] - ay * zf8[:, 1]).ravel(),
-                                 (lo_s - zf8).ravel(), np.full(N * 8, -DENSE_INF)])
-        hi_all = np.concatenate([np.full(m * N + N * 8, DENSE_INF), (hi_s - zf8).ravel()])
-        margin, flag = self._row_layout(m)
-        cat = self._soft_cat
-
-        def values(w: F64) -> F64:
-            s = self._g8 @ w[:nU]                                          # state offsets by v
-            e = w[nU + M:][cat]
-            s2 = s.reshape(N, 8)
-            v_obs = ax * s2[:, 0] + ay * s2[:, 1] + w[nU + act][:, None]
-            return np.concatenate([v_obs.ravel(), s + e, s - e])
+        margin, flag, lo_all, hi_all = self._row_layout(m)
+        n_obs_rows = m * N
+        np.subtract(b_obs[act] - ax * zf8[:, 0], ay * zf8[:, 1], out=lo_all[:n_obs_rows].reshape(m, N))
+        np.subtract(lo_s, zf8, out=lo_all[n_obs_rows:n_obs_rows + N * 8].reshape(N, 8))
+        np.subtract(hi_s, zf8, out=hi_all[n_obs_rows + N * 8:].reshape(N, 8))
+        # every candidate row over w: the obstacle rows of this step, the soft rows of this yaw
+        rows = self._rows_buf(m)
+        obs_rows = rows[:n_obs_rows].reshape(m, N, nw)
+        np.multiply(ax[:, :, None], self._g_px, out=obs_rows[:, :, :nU])
+        obs_rows[:, :, :nU] += ay[:, :, None] * self._g_py
+        obs_rows[:, :, nU:] = 0.0
+        obs_rows[np.arange(m), :, nU + act] = 1.0                         # the obstacle's slack
 
         prev = self._w_prev
         w_guess = np.zeros(nw)
@@ -718,7 +785,7 @@ class SmpcQp:
             guess[nU:][prev[nU:] <= 1e-9] = DAQP_LOWER
         else:  # slacks start at zero: the L1 cost would add them one DAQP iteration at a time
             guess[nU:] = DAQP_LOWER
-        v = values(w_guess)
+        v = rows @ w_guess
         keep = (v - lo_all < margin) | (hi_all - v < margin)
         # rows binding at the previous solution, one stage on
         was = np.zeros(len(v), dtype=bool)
@@ -729,20 +796,11 @@ class SmpcQp:
             if hit is not None:
                 was2[r, :-1] = hit[1:]
         was[m * N:] = self._active_prev_soft
-        n_obs_rows = m * N
-        g_px, g_py = self._g_px, self._g_py
         total_t, total_it = 0.0, 0
         warm = True
         for _round in range(8):
             idx = np.flatnonzero(keep)
-            io = idx[idx < n_obs_rows]
-            isoft = idx[len(io):] - n_obs_rows
-            r_obs, k_obs = np.divmod(io, N)
-            a_rows = np.empty((len(idx), nw))
-            a_rows[:len(io), :nU] = (ax.ravel()[io, None] * g_px[k_obs] + ay.ravel()[io, None] * g_py[k_obs])
-            a_rows[:len(io), nU:] = 0.0
-            a_rows[np.arange(len(io)), nU + act[r_obs]] = 1.0
-            a_rows[len(io):] = self._w_soft_all[isoft]
+            a_rows = rows[idx]
             sense = np.concatenate([guess, np.where(was[idx], flag[idx], 0)]) if warm else \
                 np.zeros(nw + len(idx), dtype=np.int32)
             w, ok, status, iters, tt = self.backend.solve_dense(  # type: ignore[attr-defined]
@@ -755,7 +813,7 @@ class SmpcQp:
                     warm = False
                     continue
                 return QpSolution(None, False, status, total_it, total_t, np.nan)
-            v = values(w)
+            v = rows @ w
             add = ((v < lo_all - 1e-7) | (v > hi_all + 1e-7)) & ~keep
             if not add.any():
                 break
@@ -775,18 +833,25 @@ class SmpcQp:
         x[:(N + 1) * nz] = zfree + self._gam @ w[:nU]
         x[self.ou:self.ou + N * nu] = self._t_blk @ w[:nU]
         x[self.os:] = w[nU:]
-        # the sparse form's objective, which leaves out the reference's constant cost
-        obj = float(0.5 * w @ (self._h_dense @ w) + f @ w + self._state_cost(dz) - self._state_cost(zr))
-        return QpSolution(x, True, status, total_it, total_t, obj)
+        # the sparse form's objective (it leaves out the reference's constant cost), when asked
+        h = self._h_dense
+
+        def objective() -> float:
+            return float(0.5 * w @ (h @ w) + f @ w + self._state_cost(dz) - self._state_cost(zr))
+
+        return QpSolution(x, True, status, total_it, total_t, objective)
 
     def solve(self, warm_x: F64 | None = None) -> QpSolution:
         if getattr(self.backend, "dense", False):
-            return self._solve_dense()
-        self.backend.update(self.qvec, self.l, self.u,
-                            self.A.data if self._dirty_a else None,
-                            self.P.data if self._dirty_p else None)
+            self.last_solution = self._solve_dense()
+            return self.last_solution
+        self._sync_sparse()
+        self.backend.update(self._qvec, self._l, self._u,
+                            self._A.data if self._dirty_a else None,
+                            self._P.data if self._dirty_p else None)
         self._dirty_a = self._dirty_p = False
-        return self.backend.solve(warm_x)
+        self.last_solution = self.backend.solve(warm_x)
+        return self.last_solution
 
     # --- reading a solution --------------------------------------------------------------
     def states(self, x: F64) -> F64:

@@ -7,7 +7,16 @@ import pytest
 from smpc_offboard.controller import ControllerConfig, SmpcController
 from smpc_offboard.missions import Mission
 from smpc_offboard.model import PredictionModel, QuadParams
-from smpc_offboard.qp import ClarabelBackend, DaqpBackend, OsqpBackend, QpBounds, QpSolution, QpWeights, SmpcQp
+from smpc_offboard.qp import (
+    ClarabelBackend,
+    DaqpBackend,
+    OsqpBackend,
+    QpBounds,
+    QpSolution,
+    QpWeights,
+    SmpcQp,
+    resolve_blocks,
+)
 from smpc_offboard.scenario import MissionSpec, load_scenario
 from smpc_offboard.types import ObstaclePrediction, VehicleState
 from tools.closed_loop_demo import config_for, run
@@ -212,8 +221,67 @@ def test_full_model_flies_the_short_scenario() -> None:
 def test_auto_solver_choice() -> None:
     from smpc_offboard.controller import resolve_solver
 
-    assert resolve_solver(ControllerConfig()) == "daqp"                        # attitude, N = 30: 90 inputs
-    assert resolve_solver(ControllerConfig(horizon=50)) == "osqp"              # 150 inputs
-    assert resolve_solver(ControllerConfig(model="full", horizon=30)) == "daqp"  # 120 inputs
-    assert resolve_solver(ControllerConfig(model="full", horizon=50)) == "osqp"
+    assert resolve_solver(ControllerConfig()) == "daqp"                        # 7 blocks x 3 = 21 inputs
+    assert resolve_solver(ControllerConfig(horizon=50)) == "daqp"              # still 7 blocks
+    free = ControllerConfig(input_blocks=())                                    # an input per stage
+    assert resolve_solver(free) == "daqp"                                       # attitude, N = 30: 90 inputs
+    assert resolve_solver(replace(free, horizon=50)) == "osqp"                  # 150 inputs
+    assert resolve_solver(replace(free, model="full")) == "daqp"                # 120 inputs
+    assert resolve_solver(replace(free, model="full", horizon=50)) == "osqp"
     assert resolve_solver(ControllerConfig(solver="osqp")) == "osqp"
+
+
+def test_move_blocks_fit_the_horizon() -> None:
+    blocks = ControllerConfig().input_blocks
+    assert resolve_blocks((), 4) == (1, 1, 1, 1)
+    assert resolve_blocks(blocks, 30) == (1, 1, 2, 3, 5, 8, 10)
+    assert resolve_blocks(blocks, 20) == (1, 1, 2, 3, 5, 8)          # cut where the horizon ends
+    assert resolve_blocks(blocks, 11) == (1, 1, 2, 3, 4)
+    assert resolve_blocks(blocks, 50) == (1, 1, 2, 3, 5, 8, 30)      # the last one stretched
+    with pytest.raises(ValueError, match=">= 1"):
+        resolve_blocks((2, 0), 5)
+
+
+@pytest.mark.parametrize("solver", ["osqp", "daqp"])
+def test_blocked_inputs_are_held_over_their_block(solver: str) -> None:
+    backend = (OsqpBackend(eps_abs=1e-7, eps_rel=1e-7, max_iter=100000, polish=True) if solver == "osqp"
+               else DaqpBackend(primal_tol=1e-9))
+    ctl, sol = _problem_step(backend)
+    assert sol.ok and sol.x is not None
+    u = ctl.qp.inputs(sol.x)
+    start = 0
+    for n in ctl.qp.blocks:
+        np.testing.assert_allclose(u[start:start + n], np.tile(u[start], (n, 1)), atol=1e-6)
+        start += n
+    assert start == 30 and len(ctl.qp.blocks) == 7
+    assert float(np.ptp(u[:, 0])) > 1e-3  # the inputs do change between blocks
+
+
+def test_condensed_solves_stay_exact_along_a_flight() -> None:
+    """Along a flight past ten obstacles, the condensed solve (rows judged on the predicted
+    states, the previous working set one stage on) gives the QP's exact solution: every 15th
+    step re-solved by Clarabel from the sparse form has the same objective, and every row of
+    the full QP holds at the DAQP solution."""
+    from tools.bench_solver import record
+
+    sc, cfg, seq = record("attitude", 30, 10, 300, seed=0)
+    ctl = SmpcController(replace(cfg, solver="daqp"), Mission(sc.mission, sc.vehicle.start_enu_m))
+    checked, checked_with_rows, rows_used = 0, 0, []
+    for i, (st, preds) in enumerate(seq):
+        assert ctl.step(st.t, st, preds).diagnostics.ok
+        rows_used.append(ctl.qp.dense_rows_used)
+        if i % 15:
+            continue
+        checked_with_rows += rows_used[-1] > 0
+        sol = ctl.qp.last_solution
+        assert sol is not None and sol.x is not None
+        ref = ClarabelBackend()
+        ref.setup(ctl.qp.P, ctl.qp.qvec, ctl.qp.A, ctl.qp.l, ctl.qp.u)
+        exact = ref.solve(None)
+        assert exact.ok
+        assert sol.objective == pytest.approx(exact.objective, rel=1e-5, abs=1e-4)
+        ax = ctl.qp.A @ sol.x
+        assert float(np.max(np.maximum(ctl.qp.l - ax, 0) + np.maximum(ax - ctl.qp.u, 0))) < 1e-5
+        checked += 1
+    assert checked == 20 and checked_with_rows >= 5  # obstacle and bound rows were in play...
+    assert max(rows_used) < 0.1 * ctl.qp.nrow         # ...a few of them, never all
