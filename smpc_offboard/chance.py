@@ -31,9 +31,14 @@ def tightening_factor(delta: float) -> float:
 def normals(lin_points: F64, means: F64) -> F64:
     """Unit normals a_k = (pbar_k - mu_k)/|.| for arrays (..., 2); a safe default when equal."""
     d = lin_points - means
-    n = np.hypot(d[..., 0], d[..., 1])
-    out = d / np.maximum(n, 1e-12)[..., None]
-    degenerate = n <= 1e-9
+    return unit_normals(d, np.hypot(d[..., 0], d[..., 1]))
+
+
+def unit_normals(offsets: F64, lengths: F64) -> F64:
+    """`normals` from offsets pbar - mu (..., 2) and their lengths (...), when the caller has
+    them already (the controller ranks obstacles by them)."""
+    out = offsets / np.maximum(lengths, 1e-12)[..., None]
+    degenerate = lengths <= 1e-9
     if degenerate.any():
         out[degenerate] = (0.0, 1.0)
     return out

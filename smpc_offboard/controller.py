@@ -301,9 +301,9 @@ class SmpcController:
         if cfg.covariance_source == "fixed":
             sig[:] = np.asarray(cfg.fixed_covariance_m2)
         rad = np.array([pr.radius_m for pr in predictions])
-        d = lin - mu
-        d *= d
-        clearance = np.sqrt((d[..., 0] + d[..., 1]).min(axis=1)) - rad
+        off = lin - mu                                                       # (K, N, 2)
+        dist = np.hypot(off[..., 0], off[..., 1])
+        clearance = dist.min(axis=1) - rad
         sel = np.argsort(clearance)[:M]
         direction = self.mission.direction_xy(tau)
         mu_s, sig_s, rad_s = mu[sel], sig[sel], rad[sel]                      # (K, N, 2), (K, N, 2, 2), (K,)
@@ -312,7 +312,7 @@ class SmpcController:
         sides = chance.choose_sides(p0[:2] - mu_s[:, 0], direction, prev_sides, cfg.side_hysteresis_m)
         # remember the sides of the obstacles considered now, forget the others
         self.mem.sides = dict(zip(ids, sides.tolist(), strict=True))
-        a = chance.normals(lin[None], mu_s)                                    # all obstacles at once
+        a = chance.unit_normals(off[sel], dist[sel])                           # all obstacles at once
         a = chance.steer_dead_ahead_many(a, lin, mu_s, direction, sides, self._min_angle_rad)
         b = chance.half_space_offsets(a, mu_s, sig_s, rad_s[:, None], cfg.r_safe_m, cfg.delta)
         k = len(ids)
@@ -365,8 +365,8 @@ class SmpcController:
             mem.held = False
         soft = qp.soft_slacks(sol.x)
         diag = Diagnostics(sol.status, True, sol.iterations, sol.solve_time_s, "none", 0, n,
-                           rows_active, float(np.max(slack_o, initial=0.0)),
-                           float(np.max(soft, initial=0.0)), tau, yaw, mem.integral.copy(), frozen,
+                           rows_active, max(float(slack_o.max()), 0.0) if n else 0.0,
+                           max(float(soft.max()), 0.0), tau, yaw, mem.integral.copy(), frozen,
                            r0.copy(), ids)
         return StepResult(sp, plan, diag)
 

@@ -109,20 +109,22 @@ class Mission:
     def sample(self, tau: F64) -> Reference:
         """Positions, velocities and accelerations at progress times tau (K,)."""
         tau = np.minimum(np.maximum(np.asarray(tau, dtype=float), 0.0), self.duration_s)
-        idx = np.minimum(np.maximum(np.searchsorted(self.times, tau, side="right") - 1, 0), len(self.times) - 2)
+        # times[0] = 0 <= tau: the segment index is never negative
+        idx = np.minimum(np.searchsorted(self.times, tau, side="right") - 1, len(self.times) - 2)
         frac = (tau - self.times[idx]) / self._seg_dt[idx]
         pos = self.points[idx] + frac[:, None] * self._seg_d[idx]
         vel = self._seg_vel[idx]
         vel[tau >= self.duration_s - 1e-9] = 0.0
-        acc = np.zeros_like(vel)
+        acc = np.empty_like(vel)
         if len(tau) > 1:
             dtau = tau[1:] - tau[:-1]
-            ok = dtau > 1e-9
-            acc[:-1] = (vel[1:] - vel[:-1]) / np.where(ok, dtau, 1.0)[:, None]
-            acc[:-1][~ok] = 0.0
+            inv = np.divide(1.0, dtau, out=np.zeros_like(dtau), where=dtau > 1e-9)  # held clock: 0
+            acc[:-1] = (vel[1:] - vel[:-1]) * inv[:, None]
             acc[-1] = acc[-2]
+        else:
+            acc[:] = 0.0
         # bounded: corners are not infinitely sharp for the vehicle
-        acc = np.minimum(np.maximum(acc, -3.0), 3.0)
+        np.minimum(np.maximum(acc, -3.0, out=acc), 3.0, out=acc)
         return Reference(pos, vel, acc)
 
     def project(self, pos_enu_m: ArrayLike, tau_hint: float, window_s: tuple[float, float] = (

@@ -691,14 +691,10 @@ class SmpcQp:
         w_soft[0, np.arange(N * 8), nU + M + cat] = 1.0
         w_soft[1, np.arange(N * 8), nU + M + cat] = -1.0
         self._w_soft_all = np.ascontiguousarray(w_soft.reshape(2 * N * 8, nU + ns))
-        self._g_px = np.ascontiguousarray(g8[:, 0])                       # (N, nU)
-        self._g_py = np.ascontiguousarray(g8[:, 1])
+        self._g_pxy = np.ascontiguousarray(np.concatenate([g8[:, 0], g8[:, 1]]))  # (2N, nU): x, then y
         self._f_slack = np.zeros(nU + ns)
         self._f_slack[nU:] = np.concatenate([np.full(M, self.w.rho_obstacle), np.full(self.N_SOFT, self.w.rho_soft)])
         self._row_layout_cache: dict[int, tuple[F64, NDArray[np.int32], F64, F64]] = {}
-        self._rows_cache: dict[int, F64] = {}  # per yaw: its soft rows are in it
-        self._g_px = self._g_px.reshape(1, N, nU)
-        self._g_py = self._g_py.reshape(1, N, nU)
         self._soft_margin = np.tile(np.repeat(self.ROW_MARGIN_SOFT, [3, 3, 2]), N)
         lo_u, hi_u = self.input_bounds()
         self._dense_bl = np.concatenate([np.tile(lo_u, self.n_moves), np.zeros(ns)])
@@ -709,15 +705,6 @@ class SmpcQp:
         """z' Qfull z of stacked states (stage weights, the Riccati matrix at the end)."""
         zn = z[self.N * self.nz:]
         return float(self._qbar @ (z * z) + zn @ self.p_terminal @ zn)
-
-    def _rows_buf(self, m: int) -> F64:
-        """Candidate-row matrix for m obstacles: obstacle rows (filled per step) on top of the
-        soft rows of the current yaw."""
-        buf = self._rows_cache.get(m)
-        if buf is None:
-            soft = self._w_soft_all
-            buf = self._rows_cache[m] = np.concatenate([np.zeros((m * self.N, soft.shape[1])), soft])
-        return buf
 
     def _row_layout(self, m: int) -> tuple[F64, NDArray[np.int32], F64, F64]:
         """For m active obstacles, per candidate row (obstacle rows, soft lower, soft upper):
@@ -766,13 +753,14 @@ class SmpcQp:
         np.subtract(b_obs[act] - ax * zf8[:, 0], ay * zf8[:, 1], out=lo_all[:n_obs_rows].reshape(m, N))
         np.subtract(lo_s, zf8, out=lo_all[n_obs_rows:n_obs_rows + N * 8].reshape(N, 8))
         np.subtract(hi_s, zf8, out=hi_all[n_obs_rows + N * 8:].reshape(N, 8))
-        # every candidate row over w: the obstacle rows of this step, the soft rows of this yaw
-        rows = self._rows_buf(m)
-        obs_rows = rows[:n_obs_rows].reshape(m, N, nw)
-        np.multiply(ax[:, :, None], self._g_px, out=obs_rows[:, :, :nU])
-        obs_rows[:, :, :nU] += ay[:, :, None] * self._g_py
-        obs_rows[:, :, nU:] = 0.0
-        obs_rows[np.arange(m), :, nU + act] = 1.0                         # the obstacle's slack
+        soft_rows, g_pxy = self._w_soft_all, self._g_pxy
+
+        def values(w: F64) -> F64:
+            """Every candidate row at w: obstacle rows from the predicted positions (their
+            matrix is built for the kept rows only), soft rows from their fixed matrix."""
+            pxy = g_pxy @ w[:nU]                                          # (2N,): x then y
+            v_obs = ax * pxy[:N] + ay * pxy[N:] + w[nU + act][:, None]
+            return np.concatenate([v_obs.ravel(), soft_rows @ w])
 
         prev = self._w_prev
         w_guess = np.zeros(nw)
@@ -785,7 +773,7 @@ class SmpcQp:
             guess[nU:][prev[nU:] <= 1e-9] = DAQP_LOWER
         else:  # slacks start at zero: the L1 cost would add them one DAQP iteration at a time
             guess[nU:] = DAQP_LOWER
-        v = rows @ w_guess
+        v = values(w_guess)
         keep = (v - lo_all < margin) | (hi_all - v < margin)
         # rows binding at the previous solution, one stage on
         was = np.zeros(len(v), dtype=bool)
@@ -800,7 +788,14 @@ class SmpcQp:
         warm = True
         for _round in range(8):
             idx = np.flatnonzero(keep)
-            a_rows = rows[idx]
+            n_o = int(np.searchsorted(idx, n_obs_rows))
+            a_rows = np.empty((len(idx), nw))
+            a_rows[n_o:] = soft_rows[idx[n_o:] - n_obs_rows]
+            if n_o:
+                r_obs, k_obs = np.divmod(idx[:n_o], N)
+                a_rows[:n_o, :nU] = ax[r_obs, k_obs, None] * g_pxy[k_obs] + ay[r_obs, k_obs, None] * g_pxy[N + k_obs]
+                a_rows[:n_o, nU:] = 0.0
+                a_rows[np.arange(n_o), nU + act[r_obs]] = 1.0             # the obstacle's slack
             sense = np.concatenate([guess, np.where(was[idx], flag[idx], 0)]) if warm else \
                 np.zeros(nw + len(idx), dtype=np.int32)
             w, ok, status, iters, tt = self.backend.solve_dense(  # type: ignore[attr-defined]
@@ -813,7 +808,7 @@ class SmpcQp:
                     warm = False
                     continue
                 return QpSolution(None, False, status, total_it, total_t, np.nan)
-            v = rows @ w
+            v = values(w)
             add = ((v < lo_all - 1e-7) | (v > hi_all + 1e-7)) & ~keep
             if not add.any():
                 break
