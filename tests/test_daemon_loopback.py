@@ -63,11 +63,14 @@ def test_daemon_killed_mid_flight_mock_holds(tmp_path: Path) -> None:
         gap = float(re.search(r"\(([\d.]+) s without setpoints\)", line).group(1))  # type: ignore[union-attr]
         assert 1.0 <= gap <= 1.0 + 2 / 250
         f.mock.wait_for("OFFBOARD -> POSCTL", 2.0)  # type: ignore[union-attr]
-        time.sleep(3.0)
+        # Until the switch the vehicle flew the last setpoint for COM_OF_LOSS_T (as PX4
+        # does): killed while braking the climb, that is a second of low thrust and a drop
+        # of up to ~2.5 m that the hold then catches. It has settled 4-5 s after the switch.
+        time.sleep(5.0)
         tr = f.truth()
-    tail = tr["t_unix_s"] > tr["t_unix_s"][-1] - 2.0
+    tail = tr["t_unix_s"] > tr["t_unix_s"][-1] - 1.5
     assert np.all(tr["z_enu_m"][tail] > 2.0)  # holding, not falling
-    assert float(np.max(np.abs(tr["vz_enu_m_s"][tail]))) < 0.5
+    assert float(np.max(np.abs(tr["vz_enu_m_s"][tail]))) < 0.3
 
 
 def test_sensor_outage_vehicle_slows_and_stops(tmp_path: Path) -> None:

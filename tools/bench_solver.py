@@ -1,6 +1,7 @@
 """Benchmark of the whole SMPC control step (constraint build, update, solve) and peer solvers.
 
     python -m tools.bench_solver [--steps 200] [--json] [--quick] [--no-ipopt]
+    python -m tools.bench_solver --markdown docs/bench_solver.jsonl   # the docs' table
 
 For each model (attitude, full), horizon N in {20, 30, 50} and obstacle count in
 {0, 3, 10, 30}, a closed-loop-like sequence of states and obstacle predictions is recorded
@@ -8,7 +9,9 @@ from the in-process simulator (eq. 3 plant) and replayed through a fresh control
 solver: DAQP on the condensed QP (the default), OSQP on the sparse QP, and as peers on the
 very same QPs Clarabel (interior point) and CasADi + IPOPT (the paper's toolchain; its solver
 object built once, parameters updated each step). Times are the controller's whole step for
-the project's solvers and the solver call alone for the peers.
+the project's solvers and the solver call alone for the peers. Every configuration uses the
+default move blocking; the N = 30, 10-obstacle ones are also run with an input per stage
+(`input_blocks = []`), the full-resolution QP.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import numpy as np
 
 from smpc_offboard.controller import SmpcController, resolve_solver
 from smpc_offboard.missions import Mission
-from smpc_offboard.qp import ClarabelBackend
+from smpc_offboard.qp import ClarabelBackend, resolve_blocks
 from smpc_offboard.scenario import ObstacleSpec, load_scenario
 from smpc_offboard.types import ObstaclePrediction, VehicleState
 from tools.closed_loop_demo import config_for, run
@@ -69,7 +72,8 @@ def record(model: str, n: int, n_obs: int, steps: int, seed: int = 0) -> tuple[A
     return sc, cfg, seq
 
 
-def replay(sc: Any, cfg: Any, seq: list[Any], solver: str) -> tuple[np.ndarray, list[tuple[Any, ...]]]:
+def replay(sc: Any, cfg: Any, seq: list[Any], solver: str,
+           active: list[bool] | None = None) -> tuple[np.ndarray, list[tuple[Any, ...]]]:
     ctl = SmpcController(replace(cfg, solver=solver), Mission(sc.mission, sc.vehicle.start_enu_m))
     times, qps = [], []
     for st, preds in seq:
@@ -78,6 +82,8 @@ def replay(sc: Any, cfg: Any, seq: list[Any], solver: str) -> tuple[np.ndarray, 
         times.append(time.perf_counter() - t0)
         if not r.diagnostics.ok:
             times[-1] = np.nan
+        if active is not None:
+            active.append(r.diagnostics.obstacle_rows_active > 0)
         if solver == "osqp":  # keep the sparse QP for the peers (same matrices, same step)
             q = ctl.qp
             qps.append((q.P.copy(), q.qvec.copy(), q.A.copy(), q.l.copy(), q.u.copy()))
@@ -131,56 +137,108 @@ def stats(ms: np.ndarray) -> tuple[float, float]:
     return float(np.median(ok)), float(np.percentile(ok, 99))
 
 
+BLOCKS = {"default": None, "none": ()}  # None: the controller's default input_blocks
+
+
+def run_config(model: str, n: int, k: int, blocks: str, steps: int, ipopt: bool,
+               ipopt_steps: int) -> list[dict[str, Any]]:
+    sc, cfg, seq = record(model, n, k, steps)
+    if BLOCKS[blocks] is not None:
+        cfg = replace(cfg, input_blocks=BLOCKS[blocks])
+    is_default = (model, n, k, blocks) == (DEFAULT["model"], DEFAULT["N"], DEFAULT["obstacles"], "default")
+    auto = resolve_solver(cfg)
+    res: dict[str, tuple[float, float]] = {}
+    active: list[bool] = []
+    daqp_ms, _ = replay(sc, cfg, seq, "daqp", active)
+    osqp_ms, qps = replay(sc, cfg, seq, "osqp")
+    res["daqp"], res["osqp"] = stats(daqp_ms), stats(osqp_ms)
+    res["clarabel"] = stats(peer_clarabel(qps))
+    if ipopt:
+        res["ipopt"] = stats(peer_ipopt(qps[:ipopt_steps or len(qps)]))
+    base = res[auto][0]
+    rows = []
+    for solver, (med, p99) in res.items():
+        row: dict[str, Any] = {
+            "model": model, "N": n, "obstacles": k, "solver": solver, "median_ms": round(med, 4),
+            "p99_ms": round(p99, 4), "steps": len(seq), "input_blocks": list(resolve_blocks(cfg.input_blocks, n)),
+            "steps_with_active_obstacle_rows": round(float(np.mean(active)), 3),
+            "ratio_to_auto": round(med / base, 2),
+            "what": "whole step" if solver in ("daqp", "osqp") else "solver call"}
+        if solver == auto:
+            row["auto_choice"] = True  # what solver = "auto" uses for this configuration
+        if is_default and solver == auto:
+            row["default"] = True
+        rows.append(row)
+    return rows
+
+
+def markdown(rows: list[dict[str, Any]]) -> str:
+    """The docs' table from the JSON rows: one line per configuration, auto's figures bold."""
+    out = ["| model | N | obstacles | inputs | DAQP step p50 / p99 | OSQP step p50 / p99 | Clarabel solve p50 "
+           "| IPOPT solve p50 | IPOPT / auto | auto |", "|---|---|---|---|---|---|---|---|---|---|"]
+    groups: dict[tuple[Any, ...], dict[str, dict[str, Any]]] = {}
+    for r in rows:
+        key = (r["model"], r["N"], r["obstacles"], tuple(r.get("input_blocks", ())))
+        groups.setdefault(key, {})[r["solver"]] = r
+    for (model, n, k, blocks), g in groups.items():
+        auto = next(s for s, r in g.items() if r.get("auto_choice"))
+        nu = 3 if model == "attitude" else 4
+        inputs = f"{len(blocks)} x {nu}" if len(blocks) < n else f"{n} x {nu} (no blocking)"
+
+        def cell(s: str, g: dict[str, dict[str, Any]] = g, auto: str = auto) -> str:
+            if s not in g:
+                return "-"
+            txt = f"{g[s]['median_ms']:.2f} / {g[s]['p99_ms']:.2f}"
+            return f"**{txt}**" if s == auto else txt
+
+        ip = g.get("ipopt")
+        ip_med = f"{ip['median_ms']:.1f}" if ip else "-"
+        ratio = f"{ip['median_ms'] / g[auto]['median_ms']:.1f}" if ip else "-"
+        out.append(f"| {model} | {n} | {k} | {inputs} | {cell('daqp')} | {cell('osqp')} | "
+                   f"{g['clarabel']['median_ms']:.2f} | {ip_med} | {ratio} | {auto} |")
+    return "\n".join(out)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="tools.bench_solver", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--json", action="store_true", help="one JSON object per line")
-    ap.add_argument("--quick", action="store_true", help="only the default configuration")
+    ap.add_argument("--quick", action="store_true", help="only the default configuration (blocked and not)")
     ap.add_argument("--no-ipopt", action="store_true")
     ap.add_argument("--ipopt-steps", type=int, default=0, help="IPOPT on the first K QPs (default: all)")
+    ap.add_argument("--markdown", metavar="JSONL", help="print the table of a saved --json run and exit")
     a = ap.parse_args(argv)
-    configs = [(m, n, k) for m in ("attitude", "full") for n in (20, 30, 50) for k in (0, 3, 10, 30)]
+    if a.markdown:
+        with open(a.markdown) as fh:
+            print(markdown([json.loads(line) for line in fh if line.strip()]))
+        return 0
+    configs = [(m, n, k, "default") for m in ("attitude", "full") for n in (20, 30, 50) for k in (0, 3, 10, 30)]
+    configs += [(m, 30, 10, "none") for m in ("attitude", "full")]
     if a.quick:
-        configs = [(DEFAULT["model"], DEFAULT["N"], DEFAULT["obstacles"])]
+        configs = [(DEFAULT["model"], DEFAULT["N"], DEFAULT["obstacles"], b) for b in ("default", "none")]
     rows = []
-    for model, n, k in configs:
-        sc, cfg, seq = record(model, n, k, a.steps)
-        is_default = (model, n, k) == (DEFAULT["model"], DEFAULT["N"], DEFAULT["obstacles"])
-        auto = resolve_solver(cfg)
-        res: dict[str, tuple[float, float]] = {}
-        daqp_ms, _ = replay(sc, cfg, seq, "daqp")
-        osqp_ms, qps = replay(sc, cfg, seq, "osqp")
-        res["daqp"], res["osqp"] = stats(daqp_ms), stats(osqp_ms)
-        res["clarabel"] = stats(peer_clarabel(qps))
-        if not a.no_ipopt:
-            lim = a.ipopt_steps or len(qps)
-            res["ipopt"] = stats(peer_ipopt(qps[:lim]))
-        base = res["daqp"][0]
-        for solver, (med, p99) in res.items():
-            row = {"model": model, "N": n, "obstacles": k, "solver": solver, "median_ms": round(med, 4),
-                   "p99_ms": round(p99, 4), "steps": len(seq), "ratio_to_default": round(med / base, 2),
-                   "what": "whole step" if solver in ("daqp", "osqp") else "solver call"}
-            if solver == auto:
-                row["auto_choice"] = True  # what solver = "auto" uses for this configuration
-            if is_default and solver == auto:
-                row["default"] = True
-            rows.append(row)
-            if a.json:
+    for model, n, k, blocks in configs:
+        got = run_config(model, n, k, blocks, a.steps, not a.no_ipopt, a.ipopt_steps)
+        rows += got
+        if a.json:
+            for row in got:
                 print(json.dumps(row), flush=True)
-        if not a.json:
-            line = "  ".join(f"{s}: {m:7.3f}/{p:7.3f}" for s, (m, p) in res.items())
-            print(f"{model:8s} N={n:2d} obstacles={k:2d}  median/p99 ms  {line}", flush=True)
+        else:
+            line = "  ".join(f"{r['solver']}: {r['median_ms']:7.3f}/{r['p99_ms']:7.3f}" for r in got)
+            print(f"{model:8s} N={n:2d} obstacles={k:2d} blocks={blocks:7s}  median/p99 ms  {line}", flush=True)
     if not a.json:
         d = [r for r in rows if r.get("default")]
         if d:
             med = d[0]["median_ms"]
-            peers = {r["solver"]: r["median_ms"] for r in rows if (r["model"], r["N"], r["obstacles"]) ==
-                     (DEFAULT["model"], DEFAULT["N"], DEFAULT["obstacles"])}
-            print(f"\ndefault (attitude, N=30, 10 obstacles, DAQP): median {med:.3f} ms, p99 {d[0]['p99_ms']:.3f} ms")
-            for s, m in peers.items():
-                if s != "daqp":
-                    print(f"  {s}: median {m:.3f} ms = {m / med:.1f} x the default step")
+            key = (DEFAULT["model"], DEFAULT["N"], DEFAULT["obstacles"], d[0]["input_blocks"])
+            peers = {r["solver"]: r["median_ms"] for r in rows
+                     if (r["model"], r["N"], r["obstacles"], r["input_blocks"]) == key}
+            print(f"\ndefault (attitude, N=30, 10 obstacles, {len(d[0]['input_blocks'])} input blocks, DAQP): "
+                  f"median {med:.3f} ms, p99 {d[0]['p99_ms']:.3f} ms")
+            for s_, m in peers.items():
+                if s_ != "daqp":
+                    print(f"  {s_}: median {m:.3f} ms = {m / med:.1f} x the default step")
     return 0
 
 
