@@ -71,7 +71,7 @@ class ControllerConfig:
     full_setpoint_lead_s: float = spec(0.2, ge=0.0, le=1.0,
                                        doc="full model: send the attitude planned this far ahead (the autopilot's lag)")
     solver: Literal["auto", "daqp", "osqp", "clarabel"] = spec(
-        "auto", doc="auto: daqp (condensed) up to N*nu = 120 inputs, osqp (sparse) beyond (see docs/benchmarks.md)")
+        "auto", doc="auto: daqp (condensed) up to 120 decision inputs (blocks x nu), osqp (sparse) beyond")
     solver_eps: float = spec(1e-3, gt=0.0, le=1e-1)
     max_failures: int = spec(5, ge=1, doc="consecutive failures before braking hover")
     weights: QpWeights = spec(QpWeights())

@@ -65,12 +65,14 @@ class Daemon:
         self.pub_q: queue.Queue[tuple[str, bytes] | None] = queue.Queue(maxsize=1000)
         self.flightlog: FlightLog | None = None
         self.stats: dict[str, Any] = {"ticks": 0, "overruns": 0, "fallbacks": 0, "stale_events": 0,
-                                      "sent": 0, "solve_ms": [], "tick_ms": [], "latency_ms": []}
+                                      "sent": 0, "solve_ms": [], "step_ms": [], "tick_ms": [],
+                                      "latency_ms": []}
         self._stale_since: float | None = None
         self._feed_silent = False
         self._stale_logged = False
         self._last_yaw = 0.0
         self._last_result: StepResult | None = None
+        self._last_step_ms = float("nan")
         self._threads: list[threading.Thread] = []
         self.exit_reason = ""
 
@@ -368,6 +370,7 @@ class Daemon:
             "ticks": s["ticks"], "tick_overruns": s["overruns"], "setpoints_sent": s["sent"],
             "fallbacks": s["fallbacks"], "stale_events": s["stale_events"],
             "solve_ms_p50": pct("solve_ms", 50), "solve_ms_p99": pct("solve_ms", 99),
+            "step_ms_p50": pct("step_ms", 50), "step_ms_p99": pct("step_ms", 99),
             "tick_ms_p50": pct("tick_ms", 50), "tick_ms_p99": pct("tick_ms", 99),
             "latency_ms_p50": pct("latency_ms", 50), "latency_ms_p99": pct("latency_ms", 99),
             "goal_reached": self.goal_wall is not None,
@@ -441,17 +444,20 @@ class Daemon:
                     self.tracker.expire(now_w)
                     preds = self.tracker.predict(now_w, stage_t)
             scale = self._speed_scale(t0)
+            t_step = time.perf_counter()
             result = self.controller.step(now_w, st, preds, speed_scale=scale)
+            self._last_step_ms = (time.perf_counter() - t_step) * 1e3  # the whole step; the core has no clock
             self._last_result = result
             d = result.diagnostics
             self.stats["solve_ms"].append(d.solve_time_s * 1e3)
+            self.stats["step_ms"].append(self._last_step_ms)
             self.stats["fallbacks"] += d.fallback != "none"
             if k % int(2 * cfg.loop.rate_hz) == 0 and phase != "shadow" or (phase == "shadow" and k % 250 == 0):
                 near = min((float(np.linalg.norm(st.pos_enu_m[:2] - p.means_enu_m[0]) - p.radius_m) for p in preds),
                            default=float("inf"))
-                log.info("status %s pos=(%.1f, %.1f, %.1f) speed=%.1f nearest_clearance=%.2f solve_ms=%.2f %s",
-                         phase, *st.pos_enu_m, float(np.linalg.norm(st.vel_enu_m_s)), near, d.solve_time_s * 1e3,
-                         d.status)
+                log.info("status %s pos=(%.1f, %.1f, %.1f) speed=%.1f nearest_clearance=%.2f step_ms=%.2f "
+                         "solve_ms=%.3f %s", phase, *st.pos_enu_m, float(np.linalg.norm(st.vel_enu_m_s)), near,
+                         self._last_step_ms, d.solve_time_s * 1e3, d.status)
             if (phase == "flying" and self.mission is not None and d.progress_s >= self.mission.duration_s - 1e-6
                     and self.mission.at_goal(st.pos_enu_m)):
                 self.goal_event.set()
@@ -522,6 +528,7 @@ class Daemon:
                                "thrust": r.setpoint.thrust_normalized}
             rec["plan"] = np.round(r.plan.positions_enu_m, 3)
             rec["diag"] = {"status": d.status, "ok": d.ok, "iter": d.iterations, "solve_ms": d.solve_time_s * 1e3,
+                           "step_ms": round(self._last_step_ms, 4),
                            "fallback": d.fallback, "rows": d.obstacle_rows_active, "slack": d.obstacle_slack_max,
                            "soft": d.soft_slack_max, "progress": d.progress_s, "ref": d.reference_enu_m,
                            "integral": d.integral}

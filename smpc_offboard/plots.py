@@ -90,11 +90,19 @@ def plot_log(log: Path, out: Path | None = None, scenario: str | None = None) ->
     plt.close(fig)
     # solve times
     solve = np.array([r["diag"]["solve_ms"] for r in recs if "diag" in r])
+    step = np.array([r["diag"].get("step_ms", np.nan) for r in recs if "diag" in r])
+    step = step[np.isfinite(step)]
     fig, ax = plt.subplots(figsize=(6, 4))
+    title = []
+    if len(step):  # logs from before step_ms have only the solver's figure
+        ax.hist(step, bins=50, alpha=0.7, label="controller step (constraints, update, solve)")
+        title.append(f"step p50 {np.median(step):.2f} / p99 {np.percentile(step, 99):.2f} ms")
     if len(solve):
-        ax.hist(solve, bins=50)
-        ax.set_title(f"QP solve time: p50 {np.median(solve):.2f} ms, p99 {np.percentile(solve, 99):.2f} ms")
-    ax.set_xlabel("solve time [ms]")
+        ax.hist(solve, bins=50, alpha=0.7, label="QP solve (the solver's own time)")
+        title.append(f"solve p50 {np.median(solve):.3f} / p99 {np.percentile(solve, 99):.3f} ms")
+        ax.legend(fontsize=8)
+    ax.set_title(", ".join(title), fontsize=9)
+    ax.set_xlabel("time per control step [ms]")
     files.append(out / "solve_time.png")
     fig.tight_layout()
     fig.savefig(files[-1], dpi=110)

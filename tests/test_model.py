@@ -1,13 +1,17 @@
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from smpc_offboard.model import (
     PredictionModel,
     QuadParams,
     dynamics_eq3,
     euler_zxy_from_matrix,
+    euler_zxy_from_quat,
     hover_point,
     linearize_eq3,
+    matrix_from_quat,
+    quat_zxy,
     rotation_zxy,
     zoh,
 )
@@ -43,6 +47,22 @@ def test_euler_zxy_round_trip_and_paper_thrust_direction() -> None:
         cf, sf, ct, st, cp, sp = np.cos(phi), np.sin(phi), np.cos(th), np.sin(th), np.cos(psi), np.sin(psi)
         np.testing.assert_allclose(rotation_zxy(phi, th, psi)[:, 2],
                                    [cp * st + ct * sf * sp, sp * st - ct * sf * cp, cf * ct], atol=1e-12)
+
+
+def test_scalar_quaternion_math_matches_scipy() -> None:
+    """The step's closed-form quaternion <-> Z-X-Y Euler conversions (math, for speed) are
+    scipy's intrinsic 'ZXY' rotation, both ways."""
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        phi, th, psi = rng.uniform(-1.4, 1.4), rng.uniform(-3.0, 3.0), rng.uniform(-3.1, 3.1)
+        q = quat_zxy(phi, th, psi)                                     # (w, x, y, z)
+        ref = Rotation.from_euler("ZXY", [psi, phi, th])
+        x, y, z, w = ref.as_quat()
+        assert abs(abs(float(q @ np.array([w, x, y, z]))) - 1.0) < 1e-12   # same rotation, either sign
+        assert q[0] >= 0.0
+        np.testing.assert_allclose(matrix_from_quat(q), ref.as_matrix(), atol=1e-12)
+        np.testing.assert_allclose(euler_zxy_from_quat(q), (phi, th, psi), atol=1e-9)
+        np.testing.assert_allclose(euler_zxy_from_quat(q), euler_zxy_from_matrix(matrix_from_quat(q)), atol=1e-9)
 
 
 def test_zoh_of_double_integrator() -> None:

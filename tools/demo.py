@@ -87,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     s = score(vt, ot, goal, sc.mission.goal_tolerance_m)
     result: dict[str, Any] = {
         "scenario": sc.name, "seed": a.seed, **s.as_dict(),
+        "step_ms_p50": summary_line.get("step_ms_p50"), "step_ms_p99": summary_line.get("step_ms_p99"),
         "solve_ms_p50": summary_line.get("solve_ms_p50"), "solve_ms_p99": summary_line.get("solve_ms_p99"),
         "tick_ms_p99": summary_line.get("tick_ms_p99"), "tick_overruns": summary_line.get("tick_overruns"),
         "offboard_losses": losses, "daemon_exit": codes.get("smpc-offboard"), "timed_out": timed_out,
