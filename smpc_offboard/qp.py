@@ -535,20 +535,37 @@ class SmpcQp:
         if abs(psi - self._psi) < 1e-9:
             return
         self._psi = psi
-        az, bz = self.augmented(psi)
+        # Yaw only turns the horizontal pairs (the cost weighs x and y alike): the model at psi
+        # is the model at 0 seen in a turned frame, so nothing is re-discretized or re-solved
+        if not hasattr(self, "_az0"):
+            self._az0, self._bz0 = self.augmented(0.0)
+            self._p0 = self.terminal_cost(0.0)
+        t = self.yaw_rotation(psi)
+        az, bz = t @ self._az0 @ t.T, t @ self._bz0
         azv = -az[self._az_pat]
         bzv = -bz[self._bz_pat]
         for s in self._az_slots:
             self._A.data[self._a_pos[s]] = azv
         for s in self._bz_slots:
             self._A.data[self._a_pos[s]] = bzv
-        pt = self.terminal_cost(psi)
+        pt = t @ self._p0 @ t.T
         self._P.data[self._p_pos[self._p_term_slots]] = 2.0 * pt[self._p_term_iu]
         self._stale.add("reference")  # its terminal part uses the Riccati matrix
         self.p_terminal = pt
         self._dirty_a = self._dirty_p = True
         if getattr(self.backend, "dense", False):
-            self._condense_matrices(az, bz)
+            if not hasattr(self, "_gam0"):
+                self._condense_base()
+            self._condense_turn(t)
+
+    def yaw_rotation(self, psi: float) -> F64:
+        """T(psi), (nz, nz): turns the horizontal pairs of position, velocity and integral by
+        psi. Az(psi) = T Az(0) T', Bz(psi) = T Bz(0), P(psi) = T P(0) T' (tested)."""
+        c, s = math.cos(psi), math.sin(psi)
+        t = np.eye(self.nz)
+        for i in (0, 3, self.nx):
+            t[i, i], t[i, i + 1], t[i + 1, i], t[i + 1, i + 1] = c, -s, s, c
+        return t
 
     def set_obstacles(self, a: F64, b: F64, active: NDArray[np.bool_], keys: Sequence[Hashable] = ()) -> None:
         """a: (M, N, 2) normals, b: (M, N) offsets in the QP frame, active: (M,); keys name
@@ -645,9 +662,11 @@ class SmpcQp:
         stale.clear()
 
     # --- condensed form (dense backends) ------------------------------------------------
-    def _condense_matrices(self, az: F64, bz: F64) -> None:
-        """Per yaw: Z = Phi z0 + Gamma U + Psi C for the stacked states Z = [z_0..z_N], the
-        condensed Hessian, the linear-cost map and the rows of every soft bound."""
+    def _condense_base(self) -> None:
+        """Once, at yaw 0: Z = Phi z0 + Gamma v + Psi C for the stacked states Z = [z_0..z_N]
+        (v: an input per block), the condensed Hessian (the same at every yaw) and its
+        factorization in the backend."""
+        az, bz = self._az0, self._bz0
         N, nz, nu, M = self.N, self.nz, self.nu, self.M
         nU, ns = self.n_moves * nu, M + self.N_SOFT   # decision inputs: one per block
         pw = np.empty((N + 1, nz, nz))
@@ -661,37 +680,28 @@ class SmpcQp:
         below = (lag >= 0)[:, :, None, None]
         gam = np.where(below, pb[np.clip(lag, 0, N - 1)], 0.0)             # (N+1, N, nz, nu)
         psi = np.where(below, pw[np.clip(lag, 0, N)], 0.0)                 # (N+1, N, nz, nz)
-        self._phi = pw.reshape((N + 1) * nz, nz)
         # U = T v: each block's input held over its stages
         t_blk = np.kron(np.eye(self.n_moves)[self.block_of_stage], np.eye(nu))  # (N nu, nU)
         self._t_blk = t_blk
         self._t_avg = np.linalg.solve(t_blk.T @ t_blk, t_blk.T)            # v of the nearest U
-        self._gam = np.ascontiguousarray(gam.transpose(0, 2, 1, 3).reshape((N + 1) * nz, N * nu) @ t_blk)
-        self._psim = np.ascontiguousarray(psi.transpose(0, 2, 1, 3).reshape((N + 1) * nz, N * nz))
-        # the controller's known terms enter the integrators only: a quarter of Psi, which
-        # keeps the per-step working set in cache
-        self._psim_int = np.ascontiguousarray(self._psim.reshape(-1, N, nz)[:, :, self.nx:].reshape(-1, N * 3))
-        # the stacked state cost: stage weights for k < N, the Riccati matrix at k = N
+        self._phi0 = pw                                                    # (N+1, nz, nz)
+        self._gam0 = (gam.transpose(0, 2, 1, 3).reshape((N + 1) * nz, N * nu) @ t_blk).reshape(N + 1, nz, nU)
+        self._psim0 = psi.transpose(0, 2, 1, 3).reshape((N + 1) * nz, N, nz)
+        # integrator part, laid out for turning: (N+1, nz, N*3) from the left, (..., 3) from the right
+        self._psim0_int = np.ascontiguousarray(
+            psi[:, :, :, self.nx:].transpose(0, 2, 1, 3).reshape(N + 1, nz, N, 3)).reshape(N + 1, nz, N * 3)
         qbar = np.concatenate([np.tile(self._qd, N), np.zeros(nz)])
-        qfull = np.diag(qbar)
-        qfull[N * nz:, N * nz:] = self.p_terminal
         self._qbar, self._rbar = qbar, np.tile(self._rd, N)
-        self._gq2 = 2.0 * (self._gam.T @ qfull)                            # f_v = gq2 dz - 2 T' R ur
         self._tr2 = 2.0 * t_blk.T * self._rbar                              # (nU, N nu)
+        g0 = self._gam0.reshape((N + 1) * nz, nU)
         h = np.zeros((nU + ns, nU + ns))
-        h[:nU, :nU] = self._gam.T @ self._gq2.T + self._tr2 @ t_blk
+        h[:nU, :nU] = 2.0 * ((g0.T * qbar) @ g0 + self._gam0[N].T @ self._p0 @ self._gam0[N]) + self._tr2 @ t_blk
         h[nU:, nU:] = 2.0 * self.w.slack_quadratic * np.eye(ns)
         self._h_dense = 0.5 * (h + h.T)
-        g8 = self._gam.reshape(N + 1, nz, nU)[1:, 0:8]                     # stages 1..N, [p v att]
-        self._g8 = np.ascontiguousarray(g8.reshape(N * 8, nU))
-        # soft rows over w = [U, sigma, eps]: lower rows s + eps >= lo, upper rows s - eps <= hi
+        self._soft_slack_cols = np.zeros((2, N * 8, ns))                  # + eps in lower rows, - in upper
         cat = np.tile(np.array([0, 0, 0, 1, 1, 1, 2, 2]), N)
-        w_soft = np.zeros((2, N * 8, nU + ns))
-        w_soft[:, :, :nU] = self._g8
-        w_soft[0, np.arange(N * 8), nU + M + cat] = 1.0
-        w_soft[1, np.arange(N * 8), nU + M + cat] = -1.0
-        self._w_soft_all = np.ascontiguousarray(w_soft.reshape(2 * N * 8, nU + ns))
-        self._g_pxy = np.ascontiguousarray(np.concatenate([g8[:, 0], g8[:, 1]]))  # (2N, nU): x, then y
+        self._soft_slack_cols[0, np.arange(N * 8), M + cat] = 1.0
+        self._soft_slack_cols[1, np.arange(N * 8), M + cat] = -1.0
         self._f_slack = np.zeros(nU + ns)
         self._f_slack[nU:] = np.concatenate([np.full(M, self.w.rho_obstacle), np.full(self.N_SOFT, self.w.rho_soft)])
         self._row_layout_cache: dict[int, tuple[F64, NDArray[np.int32], F64, F64]] = {}
@@ -700,6 +710,41 @@ class SmpcQp:
         self._dense_bl = np.concatenate([np.tile(lo_u, self.n_moves), np.zeros(ns)])
         self._dense_bu = np.concatenate([np.tile(hi_u, self.n_moves), np.full(ns, DENSE_INF)])
         self.backend.set_hessian(self._h_dense)  # type: ignore[attr-defined]
+
+    def _condense_turn(self, t: F64) -> None:
+        """The condensed matrices at the yaw of T = yaw_rotation(psi): the base ones turned
+        (states by T, the known terms by T too); the Hessian does not change."""
+        N, nz, nx = self.N, self.nz, self.nx
+        nU = self.n_moves * self.nu
+        self._phi = np.ascontiguousarray((t @ self._phi0 @ t.T).reshape((N + 1) * nz, nz))
+        gam = t @ self._gam0                                                # (N+1, nz, nU)
+        self._gam = np.ascontiguousarray(gam.reshape((N + 1) * nz, nU))
+        self._t_now = t
+        self._psim_full: F64 | None = None  # the whole of Psi only when asked (known terms beyond the integrators)
+        # the controller's known terms enter the integrators only: a quarter of Psi, which
+        # keeps the per-step working set in cache
+        t_int = t[nx:, nx:]
+        self._psim_int = np.ascontiguousarray(
+            ((t @ self._psim0_int).reshape(N + 1, nz, N, 3) @ t_int.T).reshape((N + 1) * nz, N * 3))
+        # linear cost: f_v = gq2 dz - 2 T' R ur, with the stage weights and the Riccati matrix
+        gq = self._gam.T * self._qbar
+        gq[:, N * nz:] = gam[N].T @ self.p_terminal
+        self._gq2 = 2.0 * gq
+        g8 = gam[1:, 0:8]                                                  # stages 1..N, [p v att]
+        g8_flat = g8.reshape(N * 8, nU)
+        # soft rows over w = [v, sigma, eps]: lower rows s + eps >= lo, upper rows s - eps <= hi
+        self._w_soft_all = np.ascontiguousarray(np.concatenate(
+            [np.broadcast_to(g8_flat, (2, N * 8, nU)), self._soft_slack_cols], axis=2).reshape(2 * N * 8, -1))
+        self._g_pxy = np.ascontiguousarray(np.concatenate([g8[:, 0], g8[:, 1]]))  # (2N, nU): x, then y
+
+    def _psim_turned(self) -> F64:
+        """Psi at the current yaw, ((N+1) nz, N nz), built when first needed."""
+        full = self._psim_full
+        if full is None:
+            N, nz, t = self.N, self.nz, self._t_now
+            psim = (t @ self._psim0.reshape(N + 1, nz, N * nz)).reshape(N + 1, nz, N, nz) @ t.T
+            full = self._psim_full = np.ascontiguousarray(psim.reshape((N + 1) * nz, N * nz))
+        return full
 
     def _state_cost(self, z: F64) -> float:
         """z' Qfull z of stacked states (stage weights, the Riccati matrix at the end)."""
@@ -737,7 +782,7 @@ class SmpcQp:
         if self._c_int_only:                                               # states with U = 0
             zfree = self._phi @ z0 + self._psim_int @ c[:, nx:].ravel()
         else:
-            zfree = self._phi @ z0 + self._psim @ c.ravel()
+            zfree = self._phi @ z0 + self._psim_turned() @ c.ravel()
         dz = zfree - zr
         f = self._f_slack.copy()
         f[:nU] = self._gq2 @ dz - self._tr2 @ ur

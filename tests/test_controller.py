@@ -56,6 +56,77 @@ def test_unconstrained_mpc_is_lqr(kind: str, psi: float, solver: str) -> None:
     assert cost == pytest.approx(float(e0 @ qp.p_terminal @ e0), rel=1e-5)
 
 
+@pytest.mark.parametrize("kind", ["attitude", "full"])
+def test_yaw_turns_the_model_and_leaves_the_hessian(kind: str) -> None:
+    """The model at yaw psi is the yaw-0 model in a turned frame, so a yaw change rotates the
+    condensed matrices instead of re-discretizing (and the Hessian stays as it is)."""
+    qp = _free_qp(kind, DaqpBackend())
+    qp.set_yaw(0.0)
+    h0 = qp._h_dense.copy()
+    for psi in (0.4, -2.2, 3.0):
+        t = qp.yaw_rotation(psi)
+        az, bz = qp.augmented(psi)            # discretized at psi from scratch
+        az0, bz0 = qp.augmented(0.0)
+        np.testing.assert_allclose(az, t @ az0 @ t.T, atol=1e-12)
+        np.testing.assert_allclose(bz, t @ bz0, atol=1e-12)
+        qp.set_yaw(psi)
+        np.testing.assert_allclose(qp.p_terminal, qp.terminal_cost(psi), rtol=1e-7, atol=1e-7)
+        np.testing.assert_allclose(qp._h_dense, h0)
+        # the condensed prediction at psi equals the direct product of the matrices at psi
+        z0 = np.random.default_rng(1).normal(size=qp.nz)
+        np.testing.assert_allclose(qp._phi[qp.nz:2 * qp.nz] @ z0, az @ z0, atol=1e-12)
+
+
+def test_condensed_solves_stay_exact_through_a_turn() -> None:
+    """A waypoint mission that turns 90 deg (the yaw follows the path, the condensed matrices
+    are turned every tick of the turn) past an obstacle inside the corner: every 10th step's DAQP
+    solution has Clarabel's objective on the same sparse QP, and the turn really happened."""
+    mission = MissionSpec(kind="waypoints", waypoints_enu_m=((0.0, 0.0, 5.0), (12.0, 0.0, 5.0), (12.0, 12.0, 5.0)),
+                          speed_m_s=2.5)
+    sc = replace(SHORT, mission=mission)
+    ctl = SmpcController(replace(config_for(sc), solver="daqp"), Mission(mission, (0.0, 0.0, 0.0)))
+    corner = ObstaclePrediction("c", 1.0, np.tile([11.0, 1.2], (30, 1)), np.tile(0.2 * np.eye(2), (30, 1, 1)))
+    yaws, checked, active = [], 0, 0
+    pos, vel = np.array([0.0, 0.0, 5.0]), np.zeros(3)
+    for i in range(400):
+        t = 0.02 * i
+        st = VehicleState(t, pos, vel, [1, 0, 0, 0], armed=True)
+        r = ctl.step(t, st, [corner])
+        assert r.diagnostics.ok
+        yaws.append(r.diagnostics.yaw_enu_rad)
+        active += r.diagnostics.obstacle_rows_active > 0
+        # follow the plan (a perfect tracker of the MPC's own prediction)
+        pos, vel = r.plan.positions_enu_m[1] * 0.2 + pos * 0.8, r.plan.velocities_enu_m_s[1]
+        if i % 10 == 0:
+            sol = ctl.qp.last_solution
+            assert sol is not None and sol.x is not None
+            ref = ClarabelBackend()
+            ref.setup(ctl.qp.P, ctl.qp.qvec, ctl.qp.A, ctl.qp.l, ctl.qp.u)
+            exact = ref.solve(None)
+            assert exact.ok and sol.objective == pytest.approx(exact.objective, rel=1e-5, abs=1e-4)
+            checked += 1
+    assert checked == 40
+    assert max(yaws) - min(yaws) > 1.5 and active > 100  # it turned 90 deg with the obstacle in play
+
+
+def test_condensed_form_takes_any_known_terms() -> None:
+    """Known terms c in every state (not only the integrators, as the controller sets them):
+    the condensed solve at a turned yaw matches Clarabel on the sparse form."""
+    rng = np.random.default_rng(5)
+    c = rng.normal(0, 0.05, (20, 11))
+    z0 = rng.normal(0, 0.5, 11)
+    sols = []
+    for backend in (DaqpBackend(primal_tol=1e-9), ClarabelBackend()):
+        qp = _free_qp("attitude", backend)
+        qp.set_yaw(0.7)
+        qp.set_affine(c)
+        qp.set_initial(z0)
+        sols.append(qp.solve())
+    assert sols[0].ok and sols[1].ok
+    assert sols[0].objective == pytest.approx(sols[1].objective, rel=1e-6, abs=1e-6)
+    np.testing.assert_allclose(sols[0].x, sols[1].x, atol=1e-5)
+
+
 def _problem_step(backend: object, seed: int = 2) -> tuple[SmpcController, QpSolution]:
     sc = load_scenario(ROOT / "scenarios/env1.toml")
     cfg = config_for(sc)
