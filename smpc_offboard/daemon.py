@@ -404,6 +404,10 @@ class Daemon:
             wait = next_t - time.monotonic()
             if wait < 0:
                 self.stats["overruns"] += 1
+                n = self.stats["overruns"]
+                if n <= 10 or n % 100 == 0:  # say when and how long, without flooding the log
+                    log.warning("tick overrun #%d: %.1f ms (period %.1f ms, step %.2f ms) in phase %s",
+                                n, dt * 1e3, period * 1e3, self._last_step_ms, self.phase)
                 next_t = time.monotonic()  # re-phase; never send a burst to catch up
             else:
                 time.sleep(wait)
