@@ -7,10 +7,13 @@ Decision vector (sparse form, in a frame centred on the current position):
                horizon), exact L1 penalty plus a small quadratic term (keeps the
                condensed Hessian positive definite)
     eps_c      soft-bound slacks, one per category: position box/floor, velocity, attitude
-Constraints: z_0 = measured; z_{k+1} = Az z_k + Bz u_k + c_k; hard input bounds; obstacle
-half-spaces a^T p_k + sigma >= b; soft bounds lo - eps <= s_k <= hi + eps; slacks >= 0.
+Constraints: z_0 = measured; z_{k+1} = Az z_k + Bz u_k + c_k; hard input bounds; u_k = u_{k-1}
+inside a move block; obstacle half-spaces a^T p_k + sigma >= b; soft bounds
+lo - eps <= s_k <= hi + eps; slacks >= 0.
 
-The solver sits behind `QpBackend` (OSQP by default; Clarabel for tests and benchmarks).
+The solver sits behind `QpBackend`: DAQP on the condensed form (inputs of the blocks and the
+slacks only; the controller's default), OSQP on the sparse form, Clarabel for tests and
+benchmarks. Yaw changes turn the yaw-0 matrices (see `set_yaw`).
 """
 
 from __future__ import annotations
