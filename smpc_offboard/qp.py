@@ -826,11 +826,13 @@ class SmpcQp:
         # rows binding at the previous solution, one stage on
         was = np.zeros(len(v), dtype=bool)
         keys = self._obs_keys
-        was2 = was[:m * N].reshape(m, N)
-        for r, j in enumerate(act):
-            hit = self._active_prev_obs.get(keys[j]) if j < len(keys) else None
-            if hit is not None:
-                was2[r, :-1] = hit[1:]
+        if self._active_prev_obs:  # only obstacles that had a binding row are kept
+            was2 = was[:m * N].reshape(m, N)
+            slot_of = {keys[j]: r for r, j in enumerate(act.tolist()) if j < len(keys)}
+            for key, hit in self._active_prev_obs.items():
+                r = slot_of.get(key)
+                if r is not None:
+                    was2[r, :-1] = hit[1:]
         was[m * N:] = self._active_prev_soft
         total_t, total_it = 0.0, 0
         warm = True
@@ -867,7 +869,8 @@ class SmpcQp:
         self._w_prev = w
         tight = keep & ((v - lo_all < 1e-7) | (hi_all - v < 1e-7))
         tight_o = tight[:n_obs_rows].reshape(m, N)
-        self._active_prev_obs = {keys[j]: tight_o[r] for r, j in enumerate(act) if j < len(keys)}
+        self._active_prev_obs = {keys[act[r]]: tight_o[r] for r in np.flatnonzero(tight_o.any(axis=1)).tolist()
+                                 if act[r] < len(keys)}
         soft_next = np.zeros(2 * N * 8, dtype=bool)        # one stage on: stage k takes k+1's
         t_lo, t_hi = tight[n_obs_rows:n_obs_rows + N * 8], tight[n_obs_rows + N * 8:]
         soft_next[:N * 8 - 8], soft_next[N * 8:-8] = t_lo[8:], t_hi[8:]
