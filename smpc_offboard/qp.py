@@ -517,6 +517,13 @@ class SmpcQp:
         self._c_int_only = True
         self._zr, self._ur = np.zeros((N + 1, nz)), np.zeros((N, nu))
         self._soft = (np.full((N, 8), -INF), np.full((N, 8), INF))
+        self._soft_lo_idx = np.concatenate([np.arange(r, r + n) for r, n in self._soft_rows])
+        self._soft_hi_idx = np.concatenate([np.arange(r + n, r + 2 * n) for r, n in self._soft_rows])
+        # the model, its Riccati matrix and the condensed form at yaw 0; other yaws turn them
+        self._az0, self._bz0 = self.augmented(0.0)
+        self._p0 = self.terminal_cost(0.0)
+        if getattr(self.backend, "dense", False):
+            self._condense_base()
         self.set_yaw(0.0)
         self._sync_sparse()
         self.backend.setup(self._P, self._qvec, self._A, self._l, self._u)
@@ -540,9 +547,6 @@ class SmpcQp:
         self._psi = psi
         # Yaw only turns the horizontal pairs (the cost weighs x and y alike): the model at psi
         # is the model at 0 seen in a turned frame, so nothing is re-discretized or re-solved
-        if not hasattr(self, "_az0"):
-            self._az0, self._bz0 = self.augmented(0.0)
-            self._p0 = self.terminal_cost(0.0)
         t = self.yaw_rotation(psi)
         az, bz = t @ self._az0 @ t.T, t @ self._bz0
         azv = -az[self._az_pat]
@@ -557,8 +561,6 @@ class SmpcQp:
         self.p_terminal = pt
         self._dirty_a = self._dirty_p = True
         if getattr(self.backend, "dense", False):
-            if not hasattr(self, "_gam0"):
-                self._condense_base()
             self._condense_turn(t)
 
     def yaw_rotation(self, psi: float) -> F64:
@@ -652,13 +654,6 @@ class SmpcQp:
             q[N * nz:(N + 1) * nz] = -2.0 * self.p_terminal @ z_ref[N]
             q[self.ou:self.ou + N * nu] = (-2.0 * self._rd * u_ref).ravel()
         if "soft" in stale:
-            if not hasattr(self, "_soft_lo_idx"):
-                lo_i: list[int] = []
-                hi_i: list[int] = []
-                for row, n in self._soft_rows:
-                    lo_i.extend(range(row, row + n))
-                    hi_i.extend(range(row + n, row + 2 * n))
-                self._soft_lo_idx, self._soft_hi_idx = np.array(lo_i), np.array(hi_i)
             lo, hi = self._soft
             l[self._soft_lo_idx] = lo.ravel()
             u[self._soft_hi_idx] = hi.ravel()

@@ -35,6 +35,13 @@ PAPER = ObstacleSpec(id="o1", center_enu_m=(5.0, 25.0), radius_m=5.0, motion="ga
                      covariance_m2=((1.0, 0.0), (0.0, 1.0)), redraw_hz=20.0)
 
 
+
+def _assert_chi2_mean(values: list[float], dof: int) -> None:
+    """The mean of n chi-square(dof) samples lies in the two-sided 99 % interval of chi2(dof n) / n."""
+    n = len(values)
+    lo, hi = chi2.ppf([0.005, 0.995], dof * n) / n
+    assert lo <= np.mean(values) <= hi, np.mean(values)
+
 def test_spread_converges_to_the_truth_on_the_papers_model() -> None:
     """60 s of 20 Hz detections: within 15 % in >= 95 of 100 seeds, 5 % on average."""
     errs = []
@@ -66,12 +73,8 @@ def test_static_model_nis_and_nees_in_chi_square_bounds() -> None:
         t = tr.tracks["o1"]
         e = t.kf.x.ravel() - np.array(PAPER.center_enu_m)
         nees.append(float(e @ np.linalg.solve(t.kf.P, e)))
-    k = len(nis)
-    lo, hi = chi2.ppf([0.005, 0.995], 2 * k) / k
-    assert lo <= np.mean(nis) <= hi, np.mean(nis)
-    n = len(nees)
-    lo, hi = chi2.ppf([0.005, 0.995], 2 * n) / n
-    assert lo <= np.mean(nees) <= hi, np.mean(nees)
+    _assert_chi2_mean(nis, dof=2)
+    _assert_chi2_mean(nees, dof=2)
 
 
 CV = ObstacleSpec(id="c1", center_enu_m=(0.0, 0.0), radius_m=1.0, motion="constant_velocity",
@@ -90,12 +93,8 @@ def test_constant_velocity_nees_nis_and_growing_covariance() -> None:
         e = t.kf.x.ravel() - truth
         nees.append(float(e @ np.linalg.solve(t.kf.P, e)))
         nis.extend(last[50::25])
-    n = len(nees)
-    lo, hi = chi2.ppf([0.005, 0.995], 4 * n) / n
-    assert lo <= np.mean(nees) <= hi, np.mean(nees)
-    k = len(nis)
-    lo, hi = chi2.ppf([0.005, 0.995], 2 * k) / k
-    assert lo <= np.mean(nis) <= hi, np.mean(nis)
+    _assert_chi2_mean(nees, dof=4)
+    _assert_chi2_mean(nis, dof=2)
     p = tr.predict(T0 + 20.0, np.arange(1, 31) * 0.1)[0]
     tr_cov = np.trace(p.covs_enu_m2, axis1=1, axis2=2)
     assert np.all(np.diff(tr_cov) > 0) and tr_cov[-1] > 3 * tr_cov[0]
