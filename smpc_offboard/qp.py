@@ -158,8 +158,9 @@ DAQP_UPPER, DAQP_LOWER = 1, 3  # DAQP's sense flags of an active upper / lower b
 class DaqpBackend:
     """Dual active-set (DAQP) on the condensed QP: inputs and slacks only.
 
-    The Hessian changes only with the yaw, so DAQP's workspaces are kept and only the rows,
-    bounds and linear cost are updated: its Cholesky factor is computed once per yaw. A
+    The condensed Hessian is fixed (it does not even change with the yaw), so DAQP's
+    workspaces are kept and only the rows, bounds and linear cost are updated: its Cholesky
+    factor is computed once per workspace, and again only if set_hessian() is called. A
     workspace has a fixed row count, so there is one per power of two (8, 16, 32, ...) and a
     problem's rows are padded with free rows up to its size.
     """
