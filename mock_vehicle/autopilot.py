@@ -207,10 +207,15 @@ class Autopilot:
         return float(np.arctan2(r[1, 0], r[0, 0]))
 
     # --- inputs from the wire -----------------------------------------------------------
+    def offboard_stream_live(self) -> bool:
+        """A proof-of-life setpoint within COM_OF_LOSS_T: what PX4 main asks before arming in
+        OFFBOARD (a stream of 0.05 s is enough; measured on SITL, px4-offboard-facts.md)."""
+        return self.t - self._last_pol <= float(self.params["COM_OF_LOSS_T"])
+
     def offboard_signal_ok(self) -> bool:
-        """PX4's proof of life: a stream for about 1 s at > 2 Hz, none older than the timeout."""
-        return (self.t - self._last_pol <= float(self.params["COM_OF_LOSS_T"])
-                and self.t - self._stream_start >= 1.0)
+        """Older PX4's gate for the switch itself: a stream for about 1 s, none older than the
+        timeout (--legacy-offboard-reject)."""
+        return self.offboard_stream_live() and self.t - self._stream_start >= 1.0
 
     def on_attitude_target(self, q_ned_frd: F64 | None, thrust_normalized: float, type_mask: int,
                            rates_frd: F64 | None = None) -> bool:
@@ -271,9 +276,11 @@ class Autopilot:
             if mode.px4_name in self.refused_modes:
                 self._event(f"mode {mode.px4_name} refused (fault injection)")
                 return RESULT_DENIED
-            if mode is Mode.OFFBOARD and not self.offboard_signal_ok():
+            # PX4 main enters OFFBOARD with or without a stream and gates arming instead;
+            # older PX4 refused the switch itself without about 1 s of stream
+            if mode is Mode.OFFBOARD and self.legacy_offboard_reject and not self.offboard_signal_ok():
                 self._event("offboard refused: no setpoint stream (proof of life)")
-                return RESULT_TEMP_REJECTED if self.legacy_offboard_reject else RESULT_ACCEPTED
+                return RESULT_TEMP_REJECTED
             if mode is Mode.AUTO_TAKEOFF and not self.armed:
                 return RESULT_DENIED
             self.set_mode(mode, "commanded")
@@ -300,9 +307,10 @@ class Autopilot:
         if arm:
             if self.armed:
                 return RESULT_ACCEPTED
-            if self.mode is Mode.OFFBOARD and not self.offboard_signal_ok():
-                self._event("arming denied: offboard signal lost")
-                return RESULT_DENIED
+            live = self.offboard_signal_ok() if self.legacy_offboard_reject else self.offboard_stream_live()
+            if self.mode is Mode.OFFBOARD and not live:
+                self._event("arming refused: no offboard setpoint stream")
+                return RESULT_TEMP_REJECTED
             if not self.landed and not force:
                 return RESULT_DENIED
             self.armed = True
@@ -429,8 +437,9 @@ class Autopilot:
     def step(self, dt: float | None = None) -> None:
         dt = self.dt if dt is None else dt
         st = self.plant.state
-        # offboard loss failsafe, checked every autopilot period
-        if self.mode is Mode.OFFBOARD and self.t - self._last_pol > float(self.params["COM_OF_LOSS_T"]):
+        # offboard loss failsafe, checked every autopilot period; disarmed on the ground PX4
+        # stays in OFFBOARD without a stream (it gates arming instead)
+        if self.mode is Mode.OFFBOARD and self.armed and self.t - self._last_pol > float(self.params["COM_OF_LOSS_T"]):
             act = int(self.params["COM_OBL_RC_ACT"])
             self.counters.failsafes += 1
             self._event(f"failsafe: offboard lost ({self.t - self._last_pol:.3f} s without setpoints), "

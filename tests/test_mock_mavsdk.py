@@ -27,10 +27,10 @@ def test_mavsdk_connects_arms_and_starts_offboard() -> None:
         tel, act, off = telemetry.Telemetry(system), action.Action(system), offboard.Offboard(system)
         time.sleep(1.0)
         assert tel.flight_mode().name == "POSCTL" and not tel.armed()
+        # MAVSDK's documented flow: one setpoint, start() once, arm (PX4 main enters OFFBOARD at
+        # once and gates arming on the stream that start() runs)
         off.set_attitude(offboard.Attitude(0.0, 0.0, 90.0, 0.1))
-        off.start()          # MAVSDK now streams the setpoint; PX4 main ACKs without switching...
-        time.sleep(1.5)
-        off.start()          # ... and switches once the stream has run for a second
+        off.start()
         deadline = time.monotonic() + 3.0
         while tel.flight_mode().name != "OFFBOARD" and time.monotonic() < deadline:
             time.sleep(0.1)

@@ -157,10 +157,44 @@ def test_thrust_ignored_is_not_proof_of_life() -> None:
     for _ in range(500):
         ap.on_attitude_target(q, 0.0, 7 | 64)
         ap.step()
-    assert not ap.offboard_signal_ok()
-    assert ap.command(176, (1, 6, 0)) == 0 and ap.mode is Mode.POSCTL  # ACK 0, no switch (PX4 main)
+    assert not ap.offboard_stream_live()
+    assert ap.command(176, (1, 6, 0)) == 0 and ap.mode is Mode.OFFBOARD  # PX4 main: entered without a stream
+    assert ap.command(400, (1,)) == 1 and not ap.armed                     # ... but arming is refused
     legacy = Autopilot(SC, legacy_offboard_reject=True)
-    assert legacy.command(176, (1, 6, 0)) == 1
+    assert legacy.command(176, (1, 6, 0)) == 1 and legacy.mode is Mode.POSCTL
+
+
+def _stream(ap: Autopilot, seconds: float, thrust: float = 0.1) -> None:
+    q = fr.q_enu_flu_to_ned_frd(np.array([1.0, 0, 0, 0]))
+    for _ in range(int(round(seconds / ap.dt))):
+        ap.on_attitude_target(q, thrust, 7)
+        ap.step()
+
+
+def test_px4_main_offboard_gate() -> None:
+    """What PX4 main did on SITL (px4-offboard-facts.md): the switch is entered with no stream
+    at all, arming needs a live one (0.05 s is enough), and disarmed it stays in OFFBOARD."""
+    ap = Autopilot(SC)
+    assert ap.command(176, (1, 6, 0)) == 0 and ap.mode is Mode.OFFBOARD
+    for _ in range(int(3.0 / ap.dt)):          # disarmed, no stream: no failsafe
+        ap.step()
+    assert ap.mode is Mode.OFFBOARD and ap.counters.failsafes == 0
+    assert ap.command(400, (1,)) == 1 and not ap.armed
+    _stream(ap, 0.05)
+    assert ap.command(400, (1,)) == 0 and ap.armed
+    # armed, the stream stops: POSCTL (COM_OBL_RC_ACT 0) after COM_OF_LOSS_T
+    last = ap.t
+    while ap.mode is Mode.OFFBOARD and ap.t < last + 3.0:
+        ap.step()
+    assert ap.mode is Mode.POSCTL and 1.0 <= ap.t - last <= 1.0 + 2 * ap.dt
+
+
+def test_legacy_gate_needs_a_second_of_stream() -> None:
+    ap = Autopilot(SC, legacy_offboard_reject=True)
+    _stream(ap, 0.5)
+    assert ap.command(176, (1, 6, 0)) == 1 and ap.mode is Mode.POSCTL
+    _stream(ap, 0.6)
+    assert ap.command(176, (1, 6, 0)) == 0 and ap.mode is Mode.OFFBOARD
 
 
 def test_arming_rules() -> None:

@@ -68,15 +68,13 @@ def test_heartbeat_as_px4_quadrotor(mock: tuple[Child, Client, int]) -> None:
     assert 24 <= n <= 36
 
 
-def test_offboard_needs_a_stream(mock: tuple[Child, Client, int]) -> None:
+def test_offboard_gate_is_on_arming(mock: tuple[Child, Client, int]) -> None:
     _, client, _ = mock
     client.heartbeat()
-    assert client.command(176, 1, 6, 0) == 0       # PX4 main: ACK 0 ...
-    time.sleep(0.3)
-    assert client.mode()[0] == 3                    # ... and no switch
-    _stream(client, 1.3)
-    assert client.command(176, 1, 6, 0) == 0
+    assert client.command(176, 1, 6, 0) == 0       # PX4 main: ACK 0 and entered without a stream ...
     assert client.wait_mode(6, timeout=2.0)
+    assert client.command(400, 1) == 1              # ... arming without a live stream is refused
+    _stream(client, 0.1)
     # arm, climb, then the in-flight disarm is refused and a forced one accepted
     assert client.command(400, 1) == 0
     _stream(client, 2.0, thrust=0.7)
