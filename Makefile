@@ -12,7 +12,17 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q -e '.[test,bench]'
 	touch $(STAMP)
 
-.PHONY: install demo test bench long
+# a venv with `pip install .` alone (no extras, not editable): what a user gets
+BASE := .venv-base
+BASE_STAMP := $(BASE)/.installed
+$(BASE_STAMP): pyproject.toml $(shell find smpc_offboard mock_vehicle -name '*.py')
+	rm -rf $(BASE)
+	$(PY) -m venv $(BASE)
+	$(BASE)/bin/pip install -q --upgrade pip
+	$(BASE)/bin/pip install -q .
+	touch $(BASE_STAMP)
+
+.PHONY: install demo test bench long base-check
 install: $(STAMP)
 
 demo: $(STAMP)
@@ -22,6 +32,10 @@ test: $(STAMP)
 	$(BIN)/ruff check smpc_offboard mock_vehicle tools tests
 	$(BIN)/mypy smpc_offboard mock_vehicle
 	$(BIN)/python -m pytest -m "not long" $(ARGS)
+	$(MAKE) base-check
+
+base-check: $(BASE_STAMP)
+	$(BASE)/bin/python tools/base_check.py
 
 long: $(STAMP)
 	$(BIN)/python -m pytest -m long $(ARGS)

@@ -182,6 +182,8 @@ class Autopilot:
         self._takeoff_alt = 0.0
         self._home = st.pos_enu_m.copy()
         self.refused_modes: set[str] = set()  # fault injection (mock-vehicle --refuse-mode)
+        self._mixer_for: Airframe | None = None
+        self._e_inv: F64 = np.zeros((4, 4))
 
     # --- events -------------------------------------------------------------------------
     def _event(self, text: str) -> None:
@@ -350,9 +352,9 @@ class Autopilot:
             h = zb[:2] / max(np.linalg.norm(zb[:2]), 1e-9)
             zb = np.array([*(np.sin(np.deg2rad(35)) * h), np.cos(np.deg2rad(35))])
         xc = np.array([np.cos(yaw), np.sin(yaw), 0.0])
-        yb = np.cross(zb, xc)
+        yb = fr.cross3(zb, xc)
         yb /= np.linalg.norm(yb)
-        xb = np.cross(yb, zb)
+        xb = fr.cross3(yb, zb)
         q = fr.dcm_to_quat(np.column_stack([xb, yb, zb]))
         thrust = self.hover_thrust * float(f @ zb) / G
         return q, float(np.clip(thrust, 0.0, 1.0))
@@ -363,7 +365,7 @@ class Autopilot:
         r, rd = fr.quat_to_dcm(q), fr.quat_to_dcm(q_sp)
         ez, ezd = r[:, 2], rd[:, 2]
         # reduced attitude: shortest rotation taking the current thrust axis to the desired
-        axis = np.cross(ez, ezd)
+        axis = fr.cross3(ez, ezd)
         cosang = float(np.clip(ez @ ezd, -1, 1))
         qred_w = np.sqrt(max((1 + cosang) / 2, 0.0))
         if qred_w > 1e-6:
@@ -411,8 +413,9 @@ class Autopilot:
         layout_gain = np.sqrt(2.0) if af.layout == "x" else 1.0
         m_max = np.array([fmax * arm * layout_gain, fmax * arm * layout_gain,
                           4 * fmax * af.yaw_moment_coefficient_m])
-        e = af.effectiveness()
-        e_inv = np.linalg.pinv(e)
+        if self._mixer_for is not af:  # the airframe's fixed allocation, inverted once
+            self._mixer_for, self._e_inv = af, np.asarray(np.linalg.pinv(af.effectiveness()), dtype=np.float64)
+        e_inv = self._e_inv
         total = 4 * fmax * thrust
         f_rp = e_inv @ np.array([total, *(torque[:2] * m_max[:2]), 0.0])
         # desaturate roll/pitch by shifting the collective within limits

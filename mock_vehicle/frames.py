@@ -64,3 +64,11 @@ def euler_ned_frd(q_ned_frd: F64) -> tuple[float, float, float]:
     pitch = float(np.arcsin(np.clip(-r[2, 0], -1.0, 1.0)))
     yaw = float(np.arctan2(r[1, 0], r[0, 0]))
     return roll, pitch, yaw
+
+
+def cross3(a: F64, b: F64) -> F64:
+    """a x b for 3-vectors, written out: np.cross costs ten times more on one pair, and the
+    plant calls it four times a step."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])

@@ -15,10 +15,11 @@ from numpy.typing import NDArray
 
 from smpc_offboard.scenario import VehicleSpec
 
-from .frames import quat_to_dcm
+from .frames import cross3, quat_to_dcm
 
 F64 = NDArray[np.float64]
 G = 9.80665
+_GRAVITY_ENU = np.array([0.0, 0.0, G])
 
 
 @dataclass(frozen=True)
@@ -114,11 +115,11 @@ class Plant:
         v, q, w, f = x[3:6], x[6:10], x[10:13], x[13:17]
         r = quat_to_dcm(q / np.linalg.norm(q))
         thrust = float(np.sum(f))
-        acc = r[:, 2] * (thrust / af.mass_kg) - np.array([0.0, 0.0, G]) \
+        acc = r[:, 2] * (thrust / af.mass_kg) - _GRAVITY_ENU \
             - (af.drag_coefficient / af.mass_kg) * (v - self.wind_enu_m_s)
         m = self._E[1:] @ f
         inertia = af.inertia_kg_m2
-        dw = (m - np.cross(w, inertia * w)) / inertia
+        dw = (m - cross3(w, inertia * w)) / inertia
         dq = 0.5 * _quat_mul(q, np.array([0.0, w[0], w[1], w[2]]))
         df = (f_cmd - f) / af.motor_time_constant_s
         return np.concatenate([v, acc, dq, dw, df])

@@ -16,6 +16,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse
 import logging
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -43,7 +44,26 @@ def _run_parser(sub: Any) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any config key")
 
 
-def main(argv: list[str] | None = None) -> int:
+# options whose value may start with a minus sign (a coordinate list): argparse would take
+# `--local-origin -45,25,0` for two options
+NEGATIVE_VALUE_OPTIONS = frozenset({"--local-origin"})
+
+
+def join_negative_values(argv: list[str], options: frozenset[str] = NEGATIVE_VALUE_OPTIONS) -> list[str]:
+    """`--opt -45,25,0` -> `--opt=-45,25,0` for the options that take such values."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        if argv[i] in options and i + 1 < len(argv) and re.match(r"^-[\d.]", argv[i + 1]):
+            out.append(f"{argv[i]}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(argv[i])
+        i += 1
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="smpc-offboard", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -54,7 +74,47 @@ def main(argv: list[str] | None = None) -> int:
     pp.add_argument("--scenario", help="scenario TOML for the obstacles' nominal positions")
     pc = sub.add_parser("config", help="validate a config file, or list every key")
     pc.add_argument("--config", type=Path)
-    a = ap.parse_args(argv)
+    return ap
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    return build_parser().parse_args(join_negative_values(list(sys.argv[1:] if argv is None else argv)))
+
+
+def run_overrides(a: argparse.Namespace) -> list[tuple[str, Any]]:
+    """The config overrides that `run`'s flags stand for (ConfigError on a bad value)."""
+    from .config import parse_override
+
+    overrides: list[tuple[str, Any]] = []
+    for kv in a.set:
+        overrides.append(parse_override(kv))
+    if a.scenario:
+        overrides.append(("scenario", a.scenario))
+    if a.connection:
+        overrides.append(("link.connection", a.connection))
+    if a.zenoh_listen:
+        overrides.append(("zenoh.listen", a.zenoh_listen))
+    if a.zenoh_config:
+        overrides.append(("zenoh.config_file", a.zenoh_config))
+    if a.no_zenoh:
+        overrides.append(("zenoh.enabled", False))
+    if a.log:
+        overrides.append(("log.path", a.log))
+    if a.rate is not None:
+        overrides.append(("loop.rate_hz", a.rate))
+    if a.local_origin:
+        try:
+            xyz = [float(v) for v in a.local_origin.split(",")]
+        except ValueError:
+            raise ConfigError([("--local-origin", f"wants X,Y,Z (three numbers), got {a.local_origin!r}")]) from None
+        if len(xyz) != 3:
+            raise ConfigError([("--local-origin", f"wants X,Y,Z (three numbers), got {a.local_origin!r}")])
+        overrides.append(("flight.local_origin_enu_m", xyz))
+    return overrides
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = parse_args(argv)
     logging.basicConfig(stream=sys.stdout, level=logging.INFO,
                         format="%(asctime)s smpc-offboard %(levelname)s %(message)s")
     if a.cmd == "plot":
@@ -67,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"smpc-offboard plot: {e}", file=sys.stderr)
             return 2
         return 0
-    from .config import help_text, load_config, parse_override
+    from .config import help_text, load_config
 
     if a.cmd == "config":
         if a.config is None:
@@ -80,30 +140,8 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         print(f"{a.config}: valid")
         return 0
-    overrides: list[tuple[str, Any]] = []
     try:
-        for kv in a.set:
-            overrides.append(parse_override(kv))
-        if a.scenario:
-            overrides.append(("scenario", a.scenario))
-        if a.connection:
-            overrides.append(("link.connection", a.connection))
-        if a.zenoh_listen:
-            overrides.append(("zenoh.listen", a.zenoh_listen))
-        if a.zenoh_config:
-            overrides.append(("zenoh.config_file", a.zenoh_config))
-        if a.no_zenoh:
-            overrides.append(("zenoh.enabled", False))
-        if a.log:
-            overrides.append(("log.path", a.log))
-        if a.rate:
-            overrides.append(("loop.rate_hz", a.rate))
-        if a.local_origin:
-            try:
-                xyz = [float(v) for v in a.local_origin.split(",")]
-            except ValueError:
-                raise ConfigError([("--local-origin", "wants X,Y,Z")]) from None
-            overrides.append(("flight.local_origin_enu_m", xyz))
+        overrides = run_overrides(a)
         cfg = load_config(a.config, overrides)
         from .daemon import Daemon, install_signal_handlers
 

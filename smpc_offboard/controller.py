@@ -30,6 +30,7 @@ from .qp import (
     QpWeights,
     SmpcQp,
     resolve_blocks,
+    tilt_polygon_normals,
 )
 from .tomlconf import ConfigError, spec
 from .types import ObstaclePrediction, Setpoint, VehicleState
@@ -90,6 +91,7 @@ class Plan:
     positions_enu_m: F64   # (N+1, 3), stage 0 = now
     velocities_enu_m_s: F64
     inputs: F64            # (N, nu)
+    attitudes: F64         # (N+1, 3): roll, pitch (yaw frame) and yaw off the setpoint's yaw
 
 
 @dataclass(frozen=True)
@@ -155,6 +157,7 @@ class _Memory:
     last_good_t: float = -np.inf
     sides: dict[str, float] = field(default_factory=dict)
     held: bool = False
+    command: F64 | None = None   # the last command [phi, theta, a_z] (yaw frame) after shaping
 
 
 class SmpcController:
@@ -167,7 +170,13 @@ class SmpcController:
         self.model = PredictionModel(config.model, config.params, config.roll_time_constant_s,
                                      config.pitch_time_constant_s)
         self.qp = SmpcQp(self.model, config.horizon, config.mpc_dt_s, config.max_obstacles,
-                         config.weights, config.bounds, backend or make_backend(config), config.input_blocks)
+                         config.weights, config.bounds, backend or make_backend(config), config.input_blocks,
+                         hover_thrust=config.hover_thrust)
+        b = config.bounds
+        self._tilt_normals = tilt_polygon_normals(b.tilt_polygon_sides)
+        self._tilt_apothem = b.max_tilt_rad * math.cos(math.pi / b.tilt_polygon_sides)
+        self._dt_rate = config.mpc_dt_s  # the time since the last command (set each step)
+        self._acc_cap = b.max_thrust_normalized * GRAVITY_M_S2 / config.hover_thrust  # thrust cap, m/s^2
         self.mem = _Memory()
         self._stage_t: F64 = config.mpc_dt_s * np.arange(config.horizon + 1, dtype=np.float64)
         self._kfac = chance.tightening_factor(config.delta)
@@ -223,6 +232,15 @@ class SmpcController:
                                    np.asarray(state.rates_flu_rad_s))
         z0 = np.concatenate([x0, mem.integral])
         self.qp.set_initial(z0)
+        # the first command changes from the last one (at the start: the attitude flown) at most
+        # at its rate over this tick
+        first = mem.command is None
+        cmd = np.array([_clamp(phi, -1.0, 1.0), _clamp(theta, -1.0, 1.0), 0.0]) if mem.command is None else mem.command
+        mem.command = cmd
+        self._dt_rate = cfg.mpc_dt_s if first else dt_tick
+        if cfg.model == "attitude":  # brought inside the bounds, so that the first input has room
+            self.qp.set_previous_input(self._shape(float(cmd[0]), float(cmd[1]), float(cmd[2]), dt=math.inf),
+                                       self._dt_rate)
 
         # references in the QP frame (centred on the current position)
         rel = ref.pos_enu_m - p0
@@ -320,11 +338,37 @@ class SmpcController:
         self.qp.set_obstacles(a_all, b_all, active, ids)
         return tuple(ids), a_all[:len(ids)], b_all[:len(ids)]
 
-    def _setpoint(self, phi: float, theta: float, yaw: float, thrust_n: float,
-                  rates: F64 | None = None) -> Setpoint:
+    def _shape(self, phi: float, theta: float, a_z: float, dt: float) -> F64:
+        """A command the airframe can follow, whatever produced it (the QP satisfies this by
+        construction; fallbacks and the full model are brought into it): roll and pitch inside
+        the tilt polygon, each changed from the last command by at most its rate over dt, the
+        thrust under its cap with that tilt."""
+        b = self.cfg.bounds
+        prev = self.mem.command
+        if prev is not None and math.isfinite(dt):
+            st = b.max_tilt_rate_rad_s * dt + 1e-9
+            phi = _clamp(phi, prev[0] - st, prev[0] + st)
+            theta = _clamp(theta, prev[1] - st, prev[1] + st)
+            sa = b.max_acc_z_rate_m_s3 * dt + 1e-9
+            a_z = _clamp(a_z, prev[2] - sa, prev[2] + sa)
+        n = self._tilt_normals
+        gauge = max(float(n[i, 0] * phi + n[i, 1] * theta) for i in range(len(n))) / self._tilt_apothem
+        if gauge > 1.0:  # radially back onto the polygon
+            phi, theta = phi / gauge, theta / gauge
+        lo_az = b.acc_z_range_m_s2[0]
+        a_z = _clamp(a_z, lo_az, max(lo_az, self._acc_cap * math.cos(phi) * math.cos(theta) - GRAVITY_M_S2))
+        return np.array([phi, theta, a_z])
+
+    def _command(self, phi: float, theta: float, a_z: float, yaw: float, rates: F64 | None = None) -> Setpoint:
+        """The setpoint of a shaped command; remembered as the last command."""
+        cmd = self._shape(phi, theta, a_z, self._dt_rate)
+        self.mem.command = cmd
+        phi, theta, a_z = float(cmd[0]), float(cmd[1]), float(cmd[2])
         p = self.cfg.params
-        thrust_n = _clamp(thrust_n, 0.0, p.max_thrust_n)
-        norm = _clamp(self.cfg.hover_thrust * thrust_n / p.hover_thrust_n, 0.0, 1.0)
+        # eq. (1): the collective thrust that gives vertical acceleration a_z at this tilt
+        thrust_n = _clamp(p.mass_kg * (GRAVITY_M_S2 + a_z) / max(math.cos(phi) * math.cos(theta), 0.5),
+                          0.0, p.max_thrust_n)
+        norm = _clamp(self.cfg.hover_thrust * thrust_n / p.hover_thrust_n, 0.0, self.cfg.bounds.max_thrust_normalized)
         return Setpoint(quat_zxy(phi, theta, yaw), thrust_n, norm, rates)
 
     def _accept(self, t: float, state: VehicleState, p0: F64, yaw: float, tau: float, r0: F64,
@@ -333,12 +377,8 @@ class SmpcController:
         cfg, qp, mem = self.cfg, self.qp, self.mem
         zs, us = qp.states(sol.x), qp.inputs(sol.x)
         pos = zs[:, 0:3] + p0
-        m, g = cfg.params.mass_kg, GRAVITY_M_S2
-        tilt = cfg.bounds.max_tilt_rad
         if cfg.model == "attitude":
-            phi, theta, az = _clamp(float(us[0, 0]), -tilt, tilt), _clamp(float(us[0, 1]), -tilt, tilt), float(us[0, 2])
-            thrust = m * (g + az) / max(math.cos(phi) * math.cos(theta), 0.5)
-            sp = self._setpoint(phi, theta, yaw, thrust)
+            sp = self._command(float(us[0, 0]), float(us[0, 1]), float(us[0, 2]), yaw)
         else:
             # the plan's attitude one attitude-loop lag ahead: the autopilot needs that long to get there
             s = float(np.clip(cfg.full_setpoint_lead_s / cfg.mpc_dt_s, 1.0, cfg.horizon))
@@ -346,11 +386,11 @@ class SmpcController:
             i1 = min(i0 + 1, cfg.horizon)
             w1 = s - i0
             att = (1 - w1) * zs[i0, 6:9] + w1 * zs[i1, 6:9]
-            phi = float(np.clip(att[0], -tilt, tilt))
-            theta = float(np.clip(att[1], -tilt, tilt))
-            thrust = (m * g + float(us[0, 0])) / max(np.cos(phi) * np.cos(theta), 0.5)
-            sp = self._setpoint(phi, theta, yaw + float(att[2]), thrust)
-        plan = Plan(t, cfg.mpc_dt_s, pos, zs[:, 3:6].copy(), us.copy())
+            sp = self._command(float(att[0]), float(att[1]), float(us[0, 0]) / cfg.params.mass_kg,
+                               yaw + float(att[2]))
+        att = np.zeros((cfg.horizon + 1, 3))
+        att[:, :zs[:, 6:9].shape[1]] = zs[:, 6:9]
+        plan = Plan(t, cfg.mpc_dt_s, pos, zs[:, 3:6].copy(), us.copy(), att)
         mem.plan, mem.plan_t = plan, t
         mem.failures = 0
         n = len(ids)
@@ -376,16 +416,17 @@ class SmpcController:
         cfg, mem, N = self.cfg, self.mem, self.cfg.horizon
         mem.failures += 1
         plan = mem.plan
-        m, g = cfg.params.mass_kg, GRAVITY_M_S2
+        g = GRAVITY_M_S2
         use_shift = plan is not None and mem.failures < cfg.max_failures and t - plan.t < N * cfg.mpc_dt_s
         if use_shift and plan is not None:
             k = int(min(N - 1, round((t - plan.t) / plan.dt_s)))
             u = plan.inputs[k]
             if cfg.model == "attitude":
-                sp = self._setpoint(float(u[0]), float(u[1]), yaw,
-                                    m * (g + float(u[2])) / max(np.cos(u[0]) * np.cos(u[1]), 0.5))
-            else:
-                sp = self._setpoint(0.0, 0.0, yaw, m * g + float(u[0]))
+                sp = self._command(float(u[0]), float(u[1]), float(u[2]), yaw)
+            else:  # the plan's attitude at that stage, its thrust
+                att = plan.attitudes[min(k + 1, N)]
+                sp = self._command(float(att[0]), float(att[1]), float(u[0]) / cfg.params.mass_kg,
+                                   yaw + float(att[2]))
             mode: Literal["shifted", "brake"] = "shifted"
             out_plan = plan
         else:
@@ -395,11 +436,10 @@ class SmpcController:
             lim = np.deg2rad(15.0)
             theta = float(np.clip((c * acc[0] + s * acc[1]) / g, -lim, lim))
             phi = float(np.clip((s * acc[0] - c * acc[1]) / g, -lim, lim))
-            thrust = m * (g + float(np.clip(acc[2], -2.0, 2.0))) / (np.cos(phi) * np.cos(theta))
-            sp = self._setpoint(phi, theta, yaw, thrust)
+            sp = self._command(phi, theta, float(np.clip(acc[2], -2.0, 2.0)), yaw)
             mode = "brake"
             out_plan = Plan(t, cfg.mpc_dt_s, np.tile(p0, (N + 1, 1)), np.zeros((N + 1, 3)),
-                            np.zeros((N, self.model.nu)))
+                            np.zeros((N, self.model.nu)), np.zeros((N + 1, 3)))
         diag = Diagnostics(sol.status, False, sol.iterations, sol.solve_time_s, mode, mem.failures,
                            len(ids), 0, np.nan, np.nan, tau, yaw, mem.integral.copy(), frozen,
                            r0.copy(), ids)

@@ -28,7 +28,8 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 from scipy.linalg import solve_discrete_are
 
-from .model import PredictionModel
+from .model import GRAVITY_M_S2, PredictionModel
+from .tomlconf import spec
 
 F64 = NDArray[np.float64]
 INF = np.inf
@@ -261,6 +262,60 @@ def resolve_blocks(lengths: Sequence[int], n_stages: int) -> tuple[int, ...]:
     return tuple(out)
 
 
+def tilt_polygon_normals(sides: int) -> F64:
+    """Edge normals (sides, 2) over (phi, theta) of a regular polygon with its vertices on
+    the axes, so that a pure roll or pitch reaches the full bound."""
+    ang = (np.arange(sides) + 0.5) * (2.0 * math.pi / sides)
+    return np.column_stack([np.cos(ang), np.sin(ang)])
+
+
+def command_rows(bounds: QpBounds, hover_thrust: float, blocks: Sequence[int], dt_s: float) -> tuple[F64, F64]:
+    """Rows G v <= h on the block inputs v = [phi, theta, a_z] per block of the attitude
+    model: the commands an airframe can follow, by construction.
+
+    - tilt: the polygon inscribed in the cone |(phi, theta)| <= max_tilt (its vertices on
+      the circle), which bounds the true tilt too, since cos(tilt) = cos(phi) cos(theta)
+      >= cos(|(phi, theta)|);
+    - thrust: the normalized thrust hover * (g + a_z) / (g cos phi cos theta) stays under
+      max_thrust_normalized: g + a_z <= a_cap (1 - kappa |(phi, theta)|), the chord of the
+      cosine from 0 to max_tilt below it, |(phi, theta)| bounded by the polygon's gauge
+      max_i n_i'(phi, theta) / cos(pi / sides);
+    - rate: between consecutive blocks, each input changes by at most its rate times the
+      time between the blocks' middles.
+    """
+    n_moves, nu = len(blocks), 3
+    r = bounds.max_tilt_rad
+    sides = bounds.tilt_polygon_sides
+    normals = tilt_polygon_normals(sides)
+    cos_half = math.cos(math.pi / sides)
+    a_cap = bounds.max_thrust_normalized * GRAVITY_M_S2 / hover_thrust   # the thrust cap as specific force
+    kappa = (1.0 - math.cos(r)) / r
+    rows: list[F64] = []
+    rhs: list[float] = []
+    for j in range(n_moves):
+        c = j * nu
+        for n in normals:
+            g = np.zeros(n_moves * nu)
+            g[c:c + 2] = n
+            rows.append(g)
+            rhs.append(r * cos_half)
+            g = np.zeros(n_moves * nu)
+            g[c:c + 2] = a_cap * kappa / cos_half * n
+            g[c + 2] = 1.0
+            rows.append(g)
+            rhs.append(a_cap - GRAVITY_M_S2)
+    rate = np.array([bounds.max_tilt_rate_rad_s, bounds.max_tilt_rate_rad_s, bounds.max_acc_z_rate_m_s3])
+    for j in range(1, n_moves):
+        gap = 0.5 * (blocks[j - 1] + blocks[j]) * dt_s
+        for i in range(nu):
+            for sign in (1.0, -1.0):
+                g = np.zeros(n_moves * nu)
+                g[j * nu + i], g[(j - 1) * nu + i] = sign, -sign
+                rows.append(g)
+                rhs.append(float(rate[i] * gap))
+    return np.array(rows), np.array(rhs)
+
+
 def _csc_with_slots(rows: F64, cols: F64, vals: F64, shape: tuple[int, int]) -> tuple[sp.csc_matrix, NDArray[np.int64]]:
     """CSC matrix keeping every triplet as a stored entry (zeros too), and where each went."""
     n = len(rows)
@@ -309,6 +364,8 @@ class QpWeights:
     r_att: float = 3.0                            # attitude model: roll/pitch commands
     r_thrust: float = 0.3                         # attitude model: vertical acceleration
     r_full: tuple[float, float] = (0.02, 50.0)    # full model: thrust (N), moments (N m)
+    r_att_rate: float = 20.0                      # attitude model: change of roll/pitch command between inputs
+    r_thrust_rate: float = 0.3                    # attitude model: change of vertical acceleration between inputs
     rho_obstacle: float = 2000.0
     rho_soft: float = 500.0
     slack_quadratic: float = 1.0
@@ -316,7 +373,13 @@ class QpWeights:
 
 @dataclass(frozen=True)
 class QpBounds:
-    max_tilt_rad: float = 0.45
+    max_tilt_rad: float = spec(math.radians(35.0), gt=0.0, lt=1.2,
+                               doc="combined tilt of the attitude command (a polygon inscribed in the cone)")
+    tilt_polygon_sides: int = spec(8, ge=4, le=32, doc="sides of the tilt polygon (vertices on the roll, pitch axes)")
+    max_thrust_normalized: float = spec(0.8, gt=0.1, le=1.0,
+                                        doc="collective thrust cap, leaving the rest for attitude control")
+    max_tilt_rate_rad_s: float = spec(2.0, gt=0.0, doc="change of the roll and pitch commands, per axis")
+    max_acc_z_rate_m_s3: float = spec(30.0, gt=0.0, doc="change of the vertical-acceleration command")
     acc_z_range_m_s2: tuple[float, float] = (-7.0, 7.0)
     max_moment_n_m: tuple[float, float, float] = (1.5, 1.5, 0.3)
     max_vel_m_s: tuple[float, float] = (6.0, 3.0)  # horizontal per axis, vertical
@@ -331,14 +394,32 @@ class SmpcQp:
     # be in the first guess of the rows that bind; a missed row costs one more DAQP round
     ROW_MARGIN_OBSTACLE_M = 0.3
     ROW_MARGIN_SOFT = (0.3, 0.3, 0.05)  # position m, velocity m/s, tilt rad
+    ROW_MARGIN_COMMAND = 0.05           # command rows (rad, m/s^2)
 
     def __init__(self, model: PredictionModel, n_stages: int, dt_s: float, max_obstacles: int,
                  weights: QpWeights, bounds: QpBounds, backend: QpBackend,
-                 input_blocks: Sequence[int] = ()) -> None:
+                 input_blocks: Sequence[int] = (), hover_thrust: float = 0.5) -> None:
         self.model, self.N, self.dt, self.M = model, n_stages, dt_s, max_obstacles
         self.w, self.bounds, self.backend = weights, bounds, backend
         self.blocks = resolve_blocks(input_blocks, n_stages)
         self.block_of_stage = np.repeat(np.arange(len(self.blocks)), self.blocks)
+        self.block_start = np.concatenate([[0], np.cumsum(self.blocks)[:-1]]).astype(np.int64)
+        # the attitude model's commands: tilt polygon, thrust cap and rate rows (command_rows),
+        # the change between inputs penalized, the first input within a tick's rate of the last
+        if model.kind == "attitude":
+            if bounds.max_thrust_normalized * GRAVITY_M_S2 / hover_thrust - GRAVITY_M_S2 < 0.5:
+                raise ValueError(f"max_thrust_normalized {bounds.max_thrust_normalized} leaves no climb authority "
+                                 f"with a hover thrust of {hover_thrust}")
+            self._g_cmd, self._h_cmd = command_rows(bounds, hover_thrust, self.blocks, dt_s)
+            self._r_rate = np.array([weights.r_att_rate, weights.r_att_rate, weights.r_thrust_rate])
+            self._tick_rate = np.array([bounds.max_tilt_rate_rad_s, bounds.max_tilt_rate_rad_s,
+                                        bounds.max_acc_z_rate_m_s3])
+        else:
+            self._g_cmd, self._h_cmd = np.zeros((0, len(self.blocks) * model.nu)), np.zeros(0)
+            self._r_rate = np.zeros(model.nu)
+            self._tick_rate = np.full(model.nu, INF)
+        self._u_prev: F64 | None = None
+        self._u_prev_dt = 0.0
         nx, nu, N, M = model.nx, model.nu, n_stages, max_obstacles
         nz = nx + 3
         self.nx, self.nu, self.nz = nx, nu, nz
@@ -430,8 +511,15 @@ class SmpcQp:
         iu = np.triu_indices(nz)
         self._p_term_slots = tp.add(self.zi(N, iu[0]), self.zi(N, iu[1]), 0.0)
         self._p_term_iu = iu
+        # input cost, and the change between stages sum_k (u_k - u_{k-1})' Rd (u_k - u_{k-1}),
+        # u_{-1} the last command (its linear part is set with it)
+        rr = self._r_rate
         for k in range(N):
-            tp.add(self.ui(k, np.arange(nu)), self.ui(k, np.arange(nu)), 2.0 * rd)
+            n_terms = (1.0 if k < N - 1 else 0.0) + 1.0
+            tp.add(self.ui(k, np.arange(nu)), self.ui(k, np.arange(nu)), 2.0 * (rd + n_terms * rr))
+        if rr.any():
+            for k in range(1, N):
+                tp.add(self.ui(k - 1, np.arange(nu)), self.ui(k, np.arange(nu)), -2.0 * rr)
         ns = M + self.N_SOFT
         tp.add(self.os + np.arange(ns), self.os + np.arange(ns), 2.0 * self.w.slack_quadratic)
         pr, pc, pv = tp.arrays()
@@ -499,15 +587,23 @@ class SmpcQp:
         self.r_eps = row
         ta.add(row + np.arange(self.N_SOFT), self.oe + np.arange(self.N_SOFT), 1.0)
         row += self.N_SOFT
+        # command rows over the block inputs, on each block's first stage
+        self.r_cmd = row
+        for i, g in enumerate(self._g_cmd):
+            cols = np.flatnonzero(g)
+            blk, inp = np.divmod(cols, nu)
+            ta.add(np.full(len(cols), row + i), self.ou + self.block_start[blk] * nu + inp, g[cols])
+        row += len(self._g_cmd)
         self.nrow = row
         ar, ac, av = ta.arrays()
         self._A, self._a_pos = _csc_with_slots(ar, ac, av, (row, self.nvar))
         self._l = np.full(row, -INF)
         self._u = np.full(row, INF)
         self._l[self.r_sig:self.r_soft] = 0.0
-        self._l[self.r_eps:] = 0.0
+        self._l[self.r_eps:self.r_cmd] = 0.0
         self._l[self.r_blk:self.r_blk_end] = 0.0
         self._u[self.r_blk:self.r_blk_end] = 0.0
+        self._u[self.r_cmd:] = self._h_cmd
         # hard input bounds
         lo_u, hi_u = self.input_bounds()
         self._l[self.r_u:self.r_u + N * nu] = np.tile(lo_u, N)
@@ -595,10 +691,30 @@ class SmpcQp:
         self._zr, self._ur = z_ref, u_ref
         self._stale.add("reference")
 
+    def set_previous_input(self, u_prev: F64 | None, dt_s: float = 0.0) -> None:
+        """The command sent last, dt_s ago: the first input changes from it by at most its
+        rate times dt_s, and the change is penalized (r_att_rate, r_thrust_rate). None: free."""
+        self._u_prev = None if u_prev is None else np.array(u_prev, dtype=float)
+        self._u_prev_dt = max(float(dt_s), 0.0)
+        self._stale.add("reference")
+        self._stale.add("previous")
+
+    def first_input_bounds(self) -> tuple[F64, F64]:
+        """Bounds of the first input: the hard ones, within a tick's rate of the last command."""
+        lo, hi = self.input_bounds()
+        up = self._u_prev
+        if up is None:
+            return lo, hi
+        step = self._tick_rate * self._u_prev_dt
+        lo2, hi2 = np.maximum(lo, up - step), np.minimum(hi, up + step)
+        return np.minimum(lo2, hi2), np.maximum(lo2, hi2)  # never crossed (u_prev outside the box)
+
     def constant_cost(self) -> float:
         zr, ur, N = self._zr, self._ur, self.N
+        up = self._u_prev
+        prev = 0.0 if up is None else float(np.sum(self._r_rate * up ** 2))
         return float(np.sum(self._qd * zr[:N] ** 2) + zr[N] @ self.p_terminal @ zr[N]
-                     + np.sum(self._rd * ur ** 2))
+                     + np.sum(self._rd * ur ** 2)) + prev
 
     def set_soft_bounds(self, lo: F64, hi: F64) -> None:
         """lo, hi: (N, 8) bounds on [p(3), v(3), att(2)] per stage k = 1..N (QP frame)."""
@@ -654,6 +770,11 @@ class SmpcQp:
             q[:N * nz] = (-2.0 * self._qd * z_ref[:N]).ravel()
             q[N * nz:(N + 1) * nz] = -2.0 * self.p_terminal @ z_ref[N]
             q[self.ou:self.ou + N * nu] = (-2.0 * self._rd * u_ref).ravel()
+            if self._u_prev is not None:
+                q[self.ou:self.ou + nu] -= 2.0 * self._r_rate * self._u_prev
+        if "previous" in stale:
+            lo0, hi0 = self.first_input_bounds()
+            l[self.r_u:self.r_u + nu], u[self.r_u:self.r_u + nu] = lo0, hi0
         if "soft" in stale:
             lo, hi = self._soft
             l[self._soft_lo_idx] = lo.ravel()
@@ -695,6 +816,10 @@ class SmpcQp:
         g0 = self._gam0.reshape((N + 1) * nz, nU)
         h = np.zeros((nU + ns, nU + ns))
         h[:nU, :nU] = 2.0 * ((g0.T * qbar) @ g0 + self._gam0[N].T @ self._p0 @ self._gam0[N]) + self._tr2 @ t_blk
+        # the change between inputs: v_0 - u_prev, then v_j - v_{j-1} (inside a block it is 0)
+        d1 = np.eye(self.n_moves) - np.eye(self.n_moves, k=-1)
+        dk = np.kron(d1, np.eye(nu))
+        h[:nU, :nU] += 2.0 * (dk.T * np.tile(self._r_rate, self.n_moves)) @ dk
         h[nU:, nU:] = 2.0 * self.w.slack_quadratic * np.eye(ns)
         self._h_dense = 0.5 * (h + h.T)
         self._soft_slack_cols = np.zeros((2, N * 8, ns))                  # + eps in lower rows, - in upper
@@ -705,6 +830,13 @@ class SmpcQp:
         self._f_slack[nU:] = np.concatenate([np.full(M, self.w.rho_obstacle), np.full(self.N_SOFT, self.w.rho_soft)])
         self._row_layout_cache: dict[int, tuple[F64, NDArray[np.int32], F64, F64]] = {}
         self._soft_margin = np.tile(np.repeat(self.ROW_MARGIN_SOFT, [3, 3, 2]), N)
+        # candidate rows of fixed matrix over w: soft lower, soft upper, then the command rows
+        n_cmd = len(self._g_cmd)
+        self._n_cmd = n_cmd
+        cmd_w = np.zeros((n_cmd, nU + ns))
+        cmd_w[:, :nU] = self._g_cmd
+        self._cmd_w = cmd_w
+        self._active_prev_cmd = np.zeros(n_cmd, dtype=bool)
         lo_u, hi_u = self.input_bounds()
         self._dense_bl = np.concatenate([np.tile(lo_u, self.n_moves), np.zeros(ns)])
         self._dense_bu = np.concatenate([np.tile(hi_u, self.n_moves), np.full(ns, DENSE_INF)])
@@ -735,6 +867,7 @@ class SmpcQp:
         self._w_soft_all = np.ascontiguousarray(np.concatenate(
             [np.broadcast_to(g8_flat, (2, N * 8, nU)), self._soft_slack_cols], axis=2).reshape(2 * N * 8, -1))
         self._g_pxy = np.ascontiguousarray(np.concatenate([g8[:, 0], g8[:, 1]]))  # (2N, nU): x, then y
+        self._w_fixed = np.ascontiguousarray(np.concatenate([self._w_soft_all, self._cmd_w]))
 
     def _psim_turned(self) -> F64:
         """Psi at the current yaw, ((N+1) nz, N nz), built when first needed."""
@@ -756,11 +889,13 @@ class SmpcQp:
         lower and upper bounds with the absent sides already at DAQP's infinity."""
         hit = self._row_layout_cache.get(m)
         if hit is None:
-            n8, n_o = self.N * 8, m * self.N
-            margin = np.concatenate([np.full(n_o, self.ROW_MARGIN_OBSTACLE_M), self._soft_margin, self._soft_margin])
-            flag = np.concatenate([np.full(n_o + n8, DAQP_LOWER, np.int32), np.full(n8, DAQP_UPPER, np.int32)])
-            lo = np.full(n_o + 2 * n8, -DENSE_INF)
-            hi = np.full(n_o + 2 * n8, DENSE_INF)
+            n8, n_o, n_c = self.N * 8, m * self.N, self._n_cmd
+            margin = np.concatenate([np.full(n_o, self.ROW_MARGIN_OBSTACLE_M), self._soft_margin, self._soft_margin,
+                                     np.full(n_c, self.ROW_MARGIN_COMMAND)])
+            flag = np.concatenate([np.full(n_o + n8, DAQP_LOWER, np.int32), np.full(n8 + n_c, DAQP_UPPER, np.int32)])
+            lo = np.full(n_o + 2 * n8 + n_c, -DENSE_INF)
+            hi = np.full(n_o + 2 * n8 + n_c, DENSE_INF)
+            hi[n_o + 2 * n8:] = self._h_cmd
             hit = self._row_layout_cache[m] = (margin, flag, lo, hi)
         return hit
 
@@ -796,15 +931,20 @@ class SmpcQp:
         n_obs_rows = m * N
         np.subtract(b_obs[act] - ax * zf8[:, 0], ay * zf8[:, 1], out=lo_all[:n_obs_rows].reshape(m, N))
         np.subtract(lo_s, zf8, out=lo_all[n_obs_rows:n_obs_rows + N * 8].reshape(N, 8))
-        np.subtract(hi_s, zf8, out=hi_all[n_obs_rows + N * 8:].reshape(N, 8))
-        soft_rows, g_pxy = self._w_soft_all, self._g_pxy
+        np.subtract(hi_s, zf8, out=hi_all[n_obs_rows + N * 8:n_obs_rows + 2 * N * 8].reshape(N, 8))
+        fixed_rows, g_pxy = self._w_fixed, self._g_pxy
+        # the first input within a tick's rate of the last command; the change penalized
+        bl, bu = self._dense_bl.copy(), self._dense_bu.copy()
+        bl[:nu], bu[:nu] = self.first_input_bounds()
+        if self._u_prev is not None:
+            f[:nu] -= 2.0 * self._r_rate * self._u_prev
 
         def values(w: F64) -> F64:
             """Every candidate row at w: obstacle rows from the predicted positions (their
             matrix is built for the kept rows only), soft rows from their fixed matrix."""
             pxy = g_pxy @ w[:nU]                                          # (2N,): x then y
             v_obs = ax * pxy[:N] + ay * pxy[N:] + w[nU + act][:, None]
-            return np.concatenate([v_obs.ravel(), soft_rows @ w])
+            return np.concatenate([v_obs.ravel(), fixed_rows @ w])
 
         prev = self._w_prev
         w_guess = np.zeros(nw)
@@ -812,8 +952,9 @@ class SmpcQp:
         if prev is not None:  # the previous plan one stage on, last input held
             u_prev = self._t_blk @ prev[:nU]
             w_guess[:nU] = self._t_avg @ np.concatenate([u_prev[nu:], u_prev[-nu:]])
-            guess[:nU][w_guess[:nU] <= self._dense_bl[:nU] + 1e-9] = DAQP_LOWER
-            guess[:nU][w_guess[:nU] >= self._dense_bu[:nU] - 1e-9] = DAQP_UPPER
+            w_guess[:nU] = np.clip(w_guess[:nU], bl[:nU], bu[:nU])
+            guess[:nU][w_guess[:nU] <= bl[:nU] + 1e-9] = DAQP_LOWER
+            guess[:nU][w_guess[:nU] >= bu[:nU] - 1e-9] = DAQP_UPPER
             guess[nU:][prev[nU:] <= 1e-9] = DAQP_LOWER
         else:  # slacks start at zero: the L1 cost would add them one DAQP iteration at a time
             guess[nU:] = DAQP_LOWER
@@ -829,14 +970,15 @@ class SmpcQp:
                 r = slot_of.get(key)
                 if r is not None:
                     was2[r, :-1] = hit[1:]
-        was[m * N:] = self._active_prev_soft
+        was[m * N:m * N + 2 * N * 8] = self._active_prev_soft
+        was[m * N + 2 * N * 8:] = self._active_prev_cmd
         total_t, total_it = 0.0, 0
         warm = True
         for _round in range(8):
             idx = np.flatnonzero(keep)
             n_o = int(np.searchsorted(idx, n_obs_rows))
             a_rows = np.empty((len(idx), nw))
-            a_rows[n_o:] = soft_rows[idx[n_o:] - n_obs_rows]
+            a_rows[n_o:] = fixed_rows[idx[n_o:] - n_obs_rows]
             if n_o:
                 r_obs, k_obs = np.divmod(idx[:n_o], N)
                 a_rows[:n_o, :nU] = ax[r_obs, k_obs, None] * g_pxy[k_obs] + ay[r_obs, k_obs, None] * g_pxy[N + k_obs]
@@ -845,8 +987,7 @@ class SmpcQp:
             sense = np.concatenate([guess, np.where(was[idx], flag[idx], 0)]) if warm else \
                 np.zeros(nw + len(idx), dtype=np.int32)
             w, ok, status, iters, tt = self.backend.solve_dense(  # type: ignore[attr-defined]
-                f, a_rows, np.concatenate([self._dense_bu, hi_all[idx]]),
-                np.concatenate([self._dense_bl, lo_all[idx]]), sense)
+                f, a_rows, np.concatenate([bu, hi_all[idx]]), np.concatenate([bl, lo_all[idx]]), sense)
             total_t += tt
             total_it += iters
             if not ok or w is None:
@@ -868,9 +1009,10 @@ class SmpcQp:
         self._active_prev_obs = {keys[act[r]]: tight_o[r] for r in np.flatnonzero(tight_o.any(axis=1)).tolist()
                                  if act[r] < len(keys)}
         soft_next = np.zeros(2 * N * 8, dtype=bool)        # one stage on: stage k takes k+1's
-        t_lo, t_hi = tight[n_obs_rows:n_obs_rows + N * 8], tight[n_obs_rows + N * 8:]
+        t_lo, t_hi = tight[n_obs_rows:n_obs_rows + N * 8], tight[n_obs_rows + N * 8:n_obs_rows + 2 * N * 8]
         soft_next[:N * 8 - 8], soft_next[N * 8:-8] = t_lo[8:], t_hi[8:]
         self._active_prev_soft = soft_next
+        self._active_prev_cmd = tight[n_obs_rows + 2 * N * 8:].copy()
         x = np.zeros(self.nvar)
         x[:(N + 1) * nz] = zfree + self._gam @ w[:nU]
         x[self.ou:self.ou + N * nu] = self._t_blk @ w[:nU]

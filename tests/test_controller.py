@@ -28,8 +28,11 @@ BIG = 1e6
 
 def _free_qp(kind: str, backend: object) -> SmpcQp:
     model = PredictionModel(kind, QuadParams())
-    wide = QpBounds(max_tilt_rad=1.5, acc_z_range_m_s2=(-BIG, BIG), max_moment_n_m=(BIG, BIG, BIG))
-    qp = SmpcQp(model, 20, 0.1, 2, QpWeights(), wide, backend)  # type: ignore[arg-type]
+    # the paper's QP: no command rows that bind, no penalty on the change between inputs
+    wide = QpBounds(max_tilt_rad=1.5, acc_z_range_m_s2=(-BIG, BIG), max_moment_n_m=(BIG, BIG, BIG),
+                    max_thrust_normalized=1.0, max_tilt_rate_rad_s=1e3, max_acc_z_rate_m_s3=1e4)
+    w = QpWeights(r_att_rate=0.0, r_thrust_rate=0.0)
+    qp = SmpcQp(model, 20, 0.1, 2, w, wide, backend, hover_thrust=0.3)  # type: ignore[arg-type]
     qp.set_soft_bounds(np.full((20, 8), -BIG), np.full((20, 8), BIG))
     qp.set_reference(np.zeros((21, qp.nz)), np.zeros((20, qp.nu)))
     qp.set_affine(np.zeros((20, qp.nz)))

@@ -21,13 +21,17 @@ from tools import demo
 from tools.procs import free_ports
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="tools.bench_loop", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rates", type=float, nargs="+", default=[50.0, 100.0])
     ap.add_argument("--scenario", default="scenarios/short.toml")
     ap.add_argument("--json", action="store_true")
-    a = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
     rows = []
     for rate in a.rates:
         with tempfile.TemporaryDirectory() as tmp:

@@ -16,12 +16,16 @@ from mock_vehicle.autopilot import Autopilot
 from smpc_offboard.scenario import load_scenario
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="tools.bench_mock", description=__doc__)
     ap.add_argument("--rates", type=float, nargs="+", default=[250.0, 1000.0])
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--wind", action="store_true")
-    a = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
     sc = load_scenario("scenarios/short.toml")
     q = fr.q_enu_flu_to_ned_frd(np.array([1.0, 0.0, 0.0, 0.0]))
     for rate in a.rates:

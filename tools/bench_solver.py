@@ -199,7 +199,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(out)
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="tools.bench_solver", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=200)
@@ -208,7 +208,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-ipopt", action="store_true")
     ap.add_argument("--ipopt-steps", type=int, default=0, help="IPOPT on the first K QPs (default: all)")
     ap.add_argument("--markdown", metavar="JSONL", help="print the table of a saved --json run and exit")
-    a = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
     if a.markdown:
         with open(a.markdown) as fh:
             print(markdown([json.loads(line) for line in fh if line.strip()]))

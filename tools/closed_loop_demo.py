@@ -215,7 +215,7 @@ def plot(sc: Scenario, res: SimResult, out: Path) -> None:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", default="scenarios/env1.toml")
     ap.add_argument("--seconds", type=float, default=50.0)
@@ -224,7 +224,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--delta", type=float, default=0.05)
     ap.add_argument("--out", default="runs/closed_loop_demo.png")
     ap.add_argument("--json", action="store_true")
-    a = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
     sc = load_scenario(a.scenario)
     cfg = config_for(sc, model=a.model, delta=a.delta)
     res = run(sc, cfg, a.seconds, a.seed)

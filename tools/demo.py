@@ -28,7 +28,7 @@ from tools.procs import ChildError, Children, start_child
 from tools.scoring import score
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="tools.demo", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("scenario", nargs="?", default="scenarios/env1.toml")
@@ -41,7 +41,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quiet", action="store_true", help="no live progress")
     ap.add_argument("--daemon-arg", action="append", default=[], help="extra argument for the daemon")
     ap.add_argument("--publisher-arg", action="append", default=[], help="extra argument for the publisher")
-    a = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
     sc = load_scenario(a.scenario)
     out: Path = a.out
     out.mkdir(parents=True, exist_ok=True)
