@@ -163,6 +163,12 @@ class Autopilot:
         self.landed_state = 1
         self.legacy_offboard_reject = legacy_offboard_reject
         self.origin_enu_m = st.pos_enu_m.copy() if origin_at_start else np.zeros(3)
+        # the world on the Earth: the scenario's anchor, or (without one) where PX4 SIH boots
+        # put at this vehicle's local origin, as PX4 reports its EKF origin
+        anchor = scenario.scenario.world_origin_lla
+        if anchor is None:
+            anchor = fr.enu_to_lla(-self.origin_enu_m, fr.PX4_SIH_DEFAULT_HOME)
+        self.world_origin_lla: tuple[float, float, float] = (float(anchor[0]), float(anchor[1]), float(anchor[2]))
         self.rng = np.random.default_rng(seed)
         self.sensor_noise = sensor_noise
         self.wind = DrydenWind(scenario.wind, self.dt, seed + 1) if (wind or scenario.wind.enabled) else None
@@ -541,8 +547,13 @@ class Autopilot:
                          self.armed, self.mode, self.landed_state, self._thrust_sp,
                          fr.q_enu_flu_to_ned_frd(self._q_sp))
 
-    def rotor_thrusts(self) -> F64:
-        return self.plant.state.rotor_thrust_n.copy()
+    def lla_of(self, pos_enu_m: F64) -> tuple[float, float, float]:
+        """Latitude, longitude, altitude of a world position (what GPS would say)."""
+        return fr.enu_to_lla(pos_enu_m, self.world_origin_lla)
+
+    @property
+    def home_enu_m(self) -> F64:
+        return self._home.copy()
 
 
 def _qmul(a: F64, b: F64) -> F64:

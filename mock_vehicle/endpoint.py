@@ -39,12 +39,13 @@ MSG_IDS = {
     "HEARTBEAT": 0, "SYS_STATUS": 1, "ATTITUDE": 30, "ATTITUDE_QUATERNION": 31, "LOCAL_POSITION_NED": 32,
     "ODOMETRY": 331, "ATTITUDE_TARGET": 83, "EXTENDED_SYS_STATE": 245, "ESTIMATOR_STATUS": 230,
     "HOME_POSITION": 242, "BATTERY_STATUS": 147, "HIGHRES_IMU": 105, "AUTOPILOT_VERSION": 148,
+    "GPS_GLOBAL_ORIGIN": 49, "GLOBAL_POSITION_INT": 33,
 }
 ONBOARD_RATES_HZ = {  # PX4's onboard-mode defaults (px4-offboard-facts.md)
     0: 1.0, 30: 100.0, 31: 50.0, 105: 50.0, 32: 30.0, 331: 30.0, 83: 10.0, 245: 5.0, 1: 5.0, 230: 1.0,
-    242: 0.5, 147: 0.5,
+    242: 0.5, 147: 0.5, 33: 5.0,
 }
-GCS_RATES_HZ = {0: 1.0, 30: 20.0, 31: 10.0, 32: 10.0, 245: 2.0, 1: 2.0, 242: 0.5, 147: 0.5}
+GCS_RATES_HZ = {0: 1.0, 30: 20.0, 31: 10.0, 32: 10.0, 245: 2.0, 1: 2.0, 242: 0.5, 147: 0.5, 33: 5.0}
 CAPABILITIES = (
     mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
     | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
@@ -55,6 +56,10 @@ CAPABILITIES = (
     | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
 )
 PX4_VERSION = (1 << 24) | (16 << 16) | (0 << 8) | 255  # 1.16.0 release
+
+
+def _e7(deg: float) -> int:
+    return int(round(deg * 1e7))
 
 
 class _Sender:
@@ -377,9 +382,24 @@ class Endpoint:
                      | mavlink.ESTIMATOR_POS_HORIZ_ABS | mavlink.ESTIMATOR_POS_VERT_ABS)
             mav.estimator_status_send(tu, flags, 0.1, 0.1, 0.1, 0.1, 0.0, 0.0, 0.5, 0.8)
         elif mid == 242:
-            home = -ap.origin_enu_m + ap._home
-            h_ned = np.array([home[1], home[0], -home[2]])
-            mav.home_position_send(473977420, 85455940, 488000, *h_ned, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, tu)
+            home = ap.home_enu_m
+            rel = home - ap.origin_enu_m
+            h_ned = np.array([rel[1], rel[0], -rel[2]])
+            lat, lon, alt = ap.lla_of(home)
+            mav.home_position_send(_e7(lat), _e7(lon), int(round(alt * 1e3)), *h_ned, [1.0, 0.0, 0.0, 0.0],
+                                   0.0, 0.0, 0.0, tu)
+        elif mid == 49:  # the EKF origin: the geodetic position of the local frame's origin
+            lat, lon, alt = ap.lla_of(ap.origin_enu_m)
+            mav.gps_global_origin_send(_e7(lat), _e7(lon), int(round(alt * 1e3)), tu)
+        elif mid == 33:
+            true = ap.true_state
+            lat, lon, alt = ap.lla_of(true.pos_enu_m)
+            _, _, home_alt = ap.lla_of(ap.home_enu_m)
+            v = tel.vel_ned_m_s
+            _, _, yaw = euler_ned_frd(tel.q_ned_frd)
+            mav.global_position_int_send(tb, _e7(lat), _e7(lon), int(round(alt * 1e3)),
+                                         int(round((alt - home_alt) * 1e3)), *(int(round(c * 100)) for c in v),
+                                         int(round(np.degrees(yaw) % 360.0 * 100)) % 36000)
         elif mid == 147:
             mav.battery_status_send(0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 2500,
                                     [4050, 4050, 4050, 4050] + [65535] * 6, 1000, -1, -1, 90)

@@ -72,3 +72,14 @@ def cross3(a: F64, b: F64) -> F64:
     a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
     b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
+PX4_SIH_DEFAULT_HOME = (47.397742, 8.545594, 488.0)  # where PX4 SITL (SIH) boots
+
+
+def enu_to_lla(pos_enu_m: F64, anchor_lla: tuple[float, float, float]) -> tuple[float, float, float]:
+    """World ENU (m) to latitude, longitude (deg), altitude (m) with the world anchored at anchor_lla."""
+    import pymap3d
+
+    lat, lon, alt = pymap3d.enu2geodetic(float(pos_enu_m[0]), float(pos_enu_m[1]), float(pos_enu_m[2]), *anchor_lla)
+    return float(lat), float(lon), float(alt)

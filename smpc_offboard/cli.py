@@ -41,6 +41,8 @@ def _run_parser(sub: Any) -> None:
     p.add_argument("--local-origin", help="X,Y,Z: the vehicle's local origin in the world (ENU, m)")
     p.add_argument("--no-arm", action="store_true", help="a pilot arms and switches to OFFBOARD")
     p.add_argument("--shadow", action="store_true", help="compute, log and publish; send nothing")
+    p.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", metavar="HOST:PORT",
+                   help="serve the flight live to Foxglove (WebSocket; default 127.0.0.1:8765)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any config key")
 
 
@@ -100,6 +102,11 @@ def run_overrides(a: argparse.Namespace) -> list[tuple[str, Any]]:
         overrides.append(("zenoh.enabled", False))
     if a.log:
         overrides.append(("log.path", a.log))
+    if a.foxglove:
+        host, sep, port = a.foxglove.rpartition(":")
+        if not sep or not port.isdigit() or not 0 < int(port) < 65536:
+            raise ConfigError([("--foxglove", f"wants HOST:PORT, got {a.foxglove!r}")])
+        overrides.append(("viz.foxglove", a.foxglove))
     if a.rate is not None:
         overrides.append(("loop.rate_hz", a.rate))
     if a.local_origin:

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from .controller import ControllerConfig
+from .geodesy import check_lla
 from .scenario import EnvironmentSpec, MissionSpec, load_scenario
 from .tomlconf import ConfigError, describe, load_section, read_toml, spec
 from .tracker import TrackerConfig
@@ -50,14 +51,25 @@ class FlightConfig:
     hold_at_goal_s: float = spec(2.0, ge=0.0)
     land: bool = spec(True, doc="AUTO.LAND after the hold, then wait for disarm")
     disarm_timeout_s: float = spec(60.0, gt=0.0)
-    local_origin_enu_m: tuple[float, float, float] = spec(
-        (0.0, 0.0, 0.0), doc="the vehicle's local NED origin, world ENU")
+    local_origin_enu_m: tuple[float, float, float] | None = spec(
+        None, doc="the vehicle's local NED origin in the world (ENU, m); used when no GPS placement "
+                  "(--local-origin)")
+    world_origin_lla: tuple[float, float, float] | None = spec(
+        None, doc="geodetic anchor of the world [lat deg, lon deg, alt m] (default: the scenario's)")
+    placement_wait_s: float = spec(3.0, gt=0.0, doc="wait this long for GPS_GLOBAL_ORIGIN / HOME_POSITION")
     require_obstacle_feed: bool = spec(True, doc="pre-arm: wait for a first valid detection")
     obstacle_feed_wait_s: float = spec(15.0, gt=0.0)
     feed_timeout_s: float = spec(1.0, gt=0.0, doc="obstacle feed silent this long: slow down and stop")
     feed_stop_s: float = spec(1.5, gt=0.0, doc="time to bring the mission speed to zero")
     max_state_age_preflight_s: float = spec(0.5, gt=0.0)
     min_battery_percent: int = spec(20, ge=0, le=100)
+
+    def __post_init__(self) -> None:
+        if self.world_origin_lla is not None:
+            try:
+                check_lla(self.world_origin_lla, "flight.world_origin_lla")
+            except ValueError as e:
+                raise ConfigError([("flight.world_origin_lla", str(e))]) from None
 
 
 @dataclass(frozen=True)
@@ -73,6 +85,13 @@ class ZenohConfig:
 class LogConfig:
     path: str = spec("", doc="MCAP flight log; empty: runs/flight-<time>.mcap")
     level: str = spec("INFO")
+    scene_hz: float = spec(10.0, ge=0.0, le=100.0, doc="Foxglove scene in the log (0: JSON channels only)")
+
+
+@dataclass(frozen=True)
+class VizConfig:
+    foxglove: str = spec("", doc="HOST:PORT to serve the flight live over Foxglove's WebSocket protocol; empty: off")
+    rate_hz: float = spec(15.0, ge=1.0, le=50.0, doc="live scene rate")
 
 
 @dataclass(frozen=True)
@@ -86,6 +105,7 @@ class DaemonConfig:
     tracker: TrackerConfig = spec(TrackerConfig())
     zenoh: ZenohConfig = spec(ZenohConfig())
     log: LogConfig = spec(LogConfig())
+    viz: VizConfig = spec(VizConfig())
 
     def __post_init__(self) -> None:
         if not self.scenario and self.mission is None:
@@ -135,6 +155,15 @@ def resolve_mission(cfg: DaemonConfig) -> tuple[MissionSpec, EnvironmentSpec | N
         return cfg.mission, env
     sc = load_scenario(cfg.scenario)
     return sc.mission, sc.environment
+
+
+def world_anchor(cfg: DaemonConfig) -> tuple[float, float, float] | None:
+    """The geodetic anchor of the world: the config's, else the scenario's, else none."""
+    if cfg.flight.world_origin_lla is not None:
+        return cfg.flight.world_origin_lla
+    if cfg.scenario:
+        return load_scenario(cfg.scenario).scenario.world_origin_lla
+    return None
 
 
 def controller_with_environment(cfg: DaemonConfig, env: EnvironmentSpec | None) -> ControllerConfig:

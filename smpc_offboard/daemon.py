@@ -21,8 +21,8 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from . import frames, px4, wire
-from .config import DaemonConfig, controller_with_environment, resolve_mission
+from . import frames, geodesy, px4, wire
+from .config import DaemonConfig, controller_with_environment, resolve_mission, world_anchor
 from .controller import SmpcController, StepResult
 from .flightlog import FlightLog
 from .mavlink_link import VehicleLink
@@ -49,7 +49,8 @@ class Daemon:
         self.mission_spec, env = resolve_mission(cfg)
         self.ctl_cfg = controller_with_environment(cfg, env)
         self.tracker = ObstacleTracker(cfg.tracker)
-        self.link = VehicleLink(cfg.link, cfg.flight.local_origin_enu_m)
+        self.link = VehicleLink(cfg.link)
+        self.local_origin_enu_m: np.ndarray | None = None
         self.stop_event = threading.Event()
         self.goal_event = threading.Event()
         self.phase = "connecting"
@@ -64,6 +65,7 @@ class Daemon:
         self.outputs: Any = None
         self.pub_q: queue.Queue[tuple[str, bytes] | None] = queue.Queue(maxsize=1000)
         self.flightlog: FlightLog | None = None
+        self.live: Any = None
         self.stats: dict[str, Any] = {"ticks": 0, "overruns": 0, "fallbacks": 0, "stale_events": 0,
                                       "sent": 0, "solve_ms": [], "step_ms": [], "tick_ms": [],
                                       "latency_ms": []}
@@ -111,8 +113,15 @@ class Daemon:
     def setup(self) -> None:
         cfg = self.cfg
         log_path = Path(cfg.log.path) if cfg.log.path else Path("runs") / time.strftime("flight-%Y%m%d-%H%M%S.mcap")
-        self.flightlog = FlightLog(log_path)
+        self.flightlog = FlightLog(log_path, cfg.log.scene_hz)
         self.flightlog.start()
+        if cfg.viz.foxglove:
+            from .viz import LiveView
+
+            host, _, port = cfg.viz.foxglove.rpartition(":")
+            self.live = LiveView(host or "127.0.0.1", int(port), cfg.viz.rate_hz)
+            self.live.start()
+            self.event(f"Foxglove live view on ws://{host}:{self.live.port}")
         self.link.open()
         if not self.link.wait_for_vehicle(cfg.link.heartbeat_timeout_s):
             raise FlightAbort(1, f"no autopilot HEARTBEAT within {cfg.link.heartbeat_timeout_s:g} s on "
@@ -124,6 +133,7 @@ class Daemon:
             if r != 0:
                 self.event(f"SET_MESSAGE_INTERVAL {mid} -> {px4.RESULT_NAMES.get(r, r) if r is not None else 'no ACK'}",
                            logging.WARNING)
+        self._place_vehicle()
         hover = self.link.read_param("MPC_THR_HOVER")
         if hover is not None and 0.05 < hover < 0.95:
             self.ctl_cfg = replace(self.ctl_cfg, hover_thrust=float(hover))
@@ -155,6 +165,45 @@ class Daemon:
         th = threading.Thread(target=self._loop, name="control-loop", daemon=True)
         th.start()
         self._threads.append(th)
+
+    def _place_vehicle(self) -> None:
+        """Where the vehicle's local frame sits in the world: from its GPS_GLOBAL_ORIGIN (or
+        HOME_POSITION) when the world has a geodetic anchor, else the configured local origin
+        (--local-origin), else refuse (exit 2): a controller that does not know where the
+        vehicle is in the world must not fly it among obstacles."""
+        fcfg = self.cfg.flight
+        anchor = world_anchor(self.cfg)
+        origin: np.ndarray | None = None
+        how = ""
+        if anchor is not None:
+            if not self.shadow:  # shadow sends nothing: wait for what the vehicle streams (HOME_POSITION)
+                for mid in (px4.MSG_GPS_GLOBAL_ORIGIN, px4.MSG_HOME_POSITION):
+                    self.link.request_message(mid)
+            deadline = time.monotonic() + fcfg.placement_wait_s
+            while origin is None:
+                gps, home = self.link.geodetic_reports()
+                if gps is not None:
+                    origin, how = geodesy.local_origin_from_gps_origin(gps, anchor), "GPS_GLOBAL_ORIGIN"
+                elif home is not None and time.monotonic() > deadline - fcfg.placement_wait_s / 2:
+                    origin, how = geodesy.local_origin_from_home(home[0], home[1], anchor), "HOME_POSITION"
+                elif time.monotonic() > deadline or self._wait(0.05):
+                    break
+        if origin is not None and fcfg.local_origin_enu_m is not None:
+            off = float(np.linalg.norm(origin - np.asarray(fcfg.local_origin_enu_m)))
+            if off > 1.0:
+                self.event(f"the vehicle's {how} places its origin {off:.1f} m from --local-origin "
+                           f"{list(fcfg.local_origin_enu_m)}: using {how}", logging.WARNING)
+        if origin is None and fcfg.local_origin_enu_m is not None:
+            origin, how = np.asarray(fcfg.local_origin_enu_m, float), "local_origin_enu_m"
+        if origin is None:
+            why = ("the world has no geodetic anchor (scenario.world_origin_lla / flight.world_origin_lla)"
+                   if anchor is None else f"no GPS_GLOBAL_ORIGIN or HOME_POSITION within {fcfg.placement_wait_s:g} s")
+            raise FlightAbort(2, f"pre-arm: REFUSED: cannot place the vehicle in the world: {why}, "
+                                 "and no --local-origin given")
+        self.link.set_local_origin(origin)
+        self.local_origin_enu_m = origin
+        self.event(f"vehicle placed: local origin at world ENU ({origin[0]:.2f}, {origin[1]:.2f}, {origin[2]:.2f}) "
+                   f"m from {how}")
 
     def new_flight(self, state: VehicleState) -> None:
         self.mission = Mission(self.mission_spec, state.pos_enu_m)
@@ -352,6 +401,8 @@ class Daemon:
         if self.session is not None:
             self.session.close()
         self.link.close()
+        if self.live is not None:
+            self.live.stop()
         summary = self.summary()
         if self.flightlog:
             now = time.time()
@@ -509,8 +560,12 @@ class Daemon:
             in_air = self.link.landed_state() == px4.LANDED_STATE_IN_AIR
             self._send(None, level_thrust=self.ctl_cfg.hover_thrust if in_air else cfg.flight.idle_thrust)
         # log and publish, off the loop thread
-        if st is not None and k % cfg.loop.log_every == 0 and self.flightlog is not None:
-            self.flightlog.write("/smpc/tick", now_w, self._record(now_w, phase, st, age, result, preds))
+        if st is not None and (k % cfg.loop.log_every == 0 and self.flightlog is not None or self.live is not None):
+            rec = self._record(now_w, phase, st, age, result, preds)
+            if self.flightlog is not None and k % cfg.loop.log_every == 0:
+                self.flightlog.write("/smpc/tick", now_w, rec)
+            if self.live is not None:
+                self.live.offer(rec)
         if st is not None and self.outputs is not None and t0 - last_pub >= 1.0 / cfg.loop.publish_hz:
             mode, armed, _ = self.link.mode()
             self._publish("state", wire.encode_vehicle_state(now_w, st.pos_enu_m, st.vel_enu_m_s, mode, armed))
@@ -536,6 +591,8 @@ class Daemon:
                            "fallback": d.fallback, "rows": d.obstacle_rows_active, "slack": d.obstacle_slack_max,
                            "soft": d.soft_slack_max, "progress": d.progress_s, "ref": d.reference_enu_m,
                            "integral": d.integral}
+        if self.feed is not None and self.feed.truth:
+            rec["truth"] = [{"id": k, "pos": v[0], "r": v[1]} for k, v in list(self.feed.truth.items())]
         if preds:
             pos = st.pos_enu_m[:2]
             rec["tracks"] = [{"id": p.obstacle_id, "r": p.radius_m, "mean": p.means_enu_m[0], "cov": p.covs_enu_m2[0],

@@ -3,7 +3,10 @@
 Every tick is recorded on /smpc/tick (schema smpc.log.tick/1): time, state, setpoint,
 plan, solve diagnostics, the predictions of the considered obstacles (first stage every
 tick, the whole horizon at `horizon_every`), clearances. Events go on /smpc/event.
-Written by a thread from a queue so the control loop never waits on the disk.
+Beside them, at `scene_hz`, the Foxglove well-known schemas of `viz.scene_messages`
+(/scene, /vehicle/pose, /plots): opening the file in Foxglove shows the 3-D scene and the
+plots without set-up. Written by a thread from a queue so the control loop never waits on
+the disk.
 """
 
 from __future__ import annotations
@@ -32,8 +35,9 @@ _TOPICS = {"/smpc/tick": TICK_SCHEMA, "/smpc/event": EVENT_SCHEMA, "/smpc/meta":
 
 
 class FlightLog:
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, scene_hz: float = 10.0) -> None:
         self.path = path
+        self.scene_hz = scene_hz
         self.q: queue.Queue[tuple[str, float, dict[str, Any]] | None] = queue.Queue(maxsize=20000)
         self.dropped = 0
         self._thread: threading.Thread | None = None
@@ -62,6 +66,14 @@ class FlightLog:
             for topic, schema in _TOPICS.items():
                 sid = w.register_schema(schema, "jsonschema", json.dumps(_SCHEMAS[schema]).encode())
                 chans[topic] = w.register_channel(topic, "json", sid)
+            scene = self.scene_hz > 0
+            if scene:
+                from . import viz
+
+                for topic, (name, enc, data) in viz.schemas().items():
+                    chans[topic] = w.register_channel(topic, "protobuf", w.register_schema(name, enc, data))
+                chans[viz.PLOTS_TOPIC] = w.register_channel(viz.PLOTS_TOPIC, "json", 0)
+            last_scene = -1e18
             while True:
                 item = self.q.get()
                 if item is None:
@@ -69,6 +81,11 @@ class FlightLog:
                 topic, t, rec = item
                 ns = int(t * 1e9)
                 w.add_message(chans[topic], ns, json.dumps(rec, separators=(",", ":"), default=_num).encode(), ns)
+                if scene and topic == "/smpc/tick" and t - last_scene >= 1.0 / self.scene_hz - 1e-6:
+                    last_scene = t
+                    for vt, payload in viz.scene_messages(rec):
+                        data = payload if isinstance(payload, bytes) else json.dumps(payload, default=_num).encode()
+                        w.add_message(chans[vt], ns, data, ns)
             w.finish()
 
 

@@ -165,16 +165,19 @@ class Telemetry:
     ext_state: Any = None
     sys_status: Any = None
     estimator: Any = None
+    gps_origin: Any = None      # GPS_GLOBAL_ORIGIN: the geodetic position of the local frame's origin
+    home: Any = None            # HOME_POSITION
+    global_position: Any = None  # GLOBAL_POSITION_INT
     counts: Counter[str] = field(default_factory=Counter)
 
 
 class VehicleLink:
     """Policy of the MAVLink side. Constructing it opens nothing: call open()."""
 
-    def __init__(self, cfg: LinkConfig, local_origin_enu_m: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    def __init__(self, cfg: LinkConfig, local_origin_enu_m: tuple[float, float, float] | None = None,
                  transport: Transport | None = None) -> None:
         self.cfg = cfg
-        self.origin = np.asarray(local_origin_enu_m, float)
+        self.origin = np.zeros(3) if local_origin_enu_m is None else np.asarray(local_origin_enu_m, float)
         self.transport = transport or transport_for(cfg)
         self.mav = mavlink.MAVLink(_Writer(self), cfg.source_system, cfg.source_component)
         self.send_lock = threading.Lock()
@@ -257,6 +260,12 @@ class VehicleLink:
                 tel.sys_status = m
             elif t == "ESTIMATOR_STATUS":
                 tel.estimator = m
+            elif t == "GPS_GLOBAL_ORIGIN":
+                tel.gps_origin = m
+            elif t == "HOME_POSITION":
+                tel.home = m
+            elif t == "GLOBAL_POSITION_INT":
+                tel.global_position = m
         if t == "COMMAND_ACK":
             with self._cond:
                 self._acks[int(m.command)] = m
@@ -336,6 +345,26 @@ class VehicleLink:
     def set_message_interval(self, msg_id: int, hz: float) -> int | None:
         return self.command(px4.CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
 
+    def request_message(self, msg_id: int) -> int | None:
+        """MAV_CMD_REQUEST_MESSAGE: the vehicle sends the message once (and ACKs)."""
+        return self.command(px4.CMD_REQUEST_MESSAGE, msg_id)
+
+    def set_local_origin(self, origin_enu_m: tuple[float, float, float] | np.ndarray) -> None:
+        """Where the vehicle's local NED origin is in the world (ENU): states are placed by it."""
+        with self.tel_lock:
+            self.origin = np.asarray(origin_enu_m, float).copy()
+
+    def geodetic_reports(self) -> tuple[tuple[float, float, float] | None,
+                                        tuple[tuple[float, float, float], tuple[float, float, float]] | None]:
+        """(GPS_GLOBAL_ORIGIN as lat, lon, alt; HOME_POSITION as (lat, lon, alt), local (x, y, z)
+        NED), each None until heard."""
+        with self.tel_lock:
+            go, home = self.tel.gps_origin, self.tel.home
+        origin = None if go is None else (go.latitude * 1e-7, go.longitude * 1e-7, go.altitude * 1e-3)
+        h = None if home is None else ((home.latitude * 1e-7, home.longitude * 1e-7, home.altitude * 1e-3),
+                                       (float(home.x), float(home.y), float(home.z)))
+        return origin, h
+
     # --- state --------------------------------------------------------------------------
     def mode(self) -> tuple[str, bool, float]:
         """(PX4 mode name, armed, heartbeat age s) from the latest HEARTBEAT."""
@@ -353,13 +382,13 @@ class VehicleLink:
     def state(self) -> tuple[VehicleState | None, float]:
         """The freshest state in world ENU / FLU, and its age (monotonic seconds)."""
         with self.tel_lock:
-            lpn, attq, lw = self.tel.lpn, self.tel.attq, self.tel.lpn_wall
+            lpn, attq, lw, origin = self.tel.lpn, self.tel.attq, self.tel.lpn_wall, self.origin
             lm, am = self.tel.lpn_mono, self.tel.attq_mono
             hb, es = self.tel.heartbeat, self.tel.ext_state
         if lpn is None or attq is None:
             return None, float("inf")
         age = time.monotonic() - min(lm, am)
-        pos = frames.local_ned_to_world_enu([lpn.x, lpn.y, lpn.z], self.origin)  # type: ignore[arg-type]
+        pos = frames.local_ned_to_world_enu([lpn.x, lpn.y, lpn.z], origin)  # type: ignore[arg-type]
         vel = frames.ned_to_enu([lpn.vx, lpn.vy, lpn.vz])
         q = frames.q_ned_frd_to_enu_flu([attq.q1, attq.q2, attq.q3, attq.q4])
         rates = frames.frd_to_flu([attq.rollspeed, attq.pitchspeed, attq.yawspeed])

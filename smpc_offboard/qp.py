@@ -364,7 +364,7 @@ class QpWeights:
     r_att: float = 3.0                            # attitude model: roll/pitch commands
     r_thrust: float = 0.3                         # attitude model: vertical acceleration
     r_full: tuple[float, float] = (0.02, 50.0)    # full model: thrust (N), moments (N m)
-    r_att_rate: float = 20.0                      # attitude model: change of roll/pitch command between inputs
+    r_att_rate: float = 5.0                       # attitude model: change of roll/pitch command between inputs
     r_thrust_rate: float = 0.3                    # attitude model: change of vertical acceleration between inputs
     rho_obstacle: float = 2000.0
     rho_soft: float = 500.0

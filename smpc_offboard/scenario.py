@@ -23,6 +23,13 @@ Mat2 = tuple[tuple[float, float], tuple[float, float]]
 class ScenarioInfo:
     name: str = spec(doc="scenario name", nonempty=True)
     description: str = spec("", doc="free text")
+    world_origin_lla: Vec3 | None = spec(
+        None, doc="geodetic anchor of the world frame [lat deg, lon deg, alt m]: ENU at this point")
+
+    def __post_init__(self) -> None:
+        w = self.world_origin_lla
+        if w is not None and not (-90.0 <= w[0] <= 90.0 and -180.0 <= w[1] <= 180.0 and -1e3 <= w[2] <= 1e5):
+            raise ConfigError([("scenario.world_origin_lla", f"{list(w)} is not [lat deg, lon deg, alt m]")])
 
 
 @dataclass(frozen=True)

@@ -77,15 +77,29 @@ class ObstacleFeed:
         self.stats = FeedStats()
         self._logged: set[str] = set()
         self._sub: Any = None
+        self._truth_sub: Any = None
         self._clock = clock or time.monotonic
+        # the simulation's true obstacle positions, for the log and the viewer only: never
+        # given to the tracker or the controller
+        self.truth: dict[str, tuple[tuple[float, float], float]] = {}
 
     def start(self) -> None:
         self._sub = self.session.declare_subscriber(f"{self.prefix}/obstacles/*/detection", self._on_sample)
+        self._truth_sub = self.session.declare_subscriber(f"{self.prefix}/obstacles/*/truth", self._on_truth)
 
     def stop(self) -> None:
-        if self._sub is not None:
-            self._sub.undeclare()
-            self._sub = None
+        for sub in (self._sub, self._truth_sub):
+            if sub is not None:
+                sub.undeclare()
+        self._sub = self._truth_sub = None
+
+    def _on_truth(self, sample: Any) -> None:
+        try:
+            tr = wire.decode_truth(sample.payload.to_bytes())
+        except Exception:  # truth is for looking only: a bad one is dropped
+            return
+        if tr.obstacle_id in self.truth or len(self.truth) < 1000:
+            self.truth[tr.obstacle_id] = (tr.position_enu_m, tr.radius_m)
 
     def _on_sample(self, sample: Any) -> None:
         try:

@@ -117,25 +117,63 @@ def test_refused_mode_switch_is_reported(tmp_path: Path) -> None:
     assert "armed" not in f.mock.output().replace("disarmed", "")  # type: ignore[union-attr]
 
 
-def test_origin_at_start_with_matching_local_origin(tmp_path: Path) -> None:
-    """(7) PX4-like local origin at the start position, told to the daemon: same world path."""
+def _shifted_short(tmp_path: Path, anchor: bool = True) -> Path:
+    """The short scenario moved to start at world (20, 10, 0); with or without its anchor."""
     src = (Path(__file__).resolve().parents[1] / "scenarios/short.toml").read_text()
     shifted = (src.replace("start_enu_m = [0.0, 0.0, 0.0]", "start_enu_m = [20.0, 10.0, 0.0]")
                .replace("[[0.0, 0.0, 5.0], [30.0, 0.0, 5.0]]", "[[20.0, 10.0, 5.0], [50.0, 10.0, 5.0]]")
                .replace("center_enu_m = [15.0, 0.3]", "center_enu_m = [35.0, 10.3]")
                .replace("bounds_min_enu_m = [-20.0, -20.0, 0.0]", "bounds_min_enu_m = [0.0, -10.0, 0.0]")
                .replace("bounds_max_enu_m = [50.0, 20.0, 20.0]", "bounds_max_enu_m = [70.0, 30.0, 20.0]"))
-    scen = tmp_path / "shifted.toml"
+    if not anchor:
+        shifted = re.sub(r"^world_origin_lla = .*$", "", shifted, flags=re.M)
+    scen = tmp_path / ("shifted.toml" if anchor else "shifted-no-anchor.toml")
     scen.write_text(shifted)
-    with Flight(tmp_path, scenario=str(scen), mock_args=["--origin-at-start"],
-                daemon_args=["--local-origin", "20,10,0"]) as f:
+    return scen
+
+
+def test_gps_places_a_vehicle_whose_origin_is_where_it_booted(tmp_path: Path) -> None:
+    """(7) PX4-like local origin at the start position and no --local-origin: the daemon asks
+    for GPS_GLOBAL_ORIGIN, places the vehicle at world (20, 10, 0) and flies the world path."""
+    scen = _shifted_short(tmp_path)
+    with Flight(tmp_path, scenario=str(scen), mock_args=["--origin-at-start"]) as f:
         code = f.wait_daemon_exit(90.0)
+    out = f.daemon.output()  # type: ignore[union-attr]
     assert code == 0
+    m = re.search(r"vehicle placed: local origin at world ENU \(([-\d.]+), ([-\d.]+), ([-\d.]+)\) m from "
+                  r"GPS_GLOBAL_ORIGIN", out)
+    assert m is not None, out[-2000:]
+    np.testing.assert_allclose([float(v) for v in m.groups()], [20.0, 10.0, 0.0], atol=0.02)
     s = f.score()
     assert s.goal_reached and s.collisions == 0
     tr = f.truth()
     far = np.abs(tr["x_enu_m"] - 35.0) > 8.0
     assert float(np.max(np.abs(tr["y_enu_m"][far] - 10.0))) < 1.0  # on the world path away from the obstacle
+
+
+def test_without_an_anchor_the_local_origin_places_it(tmp_path: Path) -> None:
+    """No geodetic anchor: --local-origin (typed as the README shows it) places the vehicle."""
+    scen = _shifted_short(tmp_path, anchor=False)
+    with Flight(tmp_path, scenario=str(scen), mock_args=["--origin-at-start"],
+                daemon_args=["--local-origin", "20,10,0"]) as f:
+        f.daemon.wait_for("vehicle placed", 20.0)  # type: ignore[union-attr]
+        f.daemon.wait_for("phase stream_idle -> flying", 30.0)  # type: ignore[union-attr]
+        tr = _wait_truth(f, lambda tr: tr["z_enu_m"][-1] > 2.0, 20.0)
+        f.daemon.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
+        code = f.wait_daemon_exit(15.0)
+    assert code == 0
+    assert "local origin at world ENU (20.00, 10.00, 0.00) m from local_origin_enu_m" in f.daemon.output()  # type: ignore[union-attr]
+    assert abs(float(tr["x_enu_m"][-1]) - 20.0) < 2.0 and abs(float(tr["y_enu_m"][-1]) - 10.0) < 1.0
+
+
+def test_no_world_position_refuses_to_arm(tmp_path: Path) -> None:
+    """Neither an anchor nor --local-origin: pre-arm refusal, exit 2, the vehicle never armed."""
+    scen = _shifted_short(tmp_path, anchor=False)
+    with Flight(tmp_path, scenario=str(scen), mock_args=["--origin-at-start"]) as f:
+        code = f.wait_daemon_exit(30.0)
+    assert code == 2
+    assert "pre-arm: REFUSED: cannot place the vehicle in the world" in f.daemon.output()  # type: ignore[union-attr]
+    assert f.truth()["armed"].max() == 0
 
 
 def test_shadow_sends_nothing(tmp_path: Path) -> None:
