@@ -147,7 +147,7 @@ class Daemon:
 
             zc = make_config("peer", listen=[cfg.zenoh.listen], file=cfg.zenoh.config_file or None)
             self.session = zenoh.open(zc)
-            self.feed = ObstacleFeed(self.session, self.tracker, cfg.zenoh.prefix)
+            self.feed = ObstacleFeed(self.session, self.tracker, cfg.zenoh.prefix, anchor_lla=world_anchor(cfg))
             self.feed.start()
             vid = cfg.zenoh.vehicle_id or str(self.link.target_system)
             self.outputs = Outputs(self.session, cfg.zenoh.prefix, vid)

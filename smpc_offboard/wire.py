@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from . import geodesy
 from .types import Detection
 
 DETECTION = "smpc.obstacle.detection/1"
@@ -30,7 +31,7 @@ class WireError(ValueError):
 
     CAUSES = (
         "too_large", "parse", "not_object", "schema", "frame", "shape_kind", "missing_field",
-        "type", "non_finite", "radius", "covariance", "id", "stamp",
+        "type", "non_finite", "radius", "covariance", "id", "stamp", "position",
     )
 
     def __init__(self, cause: str, detail: str) -> None:
@@ -110,29 +111,52 @@ def _id(obj: dict[str, Any]) -> str:
     return i
 
 
-def encode_detection(d: Detection) -> bytes:
+FRAMES = ("world_enu", "wgs84")  # position [x, y] m in the world, or [lat deg, lon deg]
+
+
+def encode_detection(d: Detection, frame: str = "world_enu",
+                     anchor_lla: Sequence[float] | None = None) -> bytes:
+    """frame "wgs84" writes the position as [lat deg, lon deg] (needs the world's anchor);
+    the covariance stays in m^2 along east and north."""
+    if frame == "wgs84":
+        if anchor_lla is None:
+            raise ValueError("a wgs84 detection needs the world's geodetic anchor")
+        lat, lon, _ = geodesy.world_enu_to_lla([*d.position_enu_m, 0.0], anchor_lla)
+        position = [lat, lon]
+    elif frame == "world_enu":
+        position = [float(x) for x in d.position_enu_m]
+    else:
+        raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
     msg: dict[str, Any] = {
-        "schema": DETECTION, "id": d.obstacle_id, "stamp": d.stamp, "frame": "world_enu",
-        "shape": "cylinder", "position": [float(x) for x in d.position_enu_m],
-        "radius": float(d.radius_m),
+        "schema": DETECTION, "id": d.obstacle_id, "stamp": d.stamp, "frame": frame,
+        "shape": "cylinder", "position": position, "radius": float(d.radius_m),
     }
     if d.measurement_cov_m2 is not None:
         msg["measurement_covariance"] = np.asarray(d.measurement_cov_m2).tolist()
     return json.dumps(msg, separators=(",", ":")).encode()
 
 
-def decode_detection(payload: bytes | str) -> Detection:
+def decode_detection(payload: bytes | str, anchor_lla: Sequence[float] | None = None) -> Detection:
+    """A detection in world ENU; a "wgs84" one is placed with the world's anchor (rejected
+    without one)."""
     obj = _obj(payload)
     _schema(obj, DETECTION)
     oid = _id(obj)
     stamp = _num(obj, "stamp")
     if stamp <= 0:
         raise WireError("stamp", f"{stamp}")
-    if obj.get("frame") != "world_enu":
-        raise WireError("frame", f"{str(obj.get('frame'))[:40]!r}")
+    frame = obj.get("frame")
+    if frame not in FRAMES:
+        raise WireError("frame", f"{str(frame)[:40]!r}")
     if obj.get("shape") != "cylinder":
         raise WireError("shape_kind", f"{str(obj.get('shape'))[:40]!r}")
     pos = _vec(obj, "position", 2)
+    if frame == "wgs84":
+        if anchor_lla is None:
+            raise WireError("frame", "a wgs84 detection, and the world has no geodetic anchor")
+        if not (-90.0 <= pos[0] <= 90.0 and -180.0 <= pos[1] <= 180.0):
+            raise WireError("position", f"[{pos[0]}, {pos[1]}] is not [lat deg, lon deg]")
+        pos = geodesy.lla_to_world_enu([pos[0], pos[1], anchor_lla[2]], anchor_lla)[:2]
     radius = _num(obj, "radius")
     if radius <= 0:
         raise WireError("radius", f"{radius}")

@@ -69,7 +69,9 @@ class ObstacleFeed:
     """
 
     def __init__(self, session: zenoh.Session, tracker: ObstacleTracker, prefix: str = "smpc",
-                 clock: Callable[[], float] | None = None) -> None:
+                 clock: Callable[[], float] | None = None,
+                 anchor_lla: tuple[float, float, float] | None = None) -> None:
+        self.anchor_lla = anchor_lla  # places "wgs84" detections in the world
         self.session = session
         self.tracker = tracker
         self.prefix = prefix
@@ -116,7 +118,7 @@ class ObstacleFeed:
             self.stats.received += 1
             self.stats.last_receive_mono = self._clock()
         try:
-            d: Detection = wire.decode_detection(payload)
+            d: Detection = wire.decode_detection(payload, self.anchor_lla)
         except wire.WireError as e:
             self._reject(e.cause, str(e))
             return False

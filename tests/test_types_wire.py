@@ -118,3 +118,27 @@ def test_other_payload_round_trips() -> None:
     assert tr["tracks"][0]["id"] == "o1"
     with pytest.raises(wire.WireError):
         wire.decode_tracks(wire.encode_tracks(1.0, [("o1", 5.0, np.zeros(2), -np.eye(2))]))
+
+
+def test_wgs84_detections_round_trip_through_the_anchor() -> None:
+    """A detection as lat/lon (frame "wgs84") decodes to the same world ENU position, to the
+    millimetre, with the world's anchor; without an anchor it is rejected, counted as "frame"."""
+    from smpc_offboard import geodesy
+
+    anchor = (47.3975172, 8.5461901, 488.0)
+    d = Detection("o1", 1765700000.0, [-20.3, 25.1], 5.0, [[0.04, 0.0], [0.0, 0.04]])
+    raw = wire.encode_detection(d, "wgs84", anchor)
+    obj = json.loads(raw)
+    assert obj["frame"] == "wgs84" and 47.0 < obj["position"][0] < 48.0
+    back = wire.decode_detection(raw, anchor)
+    np.testing.assert_allclose(back.position_enu_m, [-20.3, 25.1], atol=1e-3)
+    with pytest.raises(wire.WireError) as e:
+        wire.decode_detection(raw)
+    assert e.value.cause == "frame"
+    bad = json.dumps({**obj, "position": [123.0, 8.5]})
+    with pytest.raises(wire.WireError) as e:
+        wire.decode_detection(bad, anchor)
+    assert e.value.cause == "position"
+    # PX4 SIH's home sits at the env1 start with the shipped anchor
+    np.testing.assert_allclose(geodesy.lla_to_world_enu(geodesy.PX4_SIH_DEFAULT_HOME, anchor), [-45.0, 25.0, 0.0],
+                               atol=0.01)

@@ -39,6 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--timeout", type=float, default=240.0, help="give up after this many seconds")
     ap.add_argument("--wind", action="store_true", help="Dryden gusts on the mock")
     ap.add_argument("--quiet", action="store_true", help="no live progress")
+    ap.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", metavar="HOST:PORT",
+                    help="serve the flight live to Foxglove (open ws://HOST:PORT in Foxglove)")
     ap.add_argument("--daemon-arg", action="append", default=[], help="extra argument for the daemon")
     ap.add_argument("--publisher-arg", action="append", default=[], help="extra argument for the publisher")
     return ap
@@ -71,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
                 *(["--wind"] if a.wind else [])], echo=False))
             daemon = kids.add(start_child("smpc-offboard", "smpc_offboard", [
                 "run", "--scenario", a.scenario, "--connection", f"udpin:127.0.0.1:{off_remote}",
-                "--zenoh-listen", endpoint, "--log", str(mcap), *a.daemon_arg], echo=echo))
+                "--zenoh-listen", endpoint, "--log", str(mcap),
+                *(["--foxglove", a.foxglove] if a.foxglove else []), *a.daemon_arg], echo=echo))
             kids.add(start_child("obstacle-publisher", "tools.obstacle_publisher", [
                 "--scenario", a.scenario, "--seed", str(a.seed), "--connect", endpoint, "--truth-log", str(ot),
                 "--summary-every", "0", *a.publisher_arg], echo=False))

@@ -61,6 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--connect", default=DEFAULT_ENDPOINT, help="endpoint of the daemon (default config)")
     ap.add_argument("--connect-timeout", type=float, default=60.0, help="seconds to wait for the daemon")
     ap.add_argument("--prefix", default="smpc")
+    ap.add_argument("--frame", choices=["world_enu", "wgs84"], default="world_enu",
+                    help="detection positions in world ENU, or as lat/lon (needs the scenario's world_origin_lla)")
     ap.add_argument("--duration", type=float, default=0.0, help="exit after S seconds (0: run)")
     ap.add_argument("--summary-every", type=float, default=10.0, help="rate summary period, s (0: off)")
     return ap
@@ -72,6 +74,9 @@ def main(argv: list[str] | None = None) -> int:
         sc = load_scenario(a.scenario)
     except ConfigError as e:
         print(f"obstacle-publisher: {e}", file=sys.stderr)
+        return 2
+    if a.frame == "wgs84" and sc.scenario.world_origin_lla is None:
+        print("obstacle-publisher: --frame wgs84 needs the scenario's world_origin_lla", file=sys.stderr)
         return 2
     det_spec = sc.detector
     for k, v in (("rate_hz", a.rate), ("noise_m", a.noise), ("dropout", a.dropout), ("delay_s", a.delay)):
@@ -120,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
                 detector.measure(t, world)
             for d in detector.release(t):
                 msg = Detection(d.obstacle_id, wall0 + d.stamp, d.position_enu_m, d.radius_m, d.covariance_m2)
-                pubs[d.obstacle_id][0].put(wire.encode_detection(msg))
+                pubs[d.obstacle_id][0].put(wire.encode_detection(msg, a.frame, sc.scenario.world_origin_lla))
                 n_det += 1
             redrawn = any(ob.redrawn for ob in world.obs)
             if redrawn or t - last_truth >= 1.0 / a.truth_rate:
