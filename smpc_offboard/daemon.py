@@ -560,11 +560,13 @@ class Daemon:
             in_air = self.link.landed_state() == px4.LANDED_STATE_IN_AIR
             self._send(None, level_thrust=self.ctl_cfg.hover_thrust if in_air else cfg.flight.idle_thrust)
         # log and publish, off the loop thread
-        if st is not None and (k % cfg.loop.log_every == 0 and self.flightlog is not None or self.live is not None):
+        to_log = self.flightlog is not None and k % cfg.loop.log_every == 0
+        to_view = self.live is not None and self.live.due(now_w)  # the viewer's rate, not the tick's
+        if st is not None and (to_log or to_view):
             rec = self._record(now_w, phase, st, age, result, preds)
-            if self.flightlog is not None and k % cfg.loop.log_every == 0:
+            if to_log and self.flightlog is not None:
                 self.flightlog.write("/smpc/tick", now_w, rec)
-            if self.live is not None:
+            if to_view:
                 self.live.offer(rec)
         if st is not None and self.outputs is not None and t0 - last_pub >= 1.0 / cfg.loop.publish_hz:
             mode, armed, _ = self.link.mode()

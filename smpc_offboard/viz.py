@@ -147,9 +147,13 @@ class LiveView:
         self._thread = threading.Thread(target=self._run, name="foxglove-live", daemon=True)
         self._thread.start()
 
+    def due(self, t: float) -> bool:
+        """Whether a record at t would be shown (so that the caller builds none in between)."""
+        return t - self._last_t >= 1.0 / self.rate_hz - 1e-6
+
     def offer(self, rec: dict[str, Any]) -> None:
         t = float(rec["t"])
-        if t - self._last_t < 1.0 / self.rate_hz - 1e-6:
+        if not self.due(t):
             return
         self._last_t = t
         try:
