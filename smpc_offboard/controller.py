@@ -23,12 +23,14 @@ from .model import GRAVITY_M_S2, PredictionModel, QuadParams, euler_zxy_from_qua
 from .qp import (
     ClarabelBackend,
     DaqpBackend,
+    DenseBackend,
     OsqpBackend,
-    QpBackend,
     QpBounds,
     QpSolution,
     QpWeights,
-    SmpcQp,
+    SmpcProblem,
+    SparseBackend,
+    make_qp,
     resolve_blocks,
     tilt_polygon_normals,
 )
@@ -136,7 +138,7 @@ def resolve_solver(cfg: ControllerConfig) -> str:
     return "daqp" if len(resolve_blocks(cfg.input_blocks, cfg.horizon)) * nu <= DENSE_MAX_INPUTS else "osqp"
 
 
-def make_backend(cfg: ControllerConfig) -> QpBackend:
+def make_backend(cfg: ControllerConfig) -> SparseBackend | DenseBackend:
     solver = resolve_solver(cfg)
     if solver == "clarabel":
         return ClarabelBackend()
@@ -164,14 +166,14 @@ class SmpcController:
     """The stochastic MPC of the paper (sections II-V), step by step."""
 
     def __init__(self, config: ControllerConfig, mission: Mission,
-                 backend: QpBackend | None = None) -> None:
+                 backend: SparseBackend | DenseBackend | None = None) -> None:
         self.cfg = config
         self.mission = mission
         self.model = PredictionModel(config.model, config.params, config.roll_time_constant_s,
                                      config.pitch_time_constant_s)
-        self.qp = SmpcQp(self.model, config.horizon, config.mpc_dt_s, config.max_obstacles,
-                         config.weights, config.bounds, backend or make_backend(config), config.input_blocks,
-                         hover_thrust=config.hover_thrust)
+        self.problem = SmpcProblem(self.model, config.horizon, config.mpc_dt_s, config.max_obstacles,
+                                   config.weights, config.bounds, config.input_blocks, config.hover_thrust)
+        self.qp = make_qp(self.problem, backend or make_backend(config))
         b = config.bounds
         self._tilt_normals = tilt_polygon_normals(b.tilt_polygon_sides)
         self._tilt_apothem = b.max_tilt_rad * math.cos(math.pi / b.tilt_polygon_sides)
@@ -183,9 +185,11 @@ class SmpcController:
         self._stages_ahead = np.arange(1, config.horizon + 1)
         self._near_stages = max(1, int(round(1.0 / config.mpc_dt_s)))
         vb, tilt = config.bounds.max_vel_m_s, config.bounds.max_tilt_rad
-        hi8 = np.array([*config.bounds_max_enu_m, vb[0], vb[0], vb[1], tilt, tilt])
-        lo8 = np.array([*config.bounds_min_enu_m, -vb[0], -vb[0], -vb[1], -tilt, -tilt])
-        self._soft_lo, self._soft_hi = np.tile(lo8, (config.horizon, 1)), np.tile(hi8, (config.horizon, 1))
+        lay = self.problem.layout
+        hi = lay.soft_columns(position=config.bounds_max_enu_m, velocity=(vb[0], vb[0], vb[1]), tilt=tilt)
+        lo = lay.soft_columns(position=config.bounds_min_enu_m, velocity=(-vb[0], -vb[0], -vb[1]), tilt=-tilt)
+        self._soft_lo, self._soft_hi = np.tile(lo, (config.horizon, 1)), np.tile(hi, (config.horizon, 1))
+        self._soft_pos = lay.soft_column_of(lay.states.pos)  # the position columns of the soft bounds
         self._min_angle_rad = math.radians(config.dead_ahead_min_angle_deg)
 
     @property
@@ -245,20 +249,23 @@ class SmpcController:
         # references in the QP frame (centred on the current position)
         rel = ref.pos_enu_m - p0
         att_ref, u_ref = self.model.reference(ref.acc_enu_m_s2, ref.vel_enu_m_s, yaw)
-        nz, nx = self.qp.nz, self.qp.nx
-        z_ref = np.zeros((N + 1, nz))
-        z_ref[:, 0:3], z_ref[:, 3:6], z_ref[:, 6:8] = rel, ref.vel_enu_m_s, att_ref
+        lay = self.problem.layout
+        sts = lay.states
+        z_ref = np.zeros((N + 1, lay.nz))
+        z_ref[:, sts.pos], z_ref[:, sts.vel], z_ref[:, sts.tilt] = rel, ref.vel_enu_m_s, att_ref
         self.qp.set_reference(z_ref, u_ref[:N])
-        c = np.zeros((N, nz))
-        c[:, nx:] = -self.qp.dt * rel[:N]
+        c = np.zeros((N, lay.nz))
+        c[:, lay.integral] = -self.problem.dt_s * rel[:N]   # i_{k+1} = i_k + dt (p_k - r_k)
         self.qp.set_affine(c)
 
         # soft bounds: environment box, altitude floor (below the reference), speed, tilt
         lo, hi = self._soft_lo.copy(), self._soft_hi.copy()   # world bounds; speed and tilt set
-        lo[:, 0:3] -= p0
-        hi[:, 0:3] -= p0
+        pc = self._soft_pos
+        lo[:, pc] -= p0
+        hi[:, pc] -= p0
         floor = np.minimum(cfg.altitude_floor_m, ref.pos_enu_m[1:, 2] - 0.5)
-        lo[:, 2] = np.maximum(lo[:, 2], floor - p0[2])
+        up = pc.start + 2
+        lo[:, up] = np.maximum(lo[:, up], floor - p0[2])
         self.qp.set_soft_bounds(lo, hi)
 
         ids, a, b = self._obstacle_rows(t, p0, tau, predictions)
@@ -376,7 +383,8 @@ class SmpcController:
         assert sol.x is not None
         cfg, qp, mem = self.cfg, self.qp, self.mem
         zs, us = qp.states(sol.x), qp.inputs(sol.x)
-        pos = zs[:, 0:3] + p0
+        sts = self.model.states
+        pos = zs[:, sts.pos] + p0
         if cfg.model == "attitude":
             sp = self._command(float(us[0, 0]), float(us[0, 1]), float(us[0, 2]), yaw)
         else:
@@ -385,29 +393,31 @@ class SmpcController:
             i0 = int(np.floor(s))
             i1 = min(i0 + 1, cfg.horizon)
             w1 = s - i0
-            att = (1 - w1) * zs[i0, 6:9] + w1 * zs[i1, 6:9]
+            att = (1 - w1) * zs[i0, sts.attitude] + w1 * zs[i1, sts.attitude]
             sp = self._command(float(att[0]), float(att[1]), float(us[0, 0]) / cfg.params.mass_kg,
                                yaw + float(att[2]))
         att = np.zeros((cfg.horizon + 1, 3))
-        att[:, :zs[:, 6:9].shape[1]] = zs[:, 6:9]
-        plan = Plan(t, cfg.mpc_dt_s, pos, zs[:, 3:6].copy(), us.copy(), att)
+        att[:, :sts.attitude.stop - sts.attitude.start] = zs[:, sts.attitude]
+        plan = Plan(t, cfg.mpc_dt_s, pos, zs[:, sts.vel].copy(), us.copy(), att)
         mem.plan, mem.plan_t = plan, t
         mem.failures = 0
         n = len(ids)
         slack_o = qp.obstacle_slacks(sol.x)[:n]
         rows_active = 0
         if n:
-            resid = a[..., 0] * zs[1:, 0] + a[..., 1] * zs[1:, 1] - b
+            resid = a[..., 0] * zs[1:, sts.pos.start] + a[..., 1] * zs[1:, sts.pos.start + 1] - b
             rows_active = int(np.count_nonzero(resid < 1e-3))
             # held off the reference by an obstacle in the near future: freeze integrators
             mem.held = bool((resid[:, :self._near_stages] < 0.05).any())
         else:
             mem.held = False
         soft = qp.soft_slacks(sol.x)
-        diag = Diagnostics(sol.status, True, sol.iterations, sol.solve_time_s, "none", 0, n,
-                           rows_active, max(float(slack_o.max()), 0.0) if n else 0.0,
-                           max(float(soft.max()), 0.0), tau, yaw, mem.integral.copy(), frozen,
-                           r0.copy(), ids)
+        diag = Diagnostics(status=sol.status, ok=True, iterations=sol.iterations, solve_time_s=sol.solve_time_s,
+                           fallback="none", failures=0, obstacles_considered=n, obstacle_rows_active=rows_active,
+                           obstacle_slack_max=max(float(slack_o.max()), 0.0) if n else 0.0,
+                           soft_slack_max=max(float(soft.max()), 0.0), progress_s=tau, yaw_enu_rad=yaw,
+                           integral=mem.integral.copy(), integral_frozen=frozen, reference_enu_m=r0.copy(),
+                           obstacle_ids=ids)
         return StepResult(sp, plan, diag)
 
     def _fallback(self, t: float, state: VehicleState, p0: F64, yaw: float, tau: float, r0: F64,
@@ -440,7 +450,9 @@ class SmpcController:
             mode = "brake"
             out_plan = Plan(t, cfg.mpc_dt_s, np.tile(p0, (N + 1, 1)), np.zeros((N + 1, 3)),
                             np.zeros((N, self.model.nu)), np.zeros((N + 1, 3)))
-        diag = Diagnostics(sol.status, False, sol.iterations, sol.solve_time_s, mode, mem.failures,
-                           len(ids), 0, np.nan, np.nan, tau, yaw, mem.integral.copy(), frozen,
-                           r0.copy(), ids)
+        diag = Diagnostics(status=sol.status, ok=False, iterations=sol.iterations, solve_time_s=sol.solve_time_s,
+                           fallback=mode, failures=mem.failures, obstacles_considered=len(ids),
+                           obstacle_rows_active=0, obstacle_slack_max=np.nan, soft_slack_max=np.nan, progress_s=tau,
+                           yaw_enu_rad=yaw, integral=mem.integral.copy(), integral_frozen=frozen,
+                           reference_enu_m=r0.copy(), obstacle_ids=ids)
         return StepResult(sp, out_plan, diag)

@@ -14,7 +14,7 @@ zero-order hold at the MPC step:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -152,6 +152,28 @@ ModelKind = Literal["attitude", "full"]
 
 
 @dataclass(frozen=True)
+class StateLayout:
+    """The prediction model's state vector by name (world ENU, yaw frame for the tilt):
+    [p(3), v(3), phi, theta] for the attitude model, then [psi, p, q, r] for the full one."""
+
+    nx: int
+    pos: slice = field(default_factory=lambda: slice(0, 3))
+    vel: slice = field(default_factory=lambda: slice(3, 6))
+    tilt: slice = field(default_factory=lambda: slice(6, 8))   # phi, theta
+    yaw: int | None = None                                     # psi off the linearization yaw (full model)
+    rates: slice | None = None                                 # body rates (full model)
+
+    @property
+    def attitude(self) -> slice:
+        """phi, theta and (full model) psi."""
+        return slice(self.tilt.start, self.tilt.stop + (self.yaw is not None))
+
+
+ATTITUDE_STATES = StateLayout(nx=8)
+FULL_STATES = StateLayout(nx=12, yaw=8, rates=slice(9, 12))
+
+
+@dataclass(frozen=True)
 class PredictionModel:
     """A linear prediction model about hover at yaw psi, in world ENU."""
 
@@ -161,17 +183,16 @@ class PredictionModel:
     pitch_time_constant_s: float = 0.15
 
     @property
+    def states(self) -> StateLayout:
+        return ATTITUDE_STATES if self.kind == "attitude" else FULL_STATES
+
+    @property
     def nx(self) -> int:
-        return 8 if self.kind == "attitude" else 12
+        return self.states.nx
 
     @property
     def nu(self) -> int:
         return 3 if self.kind == "attitude" else 4
-
-    # index helpers, identical layout for the first 8 states of both models
-    POS = slice(0, 3)
-    VEL = slice(3, 6)
-    ATT = slice(6, 8)  # phi, theta
 
     def continuous(self, psi: float) -> tuple[F64, F64]:
         if self.kind == "full":
@@ -212,10 +233,10 @@ class PredictionModel:
 
     def state_from(self, pos_rel: F64, vel: F64, phi: float, theta: float, psi_dev: float,
                    rates_flu: F64) -> F64:
-        x = np.zeros(self.nx)
-        x[0:3], x[3:6], x[6], x[7] = pos_rel, vel, phi, theta
-        if self.kind == "full":
-            x[8] = psi_dev
-            # Euler rates equal body rates at hover; rates_flu are p, q, r.
-            x[9:12] = rates_flu
+        s = self.states
+        x = np.zeros(s.nx)
+        x[s.pos], x[s.vel], x[s.tilt] = pos_rel, vel, (phi, theta)
+        if s.yaw is not None and s.rates is not None:
+            x[s.yaw] = psi_dev
+            x[s.rates] = rates_flu  # Euler rates equal body rates at hover; rates_flu are p, q, r
         return x

@@ -3,18 +3,23 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from smpc_offboard.controller import ControllerConfig, SmpcController
 from smpc_offboard.missions import Mission
 from smpc_offboard.model import PredictionModel, QuadParams
 from smpc_offboard.qp import (
     ClarabelBackend,
+    CondensedQp,
     DaqpBackend,
     OsqpBackend,
     QpBounds,
+    QpForm,
     QpSolution,
     QpWeights,
-    SmpcQp,
+    SmpcProblem,
+    SparseQp,
+    make_qp,
     resolve_blocks,
 )
 from smpc_offboard.scenario import MissionSpec, load_scenario
@@ -26,17 +31,25 @@ SHORT = load_scenario(ROOT / "scenarios/short.toml")
 BIG = 1e6
 
 
-def _free_qp(kind: str, backend: object) -> SmpcQp:
+def _free_qp(kind: str, backend: object) -> QpForm:
     model = PredictionModel(kind, QuadParams())
     # the paper's QP: no command rows that bind, no penalty on the change between inputs
     wide = QpBounds(max_tilt_rad=1.5, acc_z_range_m_s2=(-BIG, BIG), max_moment_n_m=(BIG, BIG, BIG),
                     max_thrust_normalized=1.0, max_tilt_rate_rad_s=1e3, max_acc_z_rate_m_s3=1e4)
     w = QpWeights(r_att_rate=0.0, r_thrust_rate=0.0)
-    qp = SmpcQp(model, 20, 0.1, 2, w, wide, backend, hover_thrust=0.3)  # type: ignore[arg-type]
-    qp.set_soft_bounds(np.full((20, 8), -BIG), np.full((20, 8), BIG))
-    qp.set_reference(np.zeros((21, qp.nz)), np.zeros((20, qp.nu)))
-    qp.set_affine(np.zeros((20, qp.nz)))
+    pr = SmpcProblem(model, 20, 0.1, 2, w, wide, hover_thrust=0.3)
+    qp = make_qp(pr, backend)  # type: ignore[arg-type]
+    qp.set_soft_bounds(np.full((20, pr.layout.n_soft), -BIG), np.full((20, pr.layout.n_soft), BIG))
+    qp.set_reference(np.zeros((21, pr.nz)), np.zeros((20, pr.nu)))
+    qp.set_affine(np.zeros((20, pr.nz)))
     return qp
+
+
+def _sparse_twin(qp: QpForm) -> SparseQp:
+    """The sparse form of the same problem with the same per-step values (Clarabel behind it)."""
+    twin = SparseQp(qp.problem, ClarabelBackend())
+    twin.load(qp)
+    return twin
 
 
 @pytest.mark.parametrize("kind", ["attitude", "full"])
@@ -47,13 +60,14 @@ def test_unconstrained_mpc_is_lqr(kind: str, psi: float, solver: str) -> None:
     backend = (OsqpBackend(eps_abs=1e-9, eps_rel=1e-9, max_iter=200000, polish=True) if solver == "osqp"
                else DaqpBackend(primal_tol=1e-10))
     qp = _free_qp(kind, backend)
+    assert isinstance(qp, CondensedQp if solver == "daqp" else SparseQp)
     qp.set_yaw(psi)
     rng = np.random.default_rng(7)
-    e0 = rng.normal(0, 0.5, qp.nz)
+    e0 = rng.normal(0, 0.5, qp.problem.nz)
     qp.set_initial(e0)
     sol = qp.solve()
     assert sol.ok and sol.x is not None
-    k = qp.lqr_gain(psi)
+    k = qp.problem.lqr_gain(psi)
     np.testing.assert_allclose(qp.inputs(sol.x)[0], -k @ e0, rtol=1e-4, atol=1e-5)
     cost = sol.objective + qp.constant_cost()
     assert cost == pytest.approx(float(e0 @ qp.p_terminal @ e0), rel=1e-5)
@@ -64,20 +78,25 @@ def test_yaw_turns_the_model_and_leaves_the_hessian(kind: str) -> None:
     """The model at yaw psi is the yaw-0 model in a turned frame, so a yaw change rotates the
     condensed matrices instead of re-discretizing (and the Hessian stays as it is)."""
     qp = _free_qp(kind, DaqpBackend())
+    assert isinstance(qp, CondensedQp)
+    pr = qp.problem
     qp.set_yaw(0.0)
-    h0 = qp._h_dense.copy()
+    h0 = qp.hessian.copy()
+    rng = np.random.default_rng(1)
     for psi in (0.4, -2.2, 3.0):
-        t = qp.yaw_rotation(psi)
-        az, bz = qp.augmented(psi)            # discretized at psi from scratch
-        az0, bz0 = qp.augmented(0.0)
+        t = pr.yaw_rotation(psi)
+        az, bz = pr.augmented(psi)            # discretized at psi from scratch
+        az0, bz0 = pr.augmented(0.0)
         np.testing.assert_allclose(az, t @ az0 @ t.T, atol=1e-12)
         np.testing.assert_allclose(bz, t @ bz0, atol=1e-12)
         qp.set_yaw(psi)
-        np.testing.assert_allclose(qp.p_terminal, qp.terminal_cost(psi), rtol=1e-7, atol=1e-7)
-        np.testing.assert_allclose(qp._h_dense, h0)
+        np.testing.assert_allclose(qp.p_terminal, pr.terminal_cost(psi), rtol=1e-7, atol=1e-7)
+        np.testing.assert_allclose(qp.hessian, h0)
         # the condensed prediction at psi equals the direct product of the matrices at psi
-        z0 = np.random.default_rng(1).normal(size=qp.nz)
-        np.testing.assert_allclose(qp._phi[qp.nz:2 * qp.nz] @ z0, az @ z0, atol=1e-12)
+        z0, v = rng.normal(size=pr.nz), rng.normal(size=pr.n_moves * pr.nu)
+        z = qp.prediction(z0, v)
+        np.testing.assert_allclose(z[1], az @ z0 + bz @ v[:pr.nu], atol=1e-12)
+        np.testing.assert_allclose(z[2], az @ z[1] + bz @ v[pr.nu:2 * pr.nu], atol=1e-12)
 
 
 def test_condensed_solves_stay_exact_through_a_turn() -> None:
@@ -103,9 +122,7 @@ def test_condensed_solves_stay_exact_through_a_turn() -> None:
         if i % 10 == 0:
             sol = ctl.qp.last_solution
             assert sol is not None and sol.x is not None
-            ref = ClarabelBackend()
-            ref.setup(ctl.qp.P, ctl.qp.qvec, ctl.qp.A, ctl.qp.l, ctl.qp.u)
-            exact = ref.solve(None)
+            exact = _sparse_twin(ctl.qp).solve()
             assert exact.ok and sol.objective == pytest.approx(exact.objective, rel=1e-5, abs=1e-4)
             checked += 1
     assert checked == 40
@@ -153,10 +170,12 @@ def test_qp_matches_an_independent_solver(seed: int) -> None:
     assert sol_o.ok and sol_c.ok and sol_d.ok
     assert sol_o.objective == pytest.approx(sol_c.objective, rel=1e-4, abs=1e-4)
     assert sol_d.objective == pytest.approx(sol_c.objective, rel=1e-4, abs=1e-4)
-    assert ctl_d.qp.dense_rows_used < ctl_d.qp.nrow  # the condensed solve used a subset of rows...
+    assert isinstance(ctl_d.qp, CondensedQp) and isinstance(ctl_o.qp, SparseQp)
+    assert ctl_d.qp.rows_used < ctl_o.qp.n_rows  # the condensed solve used a subset of rows...
     for ctl, sol in ((ctl_o, sol_o), (ctl_d, sol_d), (ctl_c, sol_c)):  # ...and still satisfies them all
-        ax = ctl.qp.A @ sol.x
-        viol = np.maximum(ctl.qp.l - ax, 0) + np.maximum(ax - ctl.qp.u, 0)
+        twin = _sparse_twin(ctl.qp)
+        ax = twin.A @ sol.x
+        viol = np.maximum(twin.l - ax, 0) + np.maximum(ax - twin.u, 0)
         assert float(np.max(viol)) < 1e-4
     # obstacle rows were really in play
     assert ctl_c.qp.obstacle_slacks(sol_c.x).shape[0] == 10
@@ -191,10 +210,10 @@ class FailingBackend:
     def update(self, *a: object) -> None:
         self.inner.update(*a)  # type: ignore[arg-type]
 
-    def solve(self, warm_x: object) -> QpSolution:
+    def solve(self) -> QpSolution:
         if self.good > 0:
             self.good -= 1
-            return self.inner.solve(None)
+            return self.inner.solve()
         return QpSolution(None, False, "primal infeasible", 0, 0.0, np.nan)
 
 
@@ -202,7 +221,7 @@ def test_solver_failure_falls_back_never_nan() -> None:
     mission = Mission(SHORT.mission, SHORT.vehicle.start_enu_m)
     ctl = SmpcController(config_for(SHORT, max_failures=3), mission, FailingBackend(good=2))
     modes = []
-    for i in range(8):
+    for i in range(30):  # the brake turns the attitude at its rate limit: ~0.5 s to lean back
         st = VehicleState(0.02 * i, [2.0, 0.0, 5.0], [2.0, 0.5, 0.0], [1, 0, 0, 0], armed=True)
         r = ctl.step(0.02 * i, st, [])
         modes.append(r.diagnostics.fallback)
@@ -210,8 +229,10 @@ def test_solver_failure_falls_back_never_nan() -> None:
     assert modes[:2] == ["none", "none"]
     assert modes[2:4] == ["shifted", "shifted"]
     assert set(modes[4:]) == {"brake"}
-    # braking: pitched back against the eastward velocity
-    assert r.setpoint.q_enu_flu[2] < 0 or r.diagnostics.fallback == "brake"
+    # braking: the thrust leans against the velocity, by the brake's 15 deg at most
+    thrust_dir = Rotation.from_quat(np.roll(r.setpoint.q_enu_flu, -1)).apply([0.0, 0.0, 1.0])
+    assert float(thrust_dir[:2] @ np.array([2.0, 0.5])) / np.hypot(2.0, 0.5) < -0.2
+    assert float(thrust_dir[2]) > np.cos(np.radians(15.5))
 
 
 def test_from_the_ground_below_the_floor_feasible_and_climbs() -> None:
@@ -324,10 +345,10 @@ def test_blocked_inputs_are_held_over_their_block(solver: str) -> None:
     assert sol.ok and sol.x is not None
     u = ctl.qp.inputs(sol.x)
     start = 0
-    for n in ctl.qp.blocks:
+    for n in ctl.problem.blocks:
         np.testing.assert_allclose(u[start:start + n], np.tile(u[start], (n, 1)), atol=1e-6)
         start += n
-    assert start == 30 and len(ctl.qp.blocks) == 7
+    assert start == 30 and len(ctl.problem.blocks) == 7
     assert float(np.ptp(u[:, 0])) > 1e-3  # the inputs do change between blocks
 
 
@@ -340,22 +361,24 @@ def test_condensed_solves_stay_exact_along_a_flight() -> None:
 
     sc, cfg, seq = record("attitude", 30, 10, 300, seed=0)
     ctl = SmpcController(replace(cfg, solver="daqp"), Mission(sc.mission, sc.vehicle.start_enu_m))
+    assert isinstance(ctl.qp, CondensedQp)
     checked, checked_with_rows, rows_used = 0, 0, []
+    n_rows = 0
     for i, (st, preds) in enumerate(seq):
         assert ctl.step(st.t, st, preds).diagnostics.ok
-        rows_used.append(ctl.qp.dense_rows_used)
+        rows_used.append(ctl.qp.rows_used)
         if i % 15:
             continue
         checked_with_rows += rows_used[-1] > 0
         sol = ctl.qp.last_solution
         assert sol is not None and sol.x is not None
-        ref = ClarabelBackend()
-        ref.setup(ctl.qp.P, ctl.qp.qvec, ctl.qp.A, ctl.qp.l, ctl.qp.u)
-        exact = ref.solve(None)
+        twin = _sparse_twin(ctl.qp)
+        exact = twin.solve()
         assert exact.ok
         assert sol.objective == pytest.approx(exact.objective, rel=1e-5, abs=1e-4)
-        ax = ctl.qp.A @ sol.x
-        assert float(np.max(np.maximum(ctl.qp.l - ax, 0) + np.maximum(ax - ctl.qp.u, 0))) < 1e-5
+        ax = twin.A @ sol.x
+        assert float(np.max(np.maximum(twin.l - ax, 0) + np.maximum(ax - twin.u, 0))) < 1e-5
+        n_rows = twin.n_rows
         checked += 1
     assert checked == 20 and checked_with_rows >= 5  # obstacle and bound rows were in play...
-    assert max(rows_used) < 0.1 * ctl.qp.nrow         # ...a few of them, never all
+    assert max(rows_used) < 0.1 * n_rows             # ...a few of them, never all

@@ -34,7 +34,7 @@ import numpy as np
 
 from smpc_offboard.controller import SmpcController, resolve_solver
 from smpc_offboard.missions import Mission
-from smpc_offboard.qp import ClarabelBackend, resolve_blocks
+from smpc_offboard.qp import ClarabelBackend, SparseQp, resolve_blocks
 from smpc_offboard.scenario import ObstacleSpec, load_scenario
 from smpc_offboard.types import ObstaclePrediction, VehicleState
 from tools.closed_loop_demo import config_for, run
@@ -86,7 +86,8 @@ def replay(sc: Any, cfg: Any, seq: list[Any], solver: str,
             active.append(r.diagnostics.obstacle_rows_active > 0)
         if solver == "osqp":  # keep the sparse QP for the peers (same matrices, same step)
             q = ctl.qp
-            qps.append((q.P.copy(), q.qvec.copy(), q.A.copy(), q.l.copy(), q.u.copy()))
+            assert isinstance(q, SparseQp)
+            qps.append((q.P.copy(), q.q.copy(), q.A.copy(), q.l.copy(), q.u.copy()))
     return np.asarray(times) * 1e3, qps
 
 
@@ -96,7 +97,7 @@ def peer_clarabel(qps: list[tuple[Any, ...]]) -> np.ndarray:
     for p, q, a, l, u in qps:
         b.setup(p, q, a, l, u)
         t0 = time.perf_counter()
-        s = b.solve(None)
+        s = b.solve()
         out.append((time.perf_counter() - t0) * 1e3 if s.ok else np.nan)
     return np.asarray(out)
 
