@@ -19,9 +19,11 @@ import time
 from pathlib import Path
 from typing import TextIO
 
+from smpc_offboard.events import Event, ready_line
 from smpc_offboard.scenario import load_scenario
 from smpc_offboard.tomlconf import ConfigError
 
+from . import events as mev
 from .autopilot import Autopilot, Mode
 from .endpoint import Endpoint, UdpLink
 
@@ -81,9 +83,15 @@ class TruthLog:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(stream=sys.stdout, level=logging.INFO,
+    # people read stderr; stdout carries the READY and EVENT lines for programs (design.md)
+    logging.basicConfig(stream=sys.stderr, level=logging.INFO,
                         format="%(asctime)s mock-vehicle %(levelname)s %(message)s")
     log = logging.getLogger("mock_vehicle")
+
+    def emit(e: Event) -> None:
+        log.log(e.level, "t=%.3f %s", e.t, e.text)
+        print(e.line(), flush=True)
+
     try:
         sc = load_scenario(args.scenario)
     except ConfigError as e:
@@ -115,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         UdpLink("gcs", args.gcs_local_port if args.gcs_local_port is not None else 18570 + i,
                 (args.remote_host, args.gcs_remote_port or 14550 + i), sysid, bind_host=args.bind),
     ]
+    ap.listeners.append(emit)
     ep = Endpoint(ap, links)
     for gap in args.telemetry_gap:
         try:
@@ -141,10 +150,10 @@ def main(argv: list[str] | None = None) -> int:
     for ln in links:
         sel.register(ln.fileno(), selectors.EVENT_READ)
     off, gcs = links
-    print(f"READY mock-vehicle sysid={sysid} offboard_local={off.local_port} "
-          f"offboard_remote={off.default_remote[0]}:{off.default_remote[1]} gcs_local={gcs.local_port} "
-          f"gcs_remote={gcs.default_remote[0]}:{gcs.default_remote[1]} rate_hz={args.rate:g} "
-          f"scenario={sc.name}", flush=True)
+    print(ready_line("mock-vehicle", sysid=sysid, offboard_local=off.local_port,
+                     offboard_remote=f"{off.default_remote[0]}:{off.default_remote[1]}", gcs_local=gcs.local_port,
+                     gcs_remote=f"{gcs.default_remote[0]}:{gcs.default_remote[1]}", rate_hz=f"{args.rate:g}",
+                     scenario=sc.name), flush=True)
     dt = ap.dt
     t0 = time.monotonic()
     wall0 = time.time()
@@ -177,10 +186,10 @@ def main(argv: list[str] | None = None) -> int:
     if truth:
         truth.close()
     st = {ln.name: vars(ln.stats) for ln in links}
-    log.info("exit: t=%.1f s, setpoints=%d, lag_events=%d, links=%s, ignored=%s", ap.t, ep.setpoints_received,
-             lag_events, {k: {kk: v for kk, v in s.items() if kk != "by_type"} for k, s in st.items()},
-             dict(ep.ignored))
-    log.info("exit: received by type: %s", {k: dict(s["by_type"]) for k, s in st.items()})
+    emit(mev.EXIT(ap.t, sim_t=ap.t, setpoints=ep.setpoints_received, lag_events=lag_events,
+                  links={k: {kk: v for kk, v in s.items() if kk != "by_type"} for k, s in st.items()},
+                  ignored=dict(ep.ignored), by_type={k: dict(s["by_type"]) for k, s in st.items()},
+                  failsafes=ap.counters.failsafes))
     return 0
 
 

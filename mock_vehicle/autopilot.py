@@ -9,23 +9,25 @@ body-rate PID to normalized torques, a mixer that keeps thrust and roll/pitch ah
 
 from __future__ import annotations
 
-import logging
-import struct
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from smpc_offboard import px4
+from smpc_offboard.events import Event, EventKind
 from smpc_offboard.scenario import Scenario
 
+from . import events as ev
 from . import frames as fr
 from .plant import Airframe, G, Plant, PlantState
 from .wind import DrydenWind
 
 F64 = NDArray[np.float64]
-log = logging.getLogger("mock_vehicle.autopilot")
 
 # MAVLink values used here (common dialect); kept as plain ints so the core needs no pymavlink.
 RESULT_ACCEPTED, RESULT_TEMP_REJECTED, RESULT_DENIED, RESULT_UNSUPPORTED, RESULT_FAILED = 0, 1, 2, 3, 4
@@ -35,36 +37,33 @@ FORCE_MAGIC = 21196
 
 
 class Mode(Enum):
-    """PX4 modes: (main mode, sub mode) as packed in HEARTBEAT.custom_mode."""
+    """PX4 modes: (main mode, sub mode) as packed in HEARTBEAT.custom_mode (the table is
+    smpc_offboard.px4.MODES; this names its members)."""
 
-    MANUAL = (1, 0)
-    ALTCTL = (2, 0)
-    POSCTL = (3, 0)
-    AUTO_TAKEOFF = (4, 2)
-    AUTO_LOITER = (4, 3)
-    AUTO_MISSION = (4, 4)
-    AUTO_RTL = (4, 5)
-    AUTO_LAND = (4, 6)
-    ACRO = (5, 0)
-    OFFBOARD = (6, 0)
-    STABILIZED = (7, 0)
+    MANUAL = px4.MODES["MANUAL"]
+    ALTCTL = px4.MODES["ALTCTL"]
+    POSCTL = px4.MODES["POSCTL"]
+    AUTO_TAKEOFF = px4.MODES["AUTO.TAKEOFF"]
+    AUTO_LOITER = px4.MODES["AUTO.LOITER"]
+    AUTO_MISSION = px4.MODES["AUTO.MISSION"]
+    AUTO_RTL = px4.MODES["AUTO.RTL"]
+    AUTO_LAND = px4.MODES["AUTO.LAND"]
+    ACRO = px4.MODES["ACRO"]
+    OFFBOARD = px4.MODES["OFFBOARD"]
+    STABILIZED = px4.MODES["STABILIZED"]
 
     @property
     def custom_mode(self) -> int:
-        main, sub = self.value
-        return (main << 16) | (sub << 24)
+        return px4.custom_mode_word(self.px4_name)
 
     @staticmethod
     def from_numbers(main: int, sub: int) -> Mode | None:
-        for m in Mode:
-            if m.value == (main, sub) or (m.value[0] == main and main != 4 and sub == 0):
-                return m
-        return None
+        """The mode of MAV_CMD_DO_SET_MODE's (main, sub); outside AUTO the sub mode is ignored."""
+        return next((m for m in Mode if m.value == (main, sub if main == 4 else 0)), None)
 
     @property
     def px4_name(self) -> str:
-        return {"AUTO_LOITER": "AUTO.LOITER", "AUTO_LAND": "AUTO.LAND", "AUTO_TAKEOFF": "AUTO.TAKEOFF",
-                "AUTO_RTL": "AUTO.RTL", "AUTO_MISSION": "AUTO.MISSION"}.get(self.name, self.name)
+        return self.name.replace("AUTO_", "AUTO.")
 
 
 # Modes the mock flies itself (no RC here, so the manual ones act as position hold).
@@ -94,16 +93,13 @@ def default_params(af: Airframe, sysid: int) -> dict[str, float]:
 
 
 def param_to_wire(name: str, value: float) -> tuple[float, int]:
-    """(float field, MAV_PARAM_TYPE): PX4 sends int32 parameters as their bits in the float."""
-    if name in INT_PARAMS:
-        return struct.unpack("<f", struct.pack("<i", int(value)))[0], 6  # MAV_PARAM_TYPE_INT32
-    return float(value), 9  # MAV_PARAM_TYPE_REAL32
+    """(float field, MAV_PARAM_TYPE) as PX4 sends this parameter."""
+    return px4.param_to_wire(value, name in INT_PARAMS)
 
 
 def param_from_wire(name: str, value: float, ptype: int) -> float:
-    if name in INT_PARAMS or ptype in (1, 2, 3, 4, 5, 6):
-        return float(struct.unpack("<i", struct.pack("<f", value))[0])
-    return float(value)
+    """A PARAM_SET's value: an integer parameter's bits, whatever type the sender claimed."""
+    return px4.param_from_wire(value, px4.PARAM_TYPE_INT32 if name in INT_PARAMS else ptype)
 
 
 @dataclass
@@ -138,7 +134,8 @@ class Counters:
     setpoints_no_proof_of_life: int = 0
     failsafes: int = 0
     commands: int = 0
-    events: list[str] = field(default_factory=list)
+    events: deque[Event] = field(default_factory=lambda: deque(maxlen=1000))  # the latest
+    events_total: int = 0
 
 
 class Autopilot:
@@ -173,6 +170,7 @@ class Autopilot:
         self.sensor_noise = sensor_noise
         self.wind = DrydenWind(scenario.wind, self.dt, seed + 1) if (wind or scenario.wind.enabled) else None
         self.counters = Counters()
+        self.listeners: list[Callable[[Event], None]] = []  # told of every event as it happens
         self._sp: OffboardSetpoint | None = None
         self._pol: deque[float] = deque(maxlen=400)  # proof-of-life stamps
         self._stream_start = -np.inf
@@ -192,10 +190,13 @@ class Autopilot:
         self._e_inv: F64 = np.zeros((4, 4))
 
     # --- events -------------------------------------------------------------------------
-    def _event(self, text: str) -> None:
-        msg = f"t={self.t:.3f} {text}"
-        self.counters.events.append(msg)
-        log.info(msg)
+    def emit(self, kind: EventKind, **fields: Any) -> None:
+        """An event at the autopilot's time: kept (the latest 1000) and given to the listeners."""
+        ev = kind(self.t, **fields)
+        self.counters.events.append(ev)
+        self.counters.events_total += 1
+        for listener in self.listeners:
+            listener(ev)
 
     @property
     def hover_thrust(self) -> float:
@@ -203,7 +204,8 @@ class Autopilot:
 
     def set_mode(self, mode: Mode, why: str = "") -> None:
         if mode is not self.mode:
-            self._event(f"mode {self.mode.px4_name} -> {mode.px4_name}" + (f" ({why})" if why else ""))
+            self.emit(ev.MODE, old=self.mode.px4_name, new=mode.px4_name, why=why,
+                        why_text=f" ({why})" if why else "")
             self.mode = mode
             self._hold_pos = self.plant.state.pos_enu_m.copy()
             self._hold_yaw = self._yaw()
@@ -282,12 +284,12 @@ class Autopilot:
             if mode is None or mode not in SUPPORTED:
                 return RESULT_DENIED if mode is not None else RESULT_ACCEPTED
             if mode.px4_name in self.refused_modes:
-                self._event(f"mode {mode.px4_name} refused (fault injection)")
+                self.emit(ev.MODE_REFUSED, mode=mode.px4_name, why="fault injection")
                 return RESULT_DENIED
             # PX4 main enters OFFBOARD with or without a stream and gates arming instead;
             # older PX4 refused the switch itself without about 1 s of stream
             if mode is Mode.OFFBOARD and self.legacy_offboard_reject and not self.offboard_signal_ok():
-                self._event("offboard refused: no setpoint stream (proof of life)")
+                self.emit(ev.MODE_REFUSED, mode=mode.px4_name, why="no setpoint stream (proof of life)")
                 return RESULT_TEMP_REJECTED
             if mode is Mode.AUTO_TAKEOFF and not self.armed:
                 return RESULT_DENIED
@@ -317,26 +319,26 @@ class Autopilot:
                 return RESULT_ACCEPTED
             live = self.offboard_signal_ok() if self.legacy_offboard_reject else self.offboard_stream_live()
             if self.mode is Mode.OFFBOARD and not live:
-                self._event("arming refused: no offboard setpoint stream")
+                self.emit(ev.ARMING_REFUSED, why="no offboard setpoint stream")
                 return RESULT_TEMP_REJECTED
             if not self.landed and not force:
                 return RESULT_DENIED
             self.armed = True
             self._rate_int[:] = 0.0
             self._landed_since = self.t
-            self._event("armed")
+            self.emit(ev.ARMED)
             return RESULT_ACCEPTED
         if not self.armed:
             return RESULT_ACCEPTED
         if not self.landed and not force:
-            self._event("disarm refused: in flight")
+            self.emit(ev.DISARM_REFUSED, why="in flight")
             return RESULT_TEMP_REJECTED
         self._disarm("commanded" + (" (forced)" if force else ""))
         return RESULT_ACCEPTED
 
     def _disarm(self, why: str) -> None:
         self.armed = False
-        self._event(f"disarmed ({why})")
+        self.emit(ev.DISARMED, why=why)
         if self.mode in (Mode.AUTO_LAND, Mode.AUTO_RTL, Mode.AUTO_TAKEOFF):
             self.set_mode(Mode.AUTO_LOITER, "landed")
 
@@ -379,15 +381,15 @@ class Autopilot:
         else:
             q_red_world = np.array([0.0, 1.0, 0.0, 0.0])
         q_red_world /= np.linalg.norm(q_red_world)
-        qd_red = _qmul(q_red_world, q)
-        q_mix = _qmul(_qinv(qd_red), q_sp)
+        qd_red = fr.quat_mul(q_red_world, q)
+        q_mix = fr.quat_mul(fr.quat_conj(qd_red), q_sp)
         if q_mix[0] < 0:
             q_mix = -q_mix
         w = float(self.params["MC_YAW_WEIGHT"])
         q_mix_w = np.array([np.cos(w * np.arccos(np.clip(q_mix[0], -1, 1))), 0, 0,
                             np.sin(w * np.arcsin(np.clip(q_mix[3], -1, 1)))])
-        qd = _qmul(qd_red, q_mix_w)
-        qe = _qmul(_qinv(q), qd)
+        qd = fr.quat_mul(qd_red, q_mix_w)
+        qe = fr.quat_mul(fr.quat_conj(q), qd)
         if qe[0] < 0:
             qe = -qe
         eq = 2.0 * qe[1:]
@@ -451,8 +453,7 @@ class Autopilot:
         if self.mode is Mode.OFFBOARD and self.armed and self.t - self._last_pol > float(self.params["COM_OF_LOSS_T"]):
             act = int(self.params["COM_OBL_RC_ACT"])
             self.counters.failsafes += 1
-            self._event(f"failsafe: offboard lost ({self.t - self._last_pol:.3f} s without setpoints), "
-                        f"COM_OBL_RC_ACT={act}")
+            self.emit(ev.FAILSAFE, what="offboard lost", gap_s=self.t - self._last_pol, action=act)
             if act in (6, 7):
                 self.set_mode(Mode.AUTO_LOITER, "offboard lost")
                 if self.armed:
@@ -511,7 +512,7 @@ class Autopilot:
         if grounded:
             if not self.landed and self.t - self._landed_since >= 0.3:
                 self.landed = True
-                self._event("landed")
+                self.emit(ev.LANDED)
             if self.landed and self.armed and self.t - self._landed_since >= float(self.params["COM_DISARM_LAND"]):
                 if self.params["COM_DISARM_LAND"] > 0 and self.mode is not Mode.OFFBOARD:
                     self._disarm("auto-disarm after landing")
@@ -519,7 +520,7 @@ class Autopilot:
             self._landed_since = self.t
             if self.landed and st.pos_enu_m[2] > 0.05:
                 self.landed = False
-                self._event("in air")
+                self.emit(ev.IN_AIR)
         if self.landed:
             self.landed_state = 1
         elif self.mode is Mode.AUTO_LAND:
@@ -542,7 +543,7 @@ class Autopilot:
             vel = vel + self.rng.normal(0, 0.05, 3)
             w = w + self.rng.normal(0, 0.01, 3)
             dq = np.array([1.0, *self.rng.normal(0, 0.001, 3)])
-            q = _qmul(q, dq / np.linalg.norm(dq))
+            q = fr.quat_mul(q, dq / np.linalg.norm(dq))
         return Telemetry(self.t, fr.enu_ned(pos), fr.enu_ned(vel), fr.q_enu_flu_to_ned_frd(q), fr.flu_frd(w),
                          self.armed, self.mode, self.landed_state, self._thrust_sp,
                          fr.q_enu_flu_to_ned_frd(self._q_sp))
@@ -554,17 +555,6 @@ class Autopilot:
     @property
     def home_enu_m(self) -> F64:
         return self._home.copy()
-
-
-def _qmul(a: F64, b: F64) -> F64:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
-
-
-def _qinv(q: F64) -> F64:
-    return np.array([q[0], -q[1], -q[2], -q[3]])
 
 
 def _inverse_curve(af: Airframe, f: F64) -> F64:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 import os
 import socket
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -21,6 +21,10 @@ os.environ.setdefault("MAVLINK20", "1")
 import numpy as np  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
+from smpc_offboard.events import Event  # noqa: E402
+from smpc_offboard.link.pymav import is_signed, new_mavlink, parse_datagram  # noqa: E402
+
+from . import events as mev  # noqa: E402
 from .autopilot import (  # noqa: E402
     RESULT_ACCEPTED,
     RESULT_DENIED,
@@ -55,21 +59,14 @@ CAPABILITIES = (
     | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
     | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
 )
+STATUSTEXT_SEVERITY = {"debug": mavlink.MAV_SEVERITY_DEBUG, "info": mavlink.MAV_SEVERITY_INFO,
+                       "warning": mavlink.MAV_SEVERITY_WARNING, "error": mavlink.MAV_SEVERITY_ERROR,
+                       "critical": mavlink.MAV_SEVERITY_CRITICAL}
 PX4_VERSION = (1 << 24) | (16 << 16) | (0 << 8) | 255  # 1.16.0 release
 
 
 def _e7(deg: float) -> int:
     return int(round(deg * 1e7))
-
-
-class _Sender:
-    """File-like for pymavlink's MAVLink: write() sends one datagram to the locked peer."""
-
-    def __init__(self, link: UdpLink) -> None:
-        self.link = link
-
-    def write(self, buf: bytes) -> None:
-        self.link.send_bytes(buf)
 
 
 @dataclass
@@ -95,8 +92,7 @@ class UdpLink:
         self.peer: tuple[str, int] | None = None
         self.bind_host = bind_host
         self.sock: socket.socket | None = None
-        self.mav = mavlink.MAVLink(_Sender(self), sysid, compid)
-        self.mav.robust_parsing = True
+        self.mav = new_mavlink(self.send_bytes, sysid, compid)
         self.stats = LinkStats()
         self.rates_hz: dict[int, float] = {}
         self.next_send: dict[int, float] = {}
@@ -151,22 +147,12 @@ class UdpLink:
             if self.peer is not None and addr != self.peer:
                 self.stats.other_peer += 1
                 continue
-            _reset_parser(self.mav)  # a datagram is whole: never carry a partial frame over
-            try:
-                msgs = self.mav.parse_buffer(data) or []
-            except Exception:  # pymavlink raises on some malformed input even when robust
-                self.stats.bad_data += 1
-                continue
-            good = []
-            for m in msgs:
-                if m.get_type() == "BAD_DATA":
-                    self.stats.bad_data += 1
-                    continue
-                good.append(m)
+            good, bad = parse_datagram(self.mav, data)
+            self.stats.bad_data += bad
             if not good:
                 continue
             if self.peer is None:
-                if self.mav.signing.secret_key is not None and not any(_signed(m) for m in good):
+                if self.mav.signing.secret_key is not None and not any(is_signed(m) for m in good):
                     continue
                 self.peer = addr
                 log.info("%s link locked onto %s:%d", self.name, *addr)
@@ -175,17 +161,6 @@ class UdpLink:
                 self.stats.by_type[m.get_type()] += 1
             out.extend(good)
         return out
-
-
-def _reset_parser(mav: Any) -> None:
-    mav.buf = bytearray()
-    mav.buf_index = 0
-    mav.expected_length = mavlink.HEADER_LEN_V1 + 2
-    mav.have_prefix_error = False
-
-
-def _signed(m: Any) -> bool:
-    return bool(getattr(m, "_signed", False))
 
 
 class Endpoint:
@@ -201,8 +176,10 @@ class Endpoint:
         self.ignored: Counter[str] = Counter()
         self.setpoints_received = 0
         self.commands_received: list[int] = []
-        self._events_sent = 0
         self.statustext = statustext
+        self._statustexts: deque[Event] = deque(maxlen=100)
+        if statustext:
+            autopilot.listeners.append(self._statustexts.append)
         self.on_command: Callable[[int, int], None] | None = None
         self.telemetry_gaps: list[tuple[float, float]] = []  # (start, seconds): fault injection
 
@@ -283,7 +260,7 @@ class Endpoint:
                     v = param_from_wire(name, float(m.param_value), int(m.param_type))
                     if np.isfinite(v):
                         self.ap.params[name] = v
-                        log.info("param %s = %g", name, v)
+                        self.ap.emit(mev.PARAM_SET, name=name, value=v)
                     self._param_value(ln, name, names.index(name), len(names))
             return
         self.ignored[t] += 1
@@ -334,14 +311,11 @@ class Endpoint:
                 if t >= ln.next_send.get(mid, 0.0):
                     self._send_message(ln, mid)
                     ln.next_send[mid] = max(ln.next_send.get(mid, 0.0) + 1.0 / hz, t - 0.5 / hz)
-        if self.statustext:
-            ev = self.ap.counters.events
-            while self._events_sent < len(ev):
-                text = ev[self._events_sent].split(" ", 1)[1][:50]
-                sev = mavlink.MAV_SEVERITY_CRITICAL if "failsafe" in text else mavlink.MAV_SEVERITY_INFO
-                for ln in self.links:
-                    ln.mav.statustext_send(sev, text.encode())
-                self._events_sent += 1
+        while self._statustexts:
+            e = self._statustexts.popleft()
+            sev = STATUSTEXT_SEVERITY[e.severity]
+            for ln in self.links:
+                ln.mav.statustext_send(sev, e.text[:50].encode())
 
     def _send_message(self, ln: UdpLink, mid: int) -> None:
         ap = self.ap

@@ -66,6 +66,19 @@ def euler_ned_frd(q_ned_frd: F64) -> tuple[float, float, float]:
     return roll, pitch, yaw
 
 
+def quat_mul(a: F64, b: F64) -> F64:
+    """Hamilton product a * b (w first): b's rotation, then a's."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
+
+
+def quat_conj(q: F64) -> F64:
+    """The inverse of a unit quaternion."""
+    return np.array([q[0], -q[1], -q[2], -q[3]])
+
+
 def cross3(a: F64, b: F64) -> F64:
     """a x b for 3-vectors, written out: np.cross costs ten times more on one pair, and the
     plant calls it four times a step."""

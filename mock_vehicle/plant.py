@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 
 from smpc_offboard.scenario import VehicleSpec
 
-from .frames import cross3, quat_to_dcm
+from .frames import cross3, quat_mul, quat_to_dcm
 
 F64 = NDArray[np.float64]
 G = 9.80665
@@ -93,13 +93,6 @@ class PlantState:
         return PlantState(x[0:3].copy(), x[3:6].copy(), q, x[10:13].copy(), x[13:17].copy())
 
 
-def _quat_mul(a: F64, b: F64) -> F64:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
-
-
 class Plant:
     """Rigid body + rotors. `step(dt, rotor_cmd)` advances by RK4; rotor_cmd normalized 0..1."""
 
@@ -120,7 +113,7 @@ class Plant:
         m = self._E[1:] @ f
         inertia = af.inertia_kg_m2
         dw = (m - cross3(w, inertia * w)) / inertia
-        dq = 0.5 * _quat_mul(q, np.array([0.0, w[0], w[1], w[2]]))
+        dq = 0.5 * quat_mul(q, np.array([0.0, w[0], w[1], w[2]]))
         df = (f_cmd - f) / af.motor_time_constant_s
         return np.concatenate([v, acc, dq, dw, df])
 

@@ -122,7 +122,8 @@ def run_overrides(a: argparse.Namespace) -> list[tuple[str, Any]]:
 
 def main(argv: list[str] | None = None) -> int:
     a = parse_args(argv)
-    logging.basicConfig(stream=sys.stdout, level=logging.INFO,
+    # people read stderr; stdout carries the READY and EVENT lines for programs (design.md)
+    logging.basicConfig(stream=sys.stderr, level=logging.INFO,
                         format="%(asctime)s smpc-offboard %(levelname)s %(message)s")
     if a.cmd == "plot":
         from .plots import plot_log
@@ -152,6 +153,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = load_config(a.config, overrides)
         from .daemon import Daemon, install_signal_handlers
 
+        logging.getLogger().setLevel(cfg.log.level.upper())
         d = Daemon(cfg, no_arm=a.no_arm, shadow=a.shadow)
     except ConfigError as e:
         print(f"smpc-offboard: {e}", file=sys.stderr)

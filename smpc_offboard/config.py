@@ -8,26 +8,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from .controller import ControllerConfig
 from .geodesy import check_lla
-from .scenario import EnvironmentSpec, MissionSpec, load_scenario
+from .link.config import LinkConfig
+from .model import QuadParams
+from .scenario import EnvironmentSpec, MissionSpec, Scenario, VehicleSpec, load_scenario
 from .tomlconf import ConfigError, describe, load_section, read_toml, spec
 from .tracker import TrackerConfig
-
-
-@dataclass(frozen=True)
-class LinkConfig:
-    connection: str = spec("udpin:127.0.0.1:14540", doc="pymavlink connection string (udpin:, udpout:, tcp:, serial)")
-    baud: int = spec(921600, gt=0, doc="serial links")
-    source_system: int = spec(1, ge=1, le=255, doc="our MAVLink system id (PX4: same as the vehicle)")
-    source_component: int = spec(191, ge=1, le=255, doc="MAV_COMP_ID_ONBOARD_COMPUTER")
-    target_system: int = spec(0, ge=0, le=255, doc="vehicle system id; 0: the first autopilot heard")
-    heartbeat_timeout_s: float = spec(10.0, gt=0.0, doc="wait this long for the vehicle at start")
-    telemetry_rate_hz: float = spec(50.0, ge=1.0, le=500.0, doc="requested LOCAL_POSITION_NED / ATTITUDE_QUATERNION")
-    command_timeout_s: float = spec(1.0, gt=0.0)
-    command_retries: int = spec(3, ge=0, le=10)
 
 
 @dataclass(frozen=True)
@@ -84,7 +73,8 @@ class ZenohConfig:
 @dataclass(frozen=True)
 class LogConfig:
     path: str = spec("", doc="MCAP flight log; empty: runs/flight-<time>.mcap")
-    level: str = spec("INFO")
+    level: Literal["debug", "info", "warning", "error"] = spec(
+        "info", doc="what the daemon logs for people on stderr (the EVENT lines on stdout are all there)")
     scene_hz: float = spec(10.0, ge=0.0, le=100.0, doc="Foxglove scene in the log (0: JSON channels only)")
 
 
@@ -166,11 +156,31 @@ def world_anchor(cfg: DaemonConfig) -> tuple[float, float, float] | None:
     return None
 
 
-def controller_with_environment(cfg: DaemonConfig, env: EnvironmentSpec | None) -> ControllerConfig:
+def with_environment(ctl: ControllerConfig, env: EnvironmentSpec | None) -> ControllerConfig:
+    """The controller's soft box and floor from a scenario's environment."""
     if env is None:
-        return cfg.controller
-    return replace(cfg.controller, bounds_min_enu_m=env.bounds_min_enu_m, bounds_max_enu_m=env.bounds_max_enu_m,
+        return ctl
+    return replace(ctl, bounds_min_enu_m=env.bounds_min_enu_m, bounds_max_enu_m=env.bounds_max_enu_m,
                    altitude_floor_m=env.altitude_floor_m)
+
+
+def quad_params(v: VehicleSpec, mass_scale: float = 1.0) -> QuadParams:
+    """The vehicle the controller believes, from a scenario's vehicle."""
+    return QuadParams(v.mass_kg * mass_scale, v.inertia_kg_m2, v.arm_length_m, v.rotor_max_thrust_n,
+                      v.drag_coefficient, v.yaw_moment_coefficient_m)
+
+
+def controller_for_scenario(sc: Scenario, base: ControllerConfig | None = None, **overrides: Any) -> ControllerConfig:
+    """In-process flights (simulator, experiments, test benches): the scenario's environment
+    box and its vehicle as the believed one (the daemon reads the vehicle's MPC_THR_HOVER
+    instead), then any overrides."""
+    ctl = replace(with_environment(base or ControllerConfig(), sc.environment), params=quad_params(sc.vehicle))
+    return replace(ctl, **overrides) if overrides else ctl
+
+
+def controller_with_environment(cfg: DaemonConfig, env: EnvironmentSpec | None) -> ControllerConfig:
+    """The daemon's controller: its [controller] table with the scenario's environment."""
+    return with_environment(cfg.controller, env)
 
 
 def help_text() -> str:

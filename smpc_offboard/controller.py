@@ -18,8 +18,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import chance, frames
+from .frames import euler_zxy_from_quat, quat_zxy
 from .missions import Mission, Reference
-from .model import GRAVITY_M_S2, PredictionModel, QuadParams, euler_zxy_from_quat, quat_zxy
+from .model import GRAVITY_M_S2, PredictionModel, QuadParams
 from .qp import (
     ClarabelBackend,
     DaqpBackend,

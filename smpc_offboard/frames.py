@@ -1,4 +1,4 @@
-"""Every ENU/NED, FLU/FRD and quaternion-order conversion of smpc_offboard, in one place.
+"""Every ENU/NED, FLU/FRD, quaternion-order and Euler-angle conversion of smpc_offboard, in one place.
 
 World ENU (x east, y north, z up) vs PX4's local NED; body FLU vs PX4's FRD. MAVLink
 quaternions are (w, x, y, z) and give the FRD body's attitude in NED (they rotate FRD
@@ -8,6 +8,7 @@ an axis or reorders a quaternion.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -94,10 +95,62 @@ def local_ned_to_world_enu(pos_ned_m: ArrayLike, local_origin_enu_m: Sequence[fl
     return ned_to_enu(pos_ned_m) + np.asarray(local_origin_enu_m, dtype=float)
 
 
-def world_enu_to_local_ned(pos_enu_m: ArrayLike, local_origin_enu_m: Sequence[float]) -> F64:
-    return enu_to_ned(np.asarray(pos_enu_m, dtype=float) - np.asarray(local_origin_enu_m))
-
-
 def body_z_enu(q_enu_flu: ArrayLike) -> F64:
     """The thrust direction (body +z, FLU) expressed in ENU."""
     return np.asarray(rotation_from_wxyz(q_enu_flu).apply([0.0, 0.0, 1.0]))
+
+
+# --- Z-X-Y Euler angles (the paper's eq. 3): R = Rz(psi) Rx(phi) Ry(theta), FLU body in ENU ---
+# phi and theta are roll and pitch in the yaw frame; psi is the yaw every part of the
+# package uses (the controller's reference, the daemon's level setpoints, the logs).
+
+def rotation_zxy(phi: float, theta: float, psi: float) -> F64:
+    """R from body to world for Z-X-Y Euler angles: Rz(psi) Rx(phi) Ry(theta)."""
+    cf, sf = np.cos(phi), np.sin(phi)
+    ct, st = np.cos(theta), np.sin(theta)
+    cp, sp = np.cos(psi), np.sin(psi)
+    rz = np.array([[cp, -sp, 0.0], [sp, cp, 0.0], [0.0, 0.0, 1.0]])
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cf, -sf], [0.0, sf, cf]])
+    ry = np.array([[ct, 0.0, st], [0.0, 1.0, 0.0], [-st, 0.0, ct]])
+    return rz @ rx @ ry
+
+
+def quat_zxy(phi: float, theta: float, psi: float) -> F64:
+    """(w, x, y, z) of Rz(psi) Rx(phi) Ry(theta), w >= 0 (the product of the three halves).
+
+    Scalar math on purpose: this runs every control tick, where numpy's per-call overhead
+    on scalars costs more than the arithmetic."""
+    cz, sz = math.cos(psi / 2), math.sin(psi / 2)
+    cx, sx = math.cos(phi / 2), math.sin(phi / 2)
+    cy, sy = math.cos(theta / 2), math.sin(theta / 2)
+    q = np.array([cz * cx * cy - sz * sx * sy, cz * sx * cy - sz * cx * sy,
+                  cz * cx * sy + sz * sx * cy, sz * cx * cy + cz * sx * sy])
+    return q if q[0] >= 0 else -q
+
+
+def euler_zxy_from_quat(q: F64) -> tuple[float, float, float]:
+    """(phi, theta, psi) of the unit quaternion (w, x, y, z): euler_zxy_from_matrix of its
+    rotation matrix, element by element."""
+    w, x, y, z = (float(v) for v in q)
+    phi = math.asin(min(max(2.0 * (y * z + w * x), -1.0), 1.0))
+    theta = math.atan2(-2.0 * (x * z - w * y), 1.0 - 2.0 * (x * x + y * y))
+    psi = math.atan2(-2.0 * (x * y - w * z), 1.0 - 2.0 * (x * x + z * z))
+    return phi, theta, psi
+
+
+def euler_zxy_from_matrix(r: F64) -> tuple[float, float, float]:
+    """(phi, theta, psi) of R = Rz(psi) Rx(phi) Ry(theta)."""
+    phi = float(np.arcsin(np.clip(r[2, 1], -1.0, 1.0)))
+    theta = float(np.arctan2(-r[2, 0], r[2, 2]))
+    psi = float(np.arctan2(-r[0, 1], r[1, 1]))
+    return phi, theta, psi
+
+
+def yaw_enu_of(q_enu_flu: ArrayLike) -> float:
+    """The Z-X-Y yaw psi of an attitude (0 east, counter-clockwise)."""
+    return euler_zxy_from_quat(np.asarray(q_enu_flu, dtype=float))[2]
+
+
+def level_q_enu_flu(yaw_enu_rad: float) -> F64:
+    """A level attitude at this yaw."""
+    return quat_zxy(0.0, 0.0, yaw_enu_rad)

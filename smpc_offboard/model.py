@@ -47,55 +47,6 @@ class QuadParams:
         return self.mass_kg * GRAVITY_M_S2
 
 
-def rotation_zxy(phi: float, theta: float, psi: float) -> F64:
-    """R from body to world for Z-X-Y Euler angles: Rz(psi) Rx(phi) Ry(theta)."""
-    cf, sf = np.cos(phi), np.sin(phi)
-    ct, st = np.cos(theta), np.sin(theta)
-    cp, sp = np.cos(psi), np.sin(psi)
-    rz = np.array([[cp, -sp, 0.0], [sp, cp, 0.0], [0.0, 0.0, 1.0]])
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, cf, -sf], [0.0, sf, cf]])
-    ry = np.array([[ct, 0.0, st], [0.0, 1.0, 0.0], [-st, 0.0, ct]])
-    return rz @ rx @ ry
-
-
-def quat_zxy(phi: float, theta: float, psi: float) -> F64:
-    """(w, x, y, z) of Rz(psi) Rx(phi) Ry(theta), w >= 0 (the product of the three halves).
-
-    Scalar math on purpose: this runs every control tick, where numpy's per-call overhead
-    on scalars costs more than the arithmetic."""
-    cz, sz = math.cos(psi / 2), math.sin(psi / 2)
-    cx, sx = math.cos(phi / 2), math.sin(phi / 2)
-    cy, sy = math.cos(theta / 2), math.sin(theta / 2)
-    q = np.array([cz * cx * cy - sz * sx * sy, cz * sx * cy - sz * cx * sy,
-                  cz * cx * sy + sz * sx * cy, sz * cx * cy + cz * sx * sy])
-    return q if q[0] >= 0 else -q
-
-
-def euler_zxy_from_quat(q: F64) -> tuple[float, float, float]:
-    """(phi, theta, psi) of the unit quaternion (w, x, y, z): euler_zxy_from_matrix of its
-    rotation matrix, element by element."""
-    w, x, y, z = (float(v) for v in q)
-    phi = math.asin(min(max(2.0 * (y * z + w * x), -1.0), 1.0))
-    theta = math.atan2(-2.0 * (x * z - w * y), 1.0 - 2.0 * (x * x + y * y))
-    psi = math.atan2(-2.0 * (x * y - w * z), 1.0 - 2.0 * (x * x + z * z))
-    return phi, theta, psi
-
-
-def matrix_from_quat(q: F64) -> F64:
-    w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-
-
-def euler_zxy_from_matrix(r: F64) -> tuple[float, float, float]:
-    """(phi, theta, psi) of R = Rz(psi) Rx(phi) Ry(theta)."""
-    phi = float(np.arcsin(np.clip(r[2, 1], -1.0, 1.0)))
-    theta = float(np.arctan2(-r[2, 0], r[2, 2]))
-    psi = float(np.arctan2(-r[0, 1], r[1, 1]))
-    return phi, theta, psi
-
-
 def dynamics_eq3(x: F64, u: F64, p: QuadParams) -> F64:
     """The paper's eq. (3), plus linear drag: x = [r, v, phi, theta, psi, p, q, r_rate]."""
     m = p.mass_kg
@@ -115,12 +66,6 @@ def dynamics_eq3(x: F64, u: F64, p: QuadParams) -> F64:
     dwq = (u3 - (ixx - izz) * wp * wr) / iyy
     dwr = (u4 - (iyy - ixx) * wp * wq) / izz
     return np.array([vx, vy, vz, ax, ay, az, dphi, dth, dpsi, dwp, dwq, dwr])
-
-
-def hover_point(p: QuadParams, psi: float = 0.0) -> tuple[F64, F64]:
-    x = np.zeros(12)
-    x[8] = psi
-    return x, np.array([p.hover_thrust_n, 0.0, 0.0, 0.0])
 
 
 def linearize_eq3(p: QuadParams, psi: float = 0.0) -> tuple[F64, F64]:

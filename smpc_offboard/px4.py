@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import struct
+
 MODES: dict[str, tuple[int, int]] = {
     "MANUAL": (1, 0), "ALTCTL": (2, 0), "POSCTL": (3, 0), "AUTO.TAKEOFF": (4, 2), "AUTO.LOITER": (4, 3),
     "AUTO.MISSION": (4, 4), "AUTO.RTL": (4, 5), "AUTO.LAND": (4, 6), "ACRO": (5, 0), "OFFBOARD": (6, 0),
@@ -43,3 +45,29 @@ def mode_numbers(name: str) -> tuple[int, int]:
         return MODES[name]
     except KeyError:
         raise ValueError(f"unknown PX4 mode {name!r}; known: {', '.join(MODES)}") from None
+
+
+# MAV_PARAM_TYPE: PX4 sends integer parameters as their int32 bits inside the float field
+PARAM_TYPE_REAL32 = 9
+PARAM_TYPE_INT32 = 6
+PARAM_INT_TYPES = frozenset({1, 2, 3, 4, 5, 6})  # UINT8, INT8, UINT16, INT16, UINT32, INT32
+
+
+def param_from_wire(value: float, param_type: int) -> float:
+    """PARAM_VALUE.param_value as the parameter's value (int32 bits decoded)."""
+    if param_type in PARAM_INT_TYPES:
+        return float(struct.unpack("<i", struct.pack("<f", value))[0])
+    return float(value)
+
+
+def param_to_wire(value: float, is_int: bool) -> tuple[float, int]:
+    """(param_value, param_type) as PX4 sends a parameter."""
+    if is_int:
+        return struct.unpack("<f", struct.pack("<i", int(value)))[0], PARAM_TYPE_INT32
+    return float(value), PARAM_TYPE_REAL32
+
+
+def custom_mode_word(name: str) -> int:
+    """HEARTBEAT.custom_mode of a PX4 mode (main << 16 | sub << 24)."""
+    main, sub = mode_numbers(name)
+    return (main << 16) | (sub << 24)

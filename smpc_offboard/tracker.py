@@ -14,18 +14,22 @@ Models:
   `accel_noise_m_s2`^2); the covariance grows with prediction time.
 
 Tracks start at the first valid detection, keep predicting with growing covariance while
-unobserved, and are removed after `max_age_s` without detections, with a warning.
+unobserved (after `unobserved_grace_s`), and are removed after `max_age_s` without
+detections, with a warning.
 """
 
 from __future__ import annotations
 
 import logging
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import KalmanFilter
 from numpy.typing import NDArray
+from scipy.linalg import block_diag
 
 from .tomlconf import spec
 from .types import Detection, ObstaclePrediction
@@ -44,6 +48,8 @@ class TrackerConfig:
     initial_spread_m2: float = spec(1.0, ge=0.0, doc="static: spread assumed before enough data")
     accel_noise_m_s2: float = spec(0.3, ge=0.0, doc="constant_velocity: white-noise acceleration std")
     initial_speed_std_m_s: float = spec(2.0, gt=0.0)
+    unobserved_grace_s: float = spec(
+        1.0, ge=0.0, doc="unobserved this long (a missed detection or two) before the prediction widens")
     max_age_s: float = spec(30.0, gt=0.0, doc="remove a track unobserved this long (with a warning)")
     max_lateness_s: float = spec(1.0, ge=0.0, doc="older detections are rejected")
 
@@ -69,7 +75,8 @@ class ObstacleTracker:
         self.cfg = config or TrackerConfig()
         self.tracks: dict[str, Track] = {}
         self.rejected_late = 0
-        self.removed: list[str] = []
+        self.removed_count = 0
+        self.removed: deque[str] = deque(maxlen=100)  # the latest removed ids
 
     # --- filter construction ------------------------------------------------------------
     def _new_track(self, d: Detection) -> Track:
@@ -103,14 +110,10 @@ class ObstacleTracker:
         """Transition and process noise over dt for the configured model."""
         if self.cfg.model == "static":
             return np.eye(2), np.eye(2) * self.cfg.drift_m2_s * dt
-        q = self.cfg.accel_noise_m_s2 ** 2
+        # state [x, vx, y, vy]: constant velocity per axis, white-noise acceleration
         f1 = np.array([[1.0, dt], [0.0, 1.0]])
-        q1 = q * np.array([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]])
-        f = np.zeros((4, 4))
-        qq = np.zeros((4, 4))
-        f[:2, :2] = f[2:, 2:] = f1
-        qq[:2, :2] = qq[2:, 2:] = q1
-        return f, qq
+        q = Q_continuous_white_noise(dim=2, dt=dt, spectral_density=self.cfg.accel_noise_m_s2 ** 2, block_size=2)
+        return block_diag(f1, f1), np.asarray(q)
 
     # --- updates ------------------------------------------------------------------------
     def update(self, d: Detection) -> bool:
@@ -156,10 +159,8 @@ class ObstacleTracker:
             r_eff = r + tr.spread
         else:
             r_eff = r
-        s_mat = kf.H @ kf.P @ kf.H.T + r_eff
-        nu = (z - kf.H @ kf.x).ravel()
-        tr.last_nis = float(nu @ np.linalg.solve(s_mat, nu))
         kf.update(z, R=r_eff)
+        tr.last_nis = float(kf.mahalanobis) ** 2  # normalized innovation squared, y' S^-1 y (filterpy's S, y)
         tr.last_seen = max(tr.last_seen, d.stamp)
         tr.updates += 1
         return True
@@ -171,6 +172,7 @@ class ObstacleTracker:
             log.warning("track %s removed: no detection for %.1f s", k, t - self.tracks[k].last_seen)
             del self.tracks[k]
             self.removed.append(k)
+            self.removed_count += 1
         return gone
 
     # --- predictions --------------------------------------------------------------------
@@ -188,7 +190,6 @@ class ObstacleTracker:
         kf = tr.kf
         h = np.maximum(t - tr.t + tau, 0.0)           # time from the filter state to each stage
         unseen = max(t - tr.last_seen, 0.0)
-        grow = cfg.unobserved_growth_m2_s * (unseen + tau)  # silent sensor: widen with time
         if cfg.model == "static":
             m = np.broadcast_to(kf.x.ravel(), (len(tau), 2)).copy()
             base = kf.P + tr.spread
@@ -203,8 +204,10 @@ class ObstacleTracker:
             ppp, ppv, pvv = p[np.ix_(idx_p, idx_p)], p[np.ix_(idx_p, idx_v)], p[np.ix_(idx_v, idx_v)]
             c = (ppp[None] + h[:, None, None] * (ppv + ppv.T)[None] + (h * h)[:, None, None] * pvv[None]
                  + (q * h ** 3 / 3)[:, None, None] * np.eye(2))
-        if unseen > 1.0:
-            c = c + (grow - cfg.unobserved_growth_m2_s * 1.0)[:, None, None] * np.eye(2)
+        # a silent sensor widens the prediction once the grace has passed:
+        #   C(tau) += g (unseen + tau - grace) I   for unseen > grace, g = unobserved_growth_m2_s
+        if unseen > cfg.unobserved_grace_s:
+            c = c + (cfg.unobserved_growth_m2_s * (unseen + tau - cfg.unobserved_grace_s))[:, None, None] * np.eye(2)
         c = 0.5 * (c + np.transpose(c, (0, 2, 1)))
         return m, c
 

@@ -18,11 +18,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from . import wire
 from .tracker import ObstacleTracker
-from .types import Detection
+from .types import Detection, ObstaclePrediction
 
 log = logging.getLogger("smpc_offboard.zenoh")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -100,8 +101,9 @@ class ObstacleFeed:
             tr = wire.decode_truth(sample.payload.to_bytes())
         except Exception:  # truth is for looking only: a bad one is dropped
             return
-        if tr.obstacle_id in self.truth or len(self.truth) < 1000:
-            self.truth[tr.obstacle_id] = (tr.position_enu_m, tr.radius_m)
+        with self.lock:
+            if tr.obstacle_id in self.truth or len(self.truth) < 1000:
+                self.truth[tr.obstacle_id] = (tr.position_enu_m, tr.radius_m)
 
     def _on_sample(self, sample: Any) -> None:
         try:
@@ -136,6 +138,35 @@ class ObstacleFeed:
             else:
                 self.stats.late += 1
         return ok
+
+    # --- getters: the feed's lock stays in here ----------------------------------------------
+    def predictions(self, t: float, stage_offsets_s: np.ndarray) -> list[ObstaclePrediction]:
+        """Tracks expired at t, the rest predicted over the horizon."""
+        with self.lock:
+            self.tracker.expire(t)
+            return self.tracker.predict(t, stage_offsets_s)
+
+    def track_count(self) -> int:
+        with self.lock:
+            return len(self.tracker.tracks)
+
+    def accept_age_s(self, now_mono: float) -> float | None:
+        """Since the last accepted detection (None before the first)."""
+        with self.lock:
+            last = self.stats.last_accept_mono if self.stats.accepted else None
+        return None if last is None else now_mono - last
+
+    def snapshot(self, t: float) -> list[tuple[str, float, np.ndarray, np.ndarray]]:
+        with self.lock:
+            return self.tracker.snapshot(t)
+
+    def truth_snapshot(self) -> dict[str, tuple[tuple[float, float], float]]:
+        with self.lock:
+            return dict(self.truth)
+
+    def stats_dict(self) -> dict[str, Any]:
+        with self.lock:
+            return self.stats.as_dict()
 
     def _reject(self, cause: str, detail: str) -> None:
         with self.lock:

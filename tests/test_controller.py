@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from smpc_offboard.config import controller_for_scenario as config_for
 from smpc_offboard.controller import ControllerConfig, SmpcController
 from smpc_offboard.missions import Mission
 from smpc_offboard.model import PredictionModel, QuadParams
@@ -24,7 +25,7 @@ from smpc_offboard.qp import (
 )
 from smpc_offboard.scenario import MissionSpec, load_scenario
 from smpc_offboard.types import ObstaclePrediction, VehicleState
-from tools.closed_loop_demo import config_for, run
+from tools.eq3loop import run
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = load_scenario(ROOT / "scenarios/short.toml")

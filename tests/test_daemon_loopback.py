@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from smpc_offboard import events
 from smpc_offboard.flightlog import read_log
 from smpc_offboard.plots import plot_log
 from smpc_offboard.zenoh_io import make_config
@@ -39,16 +40,17 @@ def _wait_truth(f: Flight, cond: object, timeout_s: float) -> dict[str, np.ndarr
 def test_handshake_then_flight_through_obstacles(tmp_path: Path) -> None:
     """(1) armed in OFFBOARD within 10 s of start; (2) reaches the goal, no collision."""
     with Flight(tmp_path) as f:
-        t_offboard = f.mock_event_time("-> OFFBOARD", 10.0)
-        t_armed = f.mock_event_time("armed", 10.0)
+        t_offboard = f.mock_event_time("mock.mode", 10.0, lambda e: e["new"] == "OFFBOARD")
+        t_armed = f.mock_event_time("mock.armed", 10.0)
         assert t_offboard <= t_armed <= 10.0
         code = f.wait_daemon_exit(90.0)
         assert code == 0, f.daemon.output()[-2000:]  # type: ignore[union-attr]
     s = f.score()
     assert s.goal_reached and s.collisions == 0 and s.min_clearance_m > 0.0, s
     assert s.flight_time_s is not None and s.flight_time_s < 30.0
-    summary = json.loads(re.search(r"^SUMMARY (\{.*\})$", f.daemon.output(), re.M).group(1))  # type: ignore
-    assert summary["goal_reached"] and summary["feed"]["rejected"] == {}
+    summary = f.summary()
+    assert summary is not None and summary["goal_reached"] and summary["feed"]["rejected"] == {}
+    assert summary["exit_code"] == 0 and summary["setpoints_sent"] > 500
     recs = list(read_log(f.log))
     assert len(recs) > 200 and any("diag" in r for r in recs)
     files = plot_log(f.log, tmp_path / "plots")
@@ -61,37 +63,38 @@ def test_daemon_killed_mid_flight_mock_holds(tmp_path: Path) -> None:
     with Flight(tmp_path) as f:
         _wait_truth(f, lambda tr: tr["z_enu_m"][-1] > 3.0, 30.0)
         f.daemon.send_signal(signal.SIGKILL)  # type: ignore[union-attr]
-        line = f.mock.wait_for("failsafe: offboard lost", 5.0)  # type: ignore[union-attr]
-        gap = float(re.search(r"\(([\d.]+) s without setpoints\)", line).group(1))  # type: ignore[union-attr]
-        assert 1.0 <= gap <= 1.0 + 2 / 250
-        f.mock.wait_for("OFFBOARD -> POSCTL", 2.0)  # type: ignore[union-attr]
+        fs = f.mock.wait_event("mock.failsafe", 5.0)  # type: ignore[union-attr]
+        assert fs["what"] == "offboard lost" and 1.0 <= fs["gap_s"] <= 1.0 + 2 / 250
+        f.mock.wait_event("mock.mode", 2.0, lambda e: e["old"] == "OFFBOARD" and e["new"] == "POSCTL")  # type: ignore[union-attr]
         # Until the switch the vehicle flew the last setpoint for COM_OF_LOSS_T (as PX4
         # does): killed while braking the climb, that is a second of low thrust and a drop
-        # of up to ~2.5 m that the hold then catches. It has settled 4-5 s after the switch.
-        time.sleep(5.0)
-        tr = f.truth()
-    tail = tr["t_unix_s"] > tr["t_unix_s"][-1] - 1.5
-    assert np.all(tr["z_enu_m"][tail] > 2.0)  # holding, not falling
-    assert float(np.max(np.abs(tr["vz_enu_m_s"][tail]))) < 0.3
+        # of up to ~2.5 m that the hold then catches. It settles within seconds.
+        t_switch = time.time()
+
+        def settled(tr: dict[str, np.ndarray]) -> bool:
+            tail = tr["t_unix_s"] > tr["t_unix_s"][-1] - 1.5
+            return bool(tr["t_unix_s"][-1] > t_switch + 2.0 and np.all(tr["z_enu_m"][tail] > 2.0)
+                        and float(np.max(np.abs(tr["vz_enu_m_s"][tail]))) < 0.3)
+
+        tr = _wait_truth(f, settled, 10.0)  # holding, not falling
+    assert float(np.min(tr["z_enu_m"][tr["t_unix_s"] > t_switch])) > 0.5
 
 
 def test_sensor_outage_vehicle_slows_and_stops(tmp_path: Path) -> None:
     """(4) the obstacle sensor goes silent mid-flight: the vehicle slows below 0.5 m/s."""
     with Flight(tmp_path, publisher_args=["--outage", "6:40"]) as f:
-        f.publisher.wait_for("READY", 1.0)  # type: ignore[union-attr]
-        t_pub = time.time()
-        time.sleep(6.0 + 1.0 + 1.5 + 3.0)  # outage start + feed timeout + stop ramp + settle
-        tr = f.truth()
+        silent = f.daemon.wait_event("feed_silent", 20.0)  # type: ignore[union-attr]
+        t_stop = silent.t + 1.5 + 1.5  # the stop ramp, then settled
+        tr = _wait_truth(f, lambda tr: tr["t_unix_s"][-1] > t_stop + 1.5, 20.0)
         f.daemon.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
         code = f.wait_daemon_exit(20.0)
-    window = tr["t_unix_s"] > t_pub + 6.0 + 1.0 + 1.5 + 1.5
+    window = tr["t_unix_s"] > t_stop
     speed = np.linalg.norm(np.stack([tr["vx_enu_m_s"], tr["vy_enu_m_s"]], 1), axis=1)
     assert window.sum() > 20
     assert float(np.max(speed[window])) < 0.5, float(np.max(speed[window]))
     assert float(np.max(tr["x_enu_m"][window])) < 15.0 - 2.0  # stopped short of the unseen obstacle
     assert f.score().collisions == 0
     assert code == 0
-    assert "obstacle feed silent" in f.daemon.output()  # type: ignore[union-attr]
 
 
 def test_sigterm_switches_to_hold_and_exits_zero(tmp_path: Path) -> None:
@@ -100,23 +103,23 @@ def test_sigterm_switches_to_hold_and_exits_zero(tmp_path: Path) -> None:
         _wait_truth(f, lambda tr: tr["x_enu_m"][-1] > 3.0, 30.0)
         f.daemon.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
         code = f.wait_daemon_exit(15.0)
-        f.mock.wait_for("OFFBOARD -> AUTO.LOITER (commanded)", 1.0)  # type: ignore[union-attr]
-        time.sleep(1.5)
-        tr = f.truth()
+        f.mock.wait_event("mock.mode", 1.0, lambda e: e["new"] == "AUTO.LOITER" and e["why"] == "commanded")  # type: ignore[union-attr]
+        tr = _wait_truth(f, lambda tr: tr["mode"][-1] == "AUTO.LOITER", 5.0)
+        assert f.mock.events("mock.failsafe") == []  # type: ignore[union-attr]
     assert code == 0
-    assert tr["mode"][-1] == "AUTO.LOITER" and tr["armed"][-1] == 1
-    assert "failsafe" not in f.mock.output()  # type: ignore[union-attr]
+    assert tr["armed"][-1] == 1
 
 
 def test_refused_mode_switch_is_reported(tmp_path: Path) -> None:
     """(6) the vehicle refuses OFFBOARD: the daemon says so and never arms it."""
     with Flight(tmp_path, mock_args=["--refuse-mode", "OFFBOARD"]) as f:
         code = f.wait_daemon_exit(30.0)
-    out = f.daemon.output()  # type: ignore[union-attr]
     assert code == 3
-    assert "mode switch refused: OFFBOARD not entered" in out
-    assert len(re.findall(r"mode OFFBOARD not entered \(attempt \d, ACK DENIED\)", out)) == 3
-    assert "armed" not in f.mock.output().replace("disarmed", "")  # type: ignore[union-attr]
+    ended = f.daemon.events("ended")  # type: ignore[union-attr]
+    assert ended and "mode switch refused: OFFBOARD not entered" in ended[-1]["reason"]
+    tries = f.daemon.events("mode_not_entered")  # type: ignore[union-attr]
+    assert [(e["mode"], e["attempt"], e["ack"]) for e in tries] == [("OFFBOARD", i, "DENIED") for i in (1, 2, 3)]
+    assert f.mock.events("mock.armed") == []  # type: ignore[union-attr]
 
 
 def _shifted_short(tmp_path: Path, anchor: bool = True) -> Path:
@@ -140,12 +143,10 @@ def test_gps_places_a_vehicle_whose_origin_is_where_it_booted(tmp_path: Path) ->
     scen = _shifted_short(tmp_path)
     with Flight(tmp_path, scenario=str(scen), mock_args=["--origin-at-start"]) as f:
         code = f.wait_daemon_exit(90.0)
-    out = f.daemon.output()  # type: ignore[union-attr]
     assert code == 0
-    m = re.search(r"vehicle placed: local origin at world ENU \(([-\d.]+), ([-\d.]+), ([-\d.]+)\) m from "
-                  r"GPS_GLOBAL_ORIGIN", out)
-    assert m is not None, out[-2000:]
-    np.testing.assert_allclose([float(v) for v in m.groups()], [20.0, 10.0, 0.0], atol=0.02)
+    placed = f.daemon.events("placed")  # type: ignore[union-attr]
+    assert len(placed) == 1 and placed[0]["source"] == "GPS_GLOBAL_ORIGIN", f.daemon.output()[-2000:]  # type: ignore[union-attr]
+    np.testing.assert_allclose([placed[0]["x"], placed[0]["y"], placed[0]["z"]], [20.0, 10.0, 0.0], atol=0.02)
     s = f.score()
     # placement is under test here; grazing the obstacle is the chance constraint's (issue 12)
     assert s.goal_reached and s.min_clearance_m > -0.5
@@ -159,13 +160,13 @@ def test_without_an_anchor_the_local_origin_places_it(tmp_path: Path) -> None:
     scen = _shifted_short(tmp_path, anchor=False)
     with Flight(tmp_path, scenario=str(scen), mock_args=["--origin-at-start"],
                 daemon_args=["--local-origin", "20,10,0"]) as f:
-        f.daemon.wait_for("vehicle placed", 20.0)  # type: ignore[union-attr]
-        f.daemon.wait_for("phase stream_idle -> flying", 30.0)  # type: ignore[union-attr]
+        placed = f.daemon.wait_event("placed", 20.0)  # type: ignore[union-attr]
+        f.daemon.wait_event("phase", 30.0, lambda e: e["new"] == "flying")  # type: ignore[union-attr]
         tr = _wait_truth(f, lambda tr: tr["z_enu_m"][-1] > 2.0, 20.0)
         f.daemon.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
         code = f.wait_daemon_exit(15.0)
     assert code == 0
-    assert "local origin at world ENU (20.00, 10.00, 0.00) m from local_origin_enu_m" in f.daemon.output()  # type: ignore[union-attr]
+    assert placed["source"] == "local_origin_enu_m" and (placed["x"], placed["y"], placed["z"]) == (20.0, 10.0, 0.0)
     assert abs(float(tr["x_enu_m"][-1]) - 20.0) < 2.0 and abs(float(tr["y_enu_m"][-1]) - 10.0) < 1.0
 
 
@@ -181,7 +182,10 @@ def test_no_world_position_refuses_to_arm(tmp_path: Path) -> None:
             cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=60)
         tr = f.truth()
     assert proc.returncode == 2, proc.stdout[-2000:]
-    assert "pre-arm: REFUSED: cannot place the vehicle in the world" in proc.stdout
+    ended = events.last(proc.stdout, "ended")
+    assert ended is not None and ended["code"] == 2
+    assert "pre-arm: REFUSED: cannot place the vehicle in the world" in ended["reason"]
+    assert "REFUSED: cannot place the vehicle" in proc.stderr  # and people are told
     assert tr["armed"].max() == 0
 
 
@@ -191,17 +195,20 @@ def test_shadow_sends_nothing(tmp_path: Path) -> None:
         sess = zenoh.open(make_config("client", connect=[f.endpoint], connect_timeout_s=5.0))
         states: list[bytes] = []
         sub = sess.declare_subscriber("smpc/vehicles/1/state", lambda s: states.append(s.payload.to_bytes()))
-        time.sleep(6.0)
+        deadline = time.monotonic() + 20.0
+        while len(states) < 30:  # 3 s of the 10 Hz state, published while computing
+            assert time.monotonic() < deadline, f"{len(states)} states in 20 s"
+            time.sleep(0.1)
         f.daemon.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
         code = f.wait_daemon_exit(10.0)
         sub.undeclare()
         sess.close()
         f.kids.stop_all()
-    out = f.mock.output()  # type: ignore[union-attr]
     assert code == 0
-    assert "setpoints=0" in out
-    by_type = re.search(r"received by type: (\{.*\})", out).group(1)  # type: ignore[union-attr]
-    assert "SET_ATTITUDE_TARGET" not in by_type and "COMMAND_LONG" not in by_type and "HEARTBEAT" in by_type
+    ex = f.mock.events("mock.exit")  # type: ignore[union-attr]
+    assert len(ex) == 1 and ex[0]["setpoints"] == 0
+    by_type = ex[0]["by_type"]["offboard"]
+    assert "SET_ATTITUDE_TARGET" not in by_type and "COMMAND_LONG" not in by_type and by_type["HEARTBEAT"] > 3
     assert len(states) >= 30  # still published (>= 10 Hz)
     assert json.loads(states[-1])["schema"] == "smpc.vehicle.state/1"
     assert any("diag" in r for r in read_log(f.log))  # still computed and logged
@@ -232,13 +239,13 @@ def test_stale_telemetry_hover_then_stop_commanding(tmp_path: Path) -> None:
     """Telemetry stops: a level hover for a short while, then no setpoints; PX4's offboard-loss
     failsafe takes over, and the daemon does not fight it when telemetry returns."""
     with Flight(tmp_path, mock_args=["--telemetry-gap", "9:4"]) as f:
-        f.mock.wait_for("failsafe: offboard lost", 15.0)  # type: ignore[union-attr]
+        t_fs = f.mock.wait_event("mock.failsafe", 15.0).t  # type: ignore[union-attr]
         code = f.wait_daemon_exit(20.0)
-    out = f.daemon.output()  # type: ignore[union-attr]
-    assert "vehicle telemetry stale" in out and "stopped commanding: telemetry stale" in out
-    assert code == 3 and "the vehicle left OFFBOARD (now POSCTL)" in out
-    line = f.mock.output()  # type: ignore[union-attr]
-    t_fs = float(re.search(r"t=([\d.]+) failsafe: offboard lost", line).group(1))  # type: ignore[union-attr]
+    d = f.daemon
+    assert d is not None
+    assert len(d.events("telemetry_stale")) == 1
+    assert "telemetry stale" in d.events("stopped_commanding")[0]["why"]
+    assert code == 3 and [e["mode"] for e in d.events("left_offboard")] == ["POSCTL"]
     # stale after 0.3 s, hover 0.5 s, then 1.0 s without setpoints: about 1.8 s after the gap began
     assert 9.0 + 1.0 < t_fs < 9.0 + 3.0
     tr = f.truth()
@@ -250,9 +257,8 @@ def test_flies_from_wgs84_detections(tmp_path: Path) -> None:
     scenario's anchor and flies around the obstacle as from world ENU ones."""
     with Flight(tmp_path, publisher_args=["--frame", "wgs84"]) as f:
         code = f.wait_daemon_exit(90.0)
-    out = f.daemon.output()  # type: ignore[union-attr]
     assert code == 0
-    summary = json.loads(re.search(r"SUMMARY (\{.*\})", out).group(1))  # type: ignore[union-attr]
-    assert summary["feed"]["accepted"] > 100 and summary["feed"]["rejected"] == {}
+    summary = f.summary()
+    assert summary is not None and summary["feed"]["accepted"] > 100 and summary["feed"]["rejected"] == {}
     s = f.score()
     assert s.goal_reached and s.min_clearance_m > -0.5

@@ -50,4 +50,5 @@ def test_mavsdk_connects_arms_and_starts_offboard() -> None:
         m.destroy()
         code = mock.stop()
     assert code == 0
-    assert "-> OFFBOARD (commanded)" in mock.output() and "armed" in mock.output()
+    assert [e["why"] for e in mock.events("mock.mode") if e["new"] == "OFFBOARD"] == ["commanded"]
+    assert len(mock.events("mock.armed")) == 1

@@ -148,7 +148,8 @@ def test_offboard_loss_failsafe_within_one_period() -> None:
         ap.step()
     assert ap.mode is Mode.POSCTL
     assert 1.0 <= ap.t - last <= 1.0 + 2 * ap.dt
-    assert any("failsafe: offboard lost" in e for e in ap.counters.events)
+    fs = [e for e in ap.counters.events if e.kind == "mock.failsafe"]
+    assert len(fs) == 1 and fs[0]["what"] == "offboard lost" and fs[0].severity == "critical"
 
 
 def test_thrust_ignored_is_not_proof_of_life() -> None:
@@ -214,4 +215,4 @@ def test_land_and_auto_disarm() -> None:
         ap.step()
     assert ap.landed and not ap.armed
     assert ap.true_state.pos_enu_m[2] == 0.0
-    assert any("auto-disarm" in e for e in ap.counters.events)
+    assert any(e.kind == "mock.disarmed" and "auto-disarm" in e["why"] for e in ap.counters.events)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import re
 import socket
 import struct
 import time
@@ -140,9 +139,8 @@ def test_offboard_loss_at_com_of_loss_t(mock: tuple[Child, Client, int]) -> None
     _stream(client, 1.5, thrust=0.6)
     # stop the stream: PX4 leaves OFFBOARD after COM_OF_LOSS_T, to Position (COM_OBL_RC_ACT 0)
     assert client.wait_mode(3, timeout=3.0)
-    line = child.wait_for("failsafe: offboard lost", 2.0)
-    gap = float(re.search(r"\(([\d.]+) s without setpoints\)", line).group(1))  # type: ignore[union-attr]
-    assert 1.0 <= gap <= 1.0 + 2.0 / 250.0
+    fs = child.wait_event("mock.failsafe", 2.0)
+    assert fs["what"] == "offboard lost" and 1.0 <= fs["gap_s"] <= 1.0 + 2.0 / 250.0
     st = client.recv("STATUSTEXT", cond=lambda m: "failsafe" in m.text)
     assert st.severity == mavutil.mavlink.MAV_SEVERITY_CRITICAL
 
@@ -175,14 +173,13 @@ def test_locks_onto_its_peer_and_survives_garbage(mock: tuple[Child, Client, int
     assert client.command(400, 1, timeout=10.0) == 0  # still answering
     code = child.stop()
     assert code == 0
-    out = child.output()
-    bad = int(re.search(r"'offboard': \{[^}]*'bad_data': (\d+)", out).group(1))  # type: ignore[union-attr]
-    other = int(re.search(r"'offboard': \{[^}]*'other_peer': (\d+)", out).group(1))  # type: ignore[union-attr]
-    sysx = int(re.search(r"'offboard': \{[^}]*'other_system': (\d+)", out).group(1))  # type: ignore[union-attr]
-    assert bad > 1000 and other >= 1 and sysx == 200
+    (ex,) = child.events("mock.exit")
+    link = ex["links"]["offboard"]
+    assert link["bad_data"] > 1000 and link["other_peer"] >= 1 and link["other_system"] == 200
 
 
 def test_sigterm_exits_cleanly(mock: tuple[Child, Client, int]) -> None:
     child, _, _ = mock
     assert child.stop() == 0
-    assert "exit:" in child.output()
+    (ex,) = child.events("mock.exit")
+    assert ex["sim_t"] > 0.0 and ex["failsafes"] == 0

@@ -2,21 +2,17 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from smpc_offboard.model import (
-    PredictionModel,
-    QuadParams,
-    dynamics_eq3,
-    euler_zxy_from_matrix,
-    euler_zxy_from_quat,
-    hover_point,
-    linearize_eq3,
-    matrix_from_quat,
-    quat_zxy,
-    rotation_zxy,
-    zoh,
-)
+from smpc_offboard.frames import euler_zxy_from_matrix, euler_zxy_from_quat, quat_zxy, rotation_zxy
+from smpc_offboard.model import PredictionModel, QuadParams, dynamics_eq3, linearize_eq3, zoh
 
 P = QuadParams()
+
+
+def hover_point(p: QuadParams, psi: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """eq. (3)'s hover: at rest, level at yaw psi, the thrust carrying the weight."""
+    x = np.zeros(12)
+    x[8] = psi
+    return x, np.array([p.hover_thrust_n, 0.0, 0.0, 0.0])
 
 
 @pytest.mark.parametrize("psi", [0.0, 0.7, -2.5])
@@ -60,9 +56,9 @@ def test_scalar_quaternion_math_matches_scipy() -> None:
         x, y, z, w = ref.as_quat()
         assert abs(abs(float(q @ np.array([w, x, y, z]))) - 1.0) < 1e-12   # same rotation, either sign
         assert q[0] >= 0.0
-        np.testing.assert_allclose(matrix_from_quat(q), ref.as_matrix(), atol=1e-12)
+        np.testing.assert_allclose(rotation_zxy(phi, th, psi), ref.as_matrix(), atol=1e-12)
         np.testing.assert_allclose(euler_zxy_from_quat(q), (phi, th, psi), atol=1e-9)
-        np.testing.assert_allclose(euler_zxy_from_quat(q), euler_zxy_from_matrix(matrix_from_quat(q)), atol=1e-9)
+        np.testing.assert_allclose(euler_zxy_from_quat(q), euler_zxy_from_matrix(ref.as_matrix()), atol=1e-9)
 
 
 def test_zoh_of_double_integrator() -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -23,8 +24,18 @@ def _ten_obstacle_scenario(tmp: Path) -> Path:
         f'[[obstacles]]\nid = "o{i}"\ncenter_enu_m = [{5.0 * i:.1f}, 10.0]\nradius_m = 1.0\n'
         f'covariance_m2 = [[0.25, 0.0], [0.0, 0.25]]\nredraw_hz = 20.0\n\n' for i in range(10))
     p = tmp / "ten.toml"
-    p.write_text(base.replace('[detector]\nrate_hz = 20.0', '[detector]\nrate_hz = 20.0') + obs)
+    assert "[detector]\nrate_hz = 20.0" in base  # the rate the test's figures assume
+    p.write_text(base + obs)
     return p
+
+
+def _wait(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
+    """Wait for a condition (polled); a timeout fails the test."""
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"not within {timeout_s} s: {what}")
+        time.sleep(0.02)
 
 
 def test_publisher_to_feed_rates_and_malformed_flood(tmp_path: Path) -> None:
@@ -42,12 +53,10 @@ def test_publisher_to_feed_rates_and_malformed_flood(tmp_path: Path) -> None:
         "--truth-log", str(truth_log), "--summary-every", "0"])
     try:
         assert pub.ready["obstacles"] == "10"
-        time.sleep(1.0)  # subscriber matching
-        with feed.lock:
-            a0, t_start = feed.stats.accepted, time.monotonic()
-        time.sleep(5.0)
-        with feed.lock:
-            a1, t_end = feed.stats.accepted, time.monotonic()
+        _wait(lambda: feed.track_count() == 10, 10.0, "every obstacle tracked")  # subscriber matched
+        a0, t_start = feed.stats_dict()["accepted"], time.monotonic()
+        _wait(lambda: time.monotonic() - t_start >= 5.0, 6.0, "5 s of detections")
+        a1, t_end = feed.stats_dict()["accepted"], time.monotonic()
         rate = (a1 - a0) / (t_end - t_start)
         assert rate >= 0.95 * 20 * 10, rate
         assert set(tracker.tracks) == {f"o{i}" for i in range(10)}
@@ -55,7 +64,6 @@ def test_publisher_to_feed_rates_and_malformed_flood(tmp_path: Path) -> None:
         # 10,000 malformed payloads from another client, congestion control BLOCK
         flooder = zenoh.open(make_config("client", connect=[endpoint], connect_timeout_s=5.0))
         bad = flooder.declare_publisher("smpc/obstacles/x1/detection", congestion_control=zenoh.CongestionControl.BLOCK)
-        time.sleep(0.5)
         good = json.loads(b'{"schema":"smpc.obstacle.detection/1","id":"x1","stamp":1.0,"frame":"world_enu",'
                           b'"shape":"cylinder","position":[0.0,0.0],"radius":1.0}')
         variants = [b"{nope", b"[]", json.dumps({**good, "schema": "other/1"}).encode(),
@@ -64,24 +72,22 @@ def test_publisher_to_feed_rates_and_malformed_flood(tmp_path: Path) -> None:
                     json.dumps({**good, "measurement_covariance": [[1, 2], [2, 1]]}).encode(),
                     b'{"schema":"smpc.obstacle.detection/1","id":"x1","stamp":1.0,"frame":"world_enu",'
                     b'"shape":"cylinder","position":[Infinity,0.0],"radius":1.0}']
-        with feed.lock:
-            r0 = sum(feed.stats.rejected.values())
-            acc_before = feed.stats.accepted
+        # matched once a probe arrives: a detection of another id on x1's key, rejected as "id",
+        # a cause the flood does not use
+        probe = json.dumps({**good, "id": "zz"}).encode()
+
+        def flood_rejects() -> int:
+            return sum(v for k, v in feed.stats_dict()["rejected"].items() if k != "id")
+
+        _wait(lambda: (bad.put(probe), feed.stats_dict()["rejected"].get("id", 0) > 0)[1], 10.0,
+              "the flooder's publisher matched")
+        r0, acc_before = flood_rejects(), feed.stats_dict()["accepted"]
         n = 10_000
         for i in range(n):
             bad.put(variants[i % len(variants)])
-        deadline = time.monotonic() + 20.0
-        while time.monotonic() < deadline:
-            with feed.lock:
-                counted = sum(feed.stats.rejected.values()) - r0
-            if counted >= n:
-                break
-            time.sleep(0.05)
-        time.sleep(0.5)
-        with feed.lock:
-            counted = sum(feed.stats.rejected.values()) - r0
-            causes = dict(feed.stats.rejected)
-            acc_after = feed.stats.accepted
+        _wait(lambda: flood_rejects() - r0 >= n, 20.0, "every malformed payload counted")
+        st = feed.stats_dict()
+        counted, causes, acc_after = flood_rejects() - r0, st["rejected"], st["accepted"]
         assert counted == n, (counted, causes)
         assert {"parse", "not_object", "schema", "frame", "radius", "type", "covariance", "non_finite"} <= set(causes)
         assert acc_after > acc_before + 100  # valid detections kept flowing

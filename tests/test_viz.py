@@ -89,7 +89,7 @@ def test_live_view_streams_the_flight(tmp_path: Path) -> None:
     at 10-20 Hz carrying the vehicle's position as it climbs."""
     port = free_tcp_port()
     with Flight(tmp_path, daemon_args=["--foxglove", f"127.0.0.1:{port}"]) as f:
-        f.daemon.wait_for("Foxglove live view on", 20.0)  # type: ignore[union-attr]
+        f.daemon.wait_event("foxglove", 20.0)  # type: ignore[union-attr]
         with ws_client.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"],  # type: ignore[arg-type]
                                open_timeout=10) as ws:
             chans: dict[str, int] = {}

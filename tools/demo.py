@@ -15,17 +15,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
+import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from smpc_offboard.scenario import load_scenario
-from tools.procs import ChildError, Children, start_child
-from tools.scoring import score
+from tools.loopback import LoopbackFlight, LoopbackPorts
+from tools.procs import ChildError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -49,61 +47,47 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     sc = load_scenario(a.scenario)
-    out: Path = a.out
-    out.mkdir(parents=True, exist_ok=True)
-    if a.base_port:
-        p = a.base_port
-        off_local, off_remote, gcs_local, gcs_remote, zport = p, p + 1, p + 2, p + 3, p + 4
-    else:
-        off_local, off_remote, gcs_local, gcs_remote, zport = 14580, 14540, 18570, 14550, 7447
-    vt, ot, mcap = out / "vehicle_truth.csv", out / "obstacle_truth.csv", out / "flight.mcap"
-    for f in (vt, ot, mcap):
-        f.unlink(missing_ok=True)
-    endpoint = f"tcp/127.0.0.1:{zport}"
+    ports = LoopbackPorts.at(a.base_port) if a.base_port else LoopbackPorts.px4_defaults()
     echo = not a.quiet
-    summary_line: dict[str, Any] = {}
+    summary: dict[str, Any] = {}
     codes: dict[str, int] = {}
     t_start = time.monotonic()
-    with Children() as kids:
+    flight = LoopbackFlight(a.out, a.scenario, seed=a.seed, ports=ports, echo_daemon=echo,
+                            mock_args=["--wind"] if a.wind else [],
+                            daemon_args=[*(["--foxglove", a.foxglove] if a.foxglove else []), *a.daemon_arg],
+                            publisher_args=list(a.publisher_arg))
+    try:
+        flight.__enter__()
+    except ChildError as e:
+        print(f"demo: a child failed to start: {e}", file=sys.stderr)
+        return 1
+    try:
+        assert flight.daemon is not None and flight.mock is not None
+        left = max(0.0, t_start + a.timeout - time.monotonic())
         try:
-            mock = kids.add(start_child("mock-vehicle", "mock_vehicle", [
-                "--scenario", a.scenario, "--seed", str(a.seed), "--truth-log", str(vt),
-                "--offboard-local-port", str(off_local), "--offboard-remote-port", str(off_remote),
-                "--gcs-local-port", str(gcs_local), "--gcs-remote-port", str(gcs_remote),
-                *(["--wind"] if a.wind else [])], echo=False))
-            daemon = kids.add(start_child("smpc-offboard", "smpc_offboard", [
-                "run", "--scenario", a.scenario, "--connection", f"udpin:127.0.0.1:{off_remote}",
-                "--zenoh-listen", endpoint, "--log", str(mcap),
-                *(["--foxglove", a.foxglove] if a.foxglove else []), *a.daemon_arg], echo=echo))
-            kids.add(start_child("obstacle-publisher", "tools.obstacle_publisher", [
-                "--scenario", a.scenario, "--seed", str(a.seed), "--connect", endpoint, "--truth-log", str(ot),
-                "--summary-every", "0", *a.publisher_arg], echo=False))
-        except ChildError as e:
-            print(f"demo: a child failed to start: {e}", file=sys.stderr)
-            return 1
-        deadline = t_start + a.timeout
-        while daemon.proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.2)
-        timed_out = daemon.proc.poll() is None
-        codes = kids.stop_all()
-        m = re.search(r"^SUMMARY (\{.*\})$", daemon.output(), re.M)
-        if m:
-            summary_line = json.loads(m.group(1))
-        losses = len(re.findall(r"failsafe: offboard lost", mock.output()))
-    goal = _goal(sc)
-    s = score(vt, ot, goal, sc.mission.goal_tolerance_m)
+            flight.daemon.proc.wait(left)
+            timed_out = False
+        except subprocess.TimeoutExpired:
+            timed_out = True
+    finally:
+        codes = flight.stop()
+    ev = flight.summary()
+    if ev is not None:
+        summary = dict(ev.fields)
+    losses = len(flight.mock.events("mock.failsafe"))
+    s = flight.score()
     result: dict[str, Any] = {
         "scenario": sc.name, "seed": a.seed, **s.as_dict(),
-        "step_ms_p50": summary_line.get("step_ms_p50"), "step_ms_p99": summary_line.get("step_ms_p99"),
-        "solve_ms_p50": summary_line.get("solve_ms_p50"), "solve_ms_p99": summary_line.get("solve_ms_p99"),
-        "tick_ms_p99": summary_line.get("tick_ms_p99"), "tick_overruns": summary_line.get("tick_overruns"),
+        "step_ms_p50": summary.get("step_ms_p50"), "step_ms_p99": summary.get("step_ms_p99"),
+        "solve_ms_p50": summary.get("solve_ms_p50"), "solve_ms_p99": summary.get("solve_ms_p99"),
+        "tick_ms_p99": summary.get("tick_ms_p99"), "tick_overruns": summary.get("tick_overruns"),
         "offboard_losses": losses, "daemon_exit": codes.get("smpc-offboard"), "timed_out": timed_out,
-        "log": str(mcap), "vehicle_truth": str(vt), "obstacle_truth": str(ot),
+        "log": str(flight.log), "vehicle_truth": str(flight.vt), "obstacle_truth": str(flight.ot),
     }
     try:
         from smpc_offboard.plots import plot_log
 
-        result["plots"] = [str(p) for p in plot_log(mcap, out / "plots")]
+        result["plots"] = [str(p) for p in plot_log(flight.log, a.out / "plots")]
     except (OSError, ValueError) as e:
         result["plots"] = f"not written: {e}"
     if not a.json or echo:
@@ -115,12 +99,6 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(result))
     ok = s.goal_reached and not timed_out and codes.get("smpc-offboard") == 0
     return 0 if ok else 1
-
-
-def _goal(sc: Any) -> np.ndarray:
-    from smpc_offboard.missions import Mission
-
-    return Mission(sc.mission, np.asarray(sc.vehicle.start_enu_m)).goal_enu_m
 
 
 if __name__ == "__main__":

@@ -25,12 +25,19 @@ import zenoh
 
 from mock_vehicle.world import Detector, ObstacleWorld
 from smpc_offboard import wire
+from smpc_offboard.events import kind, ready_line
 from smpc_offboard.scenario import load_scenario
 from smpc_offboard.tomlconf import ConfigError
 from smpc_offboard.types import Detection
 from smpc_offboard.zenoh_io import DEFAULT_ENDPOINT, make_config
 
 TRUTH_HEADER = ["t_unix_s", "id", "x_enu_m", "y_enu_m", "radius_m"]
+
+
+PUBLISHER_STATUS = kind("publisher.status", "t={elapsed_s:.0f}s detections={detections} ({rate_hz:.1f}/s) "
+                        "truth={truth} dropped={dropped} silenced={silenced}")
+PUBLISHER_EXIT = kind("publisher.exit", "exit t={elapsed_s:.1f}s detections={detections} truth={truth} "
+                      "dropped={dropped} silenced={silenced}")
 
 
 def parse_outage(text: str) -> tuple[float, float]:
@@ -108,9 +115,9 @@ def main(argv: list[str] | None = None) -> int:
     truth_w = csv.writer(truth_fh) if truth_fh else None
     if truth_w:
         truth_w.writerow(TRUTH_HEADER)
-    print(f"READY obstacle-publisher obstacles={len(sc.obstacles)} rate_hz={det_spec.rate_hz:g} "
-          f"prefix={a.prefix} connect={a.connect if a.zenoh_config is None else a.zenoh_config} "
-          f"scenario={sc.name}", flush=True)
+    print(ready_line("obstacle-publisher", obstacles=len(sc.obstacles), rate_hz=f"{det_spec.rate_hz:g}",
+                     prefix=a.prefix, connect=a.connect if a.zenoh_config is None else a.zenoh_config,
+                     scenario=sc.name), flush=True)
     n_det = n_truth = 0
     last_truth = -1.0
     next_summary = a.summary_every
@@ -140,16 +147,16 @@ def main(argv: list[str] | None = None) -> int:
                     ob.redrawn = False
                 last_truth = t
             if a.summary_every and t >= next_summary:
-                print(f"obstacle-publisher: t={t:.0f}s detections={n_det} ({n_det / t:.1f}/s) truth={n_truth} "
-                      f"dropped={detector.dropped} silenced={detector.silenced}", flush=True)
+                print(PUBLISHER_STATUS(wall0 + t, elapsed_s=t, detections=n_det, rate_hz=n_det / t, truth=n_truth,
+                                       dropped=detector.dropped, silenced=detector.silenced).line(), flush=True)
                 next_summary += a.summary_every
             time.sleep(max(0.0, tick - ((time.monotonic() - mono0) - t)))
     finally:
         if truth_fh:
             truth_fh.close()
         t = time.monotonic() - mono0
-        print(f"obstacle-publisher: exit t={t:.1f}s detections={n_det} truth={n_truth} "
-              f"dropped={detector.dropped} silenced={detector.silenced}", flush=True)
+        print(PUBLISHER_EXIT(wall0 + t, elapsed_s=t, detections=n_det, truth=n_truth, dropped=detector.dropped,
+                             silenced=detector.silenced).line(), flush=True)
         session.close()
     return 0
 

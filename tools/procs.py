@@ -1,6 +1,8 @@
-"""Child programs for the demo and the loopback tests: free ports, READY lines, clean stops.
+"""Child programs for the demo and the loopback tests: free ports, READY lines, events, clean stops.
 
-Every program prints `READY <program> key=value ...` once it is listening (design.md).
+Every program prints `READY <program> key=value ...` once it is listening (design.md) and
+its events as `EVENT {json}` lines (smpc_offboard.events), which `Child.events` and
+`Child.wait_event` read.
 `start_child` runs `sys.executable -m MODULE ...` from the repository root, waits for that
 line within a deadline (a timeout raises, it never skips) and `Child.stop` ends it by pid.
 """
@@ -16,8 +18,11 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from smpc_offboard.events import Event, parse_line, parse_ready
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -50,22 +55,6 @@ def free_ports(n: int, kind: str = "udp") -> list[int]:
     finally:
         for s in socks:
             s.close()
-
-
-def parse_ready(line: str) -> dict[str, str]:
-    """`READY prog a=1 b=x` -> {'program': 'prog', 'a': '1', 'b': 'x'}."""
-    parts = line.strip().split()
-    if len(parts) < 2 or parts[0] != "READY":
-        raise ValueError(f"not a READY line: {line!r}")
-    out = {"program": parts[1]}
-    for p in parts[2:]:
-        k, _, v = p.partition("=")
-        out[k] = v
-    return out
-
-
-def ready_line(program: str, **fields: object) -> str:
-    return "READY " + program + "".join(f" {k}={v}" for k, v in fields.items())
 
 
 @dataclass
@@ -117,6 +106,34 @@ class Child:
         with self._cond:
             return "\n".join(self.lines)
 
+    def events(self, kind: str | None = None) -> list[Event]:
+        """The structured events the child printed so far (EVENT lines), optionally of one kind."""
+        with self._cond:
+            items = list(self.lines)
+        evs = [e for e in (parse_line(ln) for ln in items) if e is not None]
+        return evs if kind is None else [e for e in evs if e.kind == kind]
+
+    def wait_event(self, kind: str, timeout_s: float, where: Callable[[Event], bool] | None = None) -> Event:
+        """Wait for an event of this kind (and condition); raise ChildError on timeout or exit."""
+        deadline = time.monotonic() + timeout_s
+        seen = 0
+        with self._cond:
+            while True:
+                items = list(self.lines)
+                for line in items[seen:]:
+                    ev = parse_line(line)
+                    if ev is not None and ev.kind == kind and (where is None or where(ev)):
+                        return ev
+                seen = len(items)
+                if self.proc.poll() is not None and not (self._reader and self._reader.is_alive()):
+                    raise ChildError(f"{self.name} exited ({self.proc.returncode}) before event {kind!r}; "
+                                     "last output:\n" + "\n".join(items[-30:]))
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise ChildError(f"{self.name}: no event {kind!r} within {timeout_s} s; last output:\n"
+                                     + "\n".join(items[-30:]))
+                self._cond.wait(min(left, 0.2))
+
     def send_signal(self, sig: int) -> None:
         with contextlib.suppress(ProcessLookupError):
             os.kill(self.pid, sig)
@@ -156,7 +173,7 @@ def start_child(name: str, module: str, args: list[str], *, ready_timeout_s: flo
     except ChildError:
         child.stop(2.0)
         raise
-    child.ready = parse_ready(line[line.index("READY "):])
+    child.ready = parse_ready(line[line.index("READY "):].strip())
     return child
 
 

@@ -32,9 +32,11 @@ from numpy.typing import NDArray
 from mock_vehicle.autopilot import Autopilot
 from mock_vehicle.world import Detector, ObstacleWorld
 from smpc_offboard import frames
+from smpc_offboard.config import controller_for_scenario
 from smpc_offboard.controller import ControllerConfig, SmpcController
+from smpc_offboard.events import Event
+from smpc_offboard.frames import euler_zxy_from_quat
 from smpc_offboard.missions import Mission
-from smpc_offboard.model import QuadParams, euler_zxy_from_quat
 from smpc_offboard.scenario import Scenario, load_scenario
 from smpc_offboard.tomlconf import ConfigError, load_section
 from smpc_offboard.tracker import ObstacleTracker, TrackerConfig
@@ -80,7 +82,7 @@ class Flight:
     sim_speed_x: float
     tilt_bound_rad: float
     thrust_cap: float
-    events: list[str] = field(default_factory=list)
+    events: list[Event] = field(default_factory=list)  # the mock autopilot's
 
     def command_stats(self) -> dict[str, float]:
         """The smoothness figures of issue 10 over the flying ticks: the turn of the tilt
@@ -138,17 +140,6 @@ def airframe_for(sc: Scenario, opts: SimOptions) -> Scenario:
     return replace(sc, vehicle=replace(v, rotor_max_thrust_n=rotor))
 
 
-def controller_config_for(sc: Scenario, base: ControllerConfig | None = None) -> ControllerConfig:
-    """The daemon's controller config with the scenario's environment box (as
-    config.controller_with_environment) and the scenario's vehicle as the believed one."""
-    base = base or ControllerConfig()
-    v, e = sc.vehicle, sc.environment
-    params = QuadParams(v.mass_kg, v.inertia_kg_m2, v.arm_length_m, v.rotor_max_thrust_n, v.drag_coefficient,
-                        v.yaw_moment_coefficient_m)
-    return replace(base, params=params, bounds_min_enu_m=e.bounds_min_enu_m, bounds_max_enu_m=e.bounds_max_enu_m,
-                   altitude_floor_m=e.altitude_floor_m)
-
-
 def _state(ap: Autopilot) -> VehicleState:
     """What the daemon's link builds from LOCAL_POSITION_NED and ATTITUDE_QUATERNION."""
     tel = ap.telemetry()
@@ -172,7 +163,7 @@ def fly(sc: Scenario, ctl_cfg: ControllerConfig | None = None, opts: SimOptions 
         for name in ("MC_ROLL_P", "MC_PITCH_P", "MC_YAW_P"):
             ap.params[name] = float(ap.params[name]) / opts.attitude_loop_slowdown
     # the daemon reads MPC_THR_HOVER before it builds the controller
-    cfg = replace(controller_config_for(sc, ctl_cfg), hover_thrust=float(ap.params["MPC_THR_HOVER"]))
+    cfg = replace(controller_for_scenario(sc, ctl_cfg), hover_thrust=float(ap.params["MPC_THR_HOVER"]))
     world = ObstacleWorld(sc.obstacles, opts.seed, t0=0.0)
     detector = Detector(sc.detector, opts.seed + 7919, t0=0.0)
     tracker = ObstacleTracker(tracker_cfg)

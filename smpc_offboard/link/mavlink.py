@@ -13,10 +13,9 @@ from __future__ import annotations
 import logging
 import os
 import socket
-import struct
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -24,9 +23,10 @@ os.environ.setdefault("MAVLINK20", "1")
 import numpy as np  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from . import frames, px4  # noqa: E402
+from .. import frames, px4  # noqa: E402
+from ..types import VehicleState  # noqa: E402
 from .config import LinkConfig  # noqa: E402
-from .types import VehicleState  # noqa: E402
+from .pymav import new_mavlink, parse_datagram  # noqa: E402
 
 log = logging.getLogger("smpc_offboard.link")
 AUTOPILOT_TYPES_IGNORED = {mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_TYPE_GENERIC}
@@ -40,21 +40,13 @@ class Transport(Protocol):
     def lock_peer(self) -> None: ...
 
 
-def _reset_parser(mav: Any) -> None:
-    mav.buf = bytearray()
-    mav.buf_index = 0
-    mav.expected_length = mavlink.HEADER_LEN_V1 + 2
-    mav.have_prefix_error = False
-
-
 class UdpInTransport:
     """Listen on host:port; after lock_peer(), talk to the last autopilot address only."""
 
     def __init__(self, host: str, port: int) -> None:
         self.host, self.port = host, port
         self.sock: socket.socket | None = None
-        self.parser = mavlink.MAVLink(None)
-        self.parser.robust_parsing = True
+        self.parser = new_mavlink(None)
         self.peer: tuple[str, int] | None = None
         self.locked = False
         self.last_addr: tuple[str, int] | None = None
@@ -95,14 +87,8 @@ class UdpInTransport:
         if self.locked and addr != self.peer:
             self.stats["other_peer"] += 1
             return []
-        _reset_parser(self.parser)
-        try:
-            msgs = self.parser.parse_buffer(data) or []
-        except Exception:
-            self.stats["bad_data"] += 1
-            return []
-        good = [m for m in msgs if m.get_type() != "BAD_DATA"]
-        self.stats["bad_data"] += len(msgs) - len(good)
+        good, bad = parse_datagram(self.parser, data)
+        self.stats["bad_data"] += bad
         if good:
             self.last_addr = addr
         return good
@@ -143,23 +129,15 @@ def transport_for(cfg: LinkConfig) -> Transport:
     return MavutilTransport(c, cfg.baud)
 
 
-class _Writer:
-    def __init__(self, link: VehicleLink) -> None:
-        self.link = link
-
-    def write(self, buf: bytes) -> None:
-        self.link.transport.send(buf)
-
-
 @dataclass
 class Telemetry:
     """Latest vehicle messages with their monotonic and wall receive times."""
 
-    lpn: Any = None
-    lpn_mono: float = -1e9
-    lpn_wall: float = 0.0
-    attq: Any = None
-    attq_mono: float = -1e9
+    local_position: Any = None           # LOCAL_POSITION_NED
+    local_position_mono: float = -1e9
+    local_position_wall: float = 0.0
+    attitude: Any = None                 # ATTITUDE_QUATERNION
+    attitude_mono: float = -1e9
     heartbeat: Any = None
     heartbeat_mono: float = -1e9
     ext_state: Any = None
@@ -179,7 +157,7 @@ class VehicleLink:
         self.cfg = cfg
         self.origin = np.zeros(3) if local_origin_enu_m is None else np.asarray(local_origin_enu_m, float)
         self.transport = transport or transport_for(cfg)
-        self.mav = mavlink.MAVLink(_Writer(self), cfg.source_system, cfg.source_component)
+        self.mav = new_mavlink(lambda buf: self.transport.send(buf), cfg.source_system, cfg.source_component)
         self.send_lock = threading.Lock()
         self.tel = Telemetry()
         self.tel_lock = threading.Lock()
@@ -192,7 +170,7 @@ class VehicleLink:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self.ignored_other_system = 0
-        self.statustexts: list[str] = []
+        self.statustexts: deque[str] = deque(maxlen=50)  # the vehicle's latest STATUSTEXTs
         self.sent_setpoints = 0
 
     # --- lifecycle ----------------------------------------------------------------------
@@ -249,9 +227,9 @@ class VehicleLink:
             tel = self.tel
             tel.counts[t] += 1
             if t == "LOCAL_POSITION_NED":
-                tel.lpn, tel.lpn_mono, tel.lpn_wall = m, now_m, now_w
+                tel.local_position, tel.local_position_mono, tel.local_position_wall = m, now_m, now_w
             elif t == "ATTITUDE_QUATERNION":
-                tel.attq, tel.attq_mono = m, now_m
+                tel.attitude, tel.attitude_mono = m, now_m
             elif t == "HEARTBEAT" and comp == self.target_component:
                 tel.heartbeat, tel.heartbeat_mono = m, now_m
             elif t == "EXTENDED_SYS_STATE":
@@ -335,11 +313,7 @@ class VehicleLink:
                     self._cond.wait(max(0.0, deadline - time.monotonic()))
                 got = self._params.get(name)
             if got is not None:
-                value, ptype = got
-                if ptype in (mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_UINT32, mavlink.MAV_PARAM_TYPE_INT16,
-                             mavlink.MAV_PARAM_TYPE_UINT16, mavlink.MAV_PARAM_TYPE_INT8, mavlink.MAV_PARAM_TYPE_UINT8):
-                    return float(struct.unpack("<i", struct.pack("<f", value))[0])
-                return value
+                return px4.param_from_wire(*got)
         return None
 
     def set_message_interval(self, msg_id: int, hz: float) -> int | None:
@@ -374,6 +348,18 @@ class VehicleLink:
             return "UNKNOWN", False, float("inf")
         return px4.mode_name(int(hb.custom_mode)), bool(hb.base_mode & px4.MODE_FLAG_SAFETY_ARMED), time.monotonic() - t
 
+    def health(self) -> tuple[int | None, int | None]:
+        """(ESTIMATOR_STATUS flags, SYS_STATUS battery remaining %), each None until heard."""
+        with self.tel_lock:
+            est, sysst = self.tel.estimator, self.tel.sys_status
+        return (None if est is None else int(est.flags),
+                None if sysst is None else int(sysst.battery_remaining))
+
+    def position_received_mono(self) -> float:
+        """When the latest LOCAL_POSITION_NED arrived (monotonic s): the setpoint's latency base."""
+        with self.tel_lock:
+            return self.tel.local_position_mono
+
     def landed_state(self) -> int | None:
         with self.tel_lock:
             es = self.tel.ext_state
@@ -382,16 +368,17 @@ class VehicleLink:
     def state(self) -> tuple[VehicleState | None, float]:
         """The freshest state in world ENU / FLU, and its age (monotonic seconds)."""
         with self.tel_lock:
-            lpn, attq, lw, origin = self.tel.lpn, self.tel.attq, self.tel.lpn_wall, self.origin
-            lm, am = self.tel.lpn_mono, self.tel.attq_mono
-            hb, es = self.tel.heartbeat, self.tel.ext_state
-        if lpn is None or attq is None:
+            tel = self.tel
+            lp, att, lw, origin = tel.local_position, tel.attitude, tel.local_position_wall, self.origin
+            lm, am = tel.local_position_mono, tel.attitude_mono
+            hb, es = tel.heartbeat, tel.ext_state
+        if lp is None or att is None:
             return None, float("inf")
         age = time.monotonic() - min(lm, am)
-        pos = frames.local_ned_to_world_enu([lpn.x, lpn.y, lpn.z], origin)  # type: ignore[arg-type]
-        vel = frames.ned_to_enu([lpn.vx, lpn.vy, lpn.vz])
-        q = frames.q_ned_frd_to_enu_flu([attq.q1, attq.q2, attq.q3, attq.q4])
-        rates = frames.frd_to_flu([attq.rollspeed, attq.pitchspeed, attq.yawspeed])
+        pos = frames.local_ned_to_world_enu([lp.x, lp.y, lp.z], origin)  # type: ignore[arg-type]
+        vel = frames.ned_to_enu([lp.vx, lp.vy, lp.vz])
+        q = frames.q_ned_frd_to_enu_flu([att.q1, att.q2, att.q3, att.q4])
+        rates = frames.frd_to_flu([att.rollspeed, att.pitchspeed, att.yawspeed])
         armed = bool(hb.base_mode & px4.MODE_FLAG_SAFETY_ARMED) if hb is not None else False
         mode = px4.mode_name(int(hb.custom_mode)) if hb is not None else "UNKNOWN"
         landed = None if es is None else int(es.landed_state) == px4.LANDED_STATE_ON_GROUND

@@ -1,0 +1,40 @@
+"""The daemon's events (smpc_offboard.events): one definition each, logged for people,
+printed as EVENT lines and written to the flight log for programs. t is the wall clock."""
+
+from __future__ import annotations
+
+from .events import kind
+
+PHASE = kind("phase", "phase {old} -> {new}{why_text}")
+READY = kind("ready", "ready: sysid {sysid} on {connection}, zenoh {zenoh}, log {log}, mode {mode}")
+FOXGLOVE = kind("foxglove", "Foxglove live view on ws://{host}:{port}")
+MESSAGE_INTERVAL = kind("message_interval", "SET_MESSAGE_INTERVAL {message_id} -> {result}", "warning")
+PLACED = kind("placed", "vehicle placed: local origin at world ENU ({x:.2f}, {y:.2f}, {z:.2f}) m from {source}")
+PLACEMENT_DISAGREES = kind("placement_disagrees", "the vehicle's {source} places its origin {offset_m:.1f} m from "
+                           "--local-origin {configured}: using {source}", "warning")
+HOVER_THRUST = kind("hover_thrust", "MPC_THR_HOVER = {value:.4f}")
+HOVER_THRUST_DEFAULT = kind("hover_thrust_default", "MPC_THR_HOVER not read; using hover_thrust {value}", "warning")
+PREFLIGHT_PASSED = kind("preflight_passed", "pre-arm checks passed (mode {mode}, {tracks} obstacle tracks)")
+MODE_CONFIRMED = kind("mode_confirmed", "mode {mode} confirmed by HEARTBEAT (ACK {ack})")
+MODE_NOT_ENTERED = kind("mode_not_entered", "mode {mode} not entered (attempt {attempt}, ACK {ack})", "warning")
+ARMED = kind("armed", "armed, confirmed by HEARTBEAT (ACK {ack})")
+ARMING_NOT_CONFIRMED = kind("arming_not_confirmed", "arming not confirmed (attempt {attempt}, ACK {ack})", "warning")
+LANDED = kind("landed", "landed and disarmed")
+GOAL = kind("goal", "goal reached after {flight_time_s:.2f} s")
+FEED_SILENT = kind("feed_silent", "obstacle feed silent for {age_s:.1f} s: slowing the mission to a stop", "warning")
+FEED_BACK = kind("feed_back", "obstacle feed back: mission speed restored")
+TELEMETRY_STALE = kind("telemetry_stale", "vehicle telemetry stale ({age_s:.2f} s): level hover for {hover_s} s",
+                       "warning")
+STOPPED_COMMANDING = kind("stopped_commanding", "stopped commanding: {why}", "warning")
+TELEMETRY_FRESH = kind("telemetry_fresh", "telemetry fresh again: resuming")
+LEFT_OFFBOARD = kind("left_offboard", "the vehicle left OFFBOARD (now {mode}): stopped commanding", "warning")
+STATUS = kind("status", "status {phase} pos=({x:.1f}, {y:.1f}, {z:.1f}) speed={speed_m_s:.1f} "
+              "nearest_clearance={clearance_m:.2f} step_ms={step_ms:.2f} solve_ms={solve_ms:.3f} {solver_status}",
+              "debug")
+OVERRUN = kind("overrun", "tick overrun #{count}: {tick_ms:.1f} ms (period {period_ms:.1f} ms, step {step_ms:.2f} ms) "
+               "in phase {phase}", "warning")
+TICK_FAILED = kind("tick_failed", "tick failed: {error}", "error")
+SIGNAL = kind("signal", "signal {name}: stopping")
+ENDED = kind("ended", "flight ended (exit {code}): {reason}")
+SUMMARY = kind("summary", "summary: {ticks} ticks, {setpoints_sent} setpoints, goal reached {goal_reached}, "
+               "step p50/p99 {step_ms_p50}/{step_ms_p99} ms, tick p50/p99 {tick_ms_p50}/{tick_ms_p99} ms")

@@ -1,0 +1,156 @@
+"""One loopback flight: the mock vehicle, the daemon and the obstacle publisher as child
+processes on their own ports (real MAVLink over UDP, real Zenoh), each awaited by its READY
+line and stopped by pid. The demo (tools.demo) and the loopback tests both launch it here.
+
+Ports: `LoopbackPorts.free()` picks free ones (tests); `LoopbackPorts.px4_defaults()` is PX4
+SITL's (14580 -> 14540, 18570 -> 14550) and zenoh 7447; `LoopbackPorts.at(P)` puts them at
+P (mock offboard), P+1 (daemon), P+2 (mock GCS), P+3 (GCS), P+4 (zenoh).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from smpc_offboard.events import Event
+from smpc_offboard.missions import Mission
+from smpc_offboard.scenario import load_scenario
+from tools.procs import REPO_ROOT, Child, Children, free_ports, free_tcp_port, start_child
+from tools.scoring import Score, read_vehicle_truth, score
+
+
+@dataclass(frozen=True)
+class LoopbackPorts:
+    off_local: int
+    off_remote: int
+    gcs_local: int
+    gcs_remote: int
+    zenoh: int
+
+    @staticmethod
+    def free() -> LoopbackPorts:
+        return LoopbackPorts(*free_ports(4), free_tcp_port())
+
+    @staticmethod
+    def px4_defaults() -> LoopbackPorts:
+        return LoopbackPorts(14580, 14540, 18570, 14550, 7447)
+
+    @staticmethod
+    def at(base: int) -> LoopbackPorts:
+        return LoopbackPorts(base, base + 1, base + 2, base + 3, base + 4)
+
+    @property
+    def endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.zenoh}"
+
+
+@dataclass
+class LoopbackFlight:
+    out: Path
+    scenario: str = "scenarios/short.toml"
+    seed: int | None = None
+    ports: LoopbackPorts = field(default_factory=LoopbackPorts.free)
+    mock_args: list[str] = field(default_factory=list)
+    daemon_args: list[str] = field(default_factory=list)
+    publisher_args: list[str] = field(default_factory=list)
+    start_daemon: bool = True
+    start_publisher: bool = True
+    echo_daemon: bool = False
+    kids: Children = field(default_factory=Children)
+    mock: Child | None = None
+    daemon: Child | None = None
+    publisher: Child | None = None
+
+    def __post_init__(self) -> None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.vt, self.ot, self.log = self.out / "vehicle_truth.csv", self.out / "obstacle_truth.csv", \
+            self.out / "flight.mcap"
+        for f in (self.vt, self.ot, self.log):
+            f.unlink(missing_ok=True)
+        self.t0 = time.monotonic()
+
+    @property
+    def endpoint(self) -> str:
+        return self.ports.endpoint
+
+    @property
+    def off_remote(self) -> int:
+        return self.ports.off_remote
+
+    @property
+    def gcs_remote(self) -> int:
+        return self.ports.gcs_remote
+
+    def _seed(self) -> list[str]:
+        return [] if self.seed is None else ["--seed", str(self.seed)]
+
+    def __enter__(self) -> LoopbackFlight:
+        """Start the children in order (mock, daemon, publisher); a failed start stops them all."""
+        p = self.ports
+        self.t0 = time.monotonic()
+        try:
+            self.mock = self.kids.add(start_child("mock-vehicle", "mock_vehicle", [
+                "--scenario", self.scenario, "--truth-log", str(self.vt), *self._seed(),
+                "--offboard-local-port", str(p.off_local), "--offboard-remote-port", str(p.off_remote),
+                "--gcs-local-port", str(p.gcs_local), "--gcs-remote-port", str(p.gcs_remote), *self.mock_args]))
+            if self.start_daemon:
+                self.start_the_daemon()
+            if self.start_publisher:
+                self.publisher = self.kids.add(start_child("obstacle-publisher", "tools.obstacle_publisher", [
+                    "--scenario", self.scenario, "--connect", self.endpoint, "--truth-log", str(self.ot),
+                    "--summary-every", "0", *self._seed(), *self.publisher_args]))
+        except BaseException:
+            self.kids.stop_all()
+            raise
+        return self
+
+    def start_the_daemon(self) -> None:
+        self.daemon = self.kids.add(start_child("smpc-offboard", "smpc_offboard", [
+            "run", "--scenario", self.scenario, "--connection", f"udpin:127.0.0.1:{self.ports.off_remote}",
+            "--zenoh-listen", self.endpoint, "--log", str(self.log), *self.daemon_args], echo=self.echo_daemon))
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def stop(self) -> dict[str, int]:
+        """Stop every child (reverse order, SIGTERM then SIGKILL); their exit codes."""
+        return self.kids.stop_all()
+
+    def wait_daemon_exit(self, timeout_s: float) -> int:
+        """The daemon's exit code; TimeoutError (a failure, never a skip) if it runs on."""
+        assert self.daemon is not None
+        try:
+            return int(self.daemon.proc.wait(timeout_s))
+        except Exception as e:
+            raise TimeoutError(f"daemon still running after {timeout_s} s:\n{self.daemon.output()[-3000:]}") from e
+
+    def mock_event_time(self, kind: str, timeout_s: float, where: object = None) -> float:
+        """Seconds since the flight started at which the mock's event of this kind arrived."""
+        assert self.mock is not None
+        self.mock.wait_event(kind, timeout_s, where)  # type: ignore[arg-type]
+        return time.monotonic() - self.t0
+
+    def summary(self) -> Event | None:
+        """The daemon's summary event (after it exited)."""
+        assert self.daemon is not None
+        evs = self.daemon.events("summary")
+        return evs[-1] if evs else None
+
+    def truth(self) -> dict[str, np.ndarray]:
+        return read_vehicle_truth(self.vt)
+
+    def goal_enu_m(self) -> np.ndarray:
+        sc = load_scenario(self.scenario_path)
+        return Mission(sc.mission, np.asarray(sc.vehicle.start_enu_m)).goal_enu_m
+
+    @property
+    def scenario_path(self) -> Path:
+        p = Path(self.scenario)
+        return p if p.is_absolute() else REPO_ROOT / p
+
+    def score(self) -> Score:
+        sc = load_scenario(self.scenario_path)
+        return score(self.vt, self.ot, self.goal_enu_m(), sc.mission.goal_tolerance_m)
