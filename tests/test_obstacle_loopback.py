@@ -90,7 +90,8 @@ def test_publisher_to_feed_rates_and_malformed_flood(tmp_path: Path) -> None:
         counted, causes, acc_after = flood_rejects() - r0, st["rejected"], st["accepted"]
         assert counted == n, (counted, causes)
         assert {"parse", "not_object", "schema", "frame", "radius", "type", "covariance", "non_finite"} <= set(causes)
-        assert acc_after > acc_before + 100  # valid detections kept flowing
+        # valid detections kept flowing (200/s): 100 more within a few seconds
+        _wait(lambda: feed.stats_dict()["accepted"] > max(acc_after, acc_before + 100), 5.0, "valid detections")
         assert "x1" not in tracker.tracks
         flooder.close()
         assert len(truth) > 10 * 10  # truth at >= 10 Hz per obstacle
