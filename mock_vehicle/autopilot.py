@@ -199,7 +199,7 @@ class Autopilot:
             listener(ev)
 
     @property
-    def hover_thrust(self) -> float:
+    def hover_thrust_normalized(self) -> float:
         return float(self.params["MPC_THR_HOVER"])
 
     def set_mode(self, mode: Mode, why: str = "") -> None:
@@ -364,7 +364,7 @@ class Autopilot:
         yb /= np.linalg.norm(yb)
         xb = fr.cross3(yb, zb)
         q = fr.dcm_to_quat(np.column_stack([xb, yb, zb]))
-        thrust = self.hover_thrust * float(f @ zb) / G
+        thrust = self.hover_thrust_normalized * float(f @ zb) / G
         return q, float(np.clip(thrust, 0.0, 1.0))
 
     def _attitude_control(self, q_sp: F64) -> F64:
@@ -507,7 +507,7 @@ class Autopilot:
 
     def _land_detector(self, dt: float) -> None:
         st = self.plant.state
-        low_thrust = self._thrust_sp < 0.9 * self.hover_thrust or not self.armed
+        low_thrust = self._thrust_sp < 0.9 * self.hover_thrust_normalized or not self.armed
         grounded = self.plant.on_ground and low_thrust
         if grounded:
             if not self.landed and self.t - self._landed_since >= 0.3:

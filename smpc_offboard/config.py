@@ -1,6 +1,6 @@
 """The daemon's configuration: one TOML file of frozen dataclasses, unknown keys rejected.
 
-`smpc-offboard run --config FILE` with CLI overrides; `smpc-offboard run --help-config`
+`smpc-offboard run --config FILE` with CLI overrides; `smpc-offboard config`
 prints every key. See `config/example.toml` for an annotated example.
 """
 

@@ -62,7 +62,7 @@ class ControllerConfig:
         "plan", doc="half-space point: previous plan shifted (plan) or current position")
     dead_ahead_min_angle_deg: float = spec(35.0, ge=0.0, lt=90.0)
     side_hysteresis_m: float = spec(1.0, ge=0.0)
-    hover_thrust: float = spec(0.5, gt=0.05, lt=0.95, doc="normalized hover thrust (MPC_THR_HOVER)")
+    hover_thrust_normalized: float = spec(0.5, gt=0.05, lt=0.95, doc="normalized hover thrust (MPC_THR_HOVER)")
     integral_limit: float = spec(3.0, ge=0.0, doc="clamp of each integrator, m s")
     integral_freeze_distance_m: float = spec(1.5, gt=0.0, doc="freeze integrators beyond this")
     reference_lead_s: float = spec(1.0, gt=0.0, doc="max reference lead over the vehicle")
@@ -173,13 +173,13 @@ class SmpcController:
         self.model = PredictionModel(config.model, config.params, config.roll_time_constant_s,
                                      config.pitch_time_constant_s)
         self.problem = SmpcProblem(self.model, config.horizon, config.mpc_dt_s, config.max_obstacles,
-                                   config.weights, config.bounds, config.input_blocks, config.hover_thrust)
+                                   config.weights, config.bounds, config.input_blocks, config.hover_thrust_normalized)
         self.qp = make_qp(self.problem, backend or make_backend(config))
         b = config.bounds
         self._tilt_normals = tilt_polygon_normals(b.tilt_polygon_sides)
         self._tilt_apothem = b.max_tilt_rad * math.cos(math.pi / b.tilt_polygon_sides)
         self._dt_rate = config.mpc_dt_s  # the time since the last command (set each step)
-        self._acc_cap = b.max_thrust_normalized * GRAVITY_M_S2 / config.hover_thrust  # thrust cap, m/s^2
+        self._acc_cap = b.max_thrust_normalized * GRAVITY_M_S2 / config.hover_thrust_normalized  # thrust cap, m/s^2
         self.mem = _Memory()
         self._stage_t: F64 = config.mpc_dt_s * np.arange(config.horizon + 1, dtype=np.float64)
         self._kfac = chance.tightening_factor(config.delta)
@@ -376,7 +376,8 @@ class SmpcController:
         # eq. (1): the collective thrust that gives vertical acceleration a_z at this tilt
         thrust_n = _clamp(p.mass_kg * (GRAVITY_M_S2 + a_z) / max(math.cos(phi) * math.cos(theta), 0.5),
                           0.0, p.max_thrust_n)
-        norm = _clamp(self.cfg.hover_thrust * thrust_n / p.hover_thrust_n, 0.0, self.cfg.bounds.max_thrust_normalized)
+        norm = _clamp(self.cfg.hover_thrust_normalized * thrust_n / p.hover_thrust_n, 0.0,
+                      self.cfg.bounds.max_thrust_normalized)
         return Setpoint(quat_zxy(phi, theta, yaw), thrust_n, norm, rates)
 
     def _accept(self, t: float, state: VehicleState, p0: F64, yaw: float, tau: float, r0: F64,

@@ -138,10 +138,10 @@ class Daemon:
         self._place_vehicle()
         hover = self.link.read_param("MPC_THR_HOVER")
         if hover is not None and 0.05 < hover < 0.95:
-            self.ctl_cfg = replace(self.ctl_cfg, hover_thrust=float(hover))
+            self.ctl_cfg = replace(self.ctl_cfg, hover_thrust_normalized=float(hover))
             self.emit(ev.HOVER_THRUST(now(), value=hover))
         else:
-            self.emit(ev.HOVER_THRUST_DEFAULT(now(), value=self.ctl_cfg.hover_thrust))
+            self.emit(ev.HOVER_THRUST_DEFAULT(now(), value=self.ctl_cfg.hover_thrust_normalized))
         if cfg.zenoh.enabled:
             import zenoh
 
@@ -164,7 +164,7 @@ class Daemon:
         self.emit(ev.READY(now(), sysid=self.link.target_system, connection=cfg.link.connection, zenoh=zen,
                            log=str(log_path), mode=mode))
         p = self.ctl_cfg.params
-        self.policy = TickPolicy(cfg.loop, cfg.flight, self.ctl_cfg.hover_thrust, p.hover_thrust_n)
+        self.policy = TickPolicy(cfg.loop, cfg.flight, self.ctl_cfg.hover_thrust_normalized, p.hover_thrust_n)
         flightlog = self.flightlog
         self.loop = ControlLoop(
             self.policy, self.link, cfg.loop, phase=lambda: self.phase, stopping=self.stop_event.is_set,

@@ -13,7 +13,8 @@ PLACED = kind("placed", "vehicle placed: local origin at world ENU ({x:.2f}, {y:
 PLACEMENT_DISAGREES = kind("placement_disagrees", "the vehicle's {source} places its origin {offset_m:.1f} m from "
                            "--local-origin {configured}: using {source}", "warning")
 HOVER_THRUST = kind("hover_thrust", "MPC_THR_HOVER = {value:.4f}")
-HOVER_THRUST_DEFAULT = kind("hover_thrust_default", "MPC_THR_HOVER not read; using hover_thrust {value}", "warning")
+HOVER_THRUST_DEFAULT = kind("hover_thrust_default", "MPC_THR_HOVER not read; using hover_thrust_normalized {value}",
+                            "warning")
 PREFLIGHT_PASSED = kind("preflight_passed", "pre-arm checks passed (mode {mode}, {tracks} obstacle tracks)")
 MODE_CONFIRMED = kind("mode_confirmed", "mode {mode} confirmed by HEARTBEAT (ACK {ack})")
 MODE_NOT_ENTERED = kind("mode_not_entered", "mode {mode} not entered (attempt {attempt}, ACK {ack})", "warning")

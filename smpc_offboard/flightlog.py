@@ -1,8 +1,9 @@
 """The flight log: an MCAP file with JSON-encoded, versioned channels (Foxglove opens it).
 
-Every tick is recorded on /smpc/tick (schema smpc.log.tick/1): time, state, setpoint,
-plan, solve diagnostics, the predictions of the considered obstacles (first stage every
-tick, the whole horizon at `horizon_every`), clearances. Events go on /smpc/event.
+Every tick (every `loop.log_every`-th) is recorded on /smpc/tick (schema smpc.log.tick/1):
+time, phase, state, setpoint, plan, solve diagnostics, the first stage of each considered
+obstacle's prediction with its clearance, the simulation's true obstacles when published.
+Events (smpc_offboard.events: kind, t, severity, fields, text) go on /smpc/event.
 Beside them, at `scene_hz`, the Foxglove well-known schemas of `viz.scene_messages`
 (/scene, /vehicle/pose, /plots): opening the file in Foxglove shows the 3-D scene and the
 plots without set-up. Written by a thread from a queue so the control loop never waits on

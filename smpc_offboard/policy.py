@@ -99,9 +99,10 @@ class Flight:
 class TickPolicy:
     STATUS_EVERY_S = 2.0
 
-    def __init__(self, loop: LoopConfig, flight: FlightConfig, hover_thrust: float, hover_thrust_n: float) -> None:
+    def __init__(self, loop: LoopConfig, flight: FlightConfig, hover_thrust_normalized: float,
+                 hover_thrust_n: float) -> None:
         self.loop, self.flight_cfg = loop, flight
-        self.hover_thrust, self.hover_thrust_n = hover_thrust, hover_thrust_n
+        self.hover_thrust_normalized, self.hover_thrust_n = hover_thrust_normalized, hover_thrust_n
         self.flight: Flight | None = None
         self.mem = _Memory()
 
@@ -111,7 +112,7 @@ class TickPolicy:
     def level(self, thrust_normalized: float) -> Setpoint:
         """A level attitude at the vehicle's latest yaw, at this thrust."""
         return Setpoint(frames.level_q_enu_flu(self.mem.yaw_enu_rad),
-                        thrust_normalized / self.hover_thrust * self.hover_thrust_n, thrust_normalized)
+                        thrust_normalized / self.hover_thrust_normalized * self.hover_thrust_n, thrust_normalized)
 
     def speed_scale(self, t: float, feed_age_s: float | None) -> tuple[float, list[Event]]:
         """The mission's speed for a silent obstacle feed: 1 while fresh, down to 0 over
@@ -168,8 +169,8 @@ class TickPolicy:
                     events.append(ev.TELEMETRY_STALE(t, age_s=inp.state_age_s, hover_s=loop.stale_hover_s))
                 assert mem.stale_since is not None
                 if inp.t_mono - mem.stale_since < loop.stale_hover_s:
-                    return TickOutput(self.level(self.hover_thrust), result, tuple(events), goal_reached=goal,
-                                      stale_started=started)
+                    return TickOutput(self.level(self.hover_thrust_normalized), result, tuple(events),
+                                      goal_reached=goal, stale_started=started)
                 if not mem.stale_told:
                     mem.stale_told = True
                     events.append(ev.STOPPED_COMMANDING(
@@ -184,10 +185,10 @@ class TickPolicy:
         if phase is Phase.STREAM_IDLE:
             sp = self.level(fcfg.idle_thrust)
         elif phase is Phase.EXITING:  # a level hover keeps OFFBOARD alive while Hold is asked for
-            sp = self.level(self.hover_thrust if st is not None and not st.landed else fcfg.idle_thrust)
+            sp = self.level(self.hover_thrust_normalized if st is not None and not st.landed else fcfg.idle_thrust)
         elif phase is Phase.WAIT_PILOT:
             in_air = inp.landed_state == px4.LANDED_STATE_IN_AIR
-            sp = self.level(self.hover_thrust if in_air else fcfg.idle_thrust)
+            sp = self.level(self.hover_thrust_normalized if in_air else fcfg.idle_thrust)
         return TickOutput(sp, result, tuple(events), goal_reached=goal)
 
     def _ramped(self, sp: Setpoint, t_mono: float) -> Setpoint:

@@ -38,7 +38,7 @@ def _free_qp(kind: str, backend: object) -> QpForm:
     wide = QpBounds(max_tilt_rad=1.5, acc_z_range_m_s2=(-BIG, BIG), max_moment_n_m=(BIG, BIG, BIG),
                     max_thrust_normalized=1.0, max_tilt_rate_rad_s=1e3, max_acc_z_rate_m_s3=1e4)
     w = QpWeights(r_att_rate=0.0, r_thrust_rate=0.0)
-    pr = SmpcProblem(model, 20, 0.1, 2, w, wide, hover_thrust=0.3)
+    pr = SmpcProblem(model, 20, 0.1, 2, w, wide, hover_thrust_normalized=0.3)
     qp = make_qp(pr, backend)  # type: ignore[arg-type]
     qp.set_soft_bounds(np.full((20, pr.layout.n_soft), -BIG), np.full((20, pr.layout.n_soft), BIG))
     qp.set_reference(np.zeros((21, pr.nz)), np.zeros((20, pr.nu)))

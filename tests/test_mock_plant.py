@@ -87,7 +87,7 @@ def _airborne(alt: float = 20.0, **kw: object) -> Autopilot:
     ap.armed = True
     q = fr.q_enu_flu_to_ned_frd(np.array([1.0, 0, 0, 0]))
     for _ in range(300):
-        ap.on_attitude_target(q, ap.hover_thrust, 7)
+        ap.on_attitude_target(q, ap.hover_thrust_normalized, 7)
         ap.step()
     assert ap.command(176, (1, 6, 0)) == 0 and ap.mode is Mode.OFFBOARD
     return ap
@@ -113,7 +113,7 @@ def test_roll_step_response(capsys: pytest.CaptureFixture[str]) -> None:
     rolls = []
     for i in range(500):
         if i % 5 == 0:
-            ap.on_attitude_target(q, ap.hover_thrust / np.cos(r), 7)
+            ap.on_attitude_target(q, ap.hover_thrust_normalized / np.cos(r), 7)
         ap.step()
         rolls.append(np.arcsin(fr.quat_to_dcm(ap.true_state.q_enu_flu)[2, 1]))
     rolls_a = np.asarray(rolls)
@@ -132,7 +132,7 @@ def test_px4_checked_attitude_cases_move_the_right_way() -> None:
             q_ned = [np.cos(a), np.sin(a), 0.0, 0.0]
         for i in range(250 * 2):
             if i % 5 == 0:
-                ap.on_attitude_target(np.array(q_ned), ap.hover_thrust / 0.985, 7)
+                ap.on_attitude_target(np.array(q_ned), ap.hover_thrust_normalized / 0.985, 7)
             ap.step()
         v = ap.true_state.vel_enu_m_s
         if expect == "north":

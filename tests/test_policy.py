@@ -17,7 +17,7 @@ from smpc_offboard.events import Event
 from smpc_offboard.loop import ControlLoop
 from smpc_offboard.missions import Mission
 from smpc_offboard.policy import Flight, Phase, TickInput, TickOutput, TickPolicy
-from smpc_offboard.scenario import load_scenario
+from smpc_offboard.scenario import MissionSpec, load_scenario
 from smpc_offboard.types import ObstaclePrediction, VehicleState
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,9 +31,9 @@ def _state(t: float, pos: tuple[float, float, float] = (0.0, 0.0, 5.0), yaw: flo
                         landed=False)
 
 
-def _policy(ramp_start: float | None = None, **flight: float) -> TickPolicy:
+def _policy(ramp_start: float | None = None, spec: MissionSpec = SHORT.mission, **flight: float) -> TickPolicy:
     p = TickPolicy(LoopConfig(), FlightConfig(**flight), HOVER, HOVER_N)  # type: ignore[arg-type]
-    mission = Mission(SHORT.mission, np.array([0.0, 0.0, 5.0]))
+    mission = Mission(spec, np.array([0.0, 0.0, 5.0]))
     p.start_flight(Flight(mission, SmpcController(controller_for_scenario(SHORT), mission), ramp_start))
     return p
 
@@ -129,16 +129,17 @@ def test_a_silent_feed_slows_the_mission_to_a_stop() -> None:
     assert one == 1.0 and [e.kind for e in evs] == ["feed_back"]
 
 
-def test_goal_reached_once_the_mission_is_done_at_the_goal() -> None:
-    p = _policy()
+def test_goal_reached_when_the_mission_is_done_and_the_vehicle_at_the_goal() -> None:
+    """A 5 m hop at 10 m/s (0.5 s): the mission's time runs out while the vehicle is still at
+    the start (not reached), then the vehicle is at the goal (reached), only while flying."""
+    hop = MissionSpec(kind="waypoints", waypoints_enu_m=((0.0, 0.0, 5.0), (5.0, 0.0, 5.0)), speed_m_s=10.0)
+    p = _policy(spec=hop)
     assert p.flight is not None
-    goal = p.flight.mission.goal_enu_m
-    early = p.tick(_inp(0.0, Phase.FLYING, state=_state(1000.0, tuple(goal))))  # type: ignore[arg-type]
-    assert not early.goal_reached  # at the goal's place, but the mission's time has not run
-    p.flight.controller.mem.tau = p.flight.mission.duration_s
-    done = p.tick(_inp(0.02, Phase.FLYING, state=_state(1000.02, tuple(goal))))  # type: ignore[arg-type]
-    assert done.goal_reached
-    holding = p.tick(_inp(0.04, Phase.HOLDING, state=_state(1000.04, tuple(goal))))  # type: ignore[arg-type]
+    at_start = [p.tick(_inp(0.02 * i, Phase.FLYING)).goal_reached for i in range(50)]  # 1 s
+    assert not any(at_start)
+    goal = tuple(p.flight.mission.goal_enu_m)
+    assert p.tick(_inp(1.0, Phase.FLYING, state=_state(1001.0, goal))).goal_reached  # type: ignore[arg-type]
+    holding = p.tick(_inp(1.02, Phase.HOLDING, state=_state(1001.02, goal)))  # type: ignore[arg-type]
     assert not holding.goal_reached and holding.setpoint is not None
 
 

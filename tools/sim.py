@@ -163,7 +163,7 @@ def fly(sc: Scenario, ctl_cfg: ControllerConfig | None = None, opts: SimOptions 
         for name in ("MC_ROLL_P", "MC_PITCH_P", "MC_YAW_P"):
             ap.params[name] = float(ap.params[name]) / opts.attitude_loop_slowdown
     # the daemon reads MPC_THR_HOVER before it builds the controller
-    cfg = replace(controller_for_scenario(sc, ctl_cfg), hover_thrust=float(ap.params["MPC_THR_HOVER"]))
+    cfg = replace(controller_for_scenario(sc, ctl_cfg), hover_thrust_normalized=float(ap.params["MPC_THR_HOVER"]))
     world = ObstacleWorld(sc.obstacles, opts.seed, t0=0.0)
     detector = Detector(sc.detector, opts.seed + 7919, t0=0.0)
     tracker = ObstacleTracker(tracker_cfg)

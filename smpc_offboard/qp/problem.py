@@ -110,7 +110,8 @@ def tilt_polygon_normals(sides: int) -> F64:
     return np.column_stack([np.cos(ang), np.sin(ang)])
 
 
-def command_rows(bounds: QpBounds, hover_thrust: float, blocks: Sequence[int], dt_s: float) -> tuple[F64, F64]:
+def command_rows(bounds: QpBounds, hover_thrust_normalized: float, blocks: Sequence[int],
+                 dt_s: float) -> tuple[F64, F64]:
     """Rows G v <= h on the block inputs v = [phi, theta, a_z] per block of the attitude
     model: the commands an airframe can follow, by construction.
 
@@ -129,7 +130,7 @@ def command_rows(bounds: QpBounds, hover_thrust: float, blocks: Sequence[int], d
     sides = bounds.tilt_polygon_sides
     normals = tilt_polygon_normals(sides)
     cos_half = math.cos(math.pi / sides)
-    a_cap = bounds.max_thrust_normalized * GRAVITY_M_S2 / hover_thrust   # the thrust cap as specific force
+    a_cap = bounds.max_thrust_normalized * GRAVITY_M_S2 / hover_thrust_normalized   # the thrust cap as specific force
     kappa = (1.0 - math.cos(r)) / r
     rows: list[F64] = []
     rhs: list[float] = []
@@ -163,9 +164,9 @@ class SmpcProblem:
 
     def __init__(self, model: PredictionModel, n_stages: int, dt_s: float, max_obstacles: int,
                  weights: QpWeights, bounds: QpBounds, input_blocks: Sequence[int] = (),
-                 hover_thrust: float = 0.5) -> None:
+                 hover_thrust_normalized: float = 0.5) -> None:
         self.model, self.n_stages, self.dt_s, self.max_obstacles = model, n_stages, dt_s, max_obstacles
-        self.weights, self.bounds, self.hover_thrust = weights, bounds, hover_thrust
+        self.weights, self.bounds, self.hover_thrust_normalized = weights, bounds, hover_thrust_normalized
         self.layout = QpLayout(model.states, model.nu, n_stages, max_obstacles)
         self.blocks = resolve_blocks(input_blocks, n_stages)
         self.block_of_stage = np.repeat(np.arange(len(self.blocks)), self.blocks)
@@ -174,10 +175,10 @@ class SmpcProblem:
         # the attitude model's commands: tilt polygon, thrust cap and rate rows (command_rows),
         # the change between inputs penalized, the first input within a tick's rate of the last
         if model.kind == "attitude":
-            if bounds.max_thrust_normalized * GRAVITY_M_S2 / hover_thrust - GRAVITY_M_S2 < 0.5:
+            if bounds.max_thrust_normalized * GRAVITY_M_S2 / hover_thrust_normalized - GRAVITY_M_S2 < 0.5:
                 raise ValueError(f"max_thrust_normalized {bounds.max_thrust_normalized} leaves no climb authority "
-                                 f"with a hover thrust of {hover_thrust}")
-            self.command_g, self.command_h = command_rows(bounds, hover_thrust, self.blocks, dt_s)
+                                 f"with a hover thrust of {hover_thrust_normalized}")
+            self.command_g, self.command_h = command_rows(bounds, hover_thrust_normalized, self.blocks, dt_s)
             self.r_rate = np.array([weights.r_att_rate, weights.r_att_rate, weights.r_thrust_rate])
             self.tick_rate = np.array([bounds.max_tilt_rate_rad_s, bounds.max_tilt_rate_rad_s,
                                        bounds.max_acc_z_rate_m_s3])
