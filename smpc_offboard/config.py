@@ -26,6 +26,11 @@ class LoopConfig:
     stale_hover_s: float = spec(0.5, ge=0.0, doc="level hover setpoint this long when state goes stale")
     publish_hz: float = spec(10.0, gt=0.0, le=200.0, doc="state/plan/tracks on zenoh")
     log_every: int = spec(1, ge=1, doc="log every Nth tick")
+    tick_priority: bool = spec(True, doc="the feed, the log and the publisher wait while a tick runs (gate.py)")
+    gil_switch_interval_ms: float = spec(
+        1.0, gt=0.0, le=50.0,
+        doc="Python's thread switch interval: how long another thread may hold the interpreter before "
+            "the control loop gets it back (sys.setswitchinterval; CPython's default is 5 ms)")
 
 
 @dataclass(frozen=True)

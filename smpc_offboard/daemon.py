@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 import queue
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -30,6 +31,7 @@ from .config import DaemonConfig, controller_with_environment, resolve_mission, 
 from .controller import SmpcController
 from .events import Event, ready_line
 from .flightlog import FlightLog
+from .gate import NoGate, TickGate
 from .link.mavlink import VehicleLink
 from .loop import Clock, ControlLoop, SystemClock
 from .missions import Mission
@@ -78,6 +80,7 @@ class Daemon:
         self.log_path: Path | None = None
         self._threads: list[threading.Thread] = []
         self.exit_reason = ""
+        self.gate: TickGate | NoGate = TickGate() if cfg.loop.tick_priority else NoGate()
 
     # --- events and phases -----------------------------------------------------------------
     @property
@@ -114,8 +117,9 @@ class Daemon:
     # --- setup -----------------------------------------------------------------------------
     def setup(self) -> None:
         cfg, now = self.cfg, self.clock.wall
+        sys.setswitchinterval(cfg.loop.gil_switch_interval_ms / 1e3)
         log_path = Path(cfg.log.path) if cfg.log.path else Path("runs") / _stamp_name(now())
-        self.flightlog = FlightLog(log_path, cfg.log.scene_hz)
+        self.flightlog = FlightLog(log_path, cfg.log.scene_hz, self.gate)
         self.flightlog.start()
         self.log_path = log_path
         if cfg.viz.foxglove:
@@ -149,7 +153,8 @@ class Daemon:
 
             zc = make_config("peer", listen=[cfg.zenoh.listen], file=cfg.zenoh.config_file or None)
             self.session = zenoh.open(zc)
-            self.feed = ObstacleFeed(self.session, self.tracker, cfg.zenoh.prefix, anchor_lla=world_anchor(cfg))
+            self.feed = ObstacleFeed(self.session, self.tracker, cfg.zenoh.prefix, anchor_lla=world_anchor(cfg),
+                                     gate=self.gate)
             self.feed.start()
             vid = cfg.zenoh.vehicle_id or str(self.link.target_system)
             self.outputs = Outputs(self.session, cfg.zenoh.prefix, vid)
@@ -170,7 +175,7 @@ class Daemon:
             self.policy, self.link, cfg.loop, phase=lambda: self.phase, stopping=self.stop_event.is_set,
             on_output=self._on_tick, emit=self.emit, feed=self.feed, clock=self.clock, shadow=self.shadow,
             record=lambda rec: flightlog.write("/smpc/tick", rec["t"], rec),
-            view=self.live, publish=self._publish if self.outputs is not None else None)
+            view=self.live, publish=self._publish if self.outputs is not None else None, gate=self.gate)
         self._start_thread("control-loop", self.loop.run)
 
     def _start_thread(self, name: str, fn: Callable[[], None]) -> None:
@@ -428,7 +433,7 @@ class Daemon:
             "flight_time_s": round(self.goal_wall - self.t_fly_wall, 2) if self.goal_wall and self.t_fly_wall else None,
             "feed": self.feed.stats_dict() if self.feed else None, "phase": self.phase.value,
             "exit_code": code, "reason": self.exit_reason, "log": str(self.log_path or ""),
-            "log_dropped": self.flightlog.dropped if self.flightlog else 0,
+            "log_dropped": self.flightlog.dropped if self.flightlog else 0, "gate_waits": self.gate.waits,
         }
 
     # --- publishing (its own thread) ---------------------------------------------------------
@@ -444,6 +449,7 @@ class Daemon:
             if item is None:
                 return
             what, payload = item
+            self.gate.wait_idle()
             try:
                 getattr(self.outputs, what).put(payload)
             except Exception as e:

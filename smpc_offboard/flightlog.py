@@ -36,7 +36,8 @@ _TOPICS = {"/smpc/tick": TICK_SCHEMA, "/smpc/event": EVENT_SCHEMA, "/smpc/meta":
 
 
 class FlightLog:
-    def __init__(self, path: Path, scene_hz: float = 10.0) -> None:
+    def __init__(self, path: Path, scene_hz: float = 10.0, gate: Any = None) -> None:
+        self.gate = gate  # the control tick's priority (gate.TickGate): encode between ticks
         self.path = path
         self.scene_hz = scene_hz
         self.q: queue.Queue[tuple[str, float, dict[str, Any]] | None] = queue.Queue(maxsize=20000)
@@ -79,6 +80,8 @@ class FlightLog:
                 item = self.q.get()
                 if item is None:
                     break
+                if self.gate is not None:
+                    self.gate.wait_idle()
                 topic, t, rec = item
                 ns = int(t * 1e9)
                 w.add_message(chans[topic], ns, json.dumps(rec, separators=(",", ":"), default=_num).encode(), ns)

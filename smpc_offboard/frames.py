@@ -17,12 +17,8 @@ from scipy.spatial.transform import Rotation
 
 F64 = NDArray[np.float64]
 
-# ENU <-> NED is a proper rotation (swap x/y, negate z); it is its own inverse.
-_R_NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
-# FLU <-> FRD: a rotation of pi about x; also its own inverse.
-_R_FLU_FRD = np.diag([1.0, -1.0, -1.0])
-_ROT_NED_ENU = Rotation.from_matrix(_R_NED_ENU)
-_ROT_FLU_FRD = Rotation.from_matrix(_R_FLU_FRD)
+# ENU <-> NED is a proper rotation (swap x/y, negate z: pi about (1, 1, 0)/sqrt(2)); FLU <->
+# FRD is pi about x. Each is its own inverse (tests compare the closed forms with scipy).
 
 
 def enu_to_ned(v_enu: ArrayLike) -> F64:
@@ -65,16 +61,31 @@ def wxyz_from_rotation(rot: Rotation) -> F64:
     return q if q[..., 0] >= 0 else -q
 
 
+def _flip_attitude(q: ArrayLike) -> F64:
+    """a * q * b with a = R(NED<-ENU) = (0, 1, 1, 0)/sqrt(2) and b = R(FLU<-FRD) = (0, 1, 0, 0):
+    both maps are their own inverses, so the same product turns ENU/FLU into NED/FRD and
+    back. Closed form (scalar math: it runs twice a tick); w >= 0."""
+    w, x, y, z = (float(v) for v in np.asarray(q, dtype=float).ravel())
+    # a * q = (-(x + y), w + z, w - z, y - x) / sqrt(2); (.) * b = (-m_x, m_w, m_z, -m_y)
+    r = np.array([-w - z, -x - y, y - x, z - w]) * _INV_SQRT2
+    n = math.sqrt(float(r @ r))
+    if not n > 0.0:
+        raise ValueError(f"not a quaternion: {q!r}")
+    r /= n
+    return r if r[0] >= 0 else -r
+
+
+_INV_SQRT2 = 1.0 / math.sqrt(2.0)
+
+
 def q_enu_flu_to_ned_frd(q_enu_flu: ArrayLike) -> F64:
     """Attitude of the FLU body in ENU -> attitude of the FRD body in NED (MAVLink's q)."""
-    rot = _ROT_NED_ENU * rotation_from_wxyz(q_enu_flu) * _ROT_FLU_FRD
-    return wxyz_from_rotation(rot)
+    return _flip_attitude(q_enu_flu)
 
 
 def q_ned_frd_to_enu_flu(q_ned_frd: ArrayLike) -> F64:
     """MAVLink's attitude quaternion (FRD in NED) -> attitude of the FLU body in ENU."""
-    rot = _ROT_NED_ENU * rotation_from_wxyz(q_ned_frd) * _ROT_FLU_FRD
-    return wxyz_from_rotation(rot)
+    return _flip_attitude(q_ned_frd)
 
 
 def yaw_enu_to_ned(yaw_enu_rad: float) -> float:

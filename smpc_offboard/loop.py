@@ -24,6 +24,7 @@ from . import daemon_events as ev
 from . import frames, wire
 from .config import LoopConfig
 from .events import Event
+from .gate import NoGate
 from .policy import Phase, TickInput, TickOutput, TickPolicy
 from .types import ObstaclePrediction, Setpoint, VehicleState
 
@@ -104,7 +105,8 @@ class ControlLoop:
                  on_output: Callable[[TickOutput], None], emit: Callable[[Event], None],
                  feed: FeedPort | None = None, clock: Clock | None = None, shadow: bool = False,
                  record: Callable[[dict[str, Any]], None] | None = None,
-                 view: Any = None, publish: Callable[[str, bytes], None] | None = None) -> None:
+                 view: Any = None, publish: Callable[[str, bytes], None] | None = None,
+                 gate: Any = None) -> None:
         self.policy, self.vehicle, self.cfg, self.feed = policy, vehicle, cfg, feed
         self.clock = clock or SystemClock()
         self.phase, self.stopping, self.on_output, self.emit = phase, stopping, on_output, emit
@@ -116,6 +118,7 @@ class ControlLoop:
         self._last_pub = -math.inf
         self._last_step_ms = math.nan
         self._stop = threading.Event()
+        self.gate = gate if gate is not None else NoGate()
 
     # --- one tick ------------------------------------------------------------------------
     def tick_once(self) -> TickOutput:
@@ -208,7 +211,8 @@ class ControlLoop:
             next_t += period
             t0 = clock.monotonic()
             try:
-                self.tick_once()
+                with self.gate.tick():
+                    self.tick_once()
             except Exception as e:  # never stop the stream on a bug: say it and keep the failsafes
                 stats.tick_failures += 1
                 if stats.tick_failures <= 10 or stats.tick_failures % 100 == 0:

@@ -71,7 +71,8 @@ class ObstacleFeed:
 
     def __init__(self, session: zenoh.Session, tracker: ObstacleTracker, prefix: str = "smpc",
                  clock: Callable[[], float] | None = None,
-                 anchor_lla: tuple[float, float, float] | None = None) -> None:
+                 anchor_lla: tuple[float, float, float] | None = None, gate: Any = None) -> None:
+        self.gate = gate  # the control tick's priority (gate.TickGate): wait while a tick runs
         self.anchor_lla = anchor_lla  # places "wgs84" detections in the world
         self.session = session
         self.tracker = tracker
@@ -97,6 +98,8 @@ class ObstacleFeed:
         self._sub = self._truth_sub = None
 
     def _on_truth(self, sample: Any) -> None:
+        if self.gate is not None:
+            self.gate.wait_idle()
         try:
             tr = wire.decode_truth(sample.payload.to_bytes())
         except Exception:  # truth is for looking only: a bad one is dropped
@@ -106,6 +109,8 @@ class ObstacleFeed:
                 self.truth[tr.obstacle_id] = (tr.position_enu_m, tr.radius_m)
 
     def _on_sample(self, sample: Any) -> None:
+        if self.gate is not None:
+            self.gate.wait_idle()
         try:
             payload = sample.payload.to_bytes()
             key = str(sample.key_expr)

@@ -64,3 +64,15 @@ def test_quaternion_round_trip_and_consistency(q: tuple, v: tuple) -> None:
     r_ned = frames.rotation_from_wxyz(frames.q_enu_flu_to_ned_frd(q))
     np.testing.assert_allclose(frames.enu_to_ned(r_enu.apply(v)),
                                r_ned.apply(frames.flu_to_frd(v)), atol=1e-6)
+
+
+@settings(max_examples=200, deadline=None)
+@given(quat)
+def test_closed_form_attitude_flip_is_scipys_composition(q: tuple) -> None:
+    """The closed-form NED/FRD <-> ENU/FLU quaternion is R(NED<-ENU) * q * R(FLU<-FRD)."""
+    q = np.asarray(q) / np.linalg.norm(q)
+    r_ned_enu = Rotation.from_matrix([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    r_flu_frd = Rotation.from_matrix(np.diag([1.0, -1.0, -1.0]))
+    ref = (r_ned_enu * frames.rotation_from_wxyz(q) * r_flu_frd).as_matrix()
+    np.testing.assert_allclose(frames.rotation_from_wxyz(frames.q_enu_flu_to_ned_frd(q)).as_matrix(), ref, atol=1e-12)
+    assert frames.q_enu_flu_to_ned_frd(q)[0] >= 0.0
