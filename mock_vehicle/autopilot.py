@@ -9,6 +9,7 @@ body-rate PID to normalized torques, a mixer that keeps thrust and roll/pitch ah
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -368,36 +369,42 @@ class Autopilot:
         return q, float(np.clip(thrust, 0.0, 1.0))
 
     def _attitude_control(self, q_sp: F64) -> F64:
-        """PX4's AttitudeControl: tilt first, yaw weighted; returns the body-rate setpoint."""
-        q = self.plant.state.q_enu_flu
-        r, rd = fr.quat_to_dcm(q), fr.quat_to_dcm(q_sp)
-        ez, ezd = r[:, 2], rd[:, 2]
-        # reduced attitude: shortest rotation taking the current thrust axis to the desired
-        axis = fr.cross3(ez, ezd)
-        cosang = float(np.clip(ez @ ezd, -1, 1))
-        qred_w = np.sqrt(max((1 + cosang) / 2, 0.0))
-        if qred_w > 1e-6:
-            q_red_world = np.array([qred_w, *(axis / (2 * qred_w))])
+        """PX4's AttitudeControl: tilt first, yaw weighted; returns the body-rate setpoint.
+
+        Scalar math (it runs at the autopilot's rate): the reduced attitude is the shortest
+        rotation taking the thrust axis ez to the desired one ezd; the yaw is mixed in by
+        MC_YAW_WEIGHT; the error quaternion times the P gains, clipped to the rate limits."""
+        qw, qx, qy, qz = (float(v) for v in self.plant.state.q_enu_flu)
+        dw, dx, dy, dz = (float(v) for v in q_sp)
+        # the third columns of the two rotation matrices
+        ex, ey, ez = 2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), 1 - 2 * (qx * qx + qy * qy)
+        fx, fy, fz = 2 * (dx * dz + dw * dy), 2 * (dy * dz - dw * dx), 1 - 2 * (dx * dx + dy * dy)
+        ax, ay, az = ey * fz - ez * fy, ez * fx - ex * fz, ex * fy - ey * fx   # ez x ezd
+        cosang = min(max(ex * fx + ey * fy + ez * fz, -1.0), 1.0)
+        rw = math.sqrt(max((1 + cosang) / 2, 0.0))
+        if rw > 1e-6:
+            r = (rw, ax / (2 * rw), ay / (2 * rw), az / (2 * rw))
         else:
-            q_red_world = np.array([0.0, 1.0, 0.0, 0.0])
-        q_red_world /= np.linalg.norm(q_red_world)
-        qd_red = fr.quat_mul(q_red_world, q)
-        q_mix = fr.quat_mul(fr.quat_conj(qd_red), q_sp)
-        if q_mix[0] < 0:
-            q_mix = -q_mix
+            r = (0.0, 1.0, 0.0, 0.0)
+        n = math.sqrt(sum(c * c for c in r))
+        r = tuple(c / n for c in r)
+        red = _qmul(r, (qw, qx, qy, qz))                      # the reduced attitude setpoint
+        mix = _qmul((red[0], -red[1], -red[2], -red[3]), (dw, dx, dy, dz))
+        if mix[0] < 0:
+            mix = tuple(-c for c in mix)
         w = float(self.params["MC_YAW_WEIGHT"])
-        q_mix_w = np.array([np.cos(w * np.arccos(np.clip(q_mix[0], -1, 1))), 0, 0,
-                            np.sin(w * np.arcsin(np.clip(q_mix[3], -1, 1)))])
-        qd = fr.quat_mul(qd_red, q_mix_w)
-        qe = fr.quat_mul(fr.quat_conj(q), qd)
-        if qe[0] < 0:
-            qe = -qe
-        eq = 2.0 * qe[1:]
-        gains = np.array([self.params["MC_ROLL_P"], self.params["MC_PITCH_P"], self.params["MC_YAW_P"]])
-        rate_sp = eq * gains
-        lim = np.deg2rad([self.params["MC_ROLLRATE_MAX"], self.params["MC_PITCHRATE_MAX"],
-                          self.params["MC_YAWRATE_MAX"]])
-        return np.clip(rate_sp, -lim, lim)
+        mix_w = (math.cos(w * math.acos(min(max(mix[0], -1.0), 1.0))), 0.0, 0.0,
+                 math.sin(w * math.asin(min(max(mix[3], -1.0), 1.0))))
+        qd = _qmul(red, mix_w)
+        qe = _qmul((qw, -qx, -qy, -qz), qd)
+        sgn = -2.0 if qe[0] < 0 else 2.0
+        pr = self.params
+        out = []
+        for e, gain, lim in ((qe[1], "MC_ROLL_P", "MC_ROLLRATE_MAX"), (qe[2], "MC_PITCH_P", "MC_PITCHRATE_MAX"),
+                             (qe[3], "MC_YAW_P", "MC_YAWRATE_MAX")):
+            m = math.radians(float(pr[lim]))
+            out.append(min(max(sgn * e * float(pr[gain]), -m), m))
+        return np.array(out)
 
     def _rate_control(self, rate_sp: F64, dt: float, thrust: float) -> F64:
         """Body-rate PID (PX4 gains, normalized torque out)."""
@@ -555,6 +562,14 @@ class Autopilot:
     @property
     def home_enu_m(self) -> F64:
         return self._home.copy()
+
+
+def _qmul(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, float, float, float]:
+    """fr.quat_mul on tuples of floats (the attitude controller's scalar path)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
 
 
 def _inverse_curve(af: Airframe, f: F64) -> F64:

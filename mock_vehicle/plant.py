@@ -8,6 +8,7 @@ gimbal lock); `eq3_euler_rhs` keeps the paper's Z-X-Y Euler form for comparison.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -15,7 +16,7 @@ from numpy.typing import NDArray
 
 from smpc_offboard.scenario import VehicleSpec
 
-from .frames import cross3, quat_mul, quat_to_dcm
+from .frames import quat_to_dcm
 
 F64 = NDArray[np.float64]
 G = 9.80665
@@ -102,29 +103,58 @@ class Plant:
         self.wind_enu_m_s = np.zeros(3)
         self.on_ground = bool(self.state.pos_enu_m[2] <= 0.0)
         self._E = airframe.effectiveness()
+        # the constants of _rhs, as floats
+        self._mass = float(airframe.mass_kg)
+        self._inertia = tuple(float(v) for v in airframe.inertia_kg_m2)
+        self._drag = float(airframe.drag_coefficient) / self._mass
+        self._tau = float(airframe.motor_time_constant_s)
+        self._moments = tuple(tuple(float(v) for v in row) for row in self._E[1:])
 
     def derivatives(self, x: F64, f_cmd: F64) -> F64:
-        af = self.af
-        v, q, w, f = x[3:6], x[6:10], x[10:13], x[13:17]
-        r = quat_to_dcm(q / np.linalg.norm(q))
-        thrust = float(np.sum(f))
-        acc = r[:, 2] * (thrust / af.mass_kg) - _GRAVITY_ENU \
-            - (af.drag_coefficient / af.mass_kg) * (v - self.wind_enu_m_s)
-        m = self._E[1:] @ f
-        inertia = af.inertia_kg_m2
-        dw = (m - cross3(w, inertia * w)) / inertia
-        dq = 0.5 * quat_mul(q, np.array([0.0, w[0], w[1], w[2]]))
-        df = (f_cmd - f) / af.motor_time_constant_s
-        return np.concatenate([v, acc, dq, dw, df])
+        """dx/dt of the 17-state vector [p, v, q, w, F] (the rigid body and the motors)."""
+        return np.array(self._rhs(x.tolist(), np.asarray(f_cmd, float).tolist()))
+
+    def _rhs(self, x: list[float], fc: list[float]) -> list[float]:
+        """The derivatives in scalar math: at 250 Hz x RK4 this runs 1000 times a simulated
+        second, where numpy's per-call overhead on 3-vectors costs more than the arithmetic."""
+        px, py, pz, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, f0, f1, f2, f3 = x
+        m, (ix, iy, iz), cd, tau = self._mass, self._inertia, self._drag, self._tau
+        n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        nw, nx, ny, nz = qw / n, qx / n, qy / n, qz / n
+        # the thrust axis (body z) in ENU: the rotation matrix's third column
+        zx, zy, zz = 2 * (nx * nz + nw * ny), 2 * (ny * nz - nw * nx), 1 - 2 * (nx * nx + ny * ny)
+        ta = (f0 + f1 + f2 + f3) / m
+        wnd = self.wind_enu_m_s
+        ax = zx * ta - cd * (vx - wnd[0])
+        ay = zy * ta - cd * (vy - wnd[1])
+        az = zz * ta - G - cd * (vz - wnd[2])
+        (e1, e2, e3) = self._moments
+        mx = e1[0] * f0 + e1[1] * f1 + e1[2] * f2 + e1[3] * f3
+        my = e2[0] * f0 + e2[1] * f1 + e2[2] * f2 + e2[3] * f3
+        mz = e3[0] * f0 + e3[1] * f1 + e3[2] * f2 + e3[3] * f3
+        hx, hy, hz = ix * wx, iy * wy, iz * wz           # Euler: I dw = M - w x (I w)
+        dwx = (mx - (wy * hz - wz * hy)) / ix
+        dwy = (my - (wz * hx - wx * hz)) / iy
+        dwz = (mz - (wx * hy - wy * hx)) / iz
+        # dq = q * (0, w) / 2 (the body rates in FLU)
+        dqw = -0.5 * (qx * wx + qy * wy + qz * wz)
+        dqx = 0.5 * (qw * wx + qy * wz - qz * wy)
+        dqy = 0.5 * (qw * wy - qx * wz + qz * wx)
+        dqz = 0.5 * (qw * wz + qx * wy - qy * wx)
+        return [vx, vy, vz, ax, ay, az, dqw, dqx, dqy, dqz, dwx, dwy, dwz,
+                (fc[0] - f0) / tau, (fc[1] - f1) / tau, (fc[2] - f2) / tau, (fc[3] - f3) / tau]
 
     def step(self, dt: float, rotor_cmd: F64) -> None:
-        f_cmd = self.af.thrust_curve(np.asarray(rotor_cmd, float))
-        x = self.state.vector()
-        k1 = self.derivatives(x, f_cmd)
-        k2 = self.derivatives(x + 0.5 * dt * k1, f_cmd)
-        k3 = self.derivatives(x + 0.5 * dt * k2, f_cmd)
-        k4 = self.derivatives(x + dt * k3, f_cmd)
-        x = x + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        fc = self.af.thrust_curve(np.asarray(rotor_cmd, float)).tolist()
+        x0 = self.state.vector().tolist()
+        rhs, h = self._rhs, 0.5 * dt
+        k1 = rhs(x0, fc)
+        k2 = rhs([a + h * b for a, b in zip(x0, k1, strict=True)], fc)
+        k3 = rhs([a + h * b for a, b in zip(x0, k2, strict=True)], fc)
+        k4 = rhs([a + dt * b for a, b in zip(x0, k3, strict=True)], fc)
+        c = dt / 6.0
+        x = np.array([a + c * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+                      for a, b1, b2, b3, b4 in zip(x0, k1, k2, k3, k4, strict=True)])
         st = PlantState.from_vector(x)
         # Ground contact: the vehicle rests on z = 0 and never sinks; on contact it is
         # levelled (keeping its heading) unless the rotors lift it.
