@@ -387,11 +387,10 @@ class Autopilot:
         else:
             r = (0.0, 1.0, 0.0, 0.0)
         n = math.sqrt(sum(c * c for c in r))
-        r = tuple(c / n for c in r)
-        red = _qmul(r, (qw, qx, qy, qz))                      # the reduced attitude setpoint
+        red = _qmul((r[0] / n, r[1] / n, r[2] / n, r[3] / n), (qw, qx, qy, qz))  # the reduced attitude setpoint
         mix = _qmul((red[0], -red[1], -red[2], -red[3]), (dw, dx, dy, dz))
         if mix[0] < 0:
-            mix = tuple(-c for c in mix)
+            mix = (-mix[0], -mix[1], -mix[2], -mix[3])
         w = float(self.params["MC_YAW_WEIGHT"])
         mix_w = (math.cos(w * math.acos(min(max(mix[0], -1.0), 1.0))), 0.0, 0.0,
                  math.sin(w * math.asin(min(max(mix[3], -1.0), 1.0))))
