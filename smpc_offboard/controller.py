@@ -118,10 +118,23 @@ class Diagnostics:
 
 
 @dataclass(frozen=True)
+class ObstacleRows:
+    """The obstacle half-spaces of a solved step, world frame: a' p_k >= b per obstacle and
+    stage k = 1..N (eq. 8 tightened), and which of them the plan lies on."""
+
+    ids: tuple[str, ...]
+    normals: F64          # (n, N, 2)
+    offsets_m: F64        # (n, N)
+    tight: NDArray[np.bool_]  # (n, N): the plan on the boundary (within 1 mm)
+    inside: NDArray[np.bool_]  # (n, N): the plan past it (the obstacle's slack took up the difference)
+
+
+@dataclass(frozen=True)
 class StepResult:
     setpoint: Setpoint
     plan: Plan
     diagnostics: Diagnostics
+    rows: ObstacleRows | None = None
 
 
 def _clamp(x: float, lo: float, hi: float) -> float:
@@ -406,9 +419,11 @@ class SmpcController:
         n = len(ids)
         slack_o = qp.obstacle_slacks(sol.x)[:n]
         rows_active = 0
+        rows = None
         if n:
             resid = a[..., 0] * zs[1:, sts.pos.start] + a[..., 1] * zs[1:, sts.pos.start + 1] - b
             rows_active = int(np.count_nonzero(resid < 1e-3))
+            rows = ObstacleRows(ids, a.copy(), b + a @ p0[:2], np.abs(resid) < 1e-3, resid < -1e-3)
             # held off the reference by an obstacle in the near future: freeze integrators
             mem.held = bool((resid[:, :self._near_stages] < 0.05).any())
         else:
@@ -420,7 +435,7 @@ class SmpcController:
                            soft_slack_max=max(float(soft.max()), 0.0), progress_s=tau, yaw_enu_rad=yaw,
                            integral=mem.integral.copy(), integral_frozen=frozen, reference_enu_m=r0.copy(),
                            obstacle_ids=ids)
-        return StepResult(sp, plan, diag)
+        return StepResult(sp, plan, diag, rows)
 
     def _fallback(self, t: float, state: VehicleState, p0: F64, yaw: float, tau: float, r0: F64,
                   frozen: bool, ids: tuple[str, ...], sol: QpSolution) -> StepResult:

@@ -24,7 +24,7 @@ import math
 import sys
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -40,7 +40,7 @@ from smpc_offboard.missions import Mission
 from smpc_offboard.scenario import Scenario, load_scenario
 from smpc_offboard.tomlconf import ConfigError, load_section
 from smpc_offboard.tracker import ObstacleTracker, TrackerConfig
-from smpc_offboard.types import Detection, Setpoint, VehicleState
+from smpc_offboard.types import Detection, ObstaclePrediction, Setpoint, VehicleState
 from tools.scoring import Score, score_tracks
 
 F64 = NDArray[np.float64]
@@ -60,6 +60,10 @@ class SimOptions:
     sensor_noise: bool = False
     thrust_to_weight: float | None = None   # a heavier airframe: rotor thrust scaled to this ratio
     attitude_loop_slowdown: float = 1.0     # > 1: the autopilot's attitude loop that much slower
+    # what the controller is told of the obstacles: the tracker on the detections (the
+    # daemon's), the truth's generative model (each obstacle's mean and covariance, or its
+    # position and velocity), or the last detection taken as the mean with its noise
+    predictions: Literal["tracker", "truth", "detections"] = "tracker"
 
 
 @dataclass
@@ -83,6 +87,9 @@ class Flight:
     tilt_bound_rad: float
     thrust_cap: float
     events: list[Event] = field(default_factory=list)  # the mock autopilot's
+    boundary_ticks: int = 0        # ticks with a plan on an obstacle's tightened boundary
+    rows_tight: int = 0            # tight (active) half-space stages whose time fell in the flight
+    rows_violated: int = 0         # ... of them, the true obstacle beyond the un-tightened boundary
 
     def command_stats(self) -> dict[str, float]:
         """The smoothness figures of issue 10 over the flying ticks: the turn of the tilt
@@ -116,7 +123,8 @@ class Flight:
                 "fallbacks": int(sum(f != "none" for f in self.fallback)),
                 "step_ms_p50": round(float(np.median(self.step_ms)), 3) if len(self.step_ms) else None,
                 "step_ms_p99": round(float(np.percentile(self.step_ms, 99)), 3) if len(self.step_ms) else None,
-                "sim_speed_x": round(self.sim_speed_x, 2), **self.command_stats()}
+                "sim_speed_x": round(self.sim_speed_x, 2), "boundary_ticks": self.boundary_ticks,
+                "rows_tight": self.rows_tight, "rows_violated": self.rows_violated, **self.command_stats()}
 
     def height_lost_m(self) -> float:
         """The height lost: the most the vehicle was below the reference once it had first
@@ -178,14 +186,19 @@ def fly(sc: Scenario, ctl_cfg: ControllerConfig | None = None, opts: SimOptions 
     mission: Mission | None = None
     t_arm = None
     goal_t: float | None = None
+    last_det: dict[str, Detection] = {}
+    boundary_ticks = 0
+    tight_rows: list[tuple[float, str, float, float, float]] = []  # (stage time, id, a_x, a_y, b)
     wall0 = time.perf_counter()
     while ap.t < opts.seconds:
         t = ap.t
         world.advance(t)
         if detector.due(t):
             detector.measure(t, world)
-        for d in detector.release(t):
-            tracker.update(Detection(d.obstacle_id, d.stamp, d.position_enu_m, d.radius_m, d.covariance_m2))
+        for sd in detector.release(t):
+            det = Detection(sd.obstacle_id, sd.stamp, sd.position_enu_m, sd.radius_m, sd.covariance_m2)
+            tracker.update(det)
+            last_det[sd.obstacle_id] = det
         for oid, pos, _r, _v in world.truth():
             otruth[oid].append((t, float(pos[0]), float(pos[1])))
         st = _state(ap)
@@ -199,10 +212,15 @@ def fly(sc: Scenario, ctl_cfg: ControllerConfig | None = None, opts: SimOptions 
                     ctl = SmpcController(cfg, mission)
         else:
             assert ctl is not None and mission is not None
-            tracker.expire(t)
-            preds = tracker.predict(t, ctl.stage_offsets_s)
+            preds = _predictions(opts.predictions, t, ctl.stage_offsets_s, tracker, world, last_det)
             t0 = time.perf_counter()
             res = ctl.step(t, st, preds)
+            if res.rows is not None and (res.rows.tight.any() or res.rows.inside.any()):
+                boundary_ticks += 1
+                r = res.rows
+                for i, k in zip(*np.nonzero(r.tight), strict=True):
+                    tight_rows.append((t + (k + 1) * cfg.mpc_dt_s, r.ids[i], float(r.normals[i, k, 0]),
+                                       float(r.normals[i, k, 1]), float(r.offsets_m[i, k])))
             ms = (time.perf_counter() - t0) * 1e3
             sp = res.setpoint
             f = min(1.0, (t - t_arm) / opts.ramp_s) if opts.ramp_s > 0 else 1.0
@@ -238,10 +256,54 @@ def fly(sc: Scenario, ctl_cfg: ControllerConfig | None = None, opts: SimOptions 
     score = score_tracks(t_arr, pos, armed, obstacles, goal, sc.mission.goal_tolerance_m,
                          np.linalg.norm(vel, axis=1) if len(vel) else None)
     tilt = cfg.bounds.max_tilt_rad
+    n_tight, n_viol = row_validity(tight_rows, obstacles, cfg.r_safe_m, t_end=ap.t)
     return Flight(t_arr, pos, vel, armed, np.asarray(rec["q"]).reshape(-1, 4), np.asarray(rec["thr"]), rec["fb"],
                   np.asarray(rec["ms"]), np.asarray(rec["ref"]).reshape(-1, 3), obstacles, score, goal_t, wall,
                   ap.t / wall if wall > 0 else float("inf"), tilt, cfg.bounds.max_thrust_normalized,
-                  list(ap.counters.events))
+                  list(ap.counters.events), boundary_ticks, n_tight, n_viol)
+
+
+def row_validity(rows: list[tuple[float, str, float, float, float]],
+                 obstacles: dict[str, tuple[F64, F64, float]], r_safe_m: float, t_end: float) -> tuple[int, int]:
+    """Of the tight half-space stages a' p >= b (eq. 8, tightened for delta), how many the
+    true obstacle, at that stage's time, violated: a' o_true > b - (r_obs + r_safe), which is
+    the event the chance constraint bounds by delta for a plan on the boundary. Stage times
+    after the flight are left out."""
+    n_tight = n_viol = 0
+    for t_k, oid, ax, ay, b in rows:
+        if t_k > t_end or oid not in obstacles:
+            continue
+        ts, xy, r = obstacles[oid]
+        i = int(np.searchsorted(ts, t_k, side="right")) - 1   # zero-order hold, as the scorer
+        if i < 0:
+            continue
+        n_tight += 1
+        n_viol += ax * xy[i, 0] + ay * xy[i, 1] > b - (r + r_safe_m)
+    return n_tight, n_viol
+
+
+def _predictions(source: str, t: float, offsets: F64, tracker: ObstacleTracker, world: ObstacleWorld,
+                 last_det: dict[str, Detection]) -> list[ObstaclePrediction]:
+    """What the controller is told of the obstacles (SimOptions.predictions)."""
+    n = len(offsets)
+    if source == "tracker":
+        tracker.expire(t)
+        return tracker.predict(t, offsets)
+    if source == "detections":
+        return [ObstaclePrediction(d.obstacle_id, d.radius_m, np.tile(d.position_enu_m, (n, 1)),
+                                   np.tile(d.measurement_cov_m2 if d.measurement_cov_m2 is not None
+                                           else 0.04 * np.eye(2), (n, 1, 1)))
+                for d in last_det.values()]
+    out = []
+    for ob in world.obs:
+        sp = ob.spec
+        if sp.motion == "gaussian":
+            mean, cov = np.tile(sp.center_enu_m, (n, 1)), np.tile(np.asarray(sp.covariance_m2), (n, 1, 1))
+        else:  # its true position and velocity now, carried forward
+            mean = ob.pos[None, :] + offsets[:, None] * ob.vel[None, :]
+            cov = np.tile(1e-4 * np.eye(2), (n, 1, 1))
+        out.append(ObstaclePrediction(sp.id, sp.radius_m, mean, cov))
+    return out
 
 
 def build_parser() -> argparse.ArgumentParser:

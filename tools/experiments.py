@@ -1,0 +1,370 @@
+"""Monte Carlo experiments: the paper's section VI and beyond, on the in-process simulator.
+
+    python -m tools.experiments NAME [--seeds N] [--json] [--workers K] [--scheduler ADDRESS]
+    python -m tools.experiments list
+    python -m tools.experiments NAME --markdown        # the table of docs/results.md, from the JSONL
+
+Each seed of each setting is one flight of `tools.sim.fly` (the mock's full plant and
+autopilot, the obstacle world and detector, the project's tracker and controller):
+deterministic for a seed. Seeds run in parallel: `--workers K` local processes (default: all
+cores), or `--scheduler ADDRESS` on an existing Dask distributed cluster. Every finished seed
+is appended to `runs/experiments/NAME.jsonl` (`--out DIR`) at once; a rerun skips the seeds
+already there, so a sweep survives an interruption (and can be grown with more seeds).
+
+With --json: one JSON object per setting, its swept values first, then `seeds`,
+`collisions_mean` (collision steps per flight, the paper's count), `collisions_ci95`
+(exact Poisson when most flights have none, else a bootstrap over seeds),
+`collision_free_rate` and `goal_rate` (with Clopper-Pearson intervals), `min_clearance_m`,
+`time_to_goal_s`, `max_speed_m_s`, `sim_speed_x`, and for the validity experiments the
+frequency with which the true obstacle violated an active (tight) half-space, pooled over
+stages with a bootstrap clustered by seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from smpc_offboard.controller import ControllerConfig
+from smpc_offboard.missions import Mission
+from smpc_offboard.scenario import ObstacleSpec, Scenario, load_scenario
+from smpc_offboard.tomlconf import load_section
+from smpc_offboard.tracker import TrackerConfig
+from tools import stats
+from tools.procs import REPO_ROOT
+
+RESULTS = REPO_ROOT / "runs" / "experiments"
+TIMING_KEYS = ("sim_speed_x", "step_ms_p50", "step_ms_p99", "wall_s")  # vary run to run: not results
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One row of an experiment: what is swept (label) and how a flight is configured."""
+
+    label: tuple[tuple[str, Any], ...]         # the swept values, e.g. (("delta", 0.15),)
+    scenario: str
+    controller: tuple[tuple[str, Any], ...] = ()   # ControllerConfig keys (dotted)
+    tracker: tuple[tuple[str, Any], ...] = ()
+    sim: tuple[tuple[str, Any], ...] = ()          # SimOptions fields
+    edit: str = ""                                 # a named scenario change (EDITS)
+
+    @property
+    def key(self) -> str:
+        return json.dumps(dict(self.label), sort_keys=True)
+
+
+@dataclass(frozen=True)
+class Experiment:
+    name: str
+    about: str
+    settings: tuple[Setting, ...]
+    seeds: int = 100                               # the default number of seeds
+    paper: dict[str, str] = field(default_factory=dict)   # setting key -> the paper's figure
+
+
+def _s(label: dict[str, Any], scenario: str = "scenarios/env1.toml", *, controller: dict[str, Any] | None = None,
+       tracker: dict[str, Any] | None = None, sim: dict[str, Any] | None = None, edit: str = "") -> Setting:
+    return Setting(tuple(label.items()), scenario, tuple((controller or {}).items()), tuple((tracker or {}).items()),
+                   tuple((sim or {}).items()), edit)
+
+
+def _fixed(c: float) -> dict[str, Any]:
+    return {"covariance_source": "fixed", "fixed_covariance_m2": [[c, 0.0], [0.0, c]]}
+
+
+def experiments(fixed: bool = False) -> dict[str, Experiment]:
+    env = {"env1": "scenarios/env1.toml", "env2": "scenarios/env2.toml"}
+    deltas = (0.35, 0.25, 0.15, 0.05, 0.01)
+    tol_ctl = (lambda d: {"delta": d, **_fixed(1.0)}) if fixed else (lambda d: {"delta": d})
+    out = [
+        Experiment("smoke", "CI's smoke sweep: the short scenario at two deltas",
+                   tuple(_s({"delta": d}, "scenarios/short.toml", controller={"delta": d}) for d in (0.05, 0.15)),
+                   seeds=2),
+        Experiment("environments", "Fig. 5-8: the SMPC (delta 0.05, the tracker's covariance) against the "
+                   "deterministic controller (the obstacles' means, no covariance), environments 1 and 2",
+                   tuple(_s({"env": e, "controller": c}, p, controller=({"delta": 0.05} if c == "smpc"
+                                                                          else _fixed(0.0)))
+                         for e, p in env.items() for c in ("smpc", "deterministic"))),
+        Experiment("covariance-sweep", "Fig. 9-11: true covariance 1, delta 0.15, the controller's fixed "
+                   "covariance parameter swept",
+                   tuple(_s({"covariance": c}, controller={"delta": 0.15, **_fixed(c)})
+                         for c in (0.0, 0.25, 0.5, 1.0, 2.0, 4.0)),
+                   paper={json.dumps({"covariance": 0.0}): "~19 collisions", json.dumps({"covariance": 2.0}): "2",
+                          json.dumps({"covariance": 4.0}): "goal not reached"}),
+        Experiment("tolerance-sweep", "Fig. 12-14: delta swept, " + ("the paper's fixed covariance 1" if fixed
+                                                                    else "the tracker's covariance"),
+                   tuple(_s({"delta": d, "covariance": "fixed" if fixed else "tracker"}, controller=tol_ctl(d))
+                         for d in deltas),
+                   paper={json.dumps({"covariance": "fixed" if fixed else "tracker", "delta": d}, sort_keys=True): v
+                          for d, v in ((0.35, "14"), (0.25, "6"), (0.05, "1"))}),
+        Experiment("chance-validity", "the frequency with which the true obstacle violates an active "
+                   "(tight) half-space, against delta; the true covariance given, and the tracker's",
+                   tuple(_s({"delta": d, "predictions": p}, controller={"delta": d}, sim={"predictions": p})
+                         for p in ("truth", "tracker") for d in (0.35, 0.15, 0.05))),
+        Experiment("linearization", "the half-spaces' point: the current position (the paper's) against the "
+                   "previous plan shifted",
+                   tuple(_s({"delta": d, "linearization": lin}, controller={"delta": d, "linearization": lin})
+                         for d in (0.35, 0.15, 0.05) for lin in ("current", "plan"))),
+        Experiment("tracker-covariance", "what the controller is told: the true means and covariances, the "
+                   "tracker's, or the last noisy detection as the mean (delta 0.05)",
+                   tuple(_s({"predictions": p}, controller={"delta": 0.05}, sim={"predictions": p})
+                         for p in ("truth", "tracker", "detections"))),
+        Experiment("crossing", "obstacles on constant-velocity paths timed to cross the drone's (up to "
+                   "1 m/s), the tracker's constant-velocity model",
+                   tuple(_s({"env": e}, p, controller={}, tracker={"model": "constant_velocity"}, edit="crossing")
+                         for e, p in env.items())),
+        Experiment("model", "the attitude prediction model against the full (12-state) one",
+                   tuple(_s({"model": m}, controller={"model": m}) for m in ("attitude", "full"))),
+    ]
+    return {e.name: e for e in out}
+
+
+# --- scenario edits -----------------------------------------------------------------------
+def crossing(sc: Scenario) -> Scenario:
+    """Four obstacles on constant-velocity paths that cross the mission's line where the drone
+    gets there: each starts beside the path at the distance it covers at up to 1 m/s by the
+    drone's arrival, alternately from either side."""
+    start = np.asarray(sc.vehicle.start_enu_m, float)
+    mission = Mission(sc.mission, start)
+    obs = []
+    for i, frac in enumerate((0.25, 0.45, 0.65, 0.85)):
+        t_cross = frac * mission.duration_s
+        p = mission.sample(np.array([t_cross])).pos_enu_m[0, :2]
+        d = mission.direction_xy(t_cross)
+        normal = np.array([-d[1], d[0]]) * (1.0 if i % 2 == 0 else -1.0)
+        speed = 0.6 + 0.4 * (i % 2)                                   # 0.6 and 1.0 m/s
+        c0 = p + normal * speed * (t_cross + 3.0)                     # + the take-off
+        obs.append(ObstacleSpec(id=f"x{i + 1}", center_enu_m=(float(c0[0]), float(c0[1])), radius_m=2.0,
+                                motion="constant_velocity",
+                                velocity_enu_m_s=(float(-normal[0] * speed), float(-normal[1] * speed)),
+                                accel_noise_m_s2=0.05, max_speed_m_s=1.0))
+    return replace(sc, obstacles=tuple(obs))
+
+
+EDITS: dict[str, Callable[[Scenario], Scenario]] = {"crossing": crossing}
+
+
+# --- one flight ------------------------------------------------------------------------------
+def _section(cls: type, pairs: Iterable[tuple[str, Any]], where: str) -> Any:
+    from smpc_offboard.config import _set_dotted
+
+    data: dict[str, Any] = {}
+    for k, v in pairs:
+        _set_dotted(data, k, v)
+    return load_section(cls, data, where, "experiment")
+
+
+def run_one(setting: Setting, seed: int) -> dict[str, Any]:
+    """One seeded flight of a setting: its summary (tools.sim), the label and the seed."""
+    from tools.sim import SimOptions, fly
+
+    sc = load_scenario(REPO_ROOT / setting.scenario)
+    if setting.edit:
+        sc = EDITS[setting.edit](sc)
+    ctl = _section(ControllerConfig, setting.controller, "controller")
+    trk = _section(TrackerConfig, setting.tracker, "tracker")
+    fl = fly(sc, ctl, SimOptions(seed=seed, **dict(setting.sim)), trk)
+    s = fl.summary()
+    return {"key": setting.key, "label": dict(setting.label), "seed": seed, "wall_s": round(fl.wall_s, 3),
+            **{k: (v.item() if hasattr(v, "item") else v) for k, v in s.items()}}
+
+
+# --- running a sweep ---------------------------------------------------------------------------
+def done_seeds(path: Path) -> dict[str, dict[int, dict[str, Any]]]:
+    """What a JSONL file already holds: key -> seed -> result (a torn last line is ignored)."""
+    out: dict[str, dict[int, dict[str, Any]]] = {}
+    if not path.exists():
+        return out
+    for line in path.read_text().splitlines():
+        try:
+            r = json.loads(line)
+        except ValueError:
+            continue
+        out.setdefault(r["key"], {})[int(r["seed"])] = r
+    return out
+
+
+def _local(tasks: list[tuple[Setting, int]], workers: int) -> Iterator[dict[str, Any]]:
+    if workers <= 1:
+        for s, seed in tasks:
+            yield run_one(s, seed)
+        return
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(max_workers=workers) as ex:
+        futs = [ex.submit(run_one, s, seed) for s, seed in tasks]
+        for f in as_completed(futs):
+            yield f.result()
+
+
+def _dask(tasks: list[tuple[Setting, int]], address: Any) -> Iterator[dict[str, Any]]:
+    from dask.distributed import Client, as_completed
+
+    client = address if hasattr(address, "submit") else Client(address)
+    try:
+        futs = [client.submit(run_one, s, seed, pure=False) for s, seed in tasks]
+        for f in as_completed(futs):
+            yield f.result()
+    finally:
+        if client is not address:
+            client.close()
+
+
+def run(exp: Experiment, seeds: int, out: Path, workers: int | None = None, scheduler: Any = None,
+        progress: bool = True, first_seed: int = 1) -> list[dict[str, Any]]:
+    """Run what is missing of `seeds` seeds per setting, appending each result as it comes;
+    return every result of these seeds (old and new)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    have = done_seeds(out)
+    wanted = range(first_seed, first_seed + seeds)
+    tasks = [(s, seed) for seed in wanted for s in exp.settings if seed not in have.get(s.key, {})]
+    bar: Any = None
+    if progress and tasks:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(tasks), desc=exp.name, unit="flight", file=sys.stderr, smoothing=0.1)
+    stream = _dask(tasks, scheduler) if scheduler is not None else _local(tasks, workers or os.cpu_count() or 1)
+    torn = out.exists() and out.stat().st_size > 0 and not out.read_bytes().endswith(b"\n")
+    with out.open("a") as fh:
+        if torn:  # an interrupted write: its line stays unreadable, the next one starts afresh
+            fh.write("\n")
+        for r in stream:
+            rec = {"experiment": exp.name, **r}
+            fh.write(json.dumps(rec) + "\n")
+            fh.flush()
+            have.setdefault(rec["key"], {})[int(rec["seed"])] = json.loads(json.dumps(rec))  # as it reads back
+            if bar is not None:
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+    return [have[s.key][seed] for s in exp.settings for seed in wanted if seed in have.get(s.key, {})]
+
+
+# --- summaries ---------------------------------------------------------------------------------
+def summarize(exp: Experiment, results: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One object per setting: the swept values, the seeds and the figures with intervals."""
+    rows = []
+    for s in exp.settings:
+        rs = sorted((r for r in results if r["key"] == s.key), key=lambda r: r["seed"])
+        if not rs:
+            continue
+        n = len(rs)
+        coll = [int(r["collisions"]) for r in rs]
+        free = sum(c == 0 for c in coll)
+        goals = [r for r in rs if r["goal_reached"]]
+        row: dict[str, Any] = {**dict(s.label), "seeds": n, "collisions_mean": round(float(np.mean(coll)), 4),
+                               "collisions_ci95": [round(v, 4) for v in stats.counts_ci(coll)],
+                               "collision_free_rate": round(free / n, 4),
+                               "collision_free_ci95": [round(v, 4) for v in stats.clopper_pearson(free, n)],
+                               "goal_rate": round(len(goals) / n, 4),
+                               "goal_ci95": [round(v, 4) for v in stats.clopper_pearson(len(goals), n)],
+                               "min_clearance_m": round(min(float(r["min_clearance_m"]) for r in rs), 3),
+                               "min_clearance_median_m": round(float(np.median([r["min_clearance_m"] for r in rs])), 3),
+                               "time_to_goal_s": (round(float(np.mean([r["goal_time_s"] for r in goals])), 2)
+                                                  if goals else None),
+                               "time_to_goal_ci95": ([round(v, 2) for v in stats.bootstrap_mean_ci(
+                                   [r["goal_time_s"] for r in goals])] if goals else None),
+                               "max_speed_m_s": round(max(float(r["max_speed_m_s"]) for r in rs), 3),
+                               "boundary_s_mean": round(float(np.mean([r["boundary_ticks"] for r in rs])) / 50.0, 2),
+                               "sim_speed_x": round(float(np.mean([r["sim_speed_x"] for r in rs])), 2)}
+        tight = [int(r.get("rows_tight", 0)) for r in rs]
+        if sum(tight):
+            f, lo, hi = stats.clustered_ratio_ci([int(r.get("rows_violated", 0)) for r in rs], tight)
+            row["violation_rate"], row["violation_ci95"] = round(f, 4), [round(lo, 4), round(hi, 4)]
+            row["tight_stages"] = sum(tight)
+        if s.key in exp.paper:
+            row["paper"] = exp.paper[s.key]
+        rows.append(row)
+    return rows
+
+
+def markdown(exp: Experiment, rows: list[dict[str, Any]]) -> str:
+    swept = [k for k, _ in exp.settings[0].label]
+    cols = swept + ["seeds", "collisions/flight [95 %]", "collision-free", "goal", "time to goal s",
+                    "min clearance m (worst / median)", "max speed m/s"]
+    if any("violation_rate" in r for r in rows):
+        cols.append("violation of tight rows [95 %]")
+    if any("paper" in r for r in rows):
+        cols.append("paper")
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for r in rows:
+        lo, hi = r["collisions_ci95"]
+        cells = [str(r[k]) for k in swept] + [
+            str(r["seeds"]), f"{r['collisions_mean']:.3g} [{lo:.3g}, {hi:.3g}]",
+            f"{100 * r['collision_free_rate']:.0f} %", f"{100 * r['goal_rate']:.0f} %",
+            "-" if r["time_to_goal_s"] is None else f"{r['time_to_goal_s']:.1f}",
+            f"{r['min_clearance_m']:.2f} / {r['min_clearance_median_m']:.2f}", f"{r['max_speed_m_s']:.2f}"]
+        if "violation of tight rows [95 %]" in cols:
+            cells.append(f"{r['violation_rate']:.3f} [{r['violation_ci95'][0]:.3f}, {r['violation_ci95'][1]:.3f}]"
+                         if "violation_rate" in r else "-")
+        if "paper" in cols:
+            cells.append(r.get("paper", ""))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m tools.experiments", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("name", help="an experiment (`list` names them)")
+    ap.add_argument("--seeds", type=int, help="seeds per setting (default: the experiment's)")
+    ap.add_argument("--first-seed", type=int, default=1)
+    ap.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
+    ap.add_argument("--scheduler", help="a Dask distributed scheduler address, e.g. tcp://10.0.0.5:8786")
+    ap.add_argument("--out", type=Path, default=RESULTS, help="folder of the JSONL files")
+    ap.add_argument("--fixed", action="store_true", help="tolerance-sweep: the paper's fixed covariance 1")
+    ap.add_argument("--json", action="store_true", help="one JSON object per setting")
+    ap.add_argument("--markdown", action="store_true", help="the results table (from what the JSONL holds)")
+    ap.add_argument("--no-progress", action="store_true")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    exps = experiments(fixed=a.fixed)
+    if a.name == "list":
+        for e in exps.values():
+            print(f"{e.name:20s} {len(e.settings)} settings x {e.seeds} seeds: {e.about}")
+        return 0
+    if a.name not in exps:
+        print(f"tools.experiments: unknown experiment {a.name!r}; one of: {', '.join(exps)}", file=sys.stderr)
+        return 2
+    exp = exps[a.name]
+    stem = exp.name + ("-fixed" if a.fixed and exp.name == "tolerance-sweep" else "")
+    path = a.out / f"{stem}.jsonl"
+    seeds = a.seeds or exp.seeds
+    if a.markdown:
+        have = done_seeds(path)
+        results = [r for s in exp.settings for r in have.get(s.key, {}).values()]
+    else:
+        results = run(exp, seeds, path, a.workers, a.scheduler, progress=not a.no_progress, first_seed=a.first_seed)
+    rows = summarize(exp, results)
+    if a.markdown:
+        print(markdown(exp, rows))
+    elif a.json:
+        for r in rows:
+            print(json.dumps(r), flush=True)
+    else:
+        for r in rows:
+            lo, hi = r["collisions_ci95"]
+            label = ", ".join(f"{k} {v}" for k, v in r.items() if k in dict(exp.settings[0].label))
+            print(f"{label}: {r['seeds']} seeds, collisions/flight {r['collisions_mean']:.3g} [{lo:.3g}, {hi:.3g}], "
+                  f"collision-free {100 * r['collision_free_rate']:.0f} %, goal {100 * r['goal_rate']:.0f} %, "
+                  f"time to goal {r['time_to_goal_s']} s, min clearance {r['min_clearance_m']} m"
+                  + (f", violation {r['violation_rate']:.3f} {r['violation_ci95']}" if "violation_rate" in r else ""))
+    if not math.isfinite(sum(r["seeds"] for r in rows) if rows else 0):
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
