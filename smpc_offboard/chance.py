@@ -44,16 +44,41 @@ def unit_normals(offsets: F64, lengths: F64) -> F64:
     return out
 
 
+def normal_spread(a: F64, covs: F64) -> F64:
+    """a^T Sigma a: the obstacle's variance along each normal, (...)."""
+    ax, ay = a[..., 0], a[..., 1]
+    return ax * ax * covs[..., 0, 0] + ax * ay * (covs[..., 0, 1] + covs[..., 1, 0]) + ay * ay * covs[..., 1, 1]
+
+
 def half_space_offsets(a: F64, means: F64, covs: F64, radius_m: float | F64,
-                       r_safe_m: float, delta: float) -> F64:
+                       r_safe_m: float, delta: float | F64) -> F64:
     """b_k such that the constraint reads a_k^T x_k >= b_k (world frame).
 
-    a, means: (..., 2); covs: (..., 2, 2); radius_m broadcasts over the leading axes.
+    a, means: (..., 2); covs: (..., 2, 2); radius_m and delta (a scalar, or per row as
+    (K, 1) for one per obstacle) broadcast over the leading axes.
     """
-    ax, ay = a[..., 0], a[..., 1]
-    spread = ax * ax * covs[..., 0, 0] + ax * ay * (covs[..., 0, 1] + covs[..., 1, 0]) + ay * ay * covs[..., 1, 1]
-    back_off = (tightening_factor(delta) * math.sqrt(2.0)) * np.sqrt(np.maximum(spread, 0.0))
-    return ax * means[..., 0] + ay * means[..., 1] + (radius_m + r_safe_m) + back_off
+    spread = normal_spread(a, covs)
+    k: float | F64 = (tightening_factor(float(delta)) * math.sqrt(2.0) if np.ndim(delta) == 0
+                      else _z(np.asarray(delta, dtype=float)))
+    back_off = k * np.sqrt(np.maximum(spread, 0.0))
+    return a[..., 0] * means[..., 0] + a[..., 1] * means[..., 1] + (radius_m + r_safe_m) + back_off
+
+
+def _z(delta: F64) -> F64:
+    """Phi^-1(1 - delta) = sqrt(2) erfinv(1 - 2 delta), delta in (0, 0.5]."""
+    return np.sqrt(2.0) * erfinv(1.0 - 2.0 * np.clip(delta, 1e-12, 0.5))
+
+
+def row_delta_for_collision_risk(p_collision: F64, sigma_m: F64, r_safe_m: float) -> F64:
+    """Risk allocation: the per-row delta at which a plan on the boundary collides (the true
+    obstacle within r_obs, not r_obs + r_safe) with probability p_collision per stage:
+        P(collision) = 1 - Phi(Phi^-1(1 - delta) + r_safe / sigma)
+    so delta = 1 - Phi(Phi^-1(1 - p) - r_safe / sigma), clipped to (0, 0.5]."""
+    from scipy.stats import norm
+
+    p = np.clip(np.asarray(p_collision, dtype=float), 1e-12, 0.5)
+    s = np.maximum(np.asarray(sigma_m, dtype=float), 1e-6)
+    return np.clip(norm.sf(norm.isf(p) - r_safe_m / s), 1e-9, 0.5)
 
 
 def steer_dead_ahead(a: F64, lin_points: F64, means: F64, direction_xy: F64, side: float,

@@ -54,6 +54,12 @@ class ControllerConfig:
         (1, 1, 2, 3, 5, 8, 10), ge=1,
         doc="move blocking: stages per held input, near to far, fitted to the horizon; [] = an input per stage")
     delta: float = spec(0.05, gt=0.0, le=0.5, doc="allowed violation probability per row (paper: 0.05-0.35)")
+    risk: Literal["stage", "obstacle"] = spec(
+        "stage", doc="stage: delta for every row (the paper's); obstacle: risk_per_obstacle, the probability of a "
+                     "collision step per obstacle passed, allocated over the stages the plan spends on its boundary")
+    risk_per_obstacle: float = spec(0.01, gt=0.0, le=1.0, doc="risk = obstacle: the budget of each obstacle passed")
+    risk_initial_boundary_s: float = spec(
+        1.0, gt=0.0, doc="risk = obstacle: the time on an obstacle's boundary assumed before the plan shows it")
     r_safe_m: float = spec(0.5, ge=0.0, doc="drone radius added to each obstacle")
     covariance_source: Literal["predictions", "fixed"] = spec("predictions")
     fixed_covariance_m2: tuple[tuple[float, float], tuple[float, float]] = spec(
@@ -174,6 +180,9 @@ class _Memory:
     sides: dict[str, float] = field(default_factory=dict)
     held: bool = False
     command: F64 | None = None   # the last command [phi, theta, a_z] (yaw frame) after shaping
+    # risk = obstacle: per obstacle considered, [boundary steps executed, boundary steps of the
+    # encounter (executed + planned, never decreasing)] at the MPC step (10 Hz, the scorer's)
+    encounters: dict[str, list[float]] = field(default_factory=dict)
 
 
 class SmpcController:
@@ -353,11 +362,37 @@ class SmpcController:
         self.mem.sides = dict(zip(ids, sides.tolist(), strict=True))
         a = chance.unit_normals(off[sel], dist[sel])                           # all obstacles at once
         a = chance.steer_dead_ahead_many(a, lin, mu_s, direction, sides, self._min_angle_rad)
-        b = chance.half_space_offsets(a, mu_s, sig_s, rad_s[:, None], cfg.r_safe_m, cfg.delta)
+        b = chance.half_space_offsets(a, mu_s, sig_s, rad_s[:, None], cfg.r_safe_m, self._row_deltas(ids, a, sig_s))
         k = len(ids)
         a_all[:k], b_all[:k], active[:k] = a, b - a @ p0[:2], True
         self.qp.set_obstacles(a_all, b_all, active, ids)
         return tuple(ids), a_all[:len(ids)], b_all[:len(ids)]
+
+    def _row_deltas(self, ids: list[str], a: F64, covs: F64) -> float | F64:
+        """delta per obstacle: the configured one, or (risk = obstacle) the budget of each
+        obstacle spread over the boundary steps of its encounter (Boole: the probability of
+        any collision step is at most their sum), each turned into the row's delta by the
+        obstacle's spread along its normals (chance.row_delta_for_collision_risk)."""
+        cfg = self.cfg
+        if cfg.risk == "stage":
+            return cfg.delta
+        n0 = cfg.risk_initial_boundary_s / cfg.mpc_dt_s
+        n_b = np.array([self.mem.encounters.get(oid, (0.0, n0))[1] for oid in ids])
+        sigma = np.sqrt(np.median(np.maximum(chance.normal_spread(a, covs), 1e-12), axis=1))
+        d = chance.row_delta_for_collision_risk(cfg.risk_per_obstacle / np.maximum(n_b, 1.0), sigma, cfg.r_safe_m)
+        return np.minimum(d, cfg.delta)[:, None]  # never riskier than the per-stage delta
+
+    def _count_encounters(self, ids: tuple[str, ...], boundary: NDArray[np.bool_], dt_tick: float) -> None:
+        """risk = obstacle: the boundary steps of each obstacle's encounter, from this plan."""
+        enc = self.mem.encounters
+        n0 = self.cfg.risk_initial_boundary_s / self.cfg.mpc_dt_s
+        out: dict[str, list[float]] = {}
+        for i, oid in enumerate(ids):
+            done, total = enc.get(oid, [0.0, n0])
+            if boundary[i, 0]:
+                done += dt_tick / self.cfg.mpc_dt_s
+            out[oid] = [done, max(total, done + float(np.count_nonzero(boundary[i])))]
+        self.mem.encounters = out  # the obstacles considered now; the others are forgotten
 
     def _shape(self, phi: float, theta: float, a_z: float, dt: float) -> F64:
         """A command the airframe can follow, whatever produced it (the QP satisfies this by
@@ -424,6 +459,8 @@ class SmpcController:
             resid = a[..., 0] * zs[1:, sts.pos.start] + a[..., 1] * zs[1:, sts.pos.start + 1] - b
             rows_active = int(np.count_nonzero(resid < 1e-3))
             rows = ObstacleRows(ids, a.copy(), b + a @ p0[:2], np.abs(resid) < 1e-3, resid < -1e-3)
+            if cfg.risk == "obstacle":
+                self._count_encounters(ids, resid < 1e-3, self._dt_rate)
             # held off the reference by an obstacle in the near future: freeze integrators
             mem.held = bool((resid[:, :self._near_stages] < 0.05).any())
         else:

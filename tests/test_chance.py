@@ -70,3 +70,29 @@ def test_vectorized_steering_equals_per_obstacle() -> None:
     one = np.stack([chance.steer_dead_ahead(a[k], lin, mus[k], d, sides[k], 0.6) for k in range(4)])
     np.testing.assert_allclose(many, one)
     assert not np.allclose(many, a)  # some normals were turned: the case is exercised
+
+
+def test_risk_allocation_inverts_the_collision_probability() -> None:
+    """A plan on the boundary of a row tightened for delta collides (the true obstacle within
+    r_obs) with probability 1 - Phi(Phi^-1(1 - delta) + r_safe / sigma): the allocation gives
+    back the delta of a wanted probability, and with r_safe = 0 it is the probability itself."""
+    from scipy.stats import norm
+
+    from smpc_offboard.chance import row_delta_for_collision_risk
+
+    for p, sigma, r_safe in ((1e-3, 1.0, 0.5), (0.01, 0.3, 0.5), (0.05, 2.0, 0.2)):
+        d = float(row_delta_for_collision_risk(np.array(p), np.array(sigma), r_safe))
+        assert norm.sf(norm.isf(d) + r_safe / sigma) == pytest.approx(p, rel=1e-9)
+        assert d > p  # the safety radius buys part of the risk
+    assert float(row_delta_for_collision_risk(np.array(0.02), np.array(1.0), 0.0)) == pytest.approx(0.02)
+
+
+def test_per_row_deltas_tighten_each_obstacle_by_its_own() -> None:
+    from smpc_offboard.chance import half_space_offsets
+
+    a = np.tile([1.0, 0.0], (2, 3, 1))
+    mu = np.zeros((2, 3, 2))
+    cov = np.tile(np.eye(2), (2, 3, 1, 1))
+    b = half_space_offsets(a, mu, cov, 1.0, 0.5, np.array([[0.5], [0.0228]]))
+    np.testing.assert_allclose(b[0], 1.5, atol=1e-12)           # delta 0.5: no back-off
+    np.testing.assert_allclose(b[1], 1.5 + 2.0, atol=2e-3)      # Phi^-1(1 - 0.0228) = 2

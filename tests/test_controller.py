@@ -383,3 +383,30 @@ def test_condensed_solves_stay_exact_along_a_flight() -> None:
         checked += 1
     assert checked == 20 and checked_with_rows >= 5  # obstacle and bound rows were in play...
     assert max(rows_used) < 0.1 * n_rows             # ...a few of them, never all
+
+
+def test_risk_per_obstacle_spreads_the_budget_over_the_encounter() -> None:
+    """risk = obstacle: an obstacle dead on the path is first tightened for the assumed
+    boundary time; as the plan rides its boundary for longer the encounter's step count grows,
+    so the row's back-off grows (its delta shrinks, never above delta); a budget of 1e-3
+    backs off more than one of 0.1."""
+    cfg = config_for(SHORT, risk="obstacle", delta=0.5)
+    mission = Mission(SHORT.mission, SHORT.vehicle.start_enu_m)
+    mean, r_tot = np.array([6.0, 0.2]), 1.0 + cfg.r_safe_m
+    obs = ObstaclePrediction("o1", 1.0, np.tile(mean, (30, 1)), np.tile(0.25 * np.eye(2), (30, 1, 1)))
+    final = {}
+    for budget in (0.1, 1e-3):
+        ctl = SmpcController(replace(cfg, risk_per_obstacle=budget), mission)
+        totals, back_off = [], []
+        for i in range(60):
+            st = VehicleState(0.02 * i, [0.05 * i, 0.0, 5.0], [2.5, 0.0, 0.0], [1, 0, 0, 0], armed=True)
+            r = ctl.step(0.02 * i, st, [obs])
+            assert r.diagnostics.ok and r.rows is not None
+            totals.append(ctl.mem.encounters["o1"][1])
+            back_off.append(float(r.rows.offsets_m[0, 0] - r.rows.normals[0, 0] @ mean - r_tot))
+        assert totals[0] >= cfg.risk_initial_boundary_s / cfg.mpc_dt_s and np.all(np.diff(totals) >= 0)
+        assert totals[-1] > totals[0]                       # the plan showed a longer encounter than assumed
+        assert np.all(np.diff(back_off) >= -1e-9) and back_off[-1] > back_off[0]
+        final[budget] = back_off[-1]
+    # sigma 0.5 m: the back-off is sigma Phi^-1(1 - delta); 1e-3 over ~20 steps needs about 2.9 sigma
+    assert final[1e-3] > final[0.1] + 0.3 and final[1e-3] == pytest.approx(0.5 * 2.92, abs=0.15)

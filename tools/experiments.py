@@ -122,6 +122,17 @@ def experiments(fixed: bool = False) -> dict[str, Experiment]:
                    "1 m/s), the tracker's constant-velocity model",
                    tuple(_s({"env": e}, p, controller={}, tracker={"model": "constant_velocity"}, edit="crossing")
                          for e, p in env.items())),
+        Experiment("risk-budget", "the per-obstacle risk budget (the probability of a collision step per "
+                   "obstacle passed, allocated over its boundary stages) against uniform per-stage deltas, "
+                   "environment 1 with the paper's obstacles",
+                   tuple(_s({"risk": "stage", "value": d}, controller={"delta": d}) for d in (0.15, 0.05, 0.01, 0.003))
+                   + tuple(_s({"risk": "obstacle", "value": b}, controller={"risk": "obstacle", "risk_per_obstacle": b,
+                                                                            "delta": 0.5})
+                           for b in (1.0, 0.1, 0.01, 0.001))),
+        Experiment("risk-headline", "budget 0.01 per obstacle against the default uniform delta 0.05, many seeds",
+                   (_s({"risk": "stage", "value": 0.05}, controller={"delta": 0.05}),
+                    _s({"risk": "obstacle", "value": 0.01}, controller={"risk": "obstacle", "risk_per_obstacle": 0.01,
+                                                                         "delta": 0.5})), seeds=300),
         Experiment("model", "the attitude prediction model against the full (12-state) one",
                    tuple(_s({"model": m}, controller={"model": m}) for m in ("attitude", "full"))),
     ]
