@@ -1,5 +1,6 @@
 """Plots of a flight log (matplotlib): 2-D path with obstacles and uncertainty ellipses, a
-3-D view, distance to each obstacle against the collision limit (the paper's Fig. 9-14),
+3-D view, the true distance to each obstacle (with the collision steps marked) beside the
+distance to its estimate, against the collision limit (the paper's Fig. 9-14),
 and the solve-time histogram."""
 
 from __future__ import annotations
@@ -70,18 +71,41 @@ def plot_log(log: Path, out: Path | None = None, scenario: str | None = None) ->
     files.append(out / "path_3d.png")
     fig.savefig(files[-1], dpi=100)
     plt.close(fig)
-    # distance to each obstacle, against the collision limit
-    fig, ax = plt.subplots(figsize=(10, 4))
-    for oid, rows in tracks.items():
-        tt = [x[0] for x in rows]
-        ax.plot(tt, [x[4] + x[3] for x in rows], label=f"{oid} (r={rows[-1][3]:g} m)")
-    radii = {rows[-1][3] for rows in tracks.values()}
-    for r in radii:
-        ax.axhline(r, color="k", ls="--", lw=0.8)
+    # distance to each obstacle: the true one (the simulation's truth, when the log has it)
+    # with its collision steps marked, beside the distance to the estimated centre
+    truth: dict[str, list[tuple[float, float, float]]] = {}
+    for ti, r in zip(t, recs, strict=True):
+        p_xy = np.asarray(r["state"]["pos"][:2], float)
+        for tr in r.get("truth", []):
+            truth.setdefault(tr["id"], []).append((ti, float(np.linalg.norm(p_xy - np.asarray(tr["pos"], float))),
+                                                   float(tr["r"])))
+    fig, ax = plt.subplots(figsize=(10, 4.5))
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    n_coll = 0
+    for i, oid in enumerate(sorted(set(tracks) | set(truth))):
+        col = colors[i % len(colors)]
+        if oid in truth:
+            tt, d, rr = (np.array(v) for v in zip(*truth[oid], strict=True))
+            ax.plot(tt, d, color=col, lw=1.2, label=f"{oid} true")
+            # collision steps at the MPC step (10 Hz), as the scorer counts them
+            keep = np.r_[True, np.diff(np.floor(tt * 10.0)) > 0]
+            hit = keep & (d < rr)
+            n_coll += int(hit.sum())
+            if hit.any():
+                ax.plot(tt[hit], d[hit], "x", color="k", ms=6, mew=1.5)
+        if oid in tracks:
+            rows = tracks[oid]
+            ax.plot([x[0] for x in rows], [x[4] + x[3] for x in rows], color=col, lw=0.8, ls=":",
+                    label=f"{oid} estimate")
+    radii = {rows[-1][3] for rows in tracks.values()} | {v[-1][2] for v in truth.values()}
+    for radius in radii:
+        ax.axhline(radius, color="k", ls="--", lw=0.8)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("distance to obstacle centre [m]")
-    ax.set_title("distance to the (estimated) obstacle centres; dashed: collision limit r_obs")
-    if tracks:
+    ax.set_title((f"true distance (solid; x: {n_coll} collision steps at 10 Hz) and to the estimated centre "
+                  "(dotted); dashed: r_obs") if truth else
+                 "distance to the estimated obstacle centres (the log has no truth); dashed: r_obs", fontsize=9)
+    if radii:
         ax.set_ylim(0, max(3 * max(radii), 1.0))
         ax.legend(fontsize=7, ncol=4)
     files.append(out / "distance.png")
