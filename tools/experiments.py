@@ -181,7 +181,8 @@ def run_one(setting: Setting, seed: int) -> dict[str, Any]:
     sc = load_scenario(REPO_ROOT / setting.scenario)
     if setting.edit:
         sc = EDITS[setting.edit](sc)
-    ctl = _section(ControllerConfig, setting.controller, "controller")
+    # the paper's per-stage risk unless a setting says otherwise, whatever the default is
+    ctl = _section(ControllerConfig, (("risk", "stage"), *setting.controller), "controller")
     trk = _section(TrackerConfig, setting.tracker, "tracker")
     fl = fly(sc, ctl, SimOptions(seed=seed, **dict(setting.sim)), trk)
     s = fl.summary()
@@ -323,6 +324,56 @@ def markdown(exp: Experiment, rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def plot(exp: Experiment, rows: list[dict[str, Any]], path: Path) -> None:
+    """The experiment's chart: the risk-time chart for the risk budget (collision steps per
+    flight against time to goal, uniform deltas as a curve, budgets as points), else
+    collision steps per flight per setting with their intervals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    if exp.name.startswith("risk"):
+        floor = 1e-3
+        for kind, style in (("stage", "o-"), ("obstacle", "s")):
+            rs = sorted((r for r in rows if r["risk"] == kind and r["time_to_goal_s"] is not None),
+                        key=lambda r: r["time_to_goal_s"])
+            if not rs:
+                continue
+            x = [r["time_to_goal_s"] for r in rs]
+            y = [max(r["collisions_mean"], floor) for r in rs]
+            err = [[max(y_ - max(r["collisions_ci95"][0], floor), 0) for y_, r in zip(y, rs, strict=True)],
+                   [max(r["collisions_ci95"][1] - y_, 0) for y_, r in zip(y, rs, strict=True)]]
+            ax.errorbar(x, y, yerr=err, fmt=style, capsize=3,
+                        label="uniform delta (per stage)" if kind == "stage" else "budget per obstacle")
+            for xi, yi, r in zip(x, y, rs, strict=True):
+                ax.annotate(f"{r['value']:g}", (xi, yi), textcoords="offset points", xytext=(5, 4), fontsize=8)
+        ax.set_yscale("log")
+        ax.set_xlabel("time to goal [s] (mean over seeds)")
+        ax.set_ylabel("collision steps per flight (95 % interval)")
+        ax.set_title(f"{exp.name}: risk against time (points at {floor:g} had none)", fontsize=10)
+        ax.legend(fontsize=8)
+    else:
+        swept = [k for k, _ in exp.settings[0].label]
+        labels = [", ".join(f"{r[k]}" for k in swept) for r in rows]
+        y = [r["collisions_mean"] for r in rows]
+        err = [[y_ - r["collisions_ci95"][0] for y_, r in zip(y, rows, strict=True)],
+               [r["collisions_ci95"][1] - y_ for y_, r in zip(y, rows, strict=True)]]
+        ax.bar(range(len(rows)), y, yerr=err, capsize=3, color="tab:blue", alpha=0.8)
+        ax.set_xticks(range(len(rows)), labels, rotation=20, fontsize=8)
+        ax.set_xlabel(", ".join(swept))
+        ax.set_ylabel("collision steps per flight (95 % interval)")
+        ax.set_title(f"{exp.name} ({rows[0]['seeds'] if rows else 0} seeds per setting)", fontsize=10)
+        for i, r in enumerate(rows):
+            ax.annotate(f"goal {100 * r['goal_rate']:.0f} %", (i, y[i]), textcoords="offset points", xytext=(0, 3),
+                        ha="center", fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m tools.experiments", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -335,6 +386,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--fixed", action="store_true", help="tolerance-sweep: the paper's fixed covariance 1")
     ap.add_argument("--json", action="store_true", help="one JSON object per setting")
     ap.add_argument("--markdown", action="store_true", help="the results table (from what the JSONL holds)")
+    ap.add_argument("--plot", type=Path, metavar="PNG", help="the experiment's chart (from what the JSONL holds)")
     ap.add_argument("--no-progress", action="store_true")
     return ap
 
@@ -353,14 +405,18 @@ def main(argv: list[str] | None = None) -> int:
     stem = exp.name + ("-fixed" if a.fixed and exp.name == "tolerance-sweep" else "")
     path = a.out / f"{stem}.jsonl"
     seeds = a.seeds or exp.seeds
-    if a.markdown:
+    if a.markdown or a.plot:
         have = done_seeds(path)
         results = [r for s in exp.settings for r in have.get(s.key, {}).values()]
     else:
         results = run(exp, seeds, path, a.workers, a.scheduler, progress=not a.no_progress, first_seed=a.first_seed)
     rows = summarize(exp, results)
+    if a.plot:
+        plot(exp, rows, a.plot)
     if a.markdown:
         print(markdown(exp, rows))
+    elif a.plot:
+        print(a.plot)
     elif a.json:
         for r in rows:
             print(json.dumps(r), flush=True)
