@@ -368,7 +368,7 @@ class Autopilot:
         thrust = self.hover_thrust_normalized * float(f @ zb) / G
         return q, float(np.clip(thrust, 0.0, 1.0))
 
-    def _attitude_control(self, q_sp: F64) -> F64:
+    def attitude_control(self, q_sp: F64) -> F64:
         """PX4's AttitudeControl: tilt first, yaw weighted; returns the body-rate setpoint.
 
         Scalar math (it runs at the autopilot's rate): the reduced attitude is the shortest
@@ -478,7 +478,7 @@ class Autopilot:
                 thrust = sp.thrust if sp.thrust is not None else 0.0
                 if sp.q_enu_flu is not None:
                     q_sp = sp.q_enu_flu
-                    rates_sp = self._attitude_control(q_sp)
+                    rates_sp = self.attitude_control(q_sp)
                 elif sp.rates_flu is not None:
                     q_sp = st.q_enu_flu
                     rates_sp = sp.rates_flu
@@ -500,7 +500,7 @@ class Autopilot:
                     if np.linalg.norm(st.pos_enu_m[:2] - self._home[:2]) < 1.0:
                         self.set_mode(Mode.AUTO_LAND, "RTL: above home")
                 q_sp, thrust = self._position_control(target, vff, yaw)
-                rates_sp = self._attitude_control(q_sp)
+                rates_sp = self.attitude_control(q_sp)
             self._q_sp, self._thrust_sp = q_sp, thrust
             torque = self._rate_control(rates_sp, dt, thrust)
             rotor = self._mix(thrust, torque)

@@ -249,7 +249,7 @@ def test_scalar_attitude_control_is_the_reference() -> None:
         q, q_sp = rng.normal(size=4), rng.normal(size=4)
         q, q_sp = q / np.linalg.norm(q), q_sp / np.linalg.norm(q_sp)
         ap.plant.state.q_enu_flu = q
-        np.testing.assert_allclose(ap._attitude_control(q_sp), _attitude_control_reference(q, q_sp, ap.params),
+        np.testing.assert_allclose(ap.attitude_control(q_sp), _attitude_control_reference(q, q_sp, ap.params),
                                    atol=1e-12)
 
 
