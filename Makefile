@@ -22,7 +22,7 @@ $(BASE_STAMP): pyproject.toml $(shell find smpc_offboard mock_vehicle -name '*.p
 	$(BASE)/bin/pip install -q .
 	touch $(BASE_STAMP)
 
-.PHONY: install demo test bench long base-check
+.PHONY: install demo test bench long base-check results
 install: $(STAMP)
 
 demo: $(STAMP)
@@ -42,3 +42,18 @@ long: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m tools.bench_solver
+
+# the tables and charts of docs/results.md, from the recorded sweeps (docs/results/*.jsonl)
+EXPERIMENTS := environments covariance-sweep tolerance-sweep chance-validity linearization tracker-covariance \
+	crossing risk-budget risk-headline model
+results: $(STAMP)
+	@for e in $(EXPERIMENTS); do \
+		if [ -f docs/results/$$e.jsonl ]; then \
+			$(BIN)/python -m tools.experiments $$e --out docs/results --markdown --plot docs/results/$$e.png \
+				> docs/results/$$e.md && echo "docs/results/$$e.md, .png"; \
+		fi; \
+	done
+	@if [ -f docs/results/tolerance-sweep-fixed.jsonl ]; then \
+		$(BIN)/python -m tools.experiments tolerance-sweep --fixed --out docs/results --markdown \
+			--plot docs/results/tolerance-sweep-fixed.png > docs/results/tolerance-sweep-fixed.md; fi
+
