@@ -17,6 +17,7 @@ from .model import QuadParams
 from .scenario import EnvironmentSpec, MissionSpec, Scenario, VehicleSpec, load_scenario
 from .tomlconf import ConfigError, describe, load_section, read_toml, spec
 from .tracker import TrackerConfig
+from .wire import Plausibility
 
 
 @dataclass(frozen=True)
@@ -98,6 +99,7 @@ class DaemonConfig:
     flight: FlightConfig = spec(FlightConfig())
     controller: ControllerConfig = spec(ControllerConfig())
     tracker: TrackerConfig = spec(TrackerConfig())
+    plausibility: Plausibility = spec(Plausibility(), doc="what a detection may claim (wire.Plausibility)")
     zenoh: ZenohConfig = spec(ZenohConfig())
     log: LogConfig = spec(LogConfig())
     viz: VizConfig = spec(VizConfig())

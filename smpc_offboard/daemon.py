@@ -154,7 +154,8 @@ class Daemon:
             zc = make_config("peer", listen=[cfg.zenoh.listen], file=cfg.zenoh.config_file or None)
             self.session = zenoh.open(zc)
             self.feed = ObstacleFeed(self.session, self.tracker, cfg.zenoh.prefix, anchor_lla=world_anchor(cfg),
-                                     gate=self.gate)
+                                     gate=self.gate, limits=cfg.plausibility,
+                                     box=(self.ctl_cfg.bounds_min_enu_m, self.ctl_cfg.bounds_max_enu_m))
             self.feed.start()
             vid = cfg.zenoh.vehicle_id or str(self.link.target_system)
             self.outputs = Outputs(self.session, cfg.zenoh.prefix, vid)

@@ -52,6 +52,7 @@ class TrackerConfig:
         1.0, ge=0.0, doc="unobserved this long (a missed detection or two) before the prediction widens")
     max_age_s: float = spec(30.0, gt=0.0, doc="remove a track unobserved this long (with a warning)")
     max_lateness_s: float = spec(1.0, ge=0.0, doc="older detections are rejected")
+    max_tracks: int = spec(64, ge=1, le=10000, doc="live tracks at most: a new id beyond it takes the stalest's place")
 
 
 @dataclass
@@ -76,6 +77,7 @@ class ObstacleTracker:
         self.tracks: dict[str, Track] = {}
         self.rejected_late = 0
         self.removed_count = 0
+        self.evicted = 0  # tracks dropped for a new id at max_tracks
         self.removed: deque[str] = deque(maxlen=100)  # the latest removed ids
 
     # --- filter construction ------------------------------------------------------------
@@ -120,6 +122,10 @@ class ObstacleTracker:
         """Fold one detection in. Returns False if rejected (older than max_lateness_s)."""
         tr = self.tracks.get(d.obstacle_id)
         if tr is None:
+            if len(self.tracks) >= self.cfg.max_tracks:  # bounded work per tick, whatever arrives
+                stalest = min(self.tracks, key=lambda k: self.tracks[k].last_seen)
+                del self.tracks[stalest]
+                self.evicted += 1
             self.tracks[d.obstacle_id] = self._new_track(d)
             return True
         cfg = self.cfg

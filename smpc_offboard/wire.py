@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from . import geodesy
+from .tomlconf import spec
 from .types import Detection
 
 DETECTION = "smpc.obstacle.detection/1"
@@ -31,7 +32,7 @@ class WireError(ValueError):
 
     CAUSES = (
         "too_large", "parse", "not_object", "schema", "frame", "shape_kind", "missing_field",
-        "type", "non_finite", "radius", "covariance", "id", "stamp", "position",
+        "type", "non_finite", "radius", "covariance", "id", "stamp", "position", "implausible",
     )
 
     def __init__(self, cause: str, detail: str) -> None:
@@ -45,8 +46,10 @@ def _obj(payload: bytes | str) -> dict[str, Any]:
         raise WireError("too_large", f"{len(payload)} bytes")
     try:
         obj = json.loads(payload)
-    except (ValueError, UnicodeDecodeError) as e:
-        raise WireError("parse", str(e)[:80]) from None
+    except (ValueError, UnicodeDecodeError, RecursionError, OverflowError) as e:
+        # RecursionError: nesting deeper than the interpreter's stack; OverflowError: a number
+        # the float type cannot hold, where JSON allows any
+        raise WireError("parse", f"{type(e).__name__}: {str(e)[:80]}") from None
     if not isinstance(obj, dict):
         raise WireError("not_object", type(obj).__name__)
     return obj
@@ -58,9 +61,13 @@ def _num(obj: dict[str, Any], key: str) -> float:
     v = obj[key]
     if isinstance(v, bool) or not isinstance(v, int | float):
         raise WireError("type", f"{key} must be a number")
-    if not math.isfinite(v):
+    try:
+        f = float(v)
+    except OverflowError:  # an integer past the float range (JSON has no bound on digits)
+        raise WireError("non_finite", key) from None
+    if not math.isfinite(f):
         raise WireError("non_finite", key)
-    return float(v)
+    return f
 
 
 def _vec(obj: dict[str, Any], key: str, n: int) -> np.ndarray:
@@ -73,9 +80,13 @@ def _vec(obj: dict[str, Any], key: str, n: int) -> np.ndarray:
     for x in v:
         if isinstance(x, bool) or not isinstance(x, int | float):
             raise WireError("type", f"{key} must hold numbers")
-        if not math.isfinite(x):
+        try:
+            f = float(x)
+        except OverflowError:
+            raise WireError("non_finite", key) from None
+        if not math.isfinite(f):
             raise WireError("non_finite", key)
-        out.append(float(x))
+        out.append(f)
     return np.array(out)
 
 
@@ -165,6 +176,36 @@ def decode_detection(payload: bytes | str, anchor_lla: Sequence[float] | None = 
         cov = _mat2(obj, "measurement_covariance")
         check_covariance(cov, "measurement_covariance")
     return Detection(oid, stamp, pos, radius, cov)
+
+
+@dataclass(frozen=True)
+class Plausibility:
+    """What a detection may claim and still steer the vehicle (the feed's checks, after the
+    decode's): a larger radius, a wider covariance, a stamp from the future, a position far
+    outside the world: rejected as `implausible` (or `stamp`) and counted."""
+
+    max_radius_m: float = spec(50.0, gt=0.0, doc="larger obstacles are not an obstacle detector's")
+    max_covariance_m2: float = spec(100.0, gt=0.0, doc="largest eigenvalue of a detection's covariance")
+    max_future_s: float = spec(0.5, ge=0.0, doc="a stamp this far ahead of our clock is refused (clock skew)")
+    box_margin_m: float = spec(50.0, ge=0.0, doc="positions this far outside the environment box are refused")
+
+
+def check_plausible(d: Detection, limits: Plausibility, now_wall: float,
+                    box: tuple[Sequence[float], Sequence[float]] | None = None) -> None:
+    """WireError('implausible' | 'stamp') for a well-formed detection that cannot be true."""
+    if d.radius_m > limits.max_radius_m:
+        raise WireError("implausible", f"radius {d.radius_m:g} m > {limits.max_radius_m:g}")
+    if d.measurement_cov_m2 is not None:
+        big = float(np.max(np.linalg.eigvalsh(np.asarray(d.measurement_cov_m2))))
+        if big > limits.max_covariance_m2:
+            raise WireError("implausible", f"covariance {big:.3g} m^2 > {limits.max_covariance_m2:g}")
+    if d.stamp > now_wall + limits.max_future_s:
+        raise WireError("stamp", f"{d.stamp - now_wall:.3g} s in the future")
+    if box is not None:
+        lo, hi, m = box[0], box[1], limits.box_margin_m
+        x, y = float(d.position_enu_m[0]), float(d.position_enu_m[1])
+        if not (lo[0] - m <= x <= hi[0] + m and lo[1] - m <= y <= hi[1] + m):
+            raise WireError("implausible", f"position ({x:.1f}, {y:.1f}) more than {m:g} m outside the world")
 
 
 @dataclass(frozen=True)

@@ -71,7 +71,13 @@ class ObstacleFeed:
 
     def __init__(self, session: zenoh.Session, tracker: ObstacleTracker, prefix: str = "smpc",
                  clock: Callable[[], float] | None = None,
-                 anchor_lla: tuple[float, float, float] | None = None, gate: Any = None) -> None:
+                 anchor_lla: tuple[float, float, float] | None = None, gate: Any = None,
+                 limits: wire.Plausibility | None = None,
+                 box: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
+                 wall_clock: Callable[[], float] | None = None) -> None:
+        self.limits = limits or wire.Plausibility()
+        self.box = box                     # the environment box (its margin in limits)
+        self._wall = wall_clock or time.time
         self.gate = gate  # the control tick's priority (gate.TickGate): wait while a tick runs
         self.anchor_lla = anchor_lla  # places "wgs84" detections in the world
         self.session = session
@@ -126,8 +132,12 @@ class ObstacleFeed:
             self.stats.last_receive_mono = self._clock()
         try:
             d: Detection = wire.decode_detection(payload, self.anchor_lla)
+            wire.check_plausible(d, self.limits, self._wall(), self.box)
         except wire.WireError as e:
             self._reject(e.cause, str(e))
+            return False
+        except Exception as e:  # whatever else a payload provokes: counted, never raised into zenoh
+            self._reject("parse", f"{type(e).__name__}: {e}")
             return False
         parts = key.split("/")
         if len(parts) >= 3 and parts[-1] == "detection" and parts[-2] != d.obstacle_id:
@@ -171,7 +181,7 @@ class ObstacleFeed:
 
     def stats_dict(self) -> dict[str, Any]:
         with self.lock:
-            return self.stats.as_dict()
+            return {**self.stats.as_dict(), "tracks": len(self.tracker.tracks), "evicted": self.tracker.evicted}
 
     def _reject(self, cause: str, detail: str) -> None:
         with self.lock:
