@@ -65,6 +65,7 @@ class Daemon:
         self.local_origin_enu_m: np.ndarray | None = None
         self.stop_event = threading.Event()
         self.goal_event = threading.Event()
+        self.stuck_event = threading.Event()
         self._phase = Phase.CONNECTING
         self._phase_lock = threading.Lock()
         self.policy: TickPolicy | None = None
@@ -113,6 +114,9 @@ class Daemon:
             self.set_phase(out.phase, out.reason)
         if out.goal_reached:
             self.goal_event.set()
+        if out.no_progress:
+            self.stuck_event.set()
+            self.goal_event.set()  # wakes the procedure, which looks at both
 
     # --- setup -----------------------------------------------------------------------------
     def setup(self) -> None:
@@ -338,6 +342,12 @@ class Daemon:
                 return
             if self.phase is Phase.PASSIVE:
                 raise FlightAbort(3, self.exit_reason or "the vehicle left OFFBOARD")
+        if self.stuck_event.is_set():
+            self.set_phase(Phase.EXITING, "no progress along the mission: asking for Hold")
+            ok = self._switch_mode("AUTO.LOITER")
+            self.set_phase(Phase.PASSIVE, "Hold confirmed" if ok else "Hold NOT confirmed")
+            raise FlightAbort(4, f"no progress along the mission for {fcfg.no_progress_timeout_s:g} s: "
+                                 f"holding{'' if ok else ' (Hold not confirmed)'}")
         self.goal_wall = self.clock.wall()
         self.emit(ev.GOAL(self.goal_wall, flight_time_s=self.goal_wall - (self.t_fly_wall or self.goal_wall)))
         self.set_phase(Phase.HOLDING, "goal reached")

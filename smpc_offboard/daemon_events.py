@@ -34,6 +34,11 @@ STATUS = kind("status", "status {phase} pos=({x:.1f}, {y:.1f}, {z:.1f}) speed={s
               "debug")
 OVERRUN = kind("overrun", "tick overrun #{count}: {tick_ms:.1f} ms (period {period_ms:.1f} ms, step {step_ms:.2f} ms) "
                "in phase {phase}", "warning")
+SOLVER_FAILING = kind("solver_failing", "the QP failed {failures} ticks in a row ({status}): {fallback} setpoint sent",
+                      "warning")
+SOLVER_BACK = kind("solver_back", "the QP solves again after {failures} failed ticks")
+NO_PROGRESS = kind("no_progress", "no progress along the mission for {seconds:.0f} s (at {progress_s:.1f} of "
+                   "{duration_s:.1f} s): holding", "error")
 TICK_FAILED = kind("tick_failed", "tick failed: {error}", "error")
 SIGNAL = kind("signal", "signal {name}: stopping")
 ENDED = kind("ended", "flight ended (exit {code}): {reason}")

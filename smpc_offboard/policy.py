@@ -75,6 +75,7 @@ class TickOutput:
     reason: str = ""
     goal_reached: bool = False
     stale_started: bool = False         # telemetry went stale on this tick
+    no_progress: bool = False           # flying with no progress for flight.no_progress_timeout_s
 
 
 @dataclass
@@ -84,6 +85,10 @@ class _Memory:
     feed_silent: bool = False
     last_status_mono: float = -math.inf
     yaw_enu_rad: float = 0.0
+    failing: int = 0                      # consecutive ticks the QP failed
+    best_progress_s: float = -math.inf    # the mission's progress, and when it last grew
+    best_progress_mono: float | None = None
+    stuck_told: bool = False
 
 
 @dataclass
@@ -157,6 +162,14 @@ class TickPolicy:
                                         solver_status=d.status))
             goal = (phase is Phase.FLYING and d.progress_s >= fl.mission.duration_s - 1e-6
                     and fl.mission.at_goal(st.pos_enu_m))
+            events += self.solver_events(t, d.ok, d.status, d.fallback)
+            stuck = phase is Phase.FLYING and not goal and self._stuck(inp.t_mono, d.progress_s)
+            if stuck and not mem.stuck_told:
+                mem.stuck_told = True
+                events.append(ev.NO_PROGRESS(t, seconds=fcfg.no_progress_timeout_s, progress_s=d.progress_s,
+                                             duration_s=fl.mission.duration_s))
+                return TickOutput(self._ramped(result.setpoint, inp.t_mono), result, tuple(events),
+                                  reason="no progress along the mission", no_progress=True)
         if phase in (Phase.FLYING, Phase.HOLDING):
             if inp.vehicle_mode != "OFFBOARD" and not inp.stopping:
                 why = f"the vehicle left OFFBOARD (now {inp.vehicle_mode}): stopped commanding"
@@ -190,6 +203,26 @@ class TickPolicy:
             in_air = inp.landed_state == px4.LANDED_STATE_IN_AIR
             sp = self.level(self.hover_thrust_normalized if in_air else fcfg.idle_thrust)
         return TickOutput(sp, result, tuple(events), goal_reached=goal)
+
+    def solver_events(self, t: float, ok: bool, status: str, fallback: str) -> list[Event]:
+        """Repeated QP failures are said (the first, then every 50th), and their end."""
+        mem = self.mem
+        if ok:
+            out = [ev.SOLVER_BACK(t, failures=mem.failing)] if mem.failing >= 1 else []
+            mem.failing = 0
+            return out
+        mem.failing += 1
+        if mem.failing == 1 or mem.failing % 50 == 0:
+            return [ev.SOLVER_FAILING(t, failures=mem.failing, status=status, fallback=fallback)]
+        return []
+
+    def _stuck(self, t_mono: float, progress_s: float) -> bool:
+        """No progress along the mission (0.5 s of its time) for no_progress_timeout_s."""
+        mem = self.mem
+        if mem.best_progress_mono is None or progress_s > mem.best_progress_s + 0.5:
+            mem.best_progress_s, mem.best_progress_mono = progress_s, t_mono
+            return False
+        return t_mono - mem.best_progress_mono > self.flight_cfg.no_progress_timeout_s
 
     def _ramped(self, sp: Setpoint, t_mono: float) -> Setpoint:
         """After arming, the thrust ramps from idle to the SMPC's over ramp_s."""

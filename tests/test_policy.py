@@ -232,3 +232,24 @@ def test_the_loop_in_shadow_sends_nothing() -> None:
         loop.tick_once()
         clock.t += 0.02
     assert veh.sent == [] and len(loop.stats.step_ms) == 5
+
+
+def test_no_progress_for_the_timeout_is_said_once_and_asks_for_an_end() -> None:
+    """An obstacle parked on the goal: the vehicle holds short of it for ever. After
+    no_progress_timeout_s without progress the policy says so once, and the procedure ends
+    the flight in a Hold (exit 4)."""
+    p = _policy(no_progress_timeout_s=2.0)
+    blocker = ObstaclePrediction("g", 2.0, np.tile([1.0, 0.0], (30, 1)), np.tile(0.05 * np.eye(2), (30, 1, 1)))
+    outs = []
+    for i in range(250):  # 5 s, the vehicle held at the start
+        inp = _inp(0.02 * i, Phase.FLYING)
+        outs.append(p.tick(TickInput(**{**inp.__dict__, "predictions": (blocker,)})))
+    flagged = [i for i, o in enumerate(outs) if o.no_progress]
+    assert len(flagged) == 1 and 2.0 <= 0.02 * flagged[0] <= 3.6
+    assert [k for o in outs for k in _kinds(o)].count("no_progress") == 1
+
+
+def test_repeated_solver_failures_are_said_the_first_time_and_every_fiftieth() -> None:
+    p = _policy()
+    evs = [e.kind for ok in [False] * 120 + [True] for e in p.solver_events(0.0, ok, "primal infeasible", "brake")]
+    assert evs == ["solver_failing", "solver_failing", "solver_failing", "solver_back"]
