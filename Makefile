@@ -56,4 +56,5 @@ results: $(STAMP)
 	@if [ -f docs/results/tolerance-sweep-fixed.jsonl ]; then \
 		$(BIN)/python -m tools.experiments tolerance-sweep --fixed --out docs/results --markdown \
 			--plot docs/results/tolerance-sweep-fixed.png > docs/results/tolerance-sweep-fixed.md; fi
+	$(BIN)/python -m tools.results_doc docs/results.md
 
