@@ -20,6 +20,8 @@ from pathlib import Path
 from typing import TextIO
 
 from smpc_offboard.events import Event, ready_line
+from smpc_offboard.link.config import SigningKeyError, load_signing_key
+from smpc_offboard.link.pymav import signing_counts
 from smpc_offboard.scenario import load_scenario
 from smpc_offboard.tomlconf import ConfigError
 
@@ -61,6 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--telemetry-gap", action="append", default=[], metavar="START:SECONDS",
                     help="fault injection: send nothing from START s (autopilot time) for SECONDS")
     ap.add_argument("--duration", type=float, default=0.0, help="exit after this many seconds (0: run)")
+    ap.add_argument("--signing-key", metavar="FILE",
+                    help="MAVLink 2 signing: the 32-byte secret as 64 hex characters; unsigned commands and "
+                         "setpoints are then ignored and counted")
     return ap
 
 
@@ -117,11 +122,19 @@ def main(argv: list[str] | None = None) -> int:
             print(f"mock-vehicle: unknown parameter {name!r}", file=sys.stderr)
             return 2
         ap.params[name] = float(value)
+    key = None
+    if args.signing_key:
+        try:
+            key = load_signing_key(args.signing_key)
+        except SigningKeyError as e:
+            print(f"mock-vehicle: --signing-key {e}", file=sys.stderr)
+            return 2
     links = [
         UdpLink("offboard", args.offboard_local_port if args.offboard_local_port is not None else 14580 + i,
-                (args.remote_host, args.offboard_remote_port or 14540 + i), sysid, bind_host=args.bind),
+                (args.remote_host, args.offboard_remote_port or 14540 + i), sysid, bind_host=args.bind,
+                signing_key=key),
         UdpLink("gcs", args.gcs_local_port if args.gcs_local_port is not None else 18570 + i,
-                (args.remote_host, args.gcs_remote_port or 14550 + i), sysid, bind_host=args.bind),
+                (args.remote_host, args.gcs_remote_port or 14550 + i), sysid, bind_host=args.bind, signing_key=key),
     ]
     ap.listeners.append(emit)
     ep = Endpoint(ap, links)
@@ -153,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     print(ready_line("mock-vehicle", sysid=sysid, offboard_local=off.local_port,
                      offboard_remote=f"{off.default_remote[0]}:{off.default_remote[1]}", gcs_local=gcs.local_port,
                      gcs_remote=f"{gcs.default_remote[0]}:{gcs.default_remote[1]}", rate_hz=f"{args.rate:g}",
-                     scenario=sc.name), flush=True)
+                     scenario=sc.name, signing="on" if key is not None else "off"), flush=True)
     dt = ap.dt
     t0 = time.monotonic()
     wall0 = time.time()
@@ -189,7 +202,8 @@ def main(argv: list[str] | None = None) -> int:
     emit(mev.EXIT(ap.t, sim_t=ap.t, setpoints=ep.setpoints_received, lag_events=lag_events,
                   links={k: {kk: v for kk, v in s.items() if kk != "by_type"} for k, s in st.items()},
                   ignored=dict(ep.ignored), by_type={k: dict(s["by_type"]) for k, s in st.items()},
-                  failsafes=ap.counters.failsafes))
+                  failsafes=ap.counters.failsafes, armed=ap.armed, mode=ap.mode.px4_name,
+                  signing={ln.name: signing_counts(ln.mav) for ln in links} if key is not None else None))
     return 0
 
 

@@ -22,7 +22,7 @@ import numpy as np  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from smpc_offboard.events import Event  # noqa: E402
-from smpc_offboard.link.pymav import is_signed, new_mavlink, parse_datagram  # noqa: E402
+from smpc_offboard.link.pymav import is_signed, new_mavlink, parse_datagram, sign  # noqa: E402
 
 from . import events as mev  # noqa: E402
 from .autopilot import (  # noqa: E402
@@ -96,14 +96,13 @@ class UdpLink:
         self.stats = LinkStats()
         self.rates_hz: dict[int, float] = {}
         self.next_send: dict[int, float] = {}
-        if signing_key is not None:
-            self.mav.signing.secret_key = signing_key
-            self.mav.signing.sign_outgoing = True
-            self.mav.signing.link_id = 0
+        if signing_key is not None:  # unsigned or wrongly signed frames then fail to decode: counted
+            sign(self.mav, signing_key)
 
     def open(self) -> None:
+        # no SO_REUSEADDR: another process could bind the same port and take the datagrams
+        # meant for the vehicle (and send as it); UDP needs no reuse to restart
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         s.bind((self.bind_host, self.local_port))
         s.setblocking(False)
         self.local_port = s.getsockname()[1]

@@ -43,6 +43,8 @@ def _run_parser(sub: Any) -> None:
     p.add_argument("--shadow", action="store_true", help="compute, log and publish; send nothing")
     p.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", metavar="HOST:PORT",
                    help="serve the flight live to Foxglove (WebSocket; default 127.0.0.1:8765)")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing: the 32-byte secret as 64 hex characters (link.signing_key_file)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any config key")
 
 
@@ -109,6 +111,8 @@ def run_overrides(a: argparse.Namespace) -> list[tuple[str, Any]]:
         overrides.append(("viz.foxglove", a.foxglove))
     if a.rate is not None:
         overrides.append(("loop.rate_hz", a.rate))
+    if a.signing_key:
+        overrides.append(("link.signing_key_file", a.signing_key))
     if a.local_origin:
         try:
             xyz = [float(v) for v in a.local_origin.split(",")]

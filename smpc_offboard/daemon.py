@@ -32,6 +32,7 @@ from .controller import SmpcController
 from .events import Event, ready_line
 from .flightlog import FlightLog
 from .gate import NoGate, TickGate
+from .link.config import SigningKeyError
 from .link.mavlink import VehicleLink
 from .loop import Clock, ControlLoop, SystemClock
 from .missions import Mission
@@ -133,7 +134,10 @@ class Daemon:
             self.live = LiveView(host or "127.0.0.1", int(port), cfg.viz.rate_hz)
             self.live.start()
             self.emit(ev.FOXGLOVE(now(), host=host, port=self.live.port))
-        self.link.open()
+        try:
+            self.link.open()
+        except SigningKeyError as e:
+            raise FlightAbort(2, f"link.signing_key_file: {e}") from None
         if not self.link.wait_for_vehicle(cfg.link.heartbeat_timeout_s):
             raise FlightAbort(1, f"no autopilot HEARTBEAT within {cfg.link.heartbeat_timeout_s:g} s on "
                                  f"{cfg.link.connection}")
@@ -170,7 +174,7 @@ class Daemon:
         zen = (cfg.zenoh.config_file or cfg.zenoh.listen) if cfg.zenoh.enabled else "off"
         mode = "shadow" if self.shadow else "no-arm" if self.no_arm else "auto"
         self._out(ready_line("smpc-offboard", sysid=self.link.target_system, connection=cfg.link.connection,
-                             zenoh=zen, log=log_path, mode=mode))
+                             zenoh=zen, log=log_path, mode=mode, signing="on" if self.link.signed else "off"))
         self.emit(ev.READY(now(), sysid=self.link.target_system, connection=cfg.link.connection, zenoh=zen,
                            log=str(log_path), mode=mode))
         p = self.ctl_cfg.params
@@ -442,7 +446,8 @@ class Daemon:
             "tick_ms_p50": stats.get("tick_ms_p50"), "tick_ms_p99": stats.get("tick_ms_p99"),
             "goal_reached": self.goal_wall is not None,
             "flight_time_s": round(self.goal_wall - self.t_fly_wall, 2) if self.goal_wall and self.t_fly_wall else None,
-            "feed": self.feed.stats_dict() if self.feed else None, "phase": self.phase.value,
+            "feed": self.feed.stats_dict() if self.feed else None, "link": self.link.stats_dict(),
+            "phase": self.phase.value,
             "exit_code": code, "reason": self.exit_reason, "log": str(self.log_path or ""),
             "log_dropped": self.flightlog.dropped if self.flightlog else 0, "gate_waits": self.gate.waits,
         }

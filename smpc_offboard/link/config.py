@@ -3,8 +3,26 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 from ..tomlconf import spec
+
+
+class SigningKeyError(ValueError):
+    pass
+
+
+def load_signing_key(path: str | Path) -> bytes:
+    """The MAVLink 2 signing secret: a file of one line, its 32 bytes as 64 hex characters."""
+    p = Path(path)
+    try:
+        text = p.read_text().strip()
+    except OSError as e:
+        raise SigningKeyError(f"{p}: cannot read ({e.strerror})") from None
+    if len(text) != 64 or any(c not in "0123456789abcdefABCDEF" for c in text):
+        raise SigningKeyError(f"{p}: want the 32-byte secret as 64 hex characters on one line, "
+                              f"got {len(text)} characters")
+    return bytes.fromhex(text)
 
 
 @dataclass(frozen=True)
@@ -18,3 +36,4 @@ class LinkConfig:
     telemetry_rate_hz: float = spec(50.0, ge=1.0, le=500.0, doc="requested LOCAL_POSITION_NED / ATTITUDE_QUATERNION")
     command_timeout_s: float = spec(1.0, gt=0.0)
     command_retries: int = spec(3, ge=0, le=10)
+    signing_key_file: str = spec("", doc="MAVLink 2 signing: the secret's file (64 hex characters); empty: unsigned")

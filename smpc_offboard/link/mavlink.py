@@ -25,8 +25,8 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from .. import frames, px4  # noqa: E402
 from ..types import VehicleState  # noqa: E402
-from .config import LinkConfig  # noqa: E402
-from .pymav import new_mavlink, parse_datagram  # noqa: E402
+from .config import LinkConfig, load_signing_key  # noqa: E402
+from .pymav import new_mavlink, parse_datagram, sign, signing_counts  # noqa: E402
 
 log = logging.getLogger("smpc_offboard.link")
 AUTOPILOT_TYPES_IGNORED = {mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_TYPE_GENERIC}
@@ -38,6 +38,7 @@ class Transport(Protocol):
     def send(self, buf: bytes) -> None: ...
     def recv(self, timeout_s: float) -> list[Any]: ...
     def lock_peer(self) -> None: ...
+    def sign(self, key: bytes) -> None: ...
 
 
 class UdpInTransport:
@@ -67,6 +68,9 @@ class UdpInTransport:
     def lock_peer(self) -> None:
         self.peer = self.last_addr
         self.locked = True
+
+    def sign(self, key: bytes) -> None:
+        sign(self.parser, key)
 
     def send(self, buf: bytes) -> None:
         if self.sock is None or self.peer is None:
@@ -105,6 +109,8 @@ class MavutilTransport:
         from pymavlink import mavutil
 
         self.conn = mavutil.mavlink_connection(self.connection, baud=self.baud, dialect="common", autoreconnect=True)
+        if getattr(self, "_key", None) is not None:
+            self.conn.setup_signing(self._key, sign_outgoing=True)
 
     def close(self) -> None:
         if self.conn is not None:
@@ -112,6 +118,9 @@ class MavutilTransport:
 
     def lock_peer(self) -> None:
         pass
+
+    def sign(self, key: bytes) -> None:
+        self._key = key  # set on the connection when it opens (pymavlink's setup_signing)
 
     def send(self, buf: bytes) -> None:
         self.conn.write(buf)
@@ -171,10 +180,19 @@ class VehicleLink:
         self._threads: list[threading.Thread] = []
         self.ignored_other_system = 0
         self.statustexts: deque[str] = deque(maxlen=50)  # the vehicle's latest STATUSTEXTs
+        self.signed = False
         self.sent_setpoints = 0
 
     # --- lifecycle ----------------------------------------------------------------------
     def open(self) -> None:
+        """Open the transport and start the threads; with a signing key (link.signing_key_file),
+        sign what is sent and accept only correctly signed frames (SigningKeyError if the file
+        is not a key)."""
+        if self.cfg.signing_key_file:
+            key = load_signing_key(self.cfg.signing_key_file)
+            sign(self.mav, key)
+            self.transport.sign(key)
+            self.signed = True
         self.transport.open()
         for name, fn in (("mav-rx", self._rx_loop), ("mav-hb", self._hb_loop)):
             th = threading.Thread(target=fn, name=name, daemon=True)
@@ -186,6 +204,17 @@ class VehicleLink:
         for th in self._threads:
             th.join(2.0)
         self.transport.close()
+
+    def stats_dict(self) -> dict[str, Any]:
+        """What the link received and refused (for the summary)."""
+        tr = getattr(self.transport, "stats", None)
+        out: dict[str, Any] = {"ignored_other_system": self.ignored_other_system,
+                               "transport": dict(tr) if tr is not None else {}}
+        if self.signed:
+            parser = getattr(self.transport, "parser", None)
+            if parser is not None:
+                out["signing"] = signing_counts(parser)
+        return out
 
     def wait_for_vehicle(self, timeout_s: float) -> bool:
         return self.autopilot_seen.wait(timeout_s)

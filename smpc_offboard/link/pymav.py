@@ -45,6 +45,26 @@ def parse_datagram(mav: Any, data: bytes) -> tuple[list[Any], int]:
     return good, len(msgs) - len(good)
 
 
+def sign(mav: Any, key: bytes, link_id: int = 0) -> None:
+    """MAVLink 2 signing on one MAVLink object: outgoing frames signed, incoming ones checked;
+    an unsigned or wrongly signed frame fails to decode (counted by the caller as bad data,
+    and in mav.signing's badsig_count / reject_count)."""
+    mav.signing.secret_key = key
+    mav.signing.sign_outgoing = True
+    mav.signing.link_id = link_id
+    mav.signing.allow_unsigned_callback = None
+    # the signature's timestamp: 10 us since 2015-01-01 (MAVLink's epoch), from the wall clock
+    import time
+
+    mav.signing.timestamp = int((time.time() - 1420070400) * 1e5)
+
+
+def signing_counts(mav: Any) -> dict[str, int]:
+    s = mav.signing
+    return {"good": int(s.goodsig_count), "bad_signature": int(s.badsig_count), "unsigned": int(s.unsigned_count),
+            "rejected": int(s.reject_count)}
+
+
 def is_signed(m: Any) -> bool:
     """Whether a received message carried a (verified) MAVLink 2 signature."""
     return bool(getattr(m, "_signed", False))
