@@ -20,6 +20,8 @@ from pathlib import Path
 from typing import Any
 
 from mcap.reader import make_reader
+from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
 TICK_SCHEMA = "smpc.log.tick/1"
@@ -62,7 +64,9 @@ class FlightLog:
 
     def _run(self) -> None:
         with self.path.open("wb") as fh:
-            w = Writer(fh)
+            # small chunks, flushed as they close: a daemon killed mid-flight leaves a log that
+            # reads up to its last second or so (read_log)
+            w = Writer(fh, chunk_size=64 * 1024)
             w.start(profile="", library="smpc-offboard")
             chans = {}
             for topic, schema in _TOPICS.items():
@@ -82,6 +86,8 @@ class FlightLog:
                     break
                 if self.gate is not None:
                     self.gate.wait_idle()
+                if self.q.empty():
+                    fh.flush()  # nothing waiting: what is written reaches the disk
                 topic, t, rec = item
                 ns = int(t * 1e9)
                 w.add_message(chans[topic], ns, json.dumps(rec, separators=(",", ":"), default=_num).encode(), ns)
@@ -99,11 +105,36 @@ def _num(x: Any) -> Any:
     return float(x)
 
 
+def _read_torn(fh: Any, topic: str) -> list[tuple[Any, Any, Any]]:
+    """(schema, channel, message) of a topic, record by record, up to where the file ends."""
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    out = []
+    try:
+        for rec in StreamReader(fh, skip_magic=False).records:
+            if isinstance(rec, Schema):
+                schemas[rec.id] = rec
+            elif isinstance(rec, Channel):
+                channels[rec.id] = rec
+            elif isinstance(rec, Message):
+                ch = channels.get(rec.channel_id)
+                if ch is not None and ch.topic == topic:
+                    out.append((schemas.get(ch.schema_id), ch, rec))
+    except Exception:  # the torn end of a killed writer
+        pass
+    return out
+
+
 def read_log(path: str | Path, topic: str = "/smpc/tick") -> Iterator[dict[str, Any]]:
-    """The records of one topic, checking their schema name and version."""
+    """The records of one topic, checking their schema name and version. A log cut short (the
+    daemon killed: no summary, a torn last chunk) is read front to back up to the tear."""
     with open(path, "rb") as fh:
-        reader = make_reader(fh)
-        for schema, _channel, message in reader.iter_messages(topics=[topic]):
-            if schema is None or schema.name not in _SCHEMAS:
-                raise ValueError(f"{path}: unknown log schema {schema.name if schema else None!r}")
-            yield json.loads(message.data)
+        try:
+            messages = list(make_reader(fh).iter_messages(topics=[topic]))
+        except Exception:  # no footer or summary: the file was not finished
+            fh.seek(0)
+            messages = _read_torn(fh, topic)
+    for schema, _channel, message in messages:
+        if schema is None or schema.name not in _SCHEMAS:
+            raise ValueError(f"{path}: unknown log schema {schema.name if schema else None!r}")
+        yield json.loads(message.data)

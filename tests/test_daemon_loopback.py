@@ -78,6 +78,10 @@ def test_daemon_killed_mid_flight_mock_holds(tmp_path: Path) -> None:
 
         tr = _wait_truth(f, settled, 10.0)  # holding, not falling
     assert float(np.min(tr["z_enu_m"][tr["t_unix_s"] > t_switch])) > 0.5
+    # the log of a killed daemon still reads (up to its last chunk) and plots
+    recs = list(read_log(f.log))
+    assert len(recs) > 100 and any("diag" in r for r in recs)
+    assert len(plot_log(f.log, tmp_path / "plots")) == 4
 
 
 def test_sensor_outage_vehicle_slows_and_stops(tmp_path: Path) -> None:
