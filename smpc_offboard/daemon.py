@@ -124,6 +124,12 @@ class Daemon:
         cfg, now = self.cfg, self.clock.wall
         sys.setswitchinterval(cfg.loop.gil_switch_interval_ms / 1e3)
         log_path = Path(cfg.log.path) if cfg.log.path else Path("runs") / _stamp_name(now())
+        try:  # said now, not after the handshake: the log must be writable
+            log_path.parent.mkdir(parents=True, exist_ok=True)
+            with log_path.open("ab"):
+                pass
+        except OSError as e:
+            raise FlightAbort(2, f"log.path: cannot write {log_path}: {e.strerror or e}") from None
         self.flightlog = FlightLog(log_path, cfg.log.scene_hz, self.gate)
         self.flightlog.start()
         self.log_path = log_path
@@ -134,10 +140,14 @@ class Daemon:
             self.live = LiveView(host or "127.0.0.1", int(port), cfg.viz.rate_hz)
             self.live.start()
             self.emit(ev.FOXGLOVE(now(), host=host, port=self.live.port))
+        if cfg.zenoh.enabled:  # before the handshake: a bad zenoh config is said at once
+            self._open_zenoh()
         try:
             self.link.open()
         except SigningKeyError as e:
             raise FlightAbort(2, f"link.signing_key_file: {e}") from None
+        except OSError as e:  # an address we cannot bind, a port in use, a serial device missing
+            raise FlightAbort(2, f"link.connection {cfg.link.connection}: {e.strerror or e}") from None
         if not self.link.wait_for_vehicle(cfg.link.heartbeat_timeout_s):
             raise FlightAbort(1, f"no autopilot HEARTBEAT within {cfg.link.heartbeat_timeout_s:g} s on "
                                  f"{cfg.link.connection}")
@@ -155,16 +165,8 @@ class Daemon:
         else:
             self.emit(ev.HOVER_THRUST_DEFAULT(now(), value=self.ctl_cfg.hover_thrust_normalized))
         if cfg.zenoh.enabled:
-            import zenoh
+            from .zenoh_io import Outputs
 
-            from .zenoh_io import ObstacleFeed, Outputs, make_config
-
-            zc = make_config("peer", listen=[cfg.zenoh.listen], file=cfg.zenoh.config_file or None)
-            self.session = zenoh.open(zc)
-            self.feed = ObstacleFeed(self.session, self.tracker, cfg.zenoh.prefix, anchor_lla=world_anchor(cfg),
-                                     gate=self.gate, limits=cfg.plausibility,
-                                     box=(self.ctl_cfg.bounds_min_enu_m, self.ctl_cfg.bounds_max_enu_m))
-            self.feed.start()
             vid = cfg.zenoh.vehicle_id or str(self.link.target_system)
             self.outputs = Outputs(self.session, cfg.zenoh.prefix, vid)
             self._start_thread("zenoh-pub", self._publisher)
@@ -186,6 +188,22 @@ class Daemon:
             record=lambda rec: flightlog.write("/smpc/tick", rec["t"], rec),
             view=self.live, publish=self._publish if self.outputs is not None else None, gate=self.gate)
         self._start_thread("control-loop", self.loop.run)
+
+    def _open_zenoh(self) -> None:
+        cfg = self.cfg
+        import zenoh
+
+        from .zenoh_io import ObstacleFeed, make_config
+
+        try:
+            zc = make_config("peer", listen=[cfg.zenoh.listen], file=cfg.zenoh.config_file or None)
+            self.session = zenoh.open(zc)
+        except Exception as e:  # zenoh raises its own ZError for a bad endpoint or config file
+            raise FlightAbort(2, f"zenoh ({cfg.zenoh.config_file or cfg.zenoh.listen}): {e}") from None
+        self.feed = ObstacleFeed(self.session, self.tracker, cfg.zenoh.prefix, anchor_lla=world_anchor(cfg),
+                                 gate=self.gate, limits=cfg.plausibility,
+                                 box=(self.ctl_cfg.bounds_min_enu_m, self.ctl_cfg.bounds_max_enu_m))
+        self.feed.start()
 
     def _start_thread(self, name: str, fn: Callable[[], None]) -> None:
         th = threading.Thread(target=fn, name=name, daemon=True)
@@ -432,7 +450,7 @@ class Daemon:
         if self.live is not None:
             self.live.stop()
         now = self.clock.wall()
-        self.emit(ev.ENDED(now, code=code, reason=self.exit_reason or "stopped"))
+        self.emit(ev.ENDED(now, severity="error" if code else "info", code=code, reason=self.exit_reason or "stopped"))
         self.emit(ev.SUMMARY(now, **self.summary(code)))
         if self.flightlog:
             self.flightlog.close()

@@ -50,11 +50,12 @@ class EventKind:
         names = {f.split(".")[0].split("[")[0] for _, f, _, _ in Formatter().parse(self.template) if f}
         object.__setattr__(self, "fields", frozenset(names))
 
-    def __call__(self, t: float, **fields: Any) -> Event:
+    def __call__(self, t: float, severity: Severity | None = None, **fields: Any) -> Event:
+        """An event of this kind at t (severity: this one's, unless the moment calls for another)."""
         missing = self.fields - set(fields)
         if missing:
             raise TypeError(f"event {self.name!r} needs {sorted(missing)}")
-        return Event(self.name, float(t), {k: _plain(v) for k, v in fields.items()}, self.severity)
+        return Event(self.name, float(t), {k: _plain(v) for k, v in fields.items()}, severity or self.severity)
 
 
 KINDS: dict[str, EventKind] = {}

@@ -220,6 +220,10 @@ def read_toml(path: str | Path) -> dict[str, Any]:
             return tomllib.load(fh)
     except FileNotFoundError:
         raise ConfigError([("<file>", f"no such file: {p}")], str(p)) from None
+    except IsADirectoryError:
+        raise ConfigError([("<file>", f"{p} is a directory, not a TOML file")], str(p)) from None
+    except (PermissionError, UnicodeDecodeError) as e:
+        raise ConfigError([("<file>", f"cannot read {p}: {e}")], str(p)) from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError([("<file>", f"TOML syntax error: {e}")], str(p)) from None
 

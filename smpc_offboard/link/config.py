@@ -37,3 +37,12 @@ class LinkConfig:
     command_timeout_s: float = spec(1.0, gt=0.0)
     command_retries: int = spec(3, ge=0, le=10)
     signing_key_file: str = spec("", doc="MAVLink 2 signing: the secret's file (64 hex characters); empty: unsigned")
+
+    def __post_init__(self) -> None:
+        c = self.connection
+        if c.startswith(("udpin:", "udp:", "udpout:", "tcp:", "tcpin:")):
+            host, sep, port = c.split(":", 1)[1].rpartition(":")
+            if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
+                from ..tomlconf import ConfigError
+
+                raise ConfigError([("connection", f"{c!r}: want KIND:HOST:PORT with a port 0-65535")])
