@@ -53,10 +53,12 @@ class ControllerConfig:
     input_blocks: tuple[int, ...] = spec(
         (1, 1, 2, 3, 5, 8, 10), ge=1,
         doc="move blocking: stages per held input, near to far, fitted to the horizon; [] = an input per stage")
-    delta: float = spec(0.05, gt=0.0, le=0.5, doc="allowed violation probability per row (paper: 0.05-0.35)")
+    delta: float = spec(0.05, gt=0.0, le=0.5,
+                        doc="allowed violation probability per row (paper: 0.05-0.35); with risk = obstacle, its cap")
     risk: Literal["stage", "obstacle"] = spec(
-        "stage", doc="stage: delta for every row (the paper's); obstacle: risk_per_obstacle, the probability of a "
-                     "collision step per obstacle passed, allocated over the stages the plan spends on its boundary")
+        "obstacle", doc="obstacle (default): risk_per_obstacle, the probability of a collision step per obstacle "
+                        "passed, allocated over the stages the plan spends on its boundary (delta caps each row); "
+                        "stage: delta for every row (the paper's)")
     risk_per_obstacle: float = spec(0.01, gt=0.0, le=1.0, doc="risk = obstacle: the budget of each obstacle passed")
     risk_initial_boundary_s: float = spec(
         1.0, gt=0.0, doc="risk = obstacle: the time on an obstacle's boundary assumed before the plan shows it")
