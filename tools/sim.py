@@ -278,7 +278,7 @@ def row_validity(rows: list[tuple[float, str, float, float, float]],
         if i < 0:
             continue
         n_tight += 1
-        n_viol += ax * xy[i, 0] + ay * xy[i, 1] > b - (r + r_safe_m)
+        n_viol += int(ax * xy[i, 0] + ay * xy[i, 1] > b - (r + r_safe_m))
     return n_tight, n_viol
 
 
