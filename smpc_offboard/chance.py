@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.special import erfinv
+from scipy.special import erfinv, ndtr, ndtri
 
 F64 = NDArray[np.float64]
 
@@ -74,11 +74,11 @@ def row_delta_for_collision_risk(p_collision: F64, sigma_m: F64, r_safe_m: float
     obstacle within r_obs, not r_obs + r_safe) with probability p_collision per stage:
         P(collision) = 1 - Phi(Phi^-1(1 - delta) + r_safe / sigma)
     so delta = 1 - Phi(Phi^-1(1 - p) - r_safe / sigma), clipped to (0, 0.5]."""
-    from scipy.stats import norm
-
     p = np.clip(np.asarray(p_collision, dtype=float), 1e-12, 0.5)
     s = np.maximum(np.asarray(sigma_m, dtype=float), 1e-6)
-    return np.clip(norm.sf(norm.isf(p) - r_safe_m / s), 1e-9, 0.5)
+    # scipy.special's ufuncs (scipy.stats.norm costs ~0.5 ms a call in the control step):
+    # Phi^-1(1 - p) = -ndtri(p), 1 - Phi(x) = ndtr(-x)
+    return np.clip(ndtr(-(-ndtri(p) - r_safe_m / s)), 1e-9, 0.5)
 
 
 def steer_dead_ahead(a: F64, lin_points: F64, means: F64, direction_xy: F64, side: float,
