@@ -15,6 +15,7 @@ from .geodesy import check_lla
 from .link.config import LinkConfig
 from .model import QuadParams
 from .scenario import EnvironmentSpec, MissionSpec, Scenario, VehicleSpec, load_scenario
+from .sources import SourcesConfig
 from .tomlconf import ConfigError, describe, load_section, read_toml, spec
 from .tracker import TrackerConfig
 from .wire import Plausibility
@@ -101,6 +102,7 @@ class DaemonConfig:
     flight: FlightConfig = spec(FlightConfig())
     controller: ControllerConfig = spec(ControllerConfig())
     tracker: TrackerConfig = spec(TrackerConfig())
+    sources: SourcesConfig = spec(SourcesConfig(), doc="tracks and detections of one obstacle (sources.py)")
     plausibility: Plausibility = spec(Plausibility(), doc="what a detection may claim (wire.Plausibility)")
     zenoh: ZenohConfig = spec(ZenohConfig())
     log: LogConfig = spec(LogConfig())

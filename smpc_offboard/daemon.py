@@ -201,7 +201,7 @@ class Daemon:
         except Exception as e:  # zenoh raises its own ZError for a bad endpoint or config file
             raise FlightAbort(2, f"zenoh ({cfg.zenoh.config_file or cfg.zenoh.listen}): {e}") from None
         self.feed = ObstacleFeed(self.session, self.tracker, cfg.zenoh.prefix, anchor_lla=world_anchor(cfg),
-                                 gate=self.gate, limits=cfg.plausibility,
+                                 gate=self.gate, limits=cfg.plausibility, sources=cfg.sources,
                                  box=(self.ctl_cfg.bounds_min_enu_m, self.ctl_cfg.bounds_max_enu_m))
         self.feed.start()
 

@@ -67,7 +67,8 @@ class VehiclePort(Protocol):
 class FeedPort(Protocol):
     """What the loop needs of the obstacle feed (ObstacleFeed has it)."""
 
-    def predictions(self, t: float, stage_offsets_s: np.ndarray) -> list[ObstaclePrediction]: ...
+    def predictions(self, t: float, stage_offsets_s: np.ndarray, near_enu_m: np.ndarray | None = None,
+                    max_obstacles: int | None = None) -> list[ObstaclePrediction]: ...
     def accept_age_s(self, now_mono: float) -> float | None: ...
     def snapshot(self, t: float) -> list[tuple[str, float, np.ndarray, np.ndarray]]: ...
     def truth_snapshot(self) -> dict[str, tuple[tuple[float, float], float]]: ...
@@ -131,7 +132,8 @@ class ControlLoop:
         preds: list[ObstaclePrediction] = []
         feed_age = None
         if self.feed is not None and fl is not None and phase.controlling:
-            preds = self.feed.predictions(t_wall, fl.controller.stage_offsets_s)
+            preds = self.feed.predictions(t_wall, fl.controller.stage_offsets_s,
+                                          None if st is None else st.pos_enu_m, fl.controller.cfg.max_obstacles)
             feed_age = self.feed.accept_age_s(t_mono) if preds else None
         inp = TickInput(t_mono, t_wall, phase, st, age, mode, self.vehicle.landed_state(), preds, feed_age,
                         self.stopping(), self._last_step_ms)
@@ -199,7 +201,9 @@ class ControlLoop:
         if preds:
             pos = st.pos_enu_m[:2]
             rec["tracks"] = [{"id": p.obstacle_id, "r": p.radius_m, "mean": p.means_enu_m[0], "cov": p.covs_enu_m2[0],
-                              "clearance": float(np.linalg.norm(pos - p.means_enu_m[0]) - p.radius_m)} for p in preds]
+                              "clearance": float(np.linalg.norm(pos - p.means_enu_m[0]) - p.radius_m),
+                              "source": p.source, **({"modes": dict(p.mode_probabilities)} if p.mode_probabilities
+                                                     else {})} for p in preds]
         return rec
 
     # --- the thread ------------------------------------------------------------------------

@@ -12,6 +12,13 @@ Models:
   horizon — on the paper's gaussian model it converges to the true covariance untold.
 - `constant_velocity`: state [x, vx, y, vy] with white-noise acceleration (PSD
   `accel_noise_m_s2`^2); the covariance grows with prediction time.
+- `auto`: filterpy's IMMEstimator mixing the two (the static one as a 4-state filter whose
+  velocity is held at zero), with `imm_switch_probability` per detection; a parked obstacle
+  and a crossing one are each predicted by the model that explains their detections.
+
+Every track is read out as a `TrackEstimate` (types.py, the track payload's content) and
+predicted over the horizon from it by `predict_estimate`, the one home of the prediction:
+the daemon predicts the tracks it receives from a tracker publisher the same way.
 
 Tracks start at the first valid detection, keep predicting with growing covariance while
 unobserved (after `unobserved_grace_s`), and are removed after `max_age_s` without
@@ -22,25 +29,30 @@ from __future__ import annotations
 
 import logging
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from filterpy.common import Q_continuous_white_noise
-from filterpy.kalman import KalmanFilter
+from filterpy.kalman import IMMEstimator, KalmanFilter
 from numpy.typing import NDArray
 from scipy.linalg import block_diag
 
 from .tomlconf import spec
-from .types import Detection, ObstaclePrediction
+from .types import Detection, ObstaclePrediction, TrackEstimate
 
 F64 = NDArray[np.float64]
 log = logging.getLogger("smpc_offboard.tracker")
 
+# state order of the velocity models: [x, vx, y, vy]
+_POS, _VEL = [0, 2], [1, 3]
+_H4 = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
+
 
 @dataclass(frozen=True)
 class TrackerConfig:
-    model: Literal["static", "constant_velocity"] = spec("static")
+    model: Literal["static", "constant_velocity", "auto"] = spec("static")
     default_measurement_std_m: float = spec(0.2, gt=0.0, doc="when a detection carries no covariance")
     drift_m2_s: float = spec(0.002, ge=0.0, doc="static: random walk of the mean")
     unobserved_growth_m2_s: float = spec(0.5, ge=0.0, doc="extra variance per second while unobserved")
@@ -48,6 +60,8 @@ class TrackerConfig:
     initial_spread_m2: float = spec(1.0, ge=0.0, doc="static: spread assumed before enough data")
     accel_noise_m_s2: float = spec(0.3, ge=0.0, doc="constant_velocity: white-noise acceleration std")
     initial_speed_std_m_s: float = spec(2.0, gt=0.0)
+    imm_switch_probability: float = spec(
+        0.005, gt=0.0, lt=0.5, doc="auto: probability per detection that the obstacle changes model")
     unobserved_grace_s: float = spec(
         1.0, ge=0.0, doc="unobserved this long (a missed detection or two) before the prediction widens")
     max_age_s: float = spec(30.0, gt=0.0, doc="remove a track unobserved this long (with a warning)")
@@ -59,7 +73,7 @@ class TrackerConfig:
 class Track:
     obstacle_id: str
     radius_m: float
-    kf: KalmanFilter
+    kf: KalmanFilter          # the filter (auto: the static member, whose spread is estimated)
     t: float                  # time of the filter state
     last_seen: float
     created: float
@@ -69,6 +83,72 @@ class Track:
     corr_sum: F64 = field(default_factory=lambda: np.zeros((2, 2)))
     n_innov: int = 0
     last_nis: float = float("nan")
+    imm: Any = None           # auto: the IMMEstimator over (static, constant velocity)
+
+
+def _static4_fq(dt: float, drift_m2_s: float) -> tuple[F64, F64]:
+    """auto's static member in the 4-state layout: position random walk, velocity held at 0."""
+    f1 = np.array([[1.0, 0.0], [0.0, 0.0]])
+    q1 = np.diag([drift_m2_s * dt, 1e-9])
+    return block_diag(f1, f1), block_diag(q1, q1)
+
+
+def _cv_fq(dt: float, accel_noise_m_s2: float) -> tuple[F64, F64]:
+    f1 = np.array([[1.0, dt], [0.0, 1.0]])
+    q = Q_continuous_white_noise(dim=2, dt=dt, spectral_density=accel_noise_m_s2 ** 2, block_size=2)
+    return block_diag(f1, f1), np.asarray(q)
+
+
+def _cv_estimate(oid: str, stamp: float, last_seen: float, radius_m: float, x: F64, p: F64, model: str,
+                 extra_pos_cov: F64 | None = None, modes: tuple[tuple[str, float], ...] = ()) -> TrackEstimate:
+    x = np.asarray(x, float).ravel()
+    pc = p[np.ix_(_POS, _POS)] + (0.0 if extra_pos_cov is None else extra_pos_cov)
+    return TrackEstimate(oid, stamp, radius_m, x[_POS], 0.5 * (pc + pc.T), model=model, velocity_enu_m_s=x[_VEL],
+                         velocity_cov_m2_s2=p[np.ix_(_VEL, _VEL)], position_velocity_cov_m2_s=p[np.ix_(_POS, _VEL)],
+                         mode_probabilities=modes, last_seen=last_seen)
+
+
+def predict_estimate(est: TrackEstimate, t: float, stage_offsets_s: F64, cfg: TrackerConfig) -> tuple[F64, F64]:
+    """Mean and covariance of the obstacle at t + each offset, from its estimate at est.stamp.
+
+    No velocity: held, the covariance growing by the drift, C(h) = C + drift h I. With one:
+    carried at constant velocity, C(h) = Cpp + h (Cpv + Cpv') + h^2 Cvv + q h^3/3 I with the
+    white-noise acceleration's q; for `auto` the growth is the models' mixture,
+    (mu_cv q h^3/3 + mu_static drift h) I (moment matching at the stamp). A silent sensor then
+    widens it once the grace has passed: C += g (unseen + tau - grace) I.
+    """
+    tau = np.asarray(stage_offsets_s, dtype=float)
+    h = np.maximum(t - est.stamp + tau, 0.0)     # time from the estimate to each stage
+    unseen = max(t - est.seen, 0.0)
+    eye = np.eye(2)
+    if est.velocity_enu_m_s is None:
+        m = np.broadcast_to(est.position_enu_m, (len(tau), 2)).copy()
+        c = est.position_cov_m2[None] + (cfg.drift_m2_s * h)[:, None, None] * eye
+    else:
+        assert est.velocity_cov_m2_s2 is not None and est.position_velocity_cov_m2_s is not None
+        m = est.position_enu_m[None, :] + h[:, None] * est.velocity_enu_m_s[None, :]
+        ppv = est.position_velocity_cov_m2_s
+        q = cfg.accel_noise_m_s2 ** 2
+        growth = q * h ** 3 / 3
+        if est.model == "auto" and est.mode_probabilities:
+            mu = dict(est.mode_probabilities)
+            growth = mu.get("constant_velocity", 1.0) * growth + mu.get("static", 0.0) * cfg.drift_m2_s * h
+        c = (est.position_cov_m2[None] + h[:, None, None] * (ppv + ppv.T)[None]
+             + (h * h)[:, None, None] * est.velocity_cov_m2_s2[None] + growth[:, None, None] * eye)
+    if unseen > cfg.unobserved_grace_s:
+        c = c + (cfg.unobserved_growth_m2_s * (unseen + tau - cfg.unobserved_grace_s))[:, None, None] * eye
+    c = 0.5 * (c + np.transpose(c, (0, 2, 1)))
+    return m, c
+
+
+def predict_estimates(ests: Sequence[TrackEstimate], t: float, stage_offsets_s: F64,
+                      cfg: TrackerConfig, sources: Sequence[str] | None = None) -> list[ObstaclePrediction]:
+    out = []
+    for i, e in enumerate(ests):
+        m, c = predict_estimate(e, t, stage_offsets_s, cfg)
+        out.append(ObstaclePrediction(e.obstacle_id, e.radius_m, m, c, source=sources[i] if sources else "detections",
+                                      mode_probabilities=e.mode_probabilities))
+    return out
 
 
 class ObstacleTracker:
@@ -92,30 +172,33 @@ class ObstacleTracker:
             s0 = np.eye(2) * cfg.initial_spread_m2
             kf.P = r + s0
             tr = Track(d.obstacle_id, d.radius_m, kf, d.stamp, d.stamp, d.stamp, spread=s0)
+        elif cfg.model == "constant_velocity":
+            tr = Track(d.obstacle_id, d.radius_m, self._cv_filter(d, r), d.stamp, d.stamp, d.stamp,
+                       spread=np.zeros((2, 2)))
         else:
-            kf = KalmanFilter(dim_x=4, dim_z=2)
-            kf.x = np.array([[d.position_enu_m[0]], [0.0], [d.position_enu_m[1]], [0.0]])
-            kf.H = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
-            v0 = cfg.initial_speed_std_m_s ** 2
-            kf.P = np.diag([r[0, 0], v0, r[1, 1], v0])
-            kf.P[0, 2] = kf.P[2, 0] = r[0, 1]
-            tr = Track(d.obstacle_id, d.radius_m, kf, d.stamp, d.stamp, d.stamp, spread=np.zeros((2, 2)))
+            s0 = np.eye(2) * cfg.initial_spread_m2
+            static, cv = self._cv_filter(d, r), self._cv_filter(d, r)
+            static.P = block_diag(np.diag([r[0, 0] + s0[0, 0], 1e-9]), np.diag([r[1, 1] + s0[1, 1], 1e-9]))
+            p_sw = cfg.imm_switch_probability
+            trans = np.array([[1.0 - p_sw, p_sw], [p_sw, 1.0 - p_sw]])
+            imm = IMMEstimator([static, cv], mu=np.array([0.5, 0.5]), M=trans)
+            tr = Track(d.obstacle_id, d.radius_m, static, d.stamp, d.stamp, d.stamp, spread=s0, imm=imm)
         tr.updates = 1
         return tr
+
+    def _cv_filter(self, d: Detection, r: F64) -> KalmanFilter:
+        kf = KalmanFilter(dim_x=4, dim_z=2)
+        kf.x = np.array([[d.position_enu_m[0]], [0.0], [d.position_enu_m[1]], [0.0]])
+        kf.H = _H4.copy()
+        v0 = self.cfg.initial_speed_std_m_s ** 2
+        kf.P = np.diag([r[0, 0], v0, r[1, 1], v0])
+        kf.P[0, 2] = kf.P[2, 0] = r[0, 1]
+        return kf
 
     def _r(self, d: Detection) -> F64:
         if d.measurement_cov_m2 is not None:
             return np.asarray(d.measurement_cov_m2, float).copy()
         return np.eye(2) * self.cfg.default_measurement_std_m ** 2
-
-    def _fq(self, dt: float) -> tuple[F64, F64]:
-        """Transition and process noise over dt for the configured model."""
-        if self.cfg.model == "static":
-            return np.eye(2), np.eye(2) * self.cfg.drift_m2_s * dt
-        # state [x, vx, y, vy]: constant velocity per axis, white-noise acceleration
-        f1 = np.array([[1.0, dt], [0.0, 1.0]])
-        q = Q_continuous_white_noise(dim=2, dt=dt, spectral_density=self.cfg.accel_noise_m_s2 ** 2, block_size=2)
-        return block_diag(f1, f1), np.asarray(q)
 
     # --- updates ------------------------------------------------------------------------
     def update(self, d: Detection) -> bool:
@@ -134,23 +217,30 @@ class ObstacleTracker:
         if dt < -cfg.max_lateness_s:
             self.rejected_late += 1
             return False
-        kf = tr.kf
+        kf, imm = tr.kf, tr.imm
         if dt > 0:
-            kf.F, kf.Q = self._fq(dt)
-            kf.predict()
+            if imm is not None:
+                imm.filters[0].F, imm.filters[0].Q = _static4_fq(dt, cfg.drift_m2_s)
+                imm.filters[1].F, imm.filters[1].Q = _cv_fq(dt, cfg.accel_noise_m_s2)
+                imm.predict()
+            else:
+                kf.F, kf.Q = (np.eye(2), np.eye(2) * cfg.drift_m2_s * dt) if cfg.model == "static" \
+                    else _cv_fq(dt, cfg.accel_noise_m_s2)
+                kf.predict()
             tr.t = d.stamp
-        elif dt < 0 and cfg.model == "constant_velocity":
+        elif dt < 0 and cfg.model != "static":
             # late detection: use it at the filter's time, its noise inflated by the motion
             # over the lag (position uncertainty of a lagged measurement).
             lag = -dt
-            pv = kf.P[[1, 3]][:, [1, 3]]
-            r = r + lag * lag * pv + cfg.accel_noise_m_s2 ** 2 * lag ** 3 / 3 * np.eye(2)
+            p = imm.P if imm is not None else kf.P
+            r = r + lag * lag * p[np.ix_(_VEL, _VEL)] + cfg.accel_noise_m_s2 ** 2 * lag ** 3 / 3 * np.eye(2)
         tr.radius_m = d.radius_m
         z = d.position_enu_m.reshape(2, 1)
-        if cfg.model == "static":
-            p_prior = kf.P.copy()
-            nu = (z - kf.x).ravel()
-            # spread: windowed average of innovation outer products, minus P- and R
+        if cfg.model in ("static", "auto"):
+            # spread of the static model: windowed average of innovation outer products,
+            # minus P- and R (its measurement noise is then R + S)
+            p_prior = kf.P if cfg.model == "static" else kf.P[np.ix_(_POS, _POS)]
+            nu = (z.ravel() - (kf.H @ kf.x).ravel())
             w = max(1.0 / (tr.n_innov + 1), 1.0 / cfg.spread_window)
             tr.vv_sum = (1 - w) * tr.vv_sum + w * np.outer(nu, nu)
             tr.corr_sum = (1 - w) * tr.corr_sum + w * (p_prior + r)
@@ -162,11 +252,15 @@ class ObstacleTracker:
                 tr.spread = (evec * np.maximum(ev, 0.0)) @ evec.T
             else:
                 tr.spread = np.eye(2) * cfg.initial_spread_m2
-            r_eff = r + tr.spread
+        if imm is not None:
+            imm.filters[0].R = r + tr.spread
+            imm.filters[1].R = r
+            imm.update(z)
+            best = imm.filters[int(np.argmax(imm.mu))]
+            tr.last_nis = float(best.mahalanobis) ** 2
         else:
-            r_eff = r
-        kf.update(z, R=r_eff)
-        tr.last_nis = float(kf.mahalanobis) ** 2  # normalized innovation squared, y' S^-1 y (filterpy's S, y)
+            kf.update(z, R=r + tr.spread if cfg.model == "static" else r)
+            tr.last_nis = float(kf.mahalanobis) ** 2  # normalized innovation squared, y' S^-1 y (filterpy's S, y)
         tr.last_seen = max(tr.last_seen, d.stamp)
         tr.updates += 1
         return True
@@ -181,46 +275,34 @@ class ObstacleTracker:
             self.removed_count += 1
         return gone
 
-    # --- predictions --------------------------------------------------------------------
-    def predict(self, t: float, stage_offsets_s: F64) -> list[ObstaclePrediction]:
-        """Mean and covariance of every tracked obstacle at t + each offset (vectorized)."""
-        tau = np.asarray(stage_offsets_s, dtype=float)
-        out = []
-        for tr in self.tracks.values():
-            means, covs = self._predict_track(tr, t, tau)
-            out.append(ObstaclePrediction(tr.obstacle_id, tr.radius_m, means, covs))
-        return out
-
-    def _predict_track(self, tr: Track, t: float, tau: F64) -> tuple[F64, F64]:
+    # --- read-outs ------------------------------------------------------------------------
+    def estimate(self, tr: Track) -> TrackEstimate:
+        """The track at its filter time, as a TrackEstimate (a copy: safe outside a lock)."""
         cfg = self.cfg
-        kf = tr.kf
-        h = np.maximum(t - tr.t + tau, 0.0)           # time from the filter state to each stage
-        unseen = max(t - tr.last_seen, 0.0)
         if cfg.model == "static":
-            m = np.broadcast_to(kf.x.ravel(), (len(tau), 2)).copy()
-            base = kf.P + tr.spread
-            c = base[None] + (cfg.drift_m2_s * h)[:, None, None] * np.eye(2)
-        else:
-            x = kf.x.ravel()
-            q = cfg.accel_noise_m_s2 ** 2
-            m = np.stack([x[0] + x[1] * h, x[2] + x[3] * h], axis=1)
-            p = kf.P
-            # F(h) P F(h)' + Q(h), position block only, for all h at once
-            idx_p, idx_v = [0, 2], [1, 3]
-            ppp, ppv, pvv = p[np.ix_(idx_p, idx_p)], p[np.ix_(idx_p, idx_v)], p[np.ix_(idx_v, idx_v)]
-            c = (ppp[None] + h[:, None, None] * (ppv + ppv.T)[None] + (h * h)[:, None, None] * pvv[None]
-                 + (q * h ** 3 / 3)[:, None, None] * np.eye(2))
-        # a silent sensor widens the prediction once the grace has passed:
-        #   C(tau) += g (unseen + tau - grace) I   for unseen > grace, g = unobserved_growth_m2_s
-        if unseen > cfg.unobserved_grace_s:
-            c = c + (cfg.unobserved_growth_m2_s * (unseen + tau - cfg.unobserved_grace_s))[:, None, None] * np.eye(2)
-        c = 0.5 * (c + np.transpose(c, (0, 2, 1)))
-        return m, c
+            kf = tr.kf
+            return TrackEstimate(tr.obstacle_id, tr.t, tr.radius_m, kf.x.ravel(), kf.P + tr.spread, model="static",
+                                 last_seen=tr.last_seen)
+        if cfg.model == "constant_velocity":
+            return _cv_estimate(tr.obstacle_id, tr.t, tr.last_seen, tr.radius_m, tr.kf.x, tr.kf.P,
+                                "constant_velocity")
+        imm = tr.imm
+        mu = np.asarray(imm.mu, float)
+        modes = (("static", float(mu[0])), ("constant_velocity", float(mu[1])))
+        return _cv_estimate(tr.obstacle_id, tr.t, tr.last_seen, tr.radius_m, imm.x, imm.P, "auto",
+                            extra_pos_cov=mu[0] * tr.spread, modes=modes)
+
+    def estimates(self) -> list[TrackEstimate]:
+        return [self.estimate(tr) for tr in self.tracks.values()]
+
+    def predict(self, t: float, stage_offsets_s: F64) -> list[ObstaclePrediction]:
+        """Mean and covariance of every tracked obstacle at t + each offset."""
+        return predict_estimates(self.estimates(), t, stage_offsets_s, self.cfg)
 
     def snapshot(self, t: float) -> list[tuple[str, float, F64, F64]]:
         """(id, radius, mean now, position covariance now) per track, for publishing."""
         out = []
-        for tr in self.tracks.values():
-            m, c = self._predict_track(tr, t, np.zeros(1))
-            out.append((tr.obstacle_id, tr.radius_m, m[0], c[0]))
+        for e in self.estimates():
+            m, c = predict_estimate(e, t, np.zeros(1), self.cfg)
+            out.append((e.obstacle_id, e.radius_m, m[0], c[0]))
         return out

@@ -66,6 +66,8 @@ class ObstaclePrediction:
     radius_m: float
     means_enu_m: FloatArray
     covs_enu_m2: FloatArray
+    source: str = "detections"   # or "track": a tracker publisher's (sources.py)
+    mode_probabilities: tuple[tuple[str, float], ...] = ()  # the auto tracker's, for the log
 
     def __post_init__(self) -> None:
         m = frozen_array(self.means_enu_m, (-1, 2), "means_enu_m")
@@ -120,3 +122,66 @@ class Detection:
         if self.measurement_cov_m2 is not None:
             _set(self, "measurement_cov_m2",
                  frozen_array(self.measurement_cov_m2, (2, 2), "measurement_covariance"))
+
+
+TRACK_MODELS = ("static", "constant_velocity", "auto")
+
+
+@dataclass(frozen=True, eq=False)
+class TrackEstimate:
+    """One obstacle's track at `stamp` (schema smpc.obstacle.track/1), world ENU.
+
+    `position_cov_m2` is the covariance of the obstacle's position, not only of the
+    estimate: for the static model it includes the obstacle's random spread around its mean.
+    A track with a velocity carries its covariance and the position-velocity cross term
+    E[dp dv'] (zero when absent). `last_seen` is the last detection folded in (the stamp
+    when not given); a track unobserved past the tracker's grace widens like one of ours.
+    """
+
+    obstacle_id: str
+    stamp: float
+    radius_m: float
+    position_enu_m: FloatArray
+    position_cov_m2: FloatArray
+    model: str = "static"
+    velocity_enu_m_s: FloatArray | None = None
+    velocity_cov_m2_s2: FloatArray | None = None
+    position_velocity_cov_m2_s: FloatArray | None = None
+    mode_probabilities: tuple[tuple[str, float], ...] = ()
+    last_seen: float | None = None
+
+    def __post_init__(self) -> None:
+        _set(self, "position_enu_m", frozen_array(self.position_enu_m, (2,), "position"))
+        _set(self, "position_cov_m2", frozen_array(self.position_cov_m2, (2, 2), "position_covariance"))
+        if self.model not in TRACK_MODELS:
+            raise ValueError(f"model: one of {TRACK_MODELS}, got {self.model!r}")
+        if not (math.isfinite(self.radius_m) and self.radius_m > 0):
+            raise ValueError(f"radius_m: must be positive, got {self.radius_m}")
+        if not math.isfinite(self.stamp):
+            raise ValueError("stamp: non-finite")
+        if self.velocity_enu_m_s is None:
+            if self.velocity_cov_m2_s2 is not None or self.position_velocity_cov_m2_s is not None:
+                raise ValueError("velocity covariance without a velocity")
+        else:
+            _set(self, "velocity_enu_m_s", frozen_array(self.velocity_enu_m_s, (2,), "velocity"))
+            vc = np.zeros((2, 2)) if self.velocity_cov_m2_s2 is None else self.velocity_cov_m2_s2
+            xc = np.zeros((2, 2)) if self.position_velocity_cov_m2_s is None else self.position_velocity_cov_m2_s
+            _set(self, "velocity_cov_m2_s2", frozen_array(vc, (2, 2), "velocity_covariance"))
+            _set(self, "position_velocity_cov_m2_s", frozen_array(xc, (2, 2), "position_velocity_covariance"))
+        if self.last_seen is None:
+            _set(self, "last_seen", self.stamp)
+
+    @property
+    def seen(self) -> float:
+        return float(self.stamp if self.last_seen is None else self.last_seen)
+
+    def joint_cov(self) -> FloatArray:
+        """The 4x4 covariance of [x, y, vx, vy] (velocity blocks zero without a velocity)."""
+        c = np.zeros((4, 4))
+        c[:2, :2] = self.position_cov_m2
+        if self.velocity_enu_m_s is not None:
+            assert self.velocity_cov_m2_s2 is not None and self.position_velocity_cov_m2_s is not None
+            c[2:, 2:] = self.velocity_cov_m2_s2
+            c[:2, 2:] = self.position_velocity_cov_m2_s
+            c[2:, :2] = self.position_velocity_cov_m2_s.T
+        return c

@@ -16,9 +16,10 @@ import numpy as np
 
 from . import geodesy
 from .tomlconf import spec
-from .types import Detection
+from .types import TRACK_MODELS, Detection, TrackEstimate
 
 DETECTION = "smpc.obstacle.detection/1"
+TRACK = "smpc.obstacle.track/1"
 TRUTH = "smpc.obstacle.truth/1"
 VEHICLE_STATE = "smpc.vehicle.state/1"
 PLAN = "smpc.vehicle.plan/1"
@@ -103,7 +104,7 @@ def check_covariance(c: np.ndarray, what: str = "covariance") -> None:
     if not np.all(np.isfinite(c)):
         raise WireError("non_finite", what)
     scale = max(1.0, float(np.max(np.abs(c))))
-    if abs(c[0, 1] - c[1, 0]) > 1e-9 * scale:
+    if float(np.max(np.abs(c - c.T))) > 1e-9 * scale:
         raise WireError("covariance", f"{what} not symmetric")
     if float(np.min(np.linalg.eigvalsh(c))) < -1e-12 * scale:
         raise WireError("covariance", f"{what} not positive semi-definite")
@@ -178,29 +179,111 @@ def decode_detection(payload: bytes | str, anchor_lla: Sequence[float] | None = 
     return Detection(oid, stamp, pos, radius, cov)
 
 
+def encode_track(e: TrackEstimate) -> bytes:
+    """A track (world ENU): position, its covariance; velocity, its covariance and the
+    position-velocity cross covariance where the model has a velocity; the model and its
+    mode probabilities (auto)."""
+    msg: dict[str, Any] = {
+        "schema": TRACK, "id": e.obstacle_id, "stamp": e.stamp, "frame": "world_enu", "shape": "cylinder",
+        "radius": float(e.radius_m), "model": e.model, "position": [float(x) for x in e.position_enu_m],
+        "position_covariance": np.asarray(e.position_cov_m2).tolist(), "last_seen": e.seen,
+    }
+    if e.velocity_enu_m_s is not None:
+        msg["velocity"] = [float(x) for x in e.velocity_enu_m_s]
+        msg["velocity_covariance"] = np.asarray(e.velocity_cov_m2_s2).tolist()
+        msg["position_velocity_covariance"] = np.asarray(e.position_velocity_cov_m2_s).tolist()
+    if e.mode_probabilities:
+        msg["mode_probabilities"] = dict(e.mode_probabilities)
+    return json.dumps(msg, separators=(",", ":")).encode()
+
+
+def decode_track(payload: bytes | str) -> TrackEstimate:
+    """A track, validated like a detection; the joint [position, velocity] covariance must
+    be symmetric positive semi-definite, mode probabilities in [0, 1] summing to 1."""
+    obj = _obj(payload)
+    _schema(obj, TRACK)
+    oid = _id(obj)
+    stamp = _num(obj, "stamp")
+    if stamp <= 0:
+        raise WireError("stamp", f"{stamp}")
+    last_seen = _num(obj, "last_seen") if "last_seen" in obj else stamp
+    if not 0 < last_seen <= stamp + 1e-6:
+        raise WireError("stamp", f"last_seen {last_seen} after the stamp {stamp}")
+    if obj.get("frame") != "world_enu":
+        raise WireError("frame", f"{str(obj.get('frame'))[:40]!r} (tracks are world_enu)")
+    if obj.get("shape") != "cylinder":
+        raise WireError("shape_kind", f"{str(obj.get('shape'))[:40]!r}")
+    model = obj.get("model")
+    if model not in TRACK_MODELS:
+        raise WireError("type", f"model must be one of {TRACK_MODELS}, got {str(model)[:40]!r}")
+    radius = _num(obj, "radius")
+    if radius <= 0:
+        raise WireError("radius", f"{radius}")
+    pos = _vec(obj, "position", 2)
+    if "position_covariance" not in obj:
+        raise WireError("missing_field", "position_covariance")
+    pc = _mat2(obj, "position_covariance")
+    vel = vc = xc = None
+    joint = pc
+    if obj.get("velocity") is not None:
+        vel = _vec(obj, "velocity", 2)
+        for k in ("velocity_covariance", "position_velocity_covariance"):
+            if k not in obj:
+                raise WireError("missing_field", k)
+        vc, xc = _mat2(obj, "velocity_covariance"), _mat2(obj, "position_velocity_covariance")
+        joint = np.block([[pc, xc], [xc.T, vc]])
+    elif model != "static":
+        raise WireError("missing_field", f"velocity (model {model})")
+    check_covariance(joint, "track covariance")
+    modes: tuple[tuple[str, float], ...] = ()
+    mp = obj.get("mode_probabilities")
+    if mp is not None:
+        if not isinstance(mp, dict) or not mp or any(k not in TRACK_MODELS[:2] for k in mp):
+            raise WireError("type", "mode_probabilities: an object of static / constant_velocity")
+        modes = tuple((k, _num(mp, k)) for k in TRACK_MODELS[:2] if k in mp)
+        if any(not 0.0 <= p <= 1.0 for _, p in modes) or abs(sum(p for _, p in modes) - 1.0) > 1e-3:
+            raise WireError("type", "mode_probabilities must be in [0, 1] and sum to 1")
+    return TrackEstimate(oid, stamp, radius, pos, pc, model=str(model), velocity_enu_m_s=vel, velocity_cov_m2_s2=vc,
+                         position_velocity_cov_m2_s=xc, mode_probabilities=modes, last_seen=last_seen)
+
+
 @dataclass(frozen=True)
 class Plausibility:
-    """What a detection may claim and still steer the vehicle (the feed's checks, after the
-    decode's): a larger radius, a wider covariance, a stamp from the future, a position far
-    outside the world: rejected as `implausible` (or `stamp`) and counted."""
+    """What a detection or a track may claim and still steer the vehicle (the feed's checks,
+    after the decode's): a larger radius, a wider covariance (m^2, or m^2/s^2 for a track's
+    velocity), a faster track, a stamp from the future, a position far outside the world:
+    rejected as `implausible` (or `stamp`) and counted."""
 
     max_radius_m: float = spec(50.0, gt=0.0, doc="larger obstacles are not an obstacle detector's")
     max_covariance_m2: float = spec(100.0, gt=0.0, doc="largest eigenvalue of a detection's covariance")
     max_future_s: float = spec(0.5, ge=0.0, doc="a stamp this far ahead of our clock is refused (clock skew)")
+    max_past_s: float = spec(
+        30.0, gt=0.0, doc="a detection, or a track last observed, this long before our clock is refused")
     box_margin_m: float = spec(50.0, ge=0.0, doc="positions this far outside the environment box are refused")
+    max_speed_m_s: float = spec(20.0, gt=0.0, doc="a track's velocity at most (m/s)")
 
 
-def check_plausible(d: Detection, limits: Plausibility, now_wall: float,
+def check_plausible(d: Detection | TrackEstimate, limits: Plausibility, now_wall: float,
                     box: tuple[Sequence[float], Sequence[float]] | None = None) -> None:
-    """WireError('implausible' | 'stamp') for a well-formed detection that cannot be true."""
+    """WireError('implausible' | 'stamp') for a well-formed detection or track that cannot be
+    true: the same rules for both, and for a track its velocity's speed and covariance."""
     if d.radius_m > limits.max_radius_m:
         raise WireError("implausible", f"radius {d.radius_m:g} m > {limits.max_radius_m:g}")
-    if d.measurement_cov_m2 is not None:
-        big = float(np.max(np.linalg.eigvalsh(np.asarray(d.measurement_cov_m2))))
-        if big > limits.max_covariance_m2:
-            raise WireError("implausible", f"covariance {big:.3g} m^2 > {limits.max_covariance_m2:g}")
+    covs = [d.measurement_cov_m2] if isinstance(d, Detection) else [d.position_cov_m2, d.velocity_cov_m2_s2]
+    for c in covs:
+        if c is not None:
+            big = float(np.max(np.linalg.eigvalsh(np.asarray(c))))
+            if big > limits.max_covariance_m2:
+                raise WireError("implausible", f"covariance {big:.3g} > {limits.max_covariance_m2:g}")
+    if isinstance(d, TrackEstimate) and d.velocity_enu_m_s is not None:
+        speed = float(np.hypot(*d.velocity_enu_m_s))
+        if speed > limits.max_speed_m_s:
+            raise WireError("implausible", f"speed {speed:.3g} m/s > {limits.max_speed_m_s:g}")
     if d.stamp > now_wall + limits.max_future_s:
         raise WireError("stamp", f"{d.stamp - now_wall:.3g} s in the future")
+    seen = d.stamp if isinstance(d, Detection) else d.seen
+    if seen < now_wall - limits.max_past_s:
+        raise WireError("stamp", f"observed {now_wall - seen:.3g} s ago")
     if box is not None:
         lo, hi, m = box[0], box[1], limits.box_margin_m
         x, y = float(d.position_enu_m[0]), float(d.position_enu_m[1])

@@ -21,9 +21,11 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from . import sources as src
 from . import wire
+from .sources import ObstacleSources, SourcesConfig
 from .tracker import ObstacleTracker
-from .types import Detection, ObstaclePrediction
+from .types import Detection, ObstaclePrediction, TrackEstimate
 
 log = logging.getLogger("smpc_offboard.zenoh")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -63,10 +65,13 @@ class FeedStats:
 
 
 class ObstacleFeed:
-    """Subscribes to <prefix>/obstacles/*/detection, validates, feeds the tracker under a lock.
+    """Subscribes to <prefix>/obstacles/*/detection and <prefix>/obstacles/*/track, validates,
+    and hands them to the obstacle sources (the tracker, or a publisher's tracks) under a lock.
 
     Runs on zenoh's threads; a malformed payload is counted by cause and logged once per
-    cause, never raised. `clock` gives the monotonic receive time (for staleness).
+    cause, never raised. `clock` gives the monotonic receive time (for staleness). The lock
+    covers only copying the estimates out: the prediction over the horizon runs outside it,
+    for the obstacles the controller may use.
     """
 
     def __init__(self, session: zenoh.Session, tracker: ObstacleTracker, prefix: str = "smpc",
@@ -74,7 +79,7 @@ class ObstacleFeed:
                  anchor_lla: tuple[float, float, float] | None = None, gate: Any = None,
                  limits: wire.Plausibility | None = None,
                  box: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
-                 wall_clock: Callable[[], float] | None = None) -> None:
+                 wall_clock: Callable[[], float] | None = None, sources: SourcesConfig | None = None) -> None:
         self.limits = limits or wire.Plausibility()
         self.box = box                     # the environment box (its margin in limits)
         self._wall = wall_clock or time.time
@@ -82,11 +87,13 @@ class ObstacleFeed:
         self.anchor_lla = anchor_lla  # places "wgs84" detections in the world
         self.session = session
         self.tracker = tracker
+        self.sources = ObstacleSources(tracker, sources)
         self.prefix = prefix
         self.lock = threading.Lock()
         self.stats = FeedStats()
         self._logged: set[str] = set()
         self._sub: Any = None
+        self._track_sub: Any = None
         self._truth_sub: Any = None
         self._clock = clock or time.monotonic
         # the simulation's true obstacle positions, for the log and the viewer only: never
@@ -95,13 +102,14 @@ class ObstacleFeed:
 
     def start(self) -> None:
         self._sub = self.session.declare_subscriber(f"{self.prefix}/obstacles/*/detection", self._on_sample)
+        self._track_sub = self.session.declare_subscriber(f"{self.prefix}/obstacles/*/track", self._on_sample)
         self._truth_sub = self.session.declare_subscriber(f"{self.prefix}/obstacles/*/truth", self._on_truth)
 
     def stop(self) -> None:
-        for sub in (self._sub, self._truth_sub):
+        for sub in (self._sub, self._track_sub, self._truth_sub):
             if sub is not None:
                 sub.undeclare()
-        self._sub = self._truth_sub = None
+        self._sub = self._track_sub = self._truth_sub = None
 
     def _on_truth(self, sample: Any) -> None:
         if self.gate is not None:
@@ -126,12 +134,15 @@ class ObstacleFeed:
         self.handle(key, payload)
 
     def handle(self, key: str, payload: bytes) -> bool:
-        """Decode and apply one payload (also the entry point of logic tests)."""
+        """Decode and apply one payload, a detection or a track by its key (also the entry
+        point of logic tests)."""
         with self.lock:
             self.stats.received += 1
             self.stats.last_receive_mono = self._clock()
+        is_track = key.endswith("/track")
         try:
-            d: Detection = wire.decode_detection(payload, self.anchor_lla)
+            d: Detection | TrackEstimate = (wire.decode_track(payload) if is_track
+                                            else wire.decode_detection(payload, self.anchor_lla))
             wire.check_plausible(d, self.limits, self._wall(), self.box)
         except wire.WireError as e:
             self._reject(e.cause, str(e))
@@ -140,30 +151,39 @@ class ObstacleFeed:
             self._reject("parse", f"{type(e).__name__}: {e}")
             return False
         parts = key.split("/")
-        if len(parts) >= 3 and parts[-1] == "detection" and parts[-2] != d.obstacle_id:
+        if len(parts) >= 3 and parts[-2] != d.obstacle_id:
             self._reject("id", f"key {key} does not match id {d.obstacle_id}")
             return False
         with self.lock:
-            ok = self.tracker.update(d)
+            now = self._clock()
+            ok = self.sources.add_track(d, now) if isinstance(d, TrackEstimate) else self.sources.add_detection(d, now)
             if ok:
                 self.stats.accepted += 1
-                self.stats.last_accept_mono = self._clock()
-                prev = self.stats.last_stamp.get(d.obstacle_id, 0.0)
-                self.stats.last_stamp[d.obstacle_id] = max(prev, d.stamp)
+                self.stats.last_accept_mono = now
+                stamps = self.stats.last_stamp
+                if d.obstacle_id in stamps or len(stamps) < 4 * self.tracker.cfg.max_tracks:  # per-id state bounded
+                    stamps[d.obstacle_id] = max(stamps.get(d.obstacle_id, 0.0), d.stamp)
             else:
                 self.stats.late += 1
         return ok
 
     # --- getters: the feed's lock stays in here ----------------------------------------------
-    def predictions(self, t: float, stage_offsets_s: np.ndarray) -> list[ObstaclePrediction]:
-        """Tracks expired at t, the rest predicted over the horizon."""
+    def predictions(self, t: float, stage_offsets_s: np.ndarray, near_enu_m: np.ndarray | None = None,
+                    max_obstacles: int | None = None) -> list[ObstaclePrediction]:
+        """Tracks expired at t; those that can come nearest to near_enu_m (sources.preselect:
+        max_obstacles times `preselect_factor`; all without them) predicted over the horizon,
+        outside the lock: the tick's cost does not grow with what publishers send."""
         with self.lock:
-            self.tracker.expire(t)
-            return self.tracker.predict(t, stage_offsets_s)
+            self.sources.expire(t)
+            ests = self.sources.estimates(self._clock())
+        horizon_s = float(np.max(stage_offsets_s)) if len(stage_offsets_s) else 0.0
+        if max_obstacles is not None:
+            ests = src.preselect(ests, near_enu_m, max_obstacles * self.sources.cfg.preselect_factor, horizon_s)
+        return src.predict(ests, t, stage_offsets_s, self.tracker)
 
     def track_count(self) -> int:
         with self.lock:
-            return len(self.tracker.tracks)
+            return self.sources.count()
 
     def accept_age_s(self, now_mono: float) -> float | None:
         """Since the last accepted detection (None before the first)."""
@@ -172,8 +192,11 @@ class ObstacleFeed:
         return None if last is None else now_mono - last
 
     def snapshot(self, t: float) -> list[tuple[str, float, np.ndarray, np.ndarray]]:
+        """(id, radius, mean at t, covariance at t) of every obstacle, from its chosen source."""
         with self.lock:
-            return self.tracker.snapshot(t)
+            ests = self.sources.estimates(self._clock())
+        return [(p.obstacle_id, p.radius_m, p.means_enu_m[0], p.covs_enu_m2[0])
+                for p in src.predict(ests, t, np.zeros(1), self.tracker)]
 
     def truth_snapshot(self) -> dict[str, tuple[tuple[float, float], float]]:
         with self.lock:
@@ -181,7 +204,8 @@ class ObstacleFeed:
 
     def stats_dict(self) -> dict[str, Any]:
         with self.lock:
-            return {**self.stats.as_dict(), "tracks": len(self.tracker.tracks), "evicted": self.tracker.evicted}
+            return {**self.stats.as_dict(), "tracks": self.sources.count(), "evicted": self.tracker.evicted,
+                    "sources": self.sources.stats_dict()}
 
     def _reject(self, cause: str, detail: str) -> None:
         with self.lock:

@@ -137,7 +137,8 @@ def test_condensed_form_takes_any_known_terms() -> None:
     c = rng.normal(0, 0.05, (20, 11))
     z0 = rng.normal(0, 0.5, 11)
     sols = []
-    for backend in (DaqpBackend(primal_tol=1e-9), ClarabelBackend()):
+    # Clarabel 0.11 stops with InsufficientProgress at 1e-9 on these 1e6-wide bounds
+    for backend in (DaqpBackend(primal_tol=1e-9), ClarabelBackend(tol=1e-8)):
         qp = _free_qp("attitude", backend)
         qp.set_yaw(0.7)
         qp.set_affine(c)

@@ -20,6 +20,7 @@ from smpc_offboard.plots import plot_log
 from smpc_offboard.zenoh_io import make_config
 from tests.flight import Flight
 from tests.mavclient import Client
+from tools.procs import REPO_ROOT
 
 pytestmark = pytest.mark.loopback
 
@@ -266,3 +267,47 @@ def test_flies_from_wgs84_detections(tmp_path: Path) -> None:
     assert summary is not None and summary["feed"]["accepted"] > 100 and summary["feed"]["rejected"] == {}
     s = f.score()
     assert s.goal_reached and s.min_clearance_m > -0.5
+
+
+def _log_sources(log: Path) -> dict[str, set[str]]:
+    """Per obstacle id, the sources the flight log shows the controller was given."""
+    out: dict[str, set[str]] = {}
+    for r in read_log(log):
+        for tr in r.get("tracks", []):
+            out.setdefault(tr["id"], set()).add(tr.get("source", "?"))
+    return out
+
+
+def test_flies_from_tracks_alone(tmp_path: Path) -> None:
+    """The obstacle-tracker publisher (--publish tracks, the IMM tracker) and no detections:
+    the daemon predicts the obstacle from the tracks and flies the short scenario clear of it."""
+    with Flight(tmp_path, publisher_args=["--publish", "tracks"]) as f:
+        code = f.wait_daemon_exit(90.0)
+    assert code == 0, f.daemon.output()[-2000:]  # type: ignore[union-attr]
+    summary = f.summary()
+    assert summary is not None and summary["feed"]["rejected"] == {}
+    src = summary["feed"]["sources"]
+    assert src["from_tracks"] == ["o1"] and src["tracks_accepted"] > 100 and src["shadowed"] == {}
+    assert _log_sources(f.log) == {"o1": {"track"}}
+    modes = [tr["modes"] for r in read_log(f.log) for tr in r.get("tracks", []) if "modes" in tr]
+    assert modes and modes[-1]["static"] > 0.5  # the paper's gaussian obstacle: the static model
+    s = f.score()
+    assert s.goal_reached and s.collisions == 0 and s.min_clearance_m > 0.0, s
+
+
+def test_flies_from_tracks_and_detections_mixed(tmp_path: Path) -> None:
+    """Two obstacles, o1 sent as tracks and o2 as detections (--tracks-only o1): each is
+    predicted from its own source and the flight is clear of both."""
+    text = (REPO_ROOT / "scenarios" / "short.toml").read_text()
+    scenario = tmp_path / "two.toml"
+    scenario.write_text(text + '\n[[obstacles]]\nid = "o2"\ncenter_enu_m = [24.0, -3.5]\nradius_m = 1.5\n'
+                               'motion = "gaussian"\ncovariance_m2 = [[0.1, 0.0], [0.0, 0.1]]\nredraw_hz = 10.0\n')
+    with Flight(tmp_path, scenario=str(scenario), publisher_args=["--publish", "tracks", "--tracks-only", "o1"]) as f:
+        code = f.wait_daemon_exit(90.0)
+    assert code == 0, f.daemon.output()[-2000:]  # type: ignore[union-attr]
+    summary = f.summary()
+    assert summary is not None and summary["feed"]["rejected"] == {}
+    assert summary["feed"]["sources"]["from_tracks"] == ["o1"]
+    assert _log_sources(f.log) == {"o1": {"track"}, "o2": {"detections"}}
+    s = f.score()
+    assert s.goal_reached and s.collisions == 0 and s.min_clearance_m > 0.0, s

@@ -74,7 +74,7 @@ def test_publisher_to_feed_rates_and_malformed_flood(tmp_path: Path) -> None:
                     b'"shape":"cylinder","position":[Infinity,0.0],"radius":1.0}']
         # matched once a probe arrives: a detection of another id on x1's key, rejected as "id",
         # a cause the flood does not use
-        probe = json.dumps({**good, "id": "zz"}).encode()
+        probe = json.dumps({**good, "id": "zz", "stamp": time.time()}).encode()  # recent: not refused as old
 
         def flood_rejects() -> int:
             return sum(v for k, v in feed.stats_dict()["rejected"].items() if k != "id")

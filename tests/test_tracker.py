@@ -133,3 +133,55 @@ def test_late_out_of_order_and_fused_detections() -> None:
     assert 0.0 < tr.tracks["b"].kf.x[0, 0] < 0.2
     ids = {p.obstacle_id for p in tr.predict(T0 + 1.0, np.array([0.1, 0.2]))}
     assert ids == {"a", "b"}
+
+
+# --- auto: the IMM of the static and constant-velocity models ------------------------------
+CROSSING = ObstacleSpec(id="o1", center_enu_m=(0.0, 20.0), radius_m=2.0, motion="constant_velocity",
+                        velocity_enu_m_s=(0.8, -0.5), accel_noise_m_s2=0.3, max_speed_m_s=2.0)
+PARKED = ObstacleSpec(id="o1", center_enu_m=(5.0, 25.0), radius_m=2.0, motion="static")
+AUTO = TrackerConfig(model="auto")
+
+
+def _cv_probability(tr: ObstacleTracker) -> float:
+    e = tr.estimate(tr.tracks["o1"])
+    assert e.model == "auto" and e.velocity_enu_m_s is not None
+    mu = dict(e.mode_probabilities)
+    assert mu["static"] + mu["constant_velocity"] == pytest.approx(1.0)
+    return mu["constant_velocity"]
+
+
+@pytest.mark.parametrize(("spec", "want_cv"), [(PAPER, False), (PARKED, False), (CROSSING, True)])
+def test_auto_converges_to_the_model_of_the_motion(spec: ObstacleSpec, want_cv: bool) -> None:
+    """20 seeds, 20 s at 20 Hz: the gaussian (paper's) and the parked obstacle end in the
+    static model, the crossing one in constant velocity, with probability >= 0.9 in the median
+    seed and >= 0.7 in 18 of 20 (the crossing one's random acceleration can all but stop it)."""
+    p_cv = [_cv_probability(_run(spec, 20.0, seed, AUTO)[0]) for seed in range(20)]
+    p_right = np.asarray(p_cv) if want_cv else 1.0 - np.asarray(p_cv)
+    assert float(np.median(p_right)) >= 0.9 and int(np.sum(p_right >= 0.7)) >= 18, np.sort(p_right)[:5]
+
+
+def _prediction_nees(spec: ObstacleSpec, seed: int, model: str = "auto", ahead_s: float = 0.0,
+                     seconds: float = 20.0) -> tuple[float, float]:
+    """(NEES, error m) of the predicted position ahead_s after the last detection against the
+    obstacle's true position then (the crossing one: carried by its true velocity)."""
+    tr, w = _run(spec, seconds, seed, TrackerConfig(model=model))  # type: ignore[arg-type]
+    p = tr.predict(T0 + seconds, np.array([ahead_s]))[0]
+    truth = w.obs[0].pos + ahead_s * w.obs[0].vel
+    err = truth - p.means_enu_m[0]
+    return float(err @ np.linalg.solve(p.covs_enu_m2[0], err)), float(np.linalg.norm(err))
+
+
+@pytest.mark.parametrize("spec", [PAPER, CROSSING])
+def test_auto_nees_in_chi_square_bounds_over_seeds(spec: ObstacleSpec) -> None:
+    """The position the controller is given (mean and covariance, the spread included) is
+    consistent with the true position: over 20 seeds the mean NEES lies in the 99 % interval
+    of chi2(2 n) / n."""
+    _assert_chi2_mean([_prediction_nees(spec, seed)[0] for seed in range(20)], 2)
+
+
+def test_auto_predicts_a_crossing_obstacle_along_its_path() -> None:
+    """3 s ahead, the crossing obstacle's true position is inside auto's 99 % ellipse in 19
+    of 20 seeds; the static model's mean stays behind (> 2 m in the median seed)."""
+    inside = sum(_prediction_nees(CROSSING, seed, "auto", 3.0, 10.0)[0] <= chi2.ppf(0.99, 2) for seed in range(20))
+    behind = [_prediction_nees(CROSSING, seed, "static", 3.0, 10.0)[1] for seed in range(20)]
+    assert inside >= 19 and float(np.median(behind)) > 2.0, (inside, np.median(behind))

@@ -1,12 +1,14 @@
 """The loopback demo flight: mock PX4, obstacle publisher and the daemon, real MAVLink and Zenoh.
 
     python -m tools.demo [SCENARIO] [--seed N] [--base-port P] [--out DIR] [--json] [--timeout S]
+        [--publish detections|tracks|both]
 
 Starts `mock-vehicle` and the obstacle publisher (both with --truth-log) and the daemon as
 child processes from the checkout, each awaited by its READY line; shows the daemon's
 progress; stops the children in reverse order with SIGTERM; prints a summary scored from the
 two truth logs (collisions counted at 10 Hz) and, with --json, one JSON object last; writes
-the flight log (MCAP) and its plots.
+the flight log (MCAP) and its plots. `--publish tracks` feeds the daemon tracks from the
+obstacle-tracker publisher instead of raw detections (its tracker's model: auto).
 Ports: by default PX4 SITL's (14580 -> 14540, 18570 -> 14550) and zenoh 7447; --base-port P
 moves them to P (mock offboard), P+1 (daemon), P+2 (mock GCS), P+3 (GCS), P+4 (zenoh).
 """
@@ -39,6 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--quiet", action="store_true", help="no live progress")
     ap.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", metavar="HOST:PORT",
                     help="serve the flight live to Foxglove (open ws://HOST:PORT in Foxglove)")
+    ap.add_argument("--publish", choices=["detections", "tracks", "both"], default="detections",
+                    help="what the obstacle publisher sends the daemon")
     ap.add_argument("--daemon-arg", action="append", default=[], help="extra argument for the daemon")
     ap.add_argument("--publisher-arg", action="append", default=[], help="extra argument for the publisher")
     return ap
@@ -55,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     flight = LoopbackFlight(a.out, a.scenario, seed=a.seed, ports=ports, echo_daemon=echo,
                             mock_args=["--wind"] if a.wind else [],
                             daemon_args=[*(["--foxglove", a.foxglove] if a.foxglove else []), *a.daemon_arg],
-                            publisher_args=list(a.publisher_arg))
+                            publisher_args=["--publish", a.publish, *a.publisher_arg])
     try:
         flight.__enter__()
     except ChildError as e:
@@ -77,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     losses = len(flight.mock.events("mock.failsafe"))
     s = flight.score()
     result: dict[str, Any] = {
-        "scenario": sc.name, "seed": a.seed, **s.as_dict(),
+        "scenario": sc.name, "seed": a.seed, "publish": a.publish, **s.as_dict(),
         "step_ms_p50": summary.get("step_ms_p50"), "step_ms_p99": summary.get("step_ms_p99"),
         "solve_ms_p50": summary.get("solve_ms_p50"), "solve_ms_p99": summary.get("solve_ms_p99"),
         "tick_ms_p99": summary.get("tick_ms_p99"), "tick_overruns": summary.get("tick_overruns"),

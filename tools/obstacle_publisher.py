@@ -2,11 +2,17 @@
 
     python -m tools.obstacle_publisher --scenario scenarios/env1.toml [--rate HZ] [--seed N]
         [--noise M] [--dropout P] [--delay S] [--outage START:SECONDS] [--truth-log PATH]
-        [--zenoh-config FILE | --connect ENDPOINT] [--prefix P] [--duration S]
+        [--publish detections|tracks|both] [--tracker-model auto|static|constant_velocity]
+        [--tracks-only ID,ID] [--zenoh-config FILE | --connect ENDPOINT] [--prefix P] [--duration S]
 
 A thin CLI over mock_vehicle.world: publishes <p>/obstacles/<id>/detection (noise, dropout,
 delay, outages) and <p>/obstacles/<id>/truth (at every redraw and >= 10 Hz, untouched by the
-detector's faults, also written to the CSV truth log). A zenoh client of
+detector's faults, also written to the CSV truth log). With `--publish tracks` it is the
+obstacle-tracker publisher: the project's tracker (smpc_offboard.tracker, `--tracker-model`)
+filters the detections and each update goes out as a track, <p>/obstacles/<id>/track
+(`smpc.obstacle.track/1`: mean, covariance, model, mode probabilities); `both` sends both
+(the daemon uses the track and counts the detections); `--tracks-only` limits the tracks to
+some ids and sends detections for the others (a mixed feed). A zenoh client of
 tcp/127.0.0.1:7447 by default. Prints a READY line and a rate summary; exits cleanly on
 SIGINT and SIGTERM.
 """
@@ -28,6 +34,7 @@ from smpc_offboard import wire
 from smpc_offboard.events import kind, ready_line
 from smpc_offboard.scenario import load_scenario
 from smpc_offboard.tomlconf import ConfigError
+from smpc_offboard.tracker import ObstacleTracker, TrackerConfig
 from smpc_offboard.types import Detection
 from smpc_offboard.zenoh_io import DEFAULT_ENDPOINT, make_config
 
@@ -35,9 +42,9 @@ TRUTH_HEADER = ["t_unix_s", "id", "x_enu_m", "y_enu_m", "radius_m"]
 
 
 PUBLISHER_STATUS = kind("publisher.status", "t={elapsed_s:.0f}s detections={detections} ({rate_hz:.1f}/s) "
-                        "truth={truth} dropped={dropped} silenced={silenced}")
-PUBLISHER_EXIT = kind("publisher.exit", "exit t={elapsed_s:.1f}s detections={detections} truth={truth} "
-                      "dropped={dropped} silenced={silenced}")
+                        "tracks={tracks} truth={truth} dropped={dropped} silenced={silenced}")
+PUBLISHER_EXIT = kind("publisher.exit", "exit t={elapsed_s:.1f}s detections={detections} tracks={tracks} "
+                      "truth={truth} dropped={dropped} silenced={silenced}")
 
 
 def parse_outage(text: str) -> tuple[float, float]:
@@ -70,6 +77,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--prefix", default="smpc")
     ap.add_argument("--frame", choices=["world_enu", "wgs84"], default="world_enu",
                     help="detection positions in world ENU, or as lat/lon (needs the scenario's world_origin_lla)")
+    ap.add_argument("--publish", choices=["detections", "tracks", "both"], default="detections",
+                    help="raw detections (default), the tracker's tracks, or both")
+    ap.add_argument("--tracker-model", choices=["auto", "static", "constant_velocity"], default="auto",
+                    help="--publish tracks: the tracker's motion model (default auto: IMM of the two)")
+    ap.add_argument("--tracks-only", default="",
+                    help="--publish tracks: comma-separated ids sent as tracks, the others as detections")
     ap.add_argument("--duration", type=float, default=0.0, help="exit after S seconds (0: run)")
     ap.add_argument("--summary-every", type=float, default=10.0, help="rate summary period, s (0: off)")
     return ap
@@ -105,8 +118,19 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     enc = zenoh.Encoding.APPLICATION_JSON
     pubs = {o.id: (session.declare_publisher(f"{a.prefix}/obstacles/{o.id}/detection", encoding=enc),
-                   session.declare_publisher(f"{a.prefix}/obstacles/{o.id}/truth", encoding=enc))
+                   session.declare_publisher(f"{a.prefix}/obstacles/{o.id}/truth", encoding=enc),
+                   session.declare_publisher(f"{a.prefix}/obstacles/{o.id}/track", encoding=enc))
             for o in sc.obstacles}
+    only = {x for x in a.tracks_only.split(",") if x}
+    unknown = only - {o.id for o in sc.obstacles}
+    if unknown:
+        print(f"obstacle-publisher: --tracks-only: no obstacle {', '.join(sorted(unknown))} in {a.scenario}",
+              file=sys.stderr)
+        session.close()
+        return 2
+    as_track = {o.id for o in sc.obstacles if a.publish != "detections" and (not only or o.id in only)}
+    as_detection = {o.id for o in sc.obstacles if a.publish == "both" or o.id not in as_track}
+    tracker = ObstacleTracker(TrackerConfig(model=a.tracker_model))
     wall0 = time.time()
     mono0 = time.monotonic()
     world = ObstacleWorld(sc.obstacles, a.seed, t0=0.0)
@@ -116,9 +140,10 @@ def main(argv: list[str] | None = None) -> int:
     if truth_w:
         truth_w.writerow(TRUTH_HEADER)
     print(ready_line("obstacle-publisher", obstacles=len(sc.obstacles), rate_hz=f"{det_spec.rate_hz:g}",
+                     publish=a.publish, tracks=",".join(sorted(as_track)) or "-",
                      prefix=a.prefix, connect=a.connect if a.zenoh_config is None else a.zenoh_config,
                      scenario=sc.name), flush=True)
-    n_det = n_truth = 0
+    n_det = n_truth = n_tracks = 0
     last_truth = -1.0
     next_summary = a.summary_every
     tick = 1.0 / max(det_spec.rate_hz, a.truth_rate, 100.0)
@@ -132,8 +157,13 @@ def main(argv: list[str] | None = None) -> int:
                 detector.measure(t, world)
             for d in detector.release(t):
                 msg = Detection(d.obstacle_id, wall0 + d.stamp, d.position_enu_m, d.radius_m, d.covariance_m2)
-                pubs[d.obstacle_id][0].put(wire.encode_detection(msg, a.frame, sc.scenario.world_origin_lla))
-                n_det += 1
+                if d.obstacle_id in as_detection:
+                    pubs[d.obstacle_id][0].put(wire.encode_detection(msg, a.frame, sc.scenario.world_origin_lla))
+                    n_det += 1
+                if d.obstacle_id in as_track and tracker.update(msg):
+                    est = tracker.estimate(tracker.tracks[d.obstacle_id])
+                    pubs[d.obstacle_id][2].put(wire.encode_track(est))
+                    n_tracks += 1
             redrawn = any(ob.redrawn for ob in world.obs)
             if redrawn or t - last_truth >= 1.0 / a.truth_rate:
                 stamp = wall0 + t
@@ -148,6 +178,7 @@ def main(argv: list[str] | None = None) -> int:
                 last_truth = t
             if a.summary_every and t >= next_summary:
                 print(PUBLISHER_STATUS(wall0 + t, elapsed_s=t, detections=n_det, rate_hz=n_det / t, truth=n_truth,
+                                       tracks=n_tracks,
                                        dropped=detector.dropped, silenced=detector.silenced).line(), flush=True)
                 next_summary += a.summary_every
             time.sleep(max(0.0, tick - ((time.monotonic() - mono0) - t)))
@@ -155,7 +186,8 @@ def main(argv: list[str] | None = None) -> int:
         if truth_fh:
             truth_fh.close()
         t = time.monotonic() - mono0
-        print(PUBLISHER_EXIT(wall0 + t, elapsed_s=t, detections=n_det, truth=n_truth, dropped=detector.dropped,
+        print(PUBLISHER_EXIT(wall0 + t, elapsed_s=t, detections=n_det, truth=n_truth, tracks=n_tracks,
+                             dropped=detector.dropped,
                              silenced=detector.silenced).line(), flush=True)
         session.close()
     return 0
