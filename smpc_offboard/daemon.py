@@ -149,8 +149,10 @@ class Daemon:
         except OSError as e:  # an address we cannot bind, a port in use, a serial device missing
             raise FlightAbort(2, f"link.connection {cfg.link.connection}: {e.strerror or e}") from None
         if not self.link.wait_for_vehicle(cfg.link.heartbeat_timeout_s):
-            raise FlightAbort(1, f"no autopilot HEARTBEAT within {cfg.link.heartbeat_timeout_s:g} s on "
-                                 f"{cfg.link.connection}")
+            heard = self.link.candidates_heard()
+            raise FlightAbort(1, f"no autopilot HEARTBEAT with LOCAL_POSITION_NED from the same address within "
+                                 f"{cfg.link.heartbeat_timeout_s:g} s on {cfg.link.connection}"
+                                 + (f" (HEARTBEAT only from {', '.join(heard)})" if heard else ""))
         for mid in (px4.MSG_LOCAL_POSITION_NED, px4.MSG_ATTITUDE_QUATERNION):
             if self.shadow:  # shadow sends no command at all: the vehicle's default rates
                 break

@@ -94,3 +94,39 @@ def test_a_bad_key_file_is_a_config_error(tmp_path: Path) -> None:
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert "64 hex characters" in proc.stderr
+
+
+def test_unsigned_a_lone_heartbeat_from_another_port_cannot_take_the_link(tmp_path: Path) -> None:
+    """Without signing: another local port floods autopilot HEARTBEATs (the vehicle's own
+    system id, 50 Hz) from before the daemon starts. The daemon locks onto the address that
+    sends both HEARTBEAT and LOCAL_POSITION_NED (the mock), says another autopilot is there,
+    and flies to the goal."""
+    import threading
+
+    stop = threading.Event()
+
+    def rogue(port: int) -> None:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        fake = mavlink.MAVLink(None, 1, 1)
+        while not stop.is_set():
+            sock.sendto(fake.heartbeat_encode(2, 12, 0x81, 6 << 16, 4).pack(fake), ("127.0.0.1", port))
+            time.sleep(0.02)
+        sock.close()
+
+    f = Flight(tmp_path, start_daemon=False, start_publisher=False)
+    with f:
+        th = threading.Thread(target=rogue, args=(f.off_remote,), daemon=True)
+        th.start()
+        try:
+            f.start_the_daemon()
+            f.start_the_publisher()
+            code = f.wait_daemon_exit(90.0)
+        finally:
+            stop.set()
+            th.join(2.0)
+    assert code == 0, f.daemon.output()[-2000:]  # type: ignore[union-attr]
+    summary = f.summary()
+    assert summary is not None and summary["link"]["other_autopilots"] >= 1
+    assert "another autopilot heard" in f.daemon.output()  # type: ignore[union-attr]
+    s = f.score()
+    assert s.goal_reached and s.collisions == 0, s

@@ -99,9 +99,7 @@ class LoopbackFlight:
             if self.start_daemon:
                 self.start_the_daemon()
             if self.start_publisher:
-                self.publisher = self.kids.add(start_child("obstacle-publisher", "tools.obstacle_publisher", [
-                    "--scenario", self.scenario, "--connect", self.endpoint, "--truth-log", str(self.ot),
-                    "--summary-every", "0", *self._seed(), *self.publisher_args]))
+                self.start_the_publisher()
         except BaseException:
             self.kids.stop_all()
             raise
@@ -111,6 +109,12 @@ class LoopbackFlight:
         self.daemon = self.kids.add(start_child("smpc-offboard", "smpc_offboard", [
             "run", "--scenario", self.scenario, "--connection", f"udpin:127.0.0.1:{self.ports.off_remote}",
             "--zenoh-listen", self.endpoint, "--log", str(self.log), *self.daemon_args], echo=self.echo_daemon))
+
+    def start_the_publisher(self) -> None:
+        """Started after the daemon: its READY waits for the daemon's zenoh peer."""
+        self.publisher = self.kids.add(start_child("obstacle-publisher", "tools.obstacle_publisher", [
+            "--scenario", self.scenario, "--connect", self.endpoint, "--truth-log", str(self.ot),
+            "--summary-every", "0", *self._seed(), *self.publisher_args]))
 
     def __exit__(self, *exc: object) -> None:
         self.stop()

@@ -32,17 +32,21 @@ log = logging.getLogger("smpc_offboard.link")
 AUTOPILOT_TYPES_IGNORED = {mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_TYPE_GENERIC}
 
 
+Addr = Any  # where a message came from: (host, port) for UDP, None for a point-to-point link
+
+
 class Transport(Protocol):
     def open(self) -> None: ...
     def close(self) -> None: ...
     def send(self, buf: bytes) -> None: ...
-    def recv(self, timeout_s: float) -> list[Any]: ...
-    def lock_peer(self) -> None: ...
+    def recv(self, timeout_s: float) -> list[tuple[Any, Addr]]: ...
+    def lock_peer(self, addr: Addr) -> None: ...
     def sign(self, key: bytes) -> None: ...
 
 
 class UdpInTransport:
-    """Listen on host:port; after lock_peer(), talk to the last autopilot address only."""
+    """Listen on host:port; after lock_peer(addr), talk to that address only and drop
+    datagrams from any other (counted as other_peer)."""
 
     def __init__(self, host: str, port: int) -> None:
         self.host, self.port = host, port
@@ -65,8 +69,8 @@ class UdpInTransport:
             self.sock.close()
             self.sock = None
 
-    def lock_peer(self) -> None:
-        self.peer = self.last_addr
+    def lock_peer(self, addr: Addr) -> None:
+        self.peer = addr
         self.locked = True
 
     def sign(self, key: bytes) -> None:
@@ -80,7 +84,7 @@ class UdpInTransport:
         except OSError:
             self.stats["send_error"] += 1
 
-    def recv(self, timeout_s: float) -> list[Any]:
+    def recv(self, timeout_s: float) -> list[tuple[Any, Addr]]:
         if self.sock is None:
             return []
         self.sock.settimeout(timeout_s)
@@ -90,12 +94,22 @@ class UdpInTransport:
             return []
         if self.locked and addr != self.peer:
             self.stats["other_peer"] += 1
+            # parsed with a parser of their own (so as not to upset the peer's signing
+            # state), only to tell the link that another autopilot is there
+            if self.stats["other_peer"] <= 1000 or self.stats["other_peer"] % 100 == 0:
+                good, _ = parse_datagram(self._other_parser(), data)
+                return [(m, addr) for m in good if m.get_type() == "HEARTBEAT"]
             return []
         good, bad = parse_datagram(self.parser, data)
         self.stats["bad_data"] += bad
         if good:
             self.last_addr = addr
-        return good
+        return [(m, addr) for m in good]
+
+    def _other_parser(self) -> Any:
+        if getattr(self, "_others", None) is None:
+            self._others = new_mavlink(None)
+        return self._others
 
 
 class MavutilTransport:
@@ -116,7 +130,7 @@ class MavutilTransport:
         if self.conn is not None:
             self.conn.close()
 
-    def lock_peer(self) -> None:
+    def lock_peer(self, addr: Addr) -> None:
         pass
 
     def sign(self, key: bytes) -> None:
@@ -125,9 +139,9 @@ class MavutilTransport:
     def send(self, buf: bytes) -> None:
         self.conn.write(buf)
 
-    def recv(self, timeout_s: float) -> list[Any]:
+    def recv(self, timeout_s: float) -> list[tuple[Any, Addr]]:
         m = self.conn.recv_match(blocking=True, timeout=timeout_s)
-        return [] if m is None or m.get_type() == "BAD_DATA" else [m]
+        return [] if m is None or m.get_type() == "BAD_DATA" else [(m, None)]
 
 
 def transport_for(cfg: LinkConfig) -> Transport:
@@ -179,6 +193,11 @@ class VehicleLink:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self.ignored_other_system = 0
+        # before the lock: per (address, system), what was heard (an autopilot HEARTBEAT's
+        # component, a LOCAL_POSITION_NED); the link locks onto the first with both
+        self.candidates: dict[tuple[Addr, int], dict[str, Any]] = {}
+        self.peer_addr: Addr = None
+        self.other_autopilots: set[tuple[Addr, int]] = set()
         self.statustexts: deque[str] = deque(maxlen=50)  # the vehicle's latest STATUSTEXTs
         self.signed = False
         self.sent_setpoints = 0
@@ -209,6 +228,7 @@ class VehicleLink:
         """What the link received and refused (for the summary)."""
         tr = getattr(self.transport, "stats", None)
         out: dict[str, Any] = {"ignored_other_system": self.ignored_other_system,
+                               "other_autopilots": len(self.other_autopilots),
                                "transport": dict(tr) if tr is not None else {}}
         if self.signed:
             parser = getattr(self.transport, "parser", None)
@@ -228,27 +248,29 @@ class VehicleLink:
                 log.warning("link receive error: %s", e)
                 time.sleep(0.1)
                 continue
-            for m in msgs:
+            for m, addr in msgs:
                 try:
-                    self._on_message(m)
+                    self._on_message(m, addr)
                 except Exception as e:
                     log.warning("error handling %s: %s", m.get_type(), e)
 
-    def _on_message(self, m: Any) -> None:
+    @staticmethod
+    def _is_autopilot_heartbeat(m: Any) -> bool:
+        return bool(m.get_type() == "HEARTBEAT" and m.type not in AUTOPILOT_TYPES_IGNORED
+                    and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID)
+
+    def _on_message(self, m: Any, addr: Addr = None) -> None:
         t = m.get_type()
         src, comp = m.get_srcSystem(), m.get_srcComponent()
         if not self.autopilot_seen.is_set():
-            if t == "HEARTBEAT" and m.type not in AUTOPILOT_TYPES_IGNORED and \
-                    m.autopilot != mavlink.MAV_AUTOPILOT_INVALID and \
-                    (self.target_system in (0, src)):
-                self.target_system, self.target_component = src, comp
-                self.transport.lock_peer()
-                log.info("locked onto autopilot system %d component %d (autopilot %d, type %d)",
-                         src, comp, m.autopilot, m.type)
-                self.autopilot_seen.set()
-            else:
+            self._consider(m, addr)
+            if not self.autopilot_seen.is_set():
                 return
-        if src != self.target_system:
+        if src != self.target_system or addr != self.peer_addr:
+            if self._is_autopilot_heartbeat(m) and (addr, src) not in self.other_autopilots:
+                self.other_autopilots.add((addr, src))
+                log.warning("another autopilot heard: system %d at %s (locked onto system %d at %s); ignored",
+                            src, addr, self.target_system, self.peer_addr)
             self.ignored_other_system += 1
             return
         now_m, now_w = time.monotonic(), time.time()
@@ -285,6 +307,41 @@ class VehicleLink:
             text = m.text
             self.statustexts.append(text)
             log.info("vehicle: %s", text)
+
+    def _consider(self, m: Any, addr: Addr) -> None:
+        """The lock rule: an autopilot's HEARTBEAT and its LOCAL_POSITION_NED, from the same
+        address and system, before anything from it is used (a lone HEARTBEAT from another
+        port cannot take the link). With signing, unsigned frames never get this far."""
+        src, t = m.get_srcSystem(), m.get_type()
+        if self.target_system not in (0, src):
+            return
+        key = (addr, src)
+        if key not in self.candidates:
+            if len(self.candidates) >= 64:  # bounded whatever is heard
+                return
+            self.candidates[key] = {}
+        c = self.candidates[key]
+        if self._is_autopilot_heartbeat(m):
+            c["heartbeat"] = m
+            c["component"] = m.get_srcComponent()
+        elif t == "LOCAL_POSITION_NED":
+            c["position"] = True
+        if "heartbeat" in c and c.get("position"):
+            hb = c["heartbeat"]
+            self.target_system, self.target_component = src, c["component"]
+            self.peer_addr = addr
+            self.transport.lock_peer(addr)
+            others = [k for k, v in self.candidates.items() if k != key and "heartbeat" in v]
+            log.info("locked onto autopilot system %d component %d at %s (autopilot %d, type %d)",
+                     src, c["component"], addr, hb.autopilot, hb.type)
+            for a, sysid in others:
+                self.other_autopilots.add((a, sysid))
+                log.warning("another autopilot heard before the lock: system %d at %s; ignored", sysid, a)
+            self.autopilot_seen.set()
+
+    def candidates_heard(self) -> list[str]:
+        """For a failed wait: who sent an autopilot HEARTBEAT without a position, in words."""
+        return [f"system {s} at {a}" for (a, s), c in self.candidates.items() if "heartbeat" in c]
 
     # --- send ---------------------------------------------------------------------------
     def _hb_loop(self) -> None:
