@@ -17,8 +17,9 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from . import chance, frames
+from . import chance, frames, limits
 from .frames import euler_zxy_from_quat, quat_zxy
+from .limits import HardLimits
 from .missions import Mission, Reference
 from .model import GRAVITY_M_S2, PredictionModel, QuadParams
 from .qp import (
@@ -88,6 +89,7 @@ class ControllerConfig:
     max_failures: int = spec(5, ge=1, doc="consecutive failures before braking hover")
     weights: QpWeights = spec(QpWeights())
     bounds: QpBounds = spec(QpBounds())
+    hard_limits: HardLimits = spec(HardLimits(), doc="speed and box limits on the command itself (limits.py)")
 
     def __post_init__(self) -> None:
         c = np.asarray(self.fixed_covariance_m2)
@@ -123,6 +125,7 @@ class Diagnostics:
     integral_frozen: bool
     reference_enu_m: F64
     obstacle_ids: tuple[str, ...] = ()
+    hard_limit: str = ""   # "speed" | "box" when limits.py clipped the command, else ""
 
 
 @dataclass(frozen=True)
@@ -185,6 +188,9 @@ class _Memory:
     # risk = obstacle: per obstacle considered, [boundary steps executed, boundary steps of the
     # encounter (executed + planned, never decreasing)] at the MPC step (10 Hz, the scorer's)
     encounters: dict[str, list[float]] = field(default_factory=dict)
+    # the vehicle this step (world position and velocity) for the hard limits; and what they did
+    now_pos_vel: tuple[F64, F64] | None = None
+    hard_limit: str = ""
 
 
 class SmpcController:
@@ -235,6 +241,7 @@ class SmpcController:
         dt_tick = 0.0 if mem.t is None else _clamp(t - mem.t, 0.0, 1.0)
         mem.t = t
         p0 = np.asarray(state.pos_enu_m, dtype=float)
+        mem.now_pos_vel, mem.hard_limit = (p0, np.asarray(state.vel_enu_m_s, dtype=float)), ""
 
         # progress along the mission: advances in time, never far from the vehicle
         tau_proj = self.mission.project(p0, 0.0 if mem.tau is None else mem.tau)
@@ -417,8 +424,30 @@ class SmpcController:
         a_z = _clamp(a_z, lo_az, max(lo_az, self._acc_cap * math.cos(phi) * math.cos(theta) - GRAVITY_M_S2))
         return np.array([phi, theta, a_z])
 
+    def _hard_limit(self, phi: float, theta: float, a_z: float, yaw: float) -> tuple[float, float, float]:
+        """The command with its acceleration clipped to the hard speed and box limits
+        (limits.py), in the small-angle map of eq. (3) linearized at yaw (model.reference's)."""
+        lim, now = self.cfg.hard_limits, self.mem.now_pos_vel
+        if not lim.enabled or now is None:
+            return phi, theta, a_z
+        pos, vel = now
+        g, c, s = GRAVITY_M_S2, math.cos(yaw), math.sin(yaw)
+        drag = self.cfg.params.drag_coefficient / self.cfg.params.mass_kg
+        acc = np.array([g * (s * phi + c * theta), g * (s * theta - c * phi), a_z]) - drag * vel
+        vb = self.cfg.bounds.max_vel_m_s
+        v_max = lim.speed_margin * np.array([vb[0], vb[0], vb[1]])
+        out, why = limits.limit_acceleration(acc, pos, vel, v_max, np.asarray(self.cfg.bounds_min_enu_m, float),
+                                             np.asarray(self.cfg.bounds_max_enu_m, float), lim)
+        if not why:
+            return phi, theta, a_z
+        self.mem.hard_limit = why
+        need = out + drag * vel
+        return (s * need[0] - c * need[1]) / g, (c * need[0] + s * need[1]) / g, float(out[2])
+
     def _command(self, phi: float, theta: float, a_z: float, yaw: float, rates: F64 | None = None) -> Setpoint:
-        """The setpoint of a shaped command; remembered as the last command."""
+        """The setpoint of a shaped command (within the hard limits, then the airframe's);
+        remembered as the last command."""
+        phi, theta, a_z = self._hard_limit(phi, theta, a_z, yaw)
         cmd = self._shape(phi, theta, a_z, self._dt_rate)
         self.mem.command = cmd
         phi, theta, a_z = float(cmd[0]), float(cmd[1]), float(cmd[2])
@@ -473,7 +502,7 @@ class SmpcController:
                            obstacle_slack_max=max(float(slack_o.max()), 0.0) if n else 0.0,
                            soft_slack_max=max(float(soft.max()), 0.0), progress_s=tau, yaw_enu_rad=yaw,
                            integral=mem.integral.copy(), integral_frozen=frozen, reference_enu_m=r0.copy(),
-                           obstacle_ids=ids)
+                           obstacle_ids=ids, hard_limit=mem.hard_limit)
         return StepResult(sp, plan, diag, rows)
 
     def _fallback(self, t: float, state: VehicleState, p0: F64, yaw: float, tau: float, r0: F64,
@@ -510,5 +539,5 @@ class SmpcController:
                            fallback=mode, failures=mem.failures, obstacles_considered=len(ids),
                            obstacle_rows_active=0, obstacle_slack_max=np.nan, soft_slack_max=np.nan, progress_s=tau,
                            yaw_enu_rad=yaw, integral=mem.integral.copy(), integral_frozen=frozen,
-                           reference_enu_m=r0.copy(), obstacle_ids=ids)
+                           reference_enu_m=r0.copy(), obstacle_ids=ids, hard_limit=mem.hard_limit)
         return StepResult(sp, out_plan, diag)

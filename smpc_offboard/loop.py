@@ -79,6 +79,7 @@ class LoopStats:
     ticks: int = 0
     overruns: int = 0
     fallbacks: int = 0
+    hard_limited: int = 0   # ticks whose command limits.py clipped (speed or box)
     stale_events: int = 0
     sent: int = 0
     tick_failures: int = 0
@@ -92,8 +93,8 @@ class LoopStats:
             return round(float(np.percentile(np.fromiter(v, float), q)), 3) if v else None
 
         out: dict[str, Any] = {"ticks": self.ticks, "tick_overruns": self.overruns, "setpoints_sent": self.sent,
-                               "fallbacks": self.fallbacks, "stale_events": self.stale_events,
-                               "tick_failures": self.tick_failures}
+                               "fallbacks": self.fallbacks, "hard_limited": self.hard_limited,
+                               "stale_events": self.stale_events, "tick_failures": self.tick_failures}
         for name in ("solve_ms", "step_ms", "tick_ms", "latency_ms"):
             v = getattr(self, name)
             out[f"{name}_p50"], out[f"{name}_p99"] = pct(v, 50), pct(v, 99)
@@ -146,6 +147,7 @@ class ControlLoop:
             stats.solve_ms.append(d.solve_time_s * 1e3)
             stats.step_ms.append(self._last_step_ms)
             stats.fallbacks += d.fallback != "none"
+            stats.hard_limited += bool(d.hard_limit)
         stats.stale_events += out.stale_started
         if out.setpoint is not None and not self.shadow:
             self._send(out.setpoint)

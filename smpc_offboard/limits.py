@@ -1,0 +1,57 @@
+"""Hard limits no input can push through: speed and the environment box, on the command.
+
+The QP keeps speed and the box as soft bounds (slack may take them up when an obstacle
+demands it); whatever it or a fallback produced, the command's acceleration is clipped here
+so that, per world axis, the velocity half a second on stays within
+    v_max_i (speed_margin x bounds.max_vel_m_s), and, moving toward a face of the box
+    (environment box + box_margin_m), within sqrt(2 a_brake d), d the distance to that face,
+so a vehicle past its limits brakes or holds, never sprints. The tilt and thrust caps are the
+controller's `_shape`, applied after this. Pure: arrays in, arrays out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .tomlconf import spec
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class HardLimits:
+    enabled: bool = spec(True, doc="false: only the QP's soft bounds (tests of the QP alone)")
+    speed_margin: float = spec(1.1, ge=1.0, le=3.0, doc="hard speed: this times bounds.max_vel_m_s, per axis")
+    box_margin_m: float = spec(1.0, ge=0.0, doc="hard box: the environment box grown by this")
+    brake_acc_m_s2: float = spec(2.0, gt=0.0, le=20.0, doc="deceleration that must stop the vehicle before the box")
+    lookahead_s: float = spec(0.5, gt=0.0, le=5.0, doc="the velocity this far on is what is limited")
+
+
+def allowed_velocity(pos: F64, v_max: F64, lo: F64, hi: F64, lim: HardLimits) -> tuple[F64, F64]:
+    """Per axis, (lowest, highest) velocity allowed at pos: the speed limit, tightened toward
+    each face of the box to the speed that can stop in the distance left."""
+    d_hi = np.maximum(hi + lim.box_margin_m - pos, 0.0)
+    d_lo = np.maximum(pos - (lo - lim.box_margin_m), 0.0)
+    v_hi = np.minimum(v_max, np.sqrt(2.0 * lim.brake_acc_m_s2 * d_hi))
+    v_lo = -np.minimum(v_max, np.sqrt(2.0 * lim.brake_acc_m_s2 * d_lo))
+    return v_lo, v_hi
+
+
+def limit_acceleration(acc: F64, pos: F64, vel: F64, v_max: F64, lo: F64, hi: F64,
+                       lim: HardLimits) -> tuple[F64, str]:
+    """The commanded world acceleration, clipped so that vel + acc * lookahead stays within
+    the allowed velocity; and why ("speed", "box" or "" when untouched)."""
+    v_lo, v_hi = allowed_velocity(pos, v_max, lo, hi, lim)
+    t = lim.lookahead_s
+    v_next = vel + acc * t
+    over_hi, over_lo = v_next > v_hi, v_next < v_lo
+    if not (over_hi.any() or over_lo.any()):
+        return acc, ""
+    out = acc.copy()
+    out[over_hi] = (v_hi[over_hi] - vel[over_hi]) / t
+    out[over_lo] = (v_lo[over_lo] - vel[over_lo]) / t
+    box = (over_hi & (v_hi < v_max)) | (over_lo & (v_lo > -v_max))
+    return out, "box" if box.any() else "speed"

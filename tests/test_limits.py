@@ -1,0 +1,96 @@
+"""Hard limits on the command (limits.py): known answers, and in closed loop an obstacle
+that would push the QP's slacks past the speed and the box leaves the vehicle braking."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from smpc_offboard.config import controller_for_scenario
+from smpc_offboard.controller import SmpcController
+from smpc_offboard.frames import euler_zxy_from_quat
+from smpc_offboard.limits import HardLimits, allowed_velocity, limit_acceleration
+from smpc_offboard.missions import Mission
+from smpc_offboard.model import GRAVITY_M_S2
+from smpc_offboard.scenario import load_scenario
+from smpc_offboard.types import ObstaclePrediction, VehicleState
+
+ROOT = Path(__file__).resolve().parents[1]
+LIM = HardLimits(speed_margin=1.0, box_margin_m=1.0, brake_acc_m_s2=2.0, lookahead_s=0.5)
+LO, HI, VMAX = np.array([0.0, 0.0, 0.0]), np.array([100.0, 50.0, 20.0]), np.array([6.0, 6.0, 3.0])
+
+
+def test_allowed_velocity_known_answers() -> None:
+    # 9 m before the +x face (box + 1 m margin): sqrt(2 * 2 * 9) = 6 m/s; 1 m: 2 m/s
+    lo, hi = allowed_velocity(np.array([91.0, 25.0, 10.0]), VMAX, LO, HI, LIM)
+    assert hi[0] == pytest.approx(6.0) and hi[1] == pytest.approx(6.0) and hi[2] == pytest.approx(3.0)
+    _, hi = allowed_velocity(np.array([100.0, 25.0, 10.0]), VMAX, LO, HI, LIM)
+    assert hi[0] == pytest.approx(2.0)
+    _, hi = allowed_velocity(np.array([104.0, 25.0, 10.0]), VMAX, LO, HI, LIM)   # outside: back only
+    assert hi[0] == 0.0 and lo[0] == pytest.approx(-6.0)
+
+
+def test_limit_acceleration_brakes_what_is_over_and_leaves_the_rest() -> None:
+    pos = np.array([50.0, 25.0, 10.0])
+    acc, why = limit_acceleration(np.array([1.0, 0.5, 0.0]), pos, np.array([3.0, 0.0, 0.0]), VMAX, LO, HI, LIM)
+    assert why == "" and np.array_equal(acc, [1.0, 0.5, 0.0])
+    # 9 m/s along x with 2 m/s^2 more asked: (6 - 9) / 0.5 = -6 m/s^2; y untouched
+    acc, why = limit_acceleration(np.array([2.0, 0.5, 0.0]), pos, np.array([9.0, 0.0, 0.0]), VMAX, LO, HI, LIM)
+    assert why == "speed" and acc[0] == pytest.approx(-6.0) and acc[1] == 0.5
+    # 1 m from the face at 5 m/s: allowed 2 m/s -> (2 - 5) / 0.5 = -6 m/s^2
+    acc, why = limit_acceleration(np.zeros(3), np.array([100.0, 25.0, 10.0]), np.array([5.0, 0.0, 0.0]),
+                                  VMAX, LO, HI, LIM)
+    assert why == "box" and acc[0] == pytest.approx(-6.0)
+
+
+def _fly(hostile: ObstaclePrediction | None, enabled: bool, seconds: float = 25.0) -> tuple[float, float, int]:
+    """A point-mass plant (the setpoint's tilt gives the acceleration, altitude held) under
+    the env1 controller: (max speed m/s, farthest outside the box m, ticks hard-limited)."""
+    sc = load_scenario(ROOT / "scenarios/env1.toml")
+    cfg = controller_for_scenario(sc)
+    cfg = replace(cfg, hard_limits=replace(cfg.hard_limits, enabled=enabled))
+    ctl = SmpcController(cfg, Mission(sc.mission, np.asarray(sc.vehicle.start_enu_m)))
+    pos = np.array([sc.vehicle.start_enu_m[0] + 5.0, sc.vehicle.start_enu_m[1], 10.0])
+    vel = np.zeros(3)
+    drag = cfg.params.drag_coefficient / cfg.params.mass_kg
+    lo, hi = np.asarray(cfg.bounds_min_enu_m), np.asarray(cfg.bounds_max_enu_m)
+    vmax = out = 0.0
+    limited = 0
+    dt = 0.02
+    for k in range(int(seconds / dt)):
+        t = k * dt
+        st = VehicleState(t, pos, vel, [1, 0, 0, 0], armed=True, landed=False)
+        r = ctl.step(t, st, [] if hostile is None else [hostile])
+        limited += bool(r.diagnostics.hard_limit)
+        phi, theta, psi = euler_zxy_from_quat(r.setpoint.q_enu_flu)
+        c, s = np.cos(psi), np.sin(psi)
+        acc = GRAVITY_M_S2 * np.array([s * phi + c * theta, s * theta - c * phi, 0.0]) - drag * vel
+        vel = vel + acc * dt
+        vel[2] = 0.0
+        pos = pos + vel * dt
+        vmax = max(vmax, float(np.hypot(vel[0], vel[1])))
+        out = max(out, float(np.max(np.maximum(lo[:2] - pos[:2], pos[:2] - hi[:2]))))
+    return vmax, out, limited
+
+
+def test_an_obstacle_that_demands_a_sprint_leaves_the_vehicle_braking() -> None:
+    """Issue 13's radius-10^6 detection, as a prediction (the feed's plausibility refuses it;
+    this is the layer behind): its half-spaces push the plan out of the box at any speed.
+    Without the hard limits the vehicle sprints (14 m/s) and leaves the box by 55 m; with them
+    it stays under 1.1 x 6 m/s per axis (8.5 m/s horizontally) and within 2.5 m of the box
+    (its 1 m margin and the tilt-rate-limited braking)."""
+    n = 30
+    hostile = ObstaclePrediction("big", 1e6, np.tile([-40.0, 25.5], (n, 1)), np.tile(0.1 * np.eye(2), (n, 1, 1)))
+    vmax, out, limited = _fly(hostile, enabled=True)
+    assert vmax <= 1.1 * 6.0 * np.sqrt(2) and out <= 2.5 and limited > 0, (vmax, out, limited)
+    vmax_free, out_free, _ = _fly(hostile, enabled=False)
+    assert out_free > 20.0 and vmax_free > 10.0, (vmax_free, out_free)
+
+
+def test_a_normal_flight_is_untouched_by_the_hard_limits() -> None:
+    """No obstacle: the QP's own bounds keep it inside; the hard limits never act."""
+    vmax, out, limited = _fly(None, enabled=True)
+    assert limited == 0 and vmax <= 6.6 and out <= 0.0, (vmax, out, limited)
