@@ -437,7 +437,8 @@ class SmpcController:
         vb = self.cfg.bounds.max_vel_m_s
         v_max = lim.speed_margin * np.array([vb[0], vb[0], vb[1]])
         out, why = limits.limit_acceleration(acc, pos, vel, v_max, np.asarray(self.cfg.bounds_min_enu_m, float),
-                                             np.asarray(self.cfg.bounds_max_enu_m, float), lim)
+                                             np.asarray(self.cfg.bounds_max_enu_m, float), lim,
+                                             max(self._dt_rate, 1e-3))
         if not why:
             return phi, theta, a_z
         self.mem.hard_limit = why

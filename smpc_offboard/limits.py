@@ -2,11 +2,13 @@
 
 The QP keeps speed and the box as soft bounds (slack may take them up when an obstacle
 demands it); whatever it or a fallback produced, the command's acceleration is clipped here
-so that, per world axis, the velocity half a second on stays within
+so that, per world axis, the velocity stays within
     v_max_i (speed_margin x bounds.max_vel_m_s), and, moving toward a face of the box
-    (environment box + box_margin_m), within sqrt(2 a_brake d), d the distance to that face,
-so a vehicle past its limits brakes or holds, never sprints. The tilt and thrust caps are the
-controller's `_shape`, applied after this. Pure: arrays in, arrays out.
+    (environment box + box_margin_m), within sqrt(2 a_brake d), d the distance to that face:
+a command that would carry the velocity past that within the control step gets the
+acceleration (v_allowed - v) / lookahead instead, which brakes a vehicle already past its
+limits and holds one at them; it never sprints. A flight inside its limits is untouched.
+The tilt and thrust caps are the controller's `_shape`, applied after this. Pure: arrays in, arrays out.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ class HardLimits:
     speed_margin: float = spec(1.1, ge=1.0, le=3.0, doc="hard speed: this times bounds.max_vel_m_s, per axis")
     box_margin_m: float = spec(1.0, ge=0.0, doc="hard box: the environment box grown by this")
     brake_acc_m_s2: float = spec(2.0, gt=0.0, le=20.0, doc="deceleration that must stop the vehicle before the box")
-    lookahead_s: float = spec(0.5, gt=0.0, le=5.0, doc="the velocity this far on is what is limited")
+    lookahead_s: float = spec(0.5, gt=0.0, le=5.0, doc="time constant of the return to the allowed velocity")
 
 
 def allowed_velocity(pos: F64, v_max: F64, lo: F64, hi: F64, lim: HardLimits) -> tuple[F64, F64]:
@@ -41,17 +43,18 @@ def allowed_velocity(pos: F64, v_max: F64, lo: F64, hi: F64, lim: HardLimits) ->
 
 
 def limit_acceleration(acc: F64, pos: F64, vel: F64, v_max: F64, lo: F64, hi: F64,
-                       lim: HardLimits) -> tuple[F64, str]:
-    """The commanded world acceleration, clipped so that vel + acc * lookahead stays within
-    the allowed velocity; and why ("speed", "box" or "" when untouched)."""
+                       lim: HardLimits, dt_s: float) -> tuple[F64, str]:
+    """The commanded world acceleration; where it would carry the velocity past the allowed
+    within dt_s (the control step), (v_allowed - v) / lookahead instead; and why ("speed",
+    "box" or "" when untouched)."""
     v_lo, v_hi = allowed_velocity(pos, v_max, lo, hi, lim)
-    t = lim.lookahead_s
-    v_next = vel + acc * t
+    v_next = vel + acc * dt_s
     over_hi, over_lo = v_next > v_hi, v_next < v_lo
     if not (over_hi.any() or over_lo.any()):
         return acc, ""
     out = acc.copy()
-    out[over_hi] = (v_hi[over_hi] - vel[over_hi]) / t
-    out[over_lo] = (v_lo[over_lo] - vel[over_lo]) / t
+    t = lim.lookahead_s
+    out[over_hi] = np.minimum(acc[over_hi], (v_hi[over_hi] - vel[over_hi]) / t)
+    out[over_lo] = np.maximum(acc[over_lo], (v_lo[over_lo] - vel[over_lo]) / t)
     box = (over_hi & (v_hi < v_max)) | (over_lo & (v_lo > -v_max))
     return out, "box" if box.any() else "speed"

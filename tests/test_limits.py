@@ -35,14 +35,21 @@ def test_allowed_velocity_known_answers() -> None:
 
 def test_limit_acceleration_brakes_what_is_over_and_leaves_the_rest() -> None:
     pos = np.array([50.0, 25.0, 10.0])
-    acc, why = limit_acceleration(np.array([1.0, 0.5, 0.0]), pos, np.array([3.0, 0.0, 0.0]), VMAX, LO, HI, LIM)
+    dt = 0.02
+    acc, why = limit_acceleration(np.array([1.0, 0.5, 0.0]), pos, np.array([3.0, 0.0, 0.0]), VMAX, LO, HI, LIM, dt)
     assert why == "" and np.array_equal(acc, [1.0, 0.5, 0.0])
+    # 5.99 m/s and 2 m/s^2 more: it would pass 6 within the step -> (6 - 5.99) / 0.5 = 0.02 m/s^2
+    acc, why = limit_acceleration(np.array([2.0, 0.0, 0.0]), pos, np.array([5.99, 0.0, 0.0]), VMAX, LO, HI, LIM, dt)
+    assert why == "speed" and acc[0] == pytest.approx(0.02)
     # 9 m/s along x with 2 m/s^2 more asked: (6 - 9) / 0.5 = -6 m/s^2; y untouched
-    acc, why = limit_acceleration(np.array([2.0, 0.5, 0.0]), pos, np.array([9.0, 0.0, 0.0]), VMAX, LO, HI, LIM)
+    acc, why = limit_acceleration(np.array([2.0, 0.5, 0.0]), pos, np.array([9.0, 0.0, 0.0]), VMAX, LO, HI, LIM, dt)
     assert why == "speed" and acc[0] == pytest.approx(-6.0) and acc[1] == 0.5
+    # braking harder than that already: left as it is
+    acc, why = limit_acceleration(np.array([-8.0, 0.0, 0.0]), pos, np.array([9.0, 0.0, 0.0]), VMAX, LO, HI, LIM, dt)
+    assert acc[0] == -8.0
     # 1 m from the face at 5 m/s: allowed 2 m/s -> (2 - 5) / 0.5 = -6 m/s^2
     acc, why = limit_acceleration(np.zeros(3), np.array([100.0, 25.0, 10.0]), np.array([5.0, 0.0, 0.0]),
-                                  VMAX, LO, HI, LIM)
+                                  VMAX, LO, HI, LIM, dt)
     assert why == "box" and acc[0] == pytest.approx(-6.0)
 
 
@@ -80,7 +87,7 @@ def test_an_obstacle_that_demands_a_sprint_leaves_the_vehicle_braking() -> None:
     """Issue 13's radius-10^6 detection, as a prediction (the feed's plausibility refuses it;
     this is the layer behind): its half-spaces push the plan out of the box at any speed.
     Without the hard limits the vehicle sprints (14 m/s) and leaves the box by 55 m; with them
-    it stays under 1.1 x 6 m/s per axis (8.5 m/s horizontally) and within 2.5 m of the box
+    it stays under 1.1 x 6 m/s per axis (9.3 m/s horizontally; 9.1 measured) and within 2.5 m of the box
     (its 1 m margin and the tilt-rate-limited braking)."""
     n = 30
     hostile = ObstaclePrediction("big", 1e6, np.tile([-40.0, 25.5], (n, 1)), np.tile(0.1 * np.eye(2), (n, 1, 1)))
