@@ -121,7 +121,12 @@ def experiments(fixed: bool = False) -> dict[str, Experiment]:
         Experiment("crossing", "obstacles on constant-velocity paths timed to cross the drone's (up to "
                    "1 m/s), the tracker's constant-velocity model",
                    tuple(_s({"env": e}, p, controller={}, tracker={"model": "constant_velocity"}, edit="crossing")
-                         for e, p in env.items())),
+                         for e, p in env.items())
+                   # the product's defaults: the per-obstacle budget and the IMM tracker (env1 and env2
+                   # share the mission line, so with only the crossing obstacles they are one flight)
+                   + (_s({"env": "env1", "tracker": "auto", "risk": "obstacle"}, env["env1"],
+                         controller={"risk": "obstacle"}, tracker={"model": "auto"}, edit="crossing"),),
+                   seeds=300),
         Experiment("risk-budget", "the per-obstacle risk budget (the probability of a collision step per "
                    "obstacle passed, allocated over its boundary stages) against uniform per-stage deltas, "
                    "environment 1 with the paper's obstacles",
@@ -387,8 +392,24 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--json", action="store_true", help="one JSON object per setting")
     ap.add_argument("--markdown", action="store_true", help="the results table (from what the JSONL holds)")
     ap.add_argument("--plot", type=Path, metavar="PNG", help="the experiment's chart (from what the JSONL holds)")
+    ap.add_argument("--where", action="append", default=[], metavar="KEY=VALUE",
+                    help="only the settings whose label has KEY=VALUE (repeatable), e.g. --where tracker=auto")
     ap.add_argument("--no-progress", action="store_true")
     return ap
+
+
+def select(exp: Experiment, where: list[str]) -> Experiment:
+    """The experiment with only the settings whose labels match every KEY=VALUE."""
+    want = []
+    for w in where:
+        k, sep, v = w.partition("=")
+        if not sep:
+            raise SystemExit(f"tools.experiments: --where wants KEY=VALUE, got {w!r}")
+        want.append((k, v))
+    keep = tuple(s for s in exp.settings if all(str(dict(s.label).get(k)) == v for k, v in want))
+    if not keep:
+        raise SystemExit(f"tools.experiments: no setting of {exp.name} matches {' '.join(where)}")
+    return replace(exp, settings=keep)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -401,7 +422,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.name not in exps:
         print(f"tools.experiments: unknown experiment {a.name!r}; one of: {', '.join(exps)}", file=sys.stderr)
         return 2
-    exp = exps[a.name]
+    exp = select(exps[a.name], a.where) if a.where else exps[a.name]
     stem = exp.name + ("-fixed" if a.fixed and exp.name == "tolerance-sweep" else "")
     path = a.out / f"{stem}.jsonl"
     seeds = a.seeds or exp.seeds
