@@ -203,6 +203,7 @@ def main(argv: list[str] | None = None) -> int:
                   links={k: {kk: v for kk, v in s.items() if kk != "by_type"} for k, s in st.items()},
                   ignored=dict(ep.ignored), by_type={k: dict(s["by_type"]) for k, s in st.items()},
                   failsafes=ap.counters.failsafes, armed=ap.armed, mode=ap.mode.px4_name,
+                  max_setpoint_gap_s=round(ap.counters.max_setpoint_gap_s, 4),
                   signing={ln.name: signing_counts(ln.mav) for ln in links} if key is not None else None))
     return 0
 

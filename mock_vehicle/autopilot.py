@@ -135,6 +135,9 @@ class Counters:
     setpoints_no_proof_of_life: int = 0
     failsafes: int = 0
     commands: int = 0
+    # the longest wait between proof-of-life setpoints while armed in OFFBOARD (s): what the
+    # offboard-loss failsafe compares with COM_OF_LOSS_T
+    max_setpoint_gap_s: float = 0.0
     events: deque[Event] = field(default_factory=lambda: deque(maxlen=1000))  # the latest
     events_total: int = 0
 
@@ -253,6 +256,8 @@ class Autopilot:
             rates = fr.flu_frd(np.asarray(rates_frd, float))
         # PX4 2026 (PR 27627): a setpoint that ignores thrust is not proof of life.
         if (q is not None or rates is not None) and not ign_thr:
+            if self.armed and self.mode.px4_name == "OFFBOARD" and np.isfinite(self._last_pol):
+                c.max_setpoint_gap_s = max(c.max_setpoint_gap_s, self.t - self._last_pol)
             if self.t - self._last_pol > 0.5:
                 self._stream_start = self.t
             self._last_pol = self.t

@@ -380,9 +380,12 @@ class Daemon:
         if self.phase is Phase.PASSIVE:
             raise FlightAbort(3, self.exit_reason or "the vehicle left OFFBOARD")
         if fcfg.land:
-            self.set_phase(Phase.LANDING, "asking for AUTO.LAND")  # stop commanding first: PX4 lands from any mode
+            # asked while a level hover streams on (as for Hold): a lost command or ACK then
+            # costs a retry, not the vehicle's offboard-loss failsafe (seen with 20 % loss)
+            self.set_phase(Phase.EXITING, "asking for AUTO.LAND")
             if not self._switch_mode("AUTO.LAND"):
                 raise FlightAbort(3, "AUTO.LAND not confirmed")
+            self.set_phase(Phase.LANDING, "AUTO.LAND confirmed: nothing sent")
             deadline = self.clock.monotonic() + fcfg.disarm_timeout_s
             while self.link.mode()[1]:
                 if self.clock.monotonic() > deadline:

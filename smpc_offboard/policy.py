@@ -31,10 +31,10 @@ class Phase(Enum):
     STREAM_IDLE = "stream_idle"    # proof of life: level at idle thrust, then OFFBOARD and arming
     FLYING = "flying"              # the SMPC in control
     HOLDING = "holding"            # at the goal: the SMPC holds it
-    LANDING = "landing"            # AUTO.LAND asked for: nothing sent
+    LANDING = "landing"            # AUTO.LAND confirmed: nothing sent
     WAIT_PILOT = "wait_pilot"      # --no-arm: streaming until a pilot arms and switches
     SHADOW = "shadow"              # computing, logging, publishing; nothing sent
-    EXITING = "exiting"            # level hover while Hold is asked for
+    EXITING = "exiting"            # level hover while Hold or AUTO.LAND is asked for
     PASSIVE = "passive"            # nothing sent
 
     @property

@@ -56,6 +56,7 @@ class LoopbackFlight:
     mock_args: list[str] = field(default_factory=list)
     daemon_args: list[str] = field(default_factory=list)
     publisher_args: list[str] = field(default_factory=list)
+    relay_args: list[str] | None = None   # a tools.udp_relay between the mock and the daemon, with these faults
     start_daemon: bool = True
     start_publisher: bool = True
     echo_daemon: bool = False
@@ -63,6 +64,7 @@ class LoopbackFlight:
     mock: Child | None = None
     daemon: Child | None = None
     publisher: Child | None = None
+    relay: Child | None = None
 
     def __post_init__(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
@@ -91,11 +93,17 @@ class LoopbackFlight:
         """Start the children in order (mock, daemon, publisher); a failed start stops them all."""
         p = self.ports
         self.t0 = time.monotonic()
+        # with a relay, the mock sends to the relay, which forwards to the daemon's port
+        mock_to = p.off_remote if self.relay_args is None else free_ports(1)[0]
         try:
             self.mock = self.kids.add(start_child("mock-vehicle", "mock_vehicle", [
                 "--scenario", self.scenario, "--truth-log", str(self.vt), *self._seed(),
-                "--offboard-local-port", str(p.off_local), "--offboard-remote-port", str(p.off_remote),
+                "--offboard-local-port", str(p.off_local), "--offboard-remote-port", str(mock_to),
                 "--gcs-local-port", str(p.gcs_local), "--gcs-remote-port", str(p.gcs_remote), *self.mock_args]))
+            if self.relay_args is not None:
+                self.relay = self.kids.add(start_child("udp-relay", "tools.udp_relay", [
+                    "--listen", str(mock_to), "--daemon", f"127.0.0.1:{p.off_remote}", *self._seed(),
+                    *self.relay_args]))
             if self.start_daemon:
                 self.start_the_daemon()
             if self.start_publisher:
