@@ -28,6 +28,7 @@ class LoopConfig:
     stale_hover_s: float = spec(0.5, ge=0.0, doc="level hover setpoint this long when state goes stale")
     publish_hz: float = spec(10.0, gt=0.0, le=200.0, doc="state/plan/tracks on zenoh")
     log_every: int = spec(1, ge=1, doc="log every Nth tick")
+    stats_every_s: float = spec(60.0, ge=0.0, doc="a loop_stats event (tick times, overruns, RSS) this often; 0: off")
     tick_priority: bool = spec(True, doc="the feed, the log and the publisher wait while a tick runs (gate.py)")
     gil_switch_interval_ms: float = spec(
         1.0, gt=0.0, le=50.0,

@@ -40,6 +40,9 @@ SOLVER_BACK = kind("solver_back", "the QP solves again after {failures} failed t
 NO_PROGRESS = kind("no_progress", "no progress along the mission for {seconds:.0f} s (at {progress_s:.1f} of "
                    "{duration_s:.1f} s): holding", "error")
 TICK_FAILED = kind("tick_failed", "tick failed: {error}", "error")
+LOOP_STATS = kind("loop_stats", "loop over the last {window_s:.0f} s: {ticks} ticks, tick p50/p99/max "
+                  "{tick_ms_p50:.2f}/{tick_ms_p99:.2f}/{tick_ms_max:.2f} ms, {overruns} overruns, RSS {rss_mb:.1f} MB",
+                  "debug")
 SIGNAL = kind("signal", "signal {name}: stopping")
 ENDED = kind("ended", "flight ended (exit {code}): {reason}")
 SUMMARY = kind("summary", "summary: {ticks} ticks, {setpoints_sent} setpoints, goal reached {goal_reached}, "

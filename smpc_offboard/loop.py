@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 import time
 import traceback
@@ -72,6 +73,17 @@ class FeedPort(Protocol):
     def accept_age_s(self, now_mono: float) -> float | None: ...
     def snapshot(self, t: float) -> list[tuple[str, float, np.ndarray, np.ndarray]]: ...
     def truth_snapshot(self) -> dict[str, tuple[tuple[float, float], float]]: ...
+
+
+def rss_mb() -> float:
+    """This process's resident memory now (Linux /proc; the peak elsewhere)."""
+    try:
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+    except (OSError, ValueError, IndexError):
+        import resource
+
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3
 
 
 @dataclass
@@ -209,10 +221,20 @@ class ControlLoop:
         return rec
 
     # --- the thread ------------------------------------------------------------------------
+    def _window_stats(self, window: list[float], t0: float, overruns0: int) -> None:
+        """The loop_stats event: the ticks of the last stats window (and the process's RSS)."""
+        a = np.asarray(window)
+        self.emit(ev.LOOP_STATS(self.clock.wall(), window_s=self.clock.monotonic() - t0, ticks=len(a),
+                                tick_ms_p50=float(np.percentile(a, 50)), tick_ms_p99=float(np.percentile(a, 99)),
+                                tick_ms_max=float(a.max()), overruns=self.stats.overruns - overruns0,
+                                rss_mb=rss_mb()))
+
     def run(self) -> None:
         clock, stats = self.clock, self.stats
         period = 1.0 / self.cfg.rate_hz
         next_t = clock.monotonic()
+        window: list[float] = []
+        w_t0, w_over = next_t, 0
         while not self._stop.is_set():
             next_t += period
             t0 = clock.monotonic()
@@ -228,6 +250,10 @@ class ControlLoop:
             stats.ticks += 1
             if stats.ticks > 5:
                 stats.tick_ms.append(dt * 1e3)
+                window.append(dt * 1e3)
+            if self.cfg.stats_every_s > 0 and clock.monotonic() - w_t0 >= self.cfg.stats_every_s and window:
+                self._window_stats(window, w_t0, w_over)
+                window, w_t0, w_over = [], clock.monotonic(), stats.overruns
             wait = next_t - clock.monotonic()
             if wait < 0:
                 stats.overruns += 1
