@@ -16,10 +16,11 @@ evicted) and its expiry (`tracker.max_age_s` unobserved).
 from __future__ import annotations
 
 import logging
+import math
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -135,17 +136,26 @@ class ObstacleSources:
         return [*gone, *old]
 
     # --- output -------------------------------------------------------------------------
-    def estimates(self, now_mono: float) -> list[tuple[Source, TrackEstimate]]:
-        """One estimate per obstacle id, from the source the rule picks (copies)."""
-        out: list[tuple[Source, TrackEstimate]] = []
-        own = {tr.obstacle_id: tr for tr in self.tracker.tracks.values()}
-        for oid, tr in own.items():
+    def estimates(self, now_mono: float, near_enu_m: Sequence[float] | np.ndarray | None = None,
+                  at_most: int | None = None, horizon_s: float = 0.0) -> list[tuple[Source, TrackEstimate]]:
+        """One estimate per obstacle id, from the source the rule picks (copies); with
+        near_enu_m and at_most, only the at_most that can come nearest over the horizon
+        (`preselect`'s ranking, made on the raw filter states before any copy)."""
+        cands: list[tuple[float, Source, Any]] = []   # (score, source, Track | TrackEstimate)
+        p = None if near_enu_m is None else np.asarray(near_enu_m, float)[:2]
+        for oid, tr in self.tracker.tracks.items():
             if self._choose(oid, now_mono) == "detections":
-                out.append(("detections", self.tracker.estimate(tr)))
+                score = 0.0
+                if p is not None:
+                    x, y, speed = self.tracker.position_speed(tr)
+                    score = math.hypot(x - p[0], y - p[1]) - tr.radius_m - speed * horizon_s
+                cands.append((score, "detections", tr))
         for oid, rec in self.received.items():
             if self._choose(oid, now_mono) == "track":
-                out.append(("track", rec.est))
-        return out
+                cands.append((_score(rec.est, p, horizon_s) if p is not None else 0.0, "track", rec.est))
+        if p is not None and at_most is not None and len(cands) > at_most:
+            cands = sorted(cands, key=lambda c: c[0])[:at_most]
+        return [(s, self.tracker.estimate(x) if s == "detections" else x) for _, s, x in cands]
 
     def count(self) -> int:
         return len(set(self.tracker.tracks) | set(self.received))
@@ -158,6 +168,12 @@ class ObstacleSources:
                 "from_tracks": sorted(k for k in self.received), "both": dict(self.using)}
 
 
+def _score(e: TrackEstimate, p: np.ndarray, horizon_s: float) -> float:
+    """Clearance now less how far the obstacle's velocity carries it in horizon_s."""
+    reach = 0.0 if e.velocity_enu_m_s is None else math.hypot(*e.velocity_enu_m_s) * horizon_s
+    return math.hypot(*(e.position_enu_m - p)) - e.radius_m - reach
+
+
 def preselect(ests: Sequence[tuple[Source, TrackEstimate]], pos_enu_m: Sequence[float] | np.ndarray | None,
               k: int, horizon_s: float) -> list[tuple[Source, TrackEstimate]]:
     """The k estimates that can come nearest over the horizon: ranked by clearance now less
@@ -165,10 +181,7 @@ def preselect(ests: Sequence[tuple[Source, TrackEstimate]], pos_enu_m: Sequence[
     if pos_enu_m is None or len(ests) <= k:
         return list(ests)
     p = np.asarray(pos_enu_m, float)[:2]
-    score = []
-    for _, e in ests:
-        reach = 0.0 if e.velocity_enu_m_s is None else float(np.hypot(*e.velocity_enu_m_s)) * horizon_s
-        score.append(float(np.hypot(*(e.position_enu_m - p))) - e.radius_m - reach)
+    score = [_score(e, p, horizon_s) for _, e in ests]
     return [ests[i] for i in np.argsort(score, kind="stable")[:k]]
 
 

@@ -28,6 +28,7 @@ detections, with a warning.
 from __future__ import annotations
 
 import logging
+import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -122,7 +123,7 @@ def predict_estimate(est: TrackEstimate, t: float, stage_offsets_s: F64, cfg: Tr
     unseen = max(t - est.seen, 0.0)
     eye = np.eye(2)
     if est.velocity_enu_m_s is None:
-        m = np.broadcast_to(est.position_enu_m, (len(tau), 2)).copy()
+        m = np.repeat(est.position_enu_m[None, :], len(tau), axis=0)
         c = est.position_cov_m2[None] + (cfg.drift_m2_s * h)[:, None, None] * eye
     else:
         assert est.velocity_cov_m2_s2 is not None and est.position_velocity_cov_m2_s is not None
@@ -291,6 +292,13 @@ class ObstacleTracker:
         modes = (("static", float(mu[0])), ("constant_velocity", float(mu[1])))
         return _cv_estimate(tr.obstacle_id, tr.t, tr.last_seen, tr.radius_m, imm.x, imm.P, "auto",
                             extra_pos_cov=mu[0] * tr.spread, modes=modes)
+
+    def position_speed(self, tr: Track) -> tuple[float, float, float]:
+        """The track's mean position and speed now, cheaply (for ranking, no copy)."""
+        x = (tr.imm.x if tr.imm is not None else tr.kf.x).ravel()
+        if self.cfg.model == "static":
+            return float(x[0]), float(x[1]), 0.0
+        return float(x[0]), float(x[2]), math.hypot(float(x[1]), float(x[3]))
 
     def estimates(self) -> list[TrackEstimate]:
         return [self.estimate(tr) for tr in self.tracks.values()]

@@ -19,10 +19,12 @@ FloatArray = NDArray[np.float64]
 def frozen_array(value: Any, shape: tuple[int, ...], name: str, *, finite: bool = True) -> FloatArray:
     """A read-only float64 copy of `value` with the given shape (-1: any length)."""
     a = np.array(value, dtype=np.float64)
-    if a.ndim != len(shape) or any(s not in (-1, g) for s, g in zip(shape, a.shape)):
+    got = a.shape
+    # (the method forms, not np.all: this runs for every array of every prediction)
+    if len(got) != len(shape) or (got != shape and any(s != -1 and s != g for s, g in zip(shape, got))):
         want = "x".join("N" if s == -1 else str(s) for s in shape)
-        raise ValueError(f"{name}: expected shape {want}, got {'x'.join(map(str, a.shape))}")
-    if finite and not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: expected shape {want}, got {'x'.join(map(str, got))}")
+    if finite and not np.isfinite(a).all():
         raise ValueError(f"{name}: non-finite values")
     a.setflags(write=False)
     return a

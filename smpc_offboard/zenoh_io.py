@@ -173,12 +173,11 @@ class ObstacleFeed:
         """Tracks expired at t; those that can come nearest to near_enu_m (sources.preselect:
         max_obstacles times `preselect_factor`; all without them) predicted over the horizon,
         outside the lock: the tick's cost does not grow with what publishers send."""
-        with self.lock:
-            self.sources.expire(t)
-            ests = self.sources.estimates(self._clock())
         horizon_s = float(np.max(stage_offsets_s)) if len(stage_offsets_s) else 0.0
-        if max_obstacles is not None:
-            ests = src.preselect(ests, near_enu_m, max_obstacles * self.sources.cfg.preselect_factor, horizon_s)
+        k = None if max_obstacles is None else max_obstacles * self.sources.cfg.preselect_factor
+        with self.lock:  # only the ranking and the copies of what is kept
+            self.sources.expire(t)
+            ests = self.sources.estimates(self._clock(), near_enu_m, k, horizon_s)
         return src.predict(ests, t, stage_offsets_s, self.tracker)
 
     def track_count(self) -> int:
