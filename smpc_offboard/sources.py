@@ -125,10 +125,13 @@ class ObstacleSources:
     def expire(self, t: float) -> list[str]:
         gone = self.tracker.expire(t)
         old = [k for k, r in self.received.items() if t - r.est.seen > self.tracker.cfg.max_age_s]
-        for k in old:
-            log.warning("track %s (received) removed: not observed for %.1f s", k, t - self.received[k].est.seen)
+        for i, k in enumerate(old):
+            if i < 5:  # rate-limited
+                log.warning("track %s (received) removed: not observed for %.1f s", k, t - self.received[k].est.seen)
             del self.received[k]
             self.stats.tracks_expired += 1
+        if len(old) > 5:
+            log.warning("... and %d more received tracks removed", len(old) - 5)
         for k in (*gone, *old):
             if k not in self.received and k not in self.tracker.tracks:
                 self.using.pop(k, None)

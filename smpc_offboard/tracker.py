@@ -269,11 +269,14 @@ class ObstacleTracker:
     def expire(self, t: float) -> list[str]:
         """Remove tracks unobserved for max_age_s; returns their ids (each logged)."""
         gone = [k for k, tr in self.tracks.items() if t - tr.last_seen > self.cfg.max_age_s]
-        for k in gone:
-            log.warning("track %s removed: no detection for %.1f s", k, t - self.tracks[k].last_seen)
+        for i, k in enumerate(gone):
+            if i < 5:  # rate-limited: a flood of ids expires together
+                log.warning("track %s removed: no detection for %.1f s", k, t - self.tracks[k].last_seen)
             del self.tracks[k]
             self.removed.append(k)
             self.removed_count += 1
+        if len(gone) > 5:
+            log.warning("... and %d more tracks removed (%d in all so far)", len(gone) - 5, self.removed_count)
         return gone
 
     # --- read-outs ------------------------------------------------------------------------

@@ -6,7 +6,8 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from hypothesis import given, settings
+import pytest
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from smpc_offboard import wire
@@ -89,3 +90,36 @@ def test_any_bytes_are_rejected_and_counted(data: bytes) -> None:
     f = _feed()
     assert f.handle("smpc/obstacles/o1/detection", data) is False
     assert sum(f.stats.rejected.values()) == 1
+
+
+@pytest.mark.long
+@pytest.mark.parametrize("kind", ["detection", "track"])
+def test_ten_thousand_fuzzed_payloads_per_kind_all_counted(kind: str) -> None:
+    """10,000 generated payloads of each kind into one feed: sent = accepted + rejected +
+    late, nothing raised, every prediction finite (the CI versions above run fewer)."""
+    f = _feed()
+    sent = 0
+
+    @settings(max_examples=10_000, deadline=None, derandomize=True,
+              suppress_health_check=list(HealthCheck))
+    @given(st.dictionaries(st.sampled_from(["schema", "id", "stamp", "frame", "shape", "position", "radius",
+                                            "measurement_covariance", "position_covariance", "velocity",
+                                            "velocity_covariance", "position_velocity_covariance", "model",
+                                            "mode_probabilities", "last_seen"]), json_values, max_size=6))
+    def one(obj: dict[str, object]) -> None:
+        nonlocal sent
+        base = json.loads(_det() if kind == "detection" else _track_payload())
+        f.handle(f"smpc/obstacles/o1/{kind}", json.dumps({**base, **obj}, allow_nan=True).encode())
+        sent += 1
+
+    one()
+    s = f.stats
+    assert sent >= 10_000 and s.received == sent == s.accepted + sum(s.rejected.values()) + s.late, (sent, s)
+    for p in f.predictions(NOW, np.arange(1, 31) * 0.1):
+        assert np.all(np.isfinite(p.means_enu_m)) and np.all(np.isfinite(p.covs_enu_m2))
+
+
+def _track_payload() -> bytes:
+    return json.dumps({"schema": wire.TRACK, "id": "o1", "stamp": NOW - 0.05, "frame": "world_enu",
+                       "shape": "cylinder", "radius": 2.0, "model": "static", "position": [5.0, 25.0],
+                       "position_covariance": [[0.1, 0.0], [0.0, 0.1]]}).encode()
