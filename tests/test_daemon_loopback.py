@@ -311,3 +311,21 @@ def test_flies_from_tracks_and_detections_mixed(tmp_path: Path) -> None:
     assert _log_sources(f.log) == {"o1": {"track"}, "o2": {"detections"}}
     s = f.score()
     assert s.goal_reached and s.collisions == 0 and s.min_clearance_m > 0.0, s
+
+
+def test_an_obstacle_on_the_goal_ends_in_a_hold_with_exit_4(tmp_path: Path) -> None:
+    """Issue 13's obstacle placed on the goal: the vehicle stops short of it; after
+    flight.no_progress_timeout_s without progress the daemon asks for Hold and exits 4."""
+    text = (REPO_ROOT / "scenarios" / "short.toml").read_text().replace("center_enu_m = [15.0, 0.3]",
+                                                                         "center_enu_m = [30.0, 0.0]")
+    scenario = tmp_path / "blocked.toml"
+    scenario.write_text(text)
+    with Flight(tmp_path, scenario=str(scenario),
+                daemon_args=["--set", "flight.no_progress_timeout_s=5"]) as f:
+        code = f.wait_daemon_exit(90.0)
+        f.mock.wait_event("mock.mode", 10.0, lambda e: e["new"] == "AUTO.LOITER")  # type: ignore[union-attr]
+    d = f.daemon
+    assert d is not None and code == 4, d.output()[-2000:]
+    assert len(d.events("no_progress")) == 1
+    s = f.score()
+    assert not s.goal_reached and s.collisions == 0, s
