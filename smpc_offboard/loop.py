@@ -14,7 +14,6 @@ import os
 import threading
 import time
 import traceback
-from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -30,7 +29,46 @@ from .policy import Phase, TickInput, TickOutput, TickPolicy
 from .types import ObstaclePrediction, Setpoint, VehicleState
 
 log = logging.getLogger("smpc_offboard.loop")
-SAMPLES = 500_000  # per statistic: hours of flight at 50 Hz, bounded
+class Timings:
+    """Durations (ms) in constant memory, for a flight of any length: a histogram of
+    log-spaced bins (1 us to 100 s, 0.25 % wide: percentiles to within 0.25 %), the count and
+    the last value. (A deque of every sample grew the daemon by 0.4 MB a minute.)"""
+
+    LO_MS, HI_MS, BINS = 1e-3, 1e5, 7400
+
+    def __init__(self) -> None:
+        self.counts = np.zeros(self.BINS + 2, dtype=np.int64)   # [under, bins..., over]
+        self.n = 0
+        self.last = math.nan
+        self._scale = self.BINS / math.log(self.HI_MS / self.LO_MS)
+
+    def append(self, ms: float) -> None:
+        if not math.isfinite(ms):
+            return
+        self.n += 1
+        self.last = ms
+        if ms < self.LO_MS:
+            i = 0
+        elif ms >= self.HI_MS:
+            i = self.BINS + 1
+        else:
+            i = 1 + int(math.log(ms / self.LO_MS) * self._scale)
+        self.counts[i] += 1
+
+    def __len__(self) -> int:
+        return self.n
+
+    def percentile(self, q: float) -> float:
+        """The q-th percentile (the geometric centre of its bin)."""
+        if self.n == 0:
+            return math.nan
+        rank = q / 100.0 * (self.n - 1)
+        i = int(np.searchsorted(np.cumsum(self.counts), rank, side="right"))
+        if i == 0:
+            return self.LO_MS
+        if i >= self.BINS + 1:
+            return self.HI_MS
+        return self.LO_MS * math.exp((i - 0.5) / self._scale)
 
 
 class Clock(Protocol):
@@ -95,14 +133,14 @@ class LoopStats:
     stale_events: int = 0
     sent: int = 0
     tick_failures: int = 0
-    solve_ms: deque[float] = field(default_factory=lambda: deque(maxlen=SAMPLES))
-    step_ms: deque[float] = field(default_factory=lambda: deque(maxlen=SAMPLES))
-    tick_ms: deque[float] = field(default_factory=lambda: deque(maxlen=SAMPLES))
-    latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=SAMPLES))
+    solve_ms: Timings = field(default_factory=Timings)
+    step_ms: Timings = field(default_factory=Timings)
+    tick_ms: Timings = field(default_factory=Timings)
+    latency_ms: Timings = field(default_factory=Timings)
 
     def summary(self) -> dict[str, Any]:
-        def pct(v: deque[float], q: float) -> float | None:
-            return round(float(np.percentile(np.fromiter(v, float), q)), 3) if v else None
+        def pct(v: Timings, q: float) -> float | None:
+            return round(v.percentile(q), 3) if len(v) else None
 
         out: dict[str, Any] = {"ticks": self.ticks, "tick_overruns": self.overruns, "setpoints_sent": self.sent,
                                "fallbacks": self.fallbacks, "hard_limited": self.hard_limited,

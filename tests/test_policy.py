@@ -215,7 +215,7 @@ def test_the_loop_sends_what_the_policy_says_in_mavlinks_frames() -> None:
     last = outs[-1].setpoint
     assert last is not None and thrust == last.thrust_normalized
     np.testing.assert_allclose(frames.q_ned_frd_to_enu_flu(q_ned), last.q_enu_flu, atol=1e-12)
-    assert loop.stats.latency_ms[-1] == pytest.approx(4.0)
+    assert loop.stats.latency_ms.last == pytest.approx(4.0)
     assert len(records) == 10 and records[-1]["phase"] == "flying" and "diag" in records[-1]
     veh.mode_name = "POSCTL"
     loop.tick_once()
@@ -253,3 +253,21 @@ def test_repeated_solver_failures_are_said_the_first_time_and_every_fiftieth() -
     p = _policy()
     evs = [e.kind for ok in [False] * 120 + [True] for e in p.solver_events(0.0, ok, "primal infeasible", "brake")]
     assert evs == ["solver_failing", "solver_failing", "solver_failing", "solver_back"]
+
+
+def test_timings_percentiles_in_constant_memory_known_answers() -> None:
+    """The loop's Timings against numpy's percentiles of the same samples (within its 0.25 %
+    bins), with memory that does not grow with the samples."""
+    from smpc_offboard.loop import Timings
+
+    rng = np.random.default_rng(4)
+    x = np.exp(rng.normal(0.5, 0.6, 100_000))          # ms, log-normal like tick times
+    t = Timings()
+    size = t.counts.nbytes
+    for v in x:
+        t.append(float(v))
+    assert len(t) == 100_000 and t.last == x[-1] and t.counts.nbytes == size
+    for q in (50, 99, 99.9):
+        assert t.percentile(q) == pytest.approx(float(np.percentile(x, q)), rel=3e-3)
+    t.append(float("nan"))   # ignored, not counted
+    assert len(t) == 100_000 and math.isnan(Timings().percentile(50))
