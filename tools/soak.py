@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 import time
 from pathlib import Path
@@ -49,8 +50,13 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _terminate(_signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt  # so that the flight's children are stopped by pid on the way out
+
+
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
+    signal.signal(signal.SIGTERM, _terminate)
     a.out.mkdir(parents=True, exist_ok=True)
     sc = soak_scenario(a.minutes, a.out / "soak.toml")
     flight = LoopbackFlight(a.out, str(sc.resolve()), seed=1,
