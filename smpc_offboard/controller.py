@@ -67,8 +67,13 @@ class ControllerConfig:
     covariance_source: Literal["predictions", "fixed"] = spec("predictions")
     fixed_covariance_m2: tuple[tuple[float, float], tuple[float, float]] = spec(
         ((1.0, 0.0), (0.0, 1.0)), doc="used when covariance_source = fixed (paper's sweeps)")
-    linearization: Literal["plan", "current"] = spec(
-        "plan", doc="half-space point: previous plan shifted (plan) or current position")
+    linearization: Literal["plan", "current", "converged"] = spec(
+        "plan", doc="half-space point: previous plan shifted (plan), current position (the paper's), or "
+                    "converged: re-linearized at each new plan within the step until it moves less than "
+                    "scp_tolerance_m (sequential convex programming: the nonlinear distance constraint's "
+                    "local solution)")
+    scp_max_iterations: int = spec(8, ge=1, le=50, doc="linearization = converged: re-solves per step at most")
+    scp_tolerance_m: float = spec(0.05, gt=0.0, doc="linearization = converged: plan movement that ends it")
     dead_ahead_min_angle_deg: float = spec(35.0, ge=0.0, lt=90.0)
     side_hysteresis_m: float = spec(1.0, ge=0.0)
     hover_thrust_normalized: float = spec(0.5, gt=0.05, lt=0.95, doc="normalized hover thrust (MPC_THR_HOVER)")
@@ -302,9 +307,32 @@ class SmpcController:
 
         ids, a, b = self._obstacle_rows(t, p0, tau, predictions)
         sol = self.qp.solve()
+        if cfg.linearization == "converged" and ids:
+            ids, a, b, sol = self._converge(t, p0, tau, predictions, ids, a, b, sol)
         if sol.ok and sol.x is not None:
             return self._accept(t, state, p0, yaw, tau, ref.pos_enu_m[0], frozen, ids, a, b, sol)
         return self._fallback(t, state, p0, yaw, tau, ref.pos_enu_m[0], frozen, ids, sol)
+
+    def _converge(self, t: float, p0: F64, tau: float, predictions: Sequence[ObstaclePrediction],
+                  ids: tuple[str, ...], a: F64, b: F64, sol: QpSolution
+                  ) -> tuple[tuple[str, ...], F64, F64, QpSolution]:
+        """Sequential convex programming: the half-spaces re-linearized at the plan just found
+        until it moves less than scp_tolerance_m (or scp_max_iterations); a failed re-solve
+        keeps the last good plan."""
+        pos = self.model.states.pos
+        for _ in range(self.cfg.scp_max_iterations):
+            if not sol.ok or sol.x is None:
+                break
+            lin = self.qp.states(sol.x)[1:, pos][:, :2] + p0[:2]
+            ids2, a2, b2 = self._obstacle_rows(t, p0, tau, predictions, lin=lin)
+            sol2 = self.qp.solve()
+            if not sol2.ok or sol2.x is None:
+                break
+            moved = float(np.max(np.abs(self.qp.states(sol2.x)[1:, pos][:, :2] + p0[:2] - lin)))
+            ids, a, b, sol = ids2, a2, b2, sol2
+            if moved < self.cfg.scp_tolerance_m:
+                break
+        return ids, a, b, sol
 
     # ------------------------------------------------------------------------------------
     def _yaw(self, tau: float, dt_tick: float) -> float:
@@ -336,8 +364,8 @@ class SmpcController:
         xy = plan.positions_enu_m
         return (1.0 - frac) * xy[i0, 0:2] + frac * xy[i1, 0:2]
 
-    def _obstacle_rows(self, t: float, p0: F64, tau: float,
-                       predictions: Sequence[ObstaclePrediction]) -> tuple[tuple[str, ...], F64, F64]:
+    def _obstacle_rows(self, t: float, p0: F64, tau: float, predictions: Sequence[ObstaclePrediction],
+                       lin: F64 | None = None) -> tuple[tuple[str, ...], F64, F64]:
         cfg, N, M = self.cfg, self.cfg.horizon, self.cfg.max_obstacles
         a_all = np.zeros((M, N, 2))
         b_all = np.zeros((M, N))
@@ -345,7 +373,8 @@ class SmpcController:
         if M == 0 or not predictions:
             self.qp.set_obstacles(a_all, b_all, active)
             return (), a_all, b_all
-        lin = self._lin_points(t, p0)
+        if lin is None:
+            lin = self._lin_points(t, p0)
         n_pred = len(predictions)
         mu = np.empty((n_pred, N, 2))
         sig = np.empty((n_pred, N, 2, 2))

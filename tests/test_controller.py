@@ -411,3 +411,26 @@ def test_risk_per_obstacle_spreads_the_budget_over_the_encounter() -> None:
         final[budget] = back_off[-1]
     # sigma 0.5 m: the back-off is sigma Phi^-1(1 - delta); 1e-3 over ~20 steps needs about 2.9 sigma
     assert final[1e-3] > final[0.1] + 0.3 and final[1e-3] == pytest.approx(0.5 * 2.92, abs=0.15)
+
+
+@pytest.mark.parametrize("obstacle_y", [26.0, 27.5])
+def test_converged_linearization_rides_the_nonlinear_distance_constraint(obstacle_y: float) -> None:
+    """linearization = converged (sequential convex programming) with covariance 0 is the
+    deterministic controller with the nonlinear distance constraint: its plan touches the
+    obstacle's circle (r + r_safe) from outside, where one half-space at the current position
+    keeps a margin, and it gets further along the path."""
+    sc = load_scenario(ROOT / "scenarios/env1.toml")
+    out = {}
+    for lin in ("current", "converged"):
+        cfg = replace(config_for(sc), linearization=lin, risk="stage", covariance_source="fixed",
+                      fixed_covariance_m2=((0.0, 0.0), (0.0, 0.0)))
+        ctl = SmpcController(cfg, Mission(sc.mission, np.asarray(sc.vehicle.start_enu_m)))
+        c = np.array([-38.0, obstacle_y])
+        ob = ObstaclePrediction("o", 3.0, np.tile(c, (cfg.horizon, 1)), np.zeros((cfg.horizon, 2, 2)))
+        st = VehicleState(0.0, [-45.0, 25.0, 10.0], [3.0, 0.0, 0.0], [1, 0, 0, 0], armed=True, landed=False)
+        r = ctl.step(0.0, st, [ob])
+        assert r.diagnostics.ok
+        p = r.plan.positions_enu_m[1:, :2]
+        out[lin] = (float(np.min(np.hypot(*(p - c).T)) - 3.0 - cfg.r_safe_m), float(p[-1, 0]))
+    (gap_cur, x_cur), (gap_scp, x_scp) = out["current"], out["converged"]
+    assert -0.01 <= gap_scp <= 0.02 and gap_cur > 0.05 and x_scp > x_cur + 0.5, out

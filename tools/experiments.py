@@ -93,7 +93,11 @@ def experiments(fixed: bool = False) -> dict[str, Experiment]:
                    "deterministic controller (the obstacles' means, no covariance), environments 1 and 2",
                    tuple(_s({"env": e, "controller": c}, p, controller=({"delta": 0.05} if c == "smpc"
                                                                           else _fixed(0.0)))
-                         for e, p in env.items() for c in ("smpc", "deterministic"))),
+                         for e, p in env.items() for c in ("smpc", "deterministic"))
+                   # the paper's deterministic peer proper: the nonlinear distance constraint solved
+                   # by sequential convex programming to convergence within each step
+                   + tuple(_s({"env": e, "controller": "deterministic-scp"}, p,
+                              controller={**_fixed(0.0), "linearization": "converged"}) for e, p in env.items())),
         Experiment("covariance-sweep", "Fig. 9-11: true covariance 1, delta 0.15, the controller's fixed "
                    "covariance parameter swept",
                    tuple(_s({"covariance": c}, controller={"delta": 0.15, **_fixed(c)})
