@@ -126,7 +126,7 @@ def experiments(fixed: bool = False) -> dict[str, Experiment]:
                    "1 m/s), the tracker's constant-velocity model",
                    tuple(_s({"env": e}, p, controller={}, tracker={"model": "constant_velocity"}, edit="crossing")
                          for e, p in env.items())
-                   # the product's defaults: the per-obstacle budget and the IMM tracker (env1 and env2
+                   # the default controller (per-obstacle budget) with the IMM tracker (env1 and env2
                    # share the mission line, so with only the crossing obstacles they are one flight)
                    + (_s({"env": "env1", "tracker": "auto", "risk": "obstacle"}, env["env1"],
                          controller={"risk": "obstacle"}, tracker={"model": "auto"}, edit="crossing"),),
