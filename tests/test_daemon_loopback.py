@@ -329,3 +329,19 @@ def test_an_obstacle_on_the_goal_ends_in_a_hold_with_exit_4(tmp_path: Path) -> N
     assert len(d.events("no_progress")) == 1
     s = f.score()
     assert not s.goal_reached and s.collisions == 0, s
+
+
+def test_both_ways_for_one_obstacle_the_track_is_used_and_the_detections_counted(tmp_path: Path) -> None:
+    """--publish both: every detection of o1 also goes out as a track; the daemon uses the
+    track, counts the detections as shadowed, and says so once."""
+    with Flight(tmp_path, publisher_args=["--publish", "both"]) as f:
+        code = f.wait_daemon_exit(90.0)
+    assert code == 0, f.daemon.output()[-2000:]  # type: ignore[union-attr]
+    summary = f.summary()
+    assert summary is not None
+    src = summary["feed"]["sources"]
+    assert src["both"] == {"o1": "track"} and src["shadowed"]["detections"] > 100 and src["switches"] == 0, src
+    assert f.daemon.output().count("both a track and detections; using the track") == 1  # type: ignore[union-attr]
+    assert _log_sources(f.log) == {"o1": {"track"}}
+    s = f.score()
+    assert s.goal_reached and s.collisions == 0, s
