@@ -267,7 +267,8 @@ class VehicleLink:
             if not self.autopilot_seen.is_set():
                 return
         if src != self.target_system or addr != self.peer_addr:
-            if self._is_autopilot_heartbeat(m) and (addr, src) not in self.other_autopilots:
+            if self._is_autopilot_heartbeat(m) and (addr, src) not in self.other_autopilots \
+                    and len(self.other_autopilots) < 64:  # bounded, whoever sends
                 self.other_autopilots.add((addr, src))
                 log.warning("another autopilot heard: system %d at %s (locked onto system %d at %s); ignored",
                             src, addr, self.target_system, self.peer_addr)
