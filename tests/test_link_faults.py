@@ -143,3 +143,40 @@ def test_cpu_starvation_of_the_daemon(tmp_path: Path) -> None:
     assert m["failsafes"] == 0 and float(m["max_setpoint_gap_s"]) < PROOF_OF_LIFE_S, m  # type: ignore[arg-type]
     s = f.score()
     assert s.goal_reached and s.collisions == 0, s
+
+
+def test_ten_thousand_new_ids_mid_flight_do_not_take_the_flight(tmp_path: Path) -> None:
+    """Issue 13's first finding, in a real flight: a second Zenoh client publishes 10,000
+    detections with distinct new ids (plausible ones, inside the world, off the path) as fast
+    as it can while the vehicle flies. The tracks stay capped, the stream never pauses past
+    proof of life, no failsafe, the goal is reached without collision."""
+    import zenoh
+
+    from smpc_offboard import wire
+    from smpc_offboard.types import Detection
+    from smpc_offboard.zenoh_io import make_config
+
+    f = Flight(tmp_path)
+    with f:
+        _when_flying(f)
+        s = zenoh.open(make_config("client", connect=[f.endpoint], connect_timeout_s=5.0))
+        try:
+            t0 = time.monotonic()
+            for i in range(10_000):
+                d = Detection(f"flood{i}", time.time(), [float(i % 60) - 15.0, 15.0 + (i % 5) * 0.5], 1.0)
+                s.put(f"smpc/obstacles/flood{i}/detection", wire.encode_detection(d))
+            flood_s = time.monotonic() - t0
+        finally:
+            s.close()
+        code = f.wait_daemon_exit(90.0)
+    assert code == 0, f.daemon.output()[-2000:]  # type: ignore[union-attr]
+    summary = f.summary()
+    assert summary is not None
+    feed = summary["feed"]
+    assert feed["tracks"] <= 64 + 1 and feed["evicted"] >= 9_000, (flood_s, feed)
+    m = _mock_exit(f)
+    assert m["failsafes"] == 0 and float(m["max_setpoint_gap_s"]) < PROOF_OF_LIFE_S, m  # type: ignore[arg-type]
+    sc = f.score()
+    assert sc.goal_reached and sc.collisions == 0, sc
+    print(f"flood of 10,000 ids in {flood_s:.2f} s: tick p99 {summary['tick_ms_p99']} ms, "
+          f"overruns {summary['tick_overruns']}, longest setpoint gap {m['max_setpoint_gap_s']} s")
