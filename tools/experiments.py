@@ -309,7 +309,7 @@ def summarize(exp: Experiment, results: list[dict[str, Any]]) -> list[dict[str, 
 
 
 def markdown(exp: Experiment, rows: list[dict[str, Any]]) -> str:
-    swept = [k for k, _ in exp.settings[0].label]
+    swept = list(dict.fromkeys(k for st in exp.settings for k, _ in st.label))  # every label's keys, in order
     cols = swept + ["seeds", "collisions/flight [95 %]", "collision-free", "goal", "time to goal s",
                     "min clearance m (worst / median)", "max speed m/s"]
     if any("violation_rate" in r for r in rows):
@@ -319,7 +319,7 @@ def markdown(exp: Experiment, rows: list[dict[str, Any]]) -> str:
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
         lo, hi = r["collisions_ci95"]
-        cells = [str(r[k]) for k in swept] + [
+        cells = [str(r.get(k, "-")) for k in swept] + [
             str(r["seeds"]), f"{r['collisions_mean']:.3g} [{lo:.3g}, {hi:.3g}]",
             f"{100 * r['collision_free_rate']:.0f} %", f"{100 * r['goal_rate']:.0f} %",
             "-" if r["time_to_goal_s"] is None else f"{r['time_to_goal_s']:.1f}",
@@ -364,8 +364,8 @@ def plot(exp: Experiment, rows: list[dict[str, Any]], path: Path) -> None:
         ax.set_title(f"{exp.name}: risk against time (points at {floor:g} had none)", fontsize=10)
         ax.legend(fontsize=8)
     else:
-        swept = [k for k, _ in exp.settings[0].label]
-        labels = [", ".join(f"{r[k]}" for k in swept) for r in rows]
+        swept = list(dict.fromkeys(k for st in exp.settings for k, _ in st.label))
+        labels = [", ".join(f"{r[k]}" for k in swept if k in r) for r in rows]
         y = [r["collisions_mean"] for r in rows]
         err = [[y_ - r["collisions_ci95"][0] for y_, r in zip(y, rows, strict=True)],
                [r["collisions_ci95"][1] - y_ for y_, r in zip(y, rows, strict=True)]]
@@ -448,7 +448,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         for r in rows:
             lo, hi = r["collisions_ci95"]
-            label = ", ".join(f"{k} {v}" for k, v in r.items() if k in dict(exp.settings[0].label))
+            keys = {k for st in exp.settings for k, _ in st.label}
+            label = ", ".join(f"{k} {v}" for k, v in r.items() if k in keys)
             print(f"{label}: {r['seeds']} seeds, collisions/flight {r['collisions_mean']:.3g} [{lo:.3g}, {hi:.3g}], "
                   f"collision-free {100 * r['collision_free_rate']:.0f} %, goal {100 * r['goal_rate']:.0f} %, "
                   f"time to goal {r['time_to_goal_s']} s, min clearance {r['min_clearance_m']} m"
