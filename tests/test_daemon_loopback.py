@@ -313,6 +313,7 @@ def test_flies_from_tracks_and_detections_mixed(tmp_path: Path) -> None:
     assert s.goal_reached and s.collisions == 0 and s.min_clearance_m > 0.0, s
 
 
+@pytest.mark.long  # CI time: the policy's part is tests/test_policy.py -k no_progress
 def test_an_obstacle_on_the_goal_ends_in_a_hold_with_exit_4(tmp_path: Path) -> None:
     """Issue 13's obstacle placed on the goal: the vehicle stops short of it; after
     flight.no_progress_timeout_s without progress the daemon asks for Hold and exits 4."""
@@ -331,6 +332,7 @@ def test_an_obstacle_on_the_goal_ends_in_a_hold_with_exit_4(tmp_path: Path) -> N
     assert not s.goal_reached and s.collisions == 0, s
 
 
+@pytest.mark.long  # CI time: the choice is tested without processes in tests/test_sources.py
 def test_both_ways_for_one_obstacle_the_track_is_used_and_the_detections_counted(tmp_path: Path) -> None:
     """--publish both: every detection of o1 also goes out as a track; the daemon uses the
     track, counts the detections as shadowed, and says so once."""

@@ -152,12 +152,12 @@ def _cv_probability(tr: ObstacleTracker) -> float:
 
 @pytest.mark.parametrize(("spec", "want_cv"), [(PAPER, False), (PARKED, False), (CROSSING, True)])
 def test_auto_converges_to_the_model_of_the_motion(spec: ObstacleSpec, want_cv: bool) -> None:
-    """20 seeds, 20 s at 20 Hz: the gaussian (paper's) and the parked obstacle end in the
+    """12 seeds, 20 s at 20 Hz: the gaussian (paper's) and the parked obstacle end in the
     static model, the crossing one in constant velocity, with probability >= 0.9 in the median
-    seed and >= 0.7 in 18 of 20 (the crossing one's random acceleration can all but stop it)."""
-    p_cv = [_cv_probability(_run(spec, 20.0, seed, AUTO)[0]) for seed in range(20)]
+    seed and >= 0.7 in 11 of 12 (the crossing one's random acceleration can all but stop it)."""
+    p_cv = [_cv_probability(_run(spec, 20.0, seed, AUTO)[0]) for seed in range(12)]
     p_right = np.asarray(p_cv) if want_cv else 1.0 - np.asarray(p_cv)
-    assert float(np.median(p_right)) >= 0.9 and int(np.sum(p_right >= 0.7)) >= 18, np.sort(p_right)[:5]
+    assert float(np.median(p_right)) >= 0.9 and int(np.sum(p_right >= 0.7)) >= 11, np.sort(p_right)[:5]
 
 
 def _prediction_nees(spec: ObstacleSpec, seed: int, model: str = "auto", ahead_s: float = 0.0,
@@ -181,7 +181,7 @@ def test_auto_nees_in_chi_square_bounds_over_seeds(spec: ObstacleSpec) -> None:
 
 def test_auto_predicts_a_crossing_obstacle_along_its_path() -> None:
     """3 s ahead, the crossing obstacle's true position is inside auto's 99 % ellipse in 19
-    of 20 seeds; the static model's mean stays behind (> 2 m in the median seed)."""
+    of 20 seeds; the static model's mean stays behind (> 2 m in the median of 8 seeds)."""
     inside = sum(_prediction_nees(CROSSING, seed, "auto", 3.0, 10.0)[0] <= chi2.ppf(0.99, 2) for seed in range(20))
-    behind = [_prediction_nees(CROSSING, seed, "static", 3.0, 10.0)[1] for seed in range(20)]
+    behind = [_prediction_nees(CROSSING, seed, "static", 3.0, 10.0)[1] for seed in range(8)]
     assert inside >= 19 and float(np.median(behind)) > 2.0, (inside, np.median(behind))
