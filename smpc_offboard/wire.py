@@ -148,15 +148,21 @@ def encode_detection(d: Detection, frame: str = "world_enu",
     return json.dumps(msg, separators=(",", ":")).encode()
 
 
-def decode_detection(payload: bytes | str, anchor_lla: Sequence[float] | None = None) -> Detection:
-    """A detection in world ENU; a "wgs84" one is placed with the world's anchor (rejected
-    without one)."""
+def _header(payload: bytes | str, schema: str) -> tuple[dict[str, Any], str, float]:
+    """The object, its id and its stamp, for either obstacle payload (detection, track)."""
     obj = _obj(payload)
-    _schema(obj, DETECTION)
+    _schema(obj, schema)
     oid = _id(obj)
     stamp = _num(obj, "stamp")
     if stamp <= 0:
         raise WireError("stamp", f"{stamp}")
+    return obj, oid, stamp
+
+
+def decode_detection(payload: bytes | str, anchor_lla: Sequence[float] | None = None) -> Detection:
+    """A detection in world ENU; a "wgs84" one is placed with the world's anchor (rejected
+    without one)."""
+    obj, oid, stamp = _header(payload, DETECTION)
     frame = obj.get("frame")
     if frame not in FRAMES:
         raise WireError("frame", f"{str(frame)[:40]!r}")
@@ -200,12 +206,7 @@ def encode_track(e: TrackEstimate) -> bytes:
 def decode_track(payload: bytes | str) -> TrackEstimate:
     """A track, validated like a detection; the joint [position, velocity] covariance must
     be symmetric positive semi-definite, mode probabilities in [0, 1] summing to 1."""
-    obj = _obj(payload)
-    _schema(obj, TRACK)
-    oid = _id(obj)
-    stamp = _num(obj, "stamp")
-    if stamp <= 0:
-        raise WireError("stamp", f"{stamp}")
+    obj, oid, stamp = _header(payload, TRACK)
     last_seen = _num(obj, "last_seen") if "last_seen" in obj else stamp
     if not 0 < last_seen <= stamp + 1e-6:
         raise WireError("stamp", f"last_seen {last_seen} after the stamp {stamp}")

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -12,7 +11,7 @@ import zenoh
 
 from smpc_offboard.tracker import ObstacleTracker
 from smpc_offboard.zenoh_io import ObstacleFeed, make_config
-from tools.procs import free_tcp_port, start_child
+from tools.procs import free_tcp_port, start_child, wait_until
 
 pytestmark = pytest.mark.loopback
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,13 +28,6 @@ def _ten_obstacle_scenario(tmp: Path) -> Path:
     return p
 
 
-def _wait(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
-    """Wait for a condition (polled); a timeout fails the test."""
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"not within {timeout_s} s: {what}")
-        time.sleep(0.02)
 
 
 def test_publisher_to_feed_rates_and_malformed_flood(tmp_path: Path) -> None:
@@ -53,9 +45,9 @@ def test_publisher_to_feed_rates_and_malformed_flood(tmp_path: Path) -> None:
         "--truth-log", str(truth_log), "--summary-every", "0"])
     try:
         assert pub.ready["obstacles"] == "10"
-        _wait(lambda: feed.track_count() == 10, 10.0, "every obstacle tracked")  # subscriber matched
+        wait_until(lambda: feed.track_count() == 10, 10.0, "every obstacle tracked")  # subscriber matched
         a0, t_start = feed.stats_dict()["accepted"], time.monotonic()
-        _wait(lambda: time.monotonic() - t_start >= 5.0, 6.0, "5 s of detections")
+        wait_until(lambda: time.monotonic() - t_start >= 5.0, 6.0, "5 s of detections")
         a1, t_end = feed.stats_dict()["accepted"], time.monotonic()
         rate = (a1 - a0) / (t_end - t_start)
         assert rate >= 0.95 * 20 * 10, rate
@@ -79,19 +71,19 @@ def test_publisher_to_feed_rates_and_malformed_flood(tmp_path: Path) -> None:
         def flood_rejects() -> int:
             return sum(v for k, v in feed.stats_dict()["rejected"].items() if k != "id")
 
-        _wait(lambda: (bad.put(probe), feed.stats_dict()["rejected"].get("id", 0) > 0)[1], 10.0,
+        wait_until(lambda: (bad.put(probe), feed.stats_dict()["rejected"].get("id", 0) > 0)[1], 10.0,
               "the flooder's publisher matched")
         r0, acc_before = flood_rejects(), feed.stats_dict()["accepted"]
         n = 10_000
         for i in range(n):
             bad.put(variants[i % len(variants)])
-        _wait(lambda: flood_rejects() - r0 >= n, 20.0, "every malformed payload counted")
+        wait_until(lambda: flood_rejects() - r0 >= n, 20.0, "every malformed payload counted")
         st = feed.stats_dict()
         counted, causes, acc_after = flood_rejects() - r0, st["rejected"], st["accepted"]
         assert counted == n, (counted, causes)
         assert {"parse", "not_object", "schema", "frame", "radius", "type", "covariance", "non_finite"} <= set(causes)
         # valid detections kept flowing (200/s): 100 more within a few seconds
-        _wait(lambda: feed.stats_dict()["accepted"] > max(acc_after, acc_before + 100), 5.0, "valid detections")
+        wait_until(lambda: feed.stats_dict()["accepted"] > max(acc_after, acc_before + 100), 5.0, "valid detections")
         assert "x1" not in tracker.tracks
         flooder.close()
         assert len(truth) > 10 * 10  # truth at >= 10 Hz per obstacle

@@ -7,7 +7,6 @@ from __future__ import annotations
 import datetime
 import json
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -17,7 +16,7 @@ from smpc_offboard import wire
 from smpc_offboard.tracker import ObstacleTracker
 from smpc_offboard.types import Detection
 from smpc_offboard.zenoh_io import ObstacleFeed, make_config
-from tools.procs import REPO_ROOT, free_tcp_port
+from tools.procs import REPO_ROOT, free_tcp_port, wait_until
 
 pytestmark = pytest.mark.loopback
 CONF = REPO_ROOT / "config" / "zenoh"
@@ -31,12 +30,6 @@ def _config(name: str, **keys: object) -> zenoh.Config:
     return c
 
 
-def _wait(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"not within {timeout_s} s: {what}")
-        time.sleep(0.02)
 
 
 def _detection(oid: str) -> bytes:
@@ -76,7 +69,7 @@ def _run(daemon_cfg: zenoh.Config, good: zenoh.Config, bad: dict[str, zenoh.Conf
             pub.put(_detection("good"))
             time.sleep(0.05)
         # the bad ones published before it: had any got in, it would be there by now
-        _wait(lambda: feed.stats.accepted >= 1, 1.0, "accepted")
+        wait_until(lambda: feed.stats.accepted >= 1, 1.0, "accepted")
         s.close()
         ids = set(feed.stats.last_stamp)
         assert ids == {"good"}, ids

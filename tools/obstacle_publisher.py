@@ -37,6 +37,7 @@ from smpc_offboard.tomlconf import ConfigError
 from smpc_offboard.tracker import ObstacleTracker, TrackerConfig
 from smpc_offboard.types import Detection
 from smpc_offboard.zenoh_io import DEFAULT_ENDPOINT, make_config
+from tools.procs import start_seconds
 
 TRUTH_HEADER = ["t_unix_s", "id", "x_enu_m", "y_enu_m", "radius_m"]
 
@@ -45,17 +46,6 @@ PUBLISHER_STATUS = kind("publisher.status", "t={elapsed_s:.0f}s detections={dete
                         "tracks={tracks} truth={truth} dropped={dropped} silenced={silenced}")
 PUBLISHER_EXIT = kind("publisher.exit", "exit t={elapsed_s:.1f}s detections={detections} tracks={tracks} "
                       "truth={truth} dropped={dropped} silenced={silenced}")
-
-
-def parse_outage(text: str) -> tuple[float, float]:
-    try:
-        a, b = text.split(":")
-        start, dur = float(a), float(b)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--outage wants START:SECONDS, got {text!r}") from None
-    if start < 0 or dur <= 0:
-        raise argparse.ArgumentTypeError("--outage: START >= 0 and SECONDS > 0")
-    return start, dur
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -67,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--noise", type=float, help="detection noise std, m (default: the scenario's)")
     ap.add_argument("--dropout", type=float, help="probability a detection is lost")
     ap.add_argument("--delay", type=float, help="detection latency, s")
-    ap.add_argument("--outage", type=parse_outage, action="append", default=[],
+    ap.add_argument("--outage", type=start_seconds, action="append", default=[],
                     help="START:SECONDS after start, the sensor is silent (the world goes on)")
     ap.add_argument("--truth-log", type=Path)
     ap.add_argument("--truth-rate", type=float, default=20.0, help="truth at >= this rate and every redraw")

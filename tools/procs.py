@@ -43,6 +43,29 @@ def free_tcp_port() -> int:
         return int(s.getsockname()[1])
 
 
+def start_seconds(text: str) -> tuple[float, float]:
+    """argparse type of a START:SECONDS window (an outage, a telemetry gap)."""
+    import argparse
+
+    try:
+        a, b = text.split(":")
+        start, dur = float(a), float(b)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"wants START:SECONDS, got {text!r}") from None
+    if start < 0 or dur <= 0:
+        raise argparse.ArgumentTypeError("START >= 0 and SECONDS > 0")
+    return start, dur
+
+
+def wait_until(cond: Callable[[], bool], timeout_s: float, what: str, poll_s: float = 0.02) -> None:
+    """Wait for a condition (polled); a timeout raises AssertionError (a failed test, never a skip)."""
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"not within {timeout_s} s: {what}")
+        time.sleep(poll_s)
+
+
 def free_ports(n: int, kind: str = "udp") -> list[int]:
     """n distinct free ports (held open together so they differ)."""
     socks = []

@@ -30,21 +30,11 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 from smpc_offboard.events import kind, ready_line
+from tools.procs import start_seconds
 
 RELAY_EXIT = kind("relay.exit",
                   "relay: up {up} down {down} dropped {dropped} gap {gap} dup {dup} reordered {reordered}")
 RELAY_GAP = kind("relay.gap", "relay: telemetry gap of {seconds:g} s from now")
-
-
-def _pair(text: str) -> tuple[float, float]:
-    try:
-        a, b = text.split(":")
-        start, dur = float(a), float(b)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"wants START:SECONDS, got {text!r}") from None
-    if start < 0 or dur <= 0:
-        raise argparse.ArgumentTypeError("START >= 0 and SECONDS > 0")
-    return start, dur
 
 
 def _hostport(text: str) -> tuple[str, int]:
@@ -116,7 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--reorder", type=_prob, default=0.0)
     ap.add_argument("--reorder-delay", type=float, default=0.03)
     ap.add_argument("--delay", type=float, default=0.0)
-    ap.add_argument("--gap", type=_pair, action="append", default=[], help="START:SECONDS of no telemetry")
+    ap.add_argument("--gap", type=start_seconds, action="append", default=[], help="START:SECONDS of no telemetry")
     ap.add_argument("--signal-gap", type=float, default=0.5, help="SIGUSR1 starts a telemetry gap this long")
     return ap
 
