@@ -81,6 +81,13 @@ def row_delta_for_collision_risk(p_collision: F64, sigma_m: F64, r_safe_m: float
     return np.clip(ndtr(-(-ndtri(p) - r_safe_m / s)), 1e-9, 0.5)
 
 
+def collision_probability(margin_m: F64, sigma_m: F64) -> F64:
+    """The probability that the obstacle's true centre is within r_obs of a point whose
+    distance along the normal beyond r_obs is margin_m, the obstacle's spread along it
+    sigma_m (the linearized model of eq. 4): Phi(-margin / sigma)."""
+    return np.asarray(ndtr(-np.asarray(margin_m, dtype=float) / np.maximum(np.asarray(sigma_m, dtype=float), 1e-6)))
+
+
 def steer_dead_ahead(a: F64, lin_points: F64, means: F64, direction_xy: F64, side: float,
                      min_angle_rad: float) -> F64:
     """Turn normals of an obstacle ahead so the vehicle goes round it on `side`.

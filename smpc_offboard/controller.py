@@ -55,14 +55,24 @@ class ControllerConfig:
         (1, 1, 2, 3, 5, 8, 10), ge=1,
         doc="move blocking: stages per held input, near to far, fitted to the horizon; [] = an input per stage")
     delta: float = spec(0.05, gt=0.0, le=0.5,
-                        doc="allowed violation probability per row (paper: 0.05-0.35); with risk = obstacle, its cap")
-    risk: Literal["stage", "obstacle"] = spec(
+                        doc="allowed violation probability per row (paper: 0.05-0.35); with risk = obstacle "
+                            "or flight, its cap")
+    risk: Literal["stage", "obstacle", "flight"] = spec(
         "obstacle", doc="obstacle (default): risk_per_obstacle, the probability of a collision step per obstacle "
                         "passed, allocated over the stages the plan spends on its boundary (delta caps each row); "
-                        "stage: delta for every row (the paper's)")
+                        "flight: risk_per_flight, the expected collision steps of the whole flight, allocated "
+                        "evenly over the boundary steps of the obstacles still to pass and re-allocated each "
+                        "step from what the flight has spent; stage: delta for every row (the paper's)")
     risk_per_obstacle: float = spec(0.01, gt=0.0, le=1.0, doc="risk = obstacle: the budget of each obstacle passed")
+    risk_per_flight: float = spec(0.01, gt=0.0, le=10.0,
+                                  doc="risk = flight: expected collision steps (10 Hz) of the whole flight")
+    risk_corridor_m: float = spec(
+        3.0, ge=0.0, doc="risk = flight: an obstacle whose edge is this near the rest of the path is one to pass")
     risk_initial_boundary_s: float = spec(
         1.0, gt=0.0, doc="risk = obstacle: the time on an obstacle's boundary assumed before the plan shows it")
+    risk_flight_encounter_s: float = spec(
+        3.0, gt=0.0, doc="risk = flight: the time on the boundary of each obstacle to pass assumed before the plan "
+                         "shows it (env1's encounters last 2-4 s)")
     r_safe_m: float = spec(0.5, ge=0.0, doc="drone radius added to each obstacle")
     covariance_source: Literal["predictions", "fixed"] = spec("predictions")
     fixed_covariance_m2: tuple[tuple[float, float], tuple[float, float]] = spec(
@@ -131,6 +141,8 @@ class Diagnostics:
     reference_enu_m: F64
     obstacle_ids: tuple[str, ...] = ()
     hard_limit: str = ""   # "speed" | "box" when limits.py clipped the command, else ""
+    risk_spent: float = 0.0  # risk = flight: the expected collision steps spent so far
+    step_risk: float = 0.0   # risk = flight: the collision probability allocated per boundary step
 
 
 @dataclass(frozen=True)
@@ -193,6 +205,13 @@ class _Memory:
     # risk = obstacle: per obstacle considered, [boundary steps executed, boundary steps of the
     # encounter (executed + planned, never decreasing)] at the MPC step (10 Hz, the scorer's)
     encounters: dict[str, list[float]] = field(default_factory=dict)
+    # risk = flight: the expected collision steps spent so far (the planned next stage's
+    # collision probability of every obstacle considered, per MPC step flown), and the
+    # per-step collision probability allocated at the last step
+    risk_spent: float = 0.0
+    step_risk: float = 0.0
+    met_boundary: dict[str, float] = field(default_factory=dict)  # id -> its encounter's steps (kept)
+    flown_boundary: dict[str, float] = field(default_factory=dict)  # id -> of them, flown (kept)
     # the vehicle this step (world position and velocity) for the hard limits; and what they did
     now_pos_vel: tuple[F64, F64] | None = None
     hard_limit: str = ""
@@ -227,6 +246,11 @@ class SmpcController:
         self._soft_lo, self._soft_hi = np.tile(lo, (config.horizon, 1)), np.tile(hi, (config.horizon, 1))
         self._soft_pos = lay.soft_column_of(lay.states.pos)  # the position columns of the soft bounds
         self._min_angle_rad = math.radians(config.dead_ahead_min_angle_deg)
+        # risk = flight: the path's horizontal points every ~1 m and their progress times
+        self._path_xy, self._path_t = mission.points[::4, :2].copy(), mission.times[::4].copy()
+        # per obstacle considered at the last rows: a'mu + r_obs and sqrt(a' Sigma a), (K, N)
+        self._risk_base: F64 = np.zeros((0, config.horizon))
+        self._risk_sigma: F64 = np.zeros((0, config.horizon))
 
     @property
     def stage_offsets_s(self) -> F64:
@@ -400,13 +424,22 @@ class SmpcController:
         self.mem.sides = dict(zip(ids, sides.tolist(), strict=True))
         a = chance.unit_normals(off[sel], dist[sel])                           # all obstacles at once
         a = chance.steer_dead_ahead_many(a, lin, mu_s, direction, sides, self._min_angle_rad)
-        b = chance.half_space_offsets(a, mu_s, sig_s, rad_s[:, None], cfg.r_safe_m, self._row_deltas(ids, a, sig_s))
+        spread = np.maximum(chance.normal_spread(a, sig_s), 1e-12)
+        if cfg.risk == "flight":
+            ahead = self._ahead(tau, mu[:, 0], rad)
+            rest = int(np.count_nonzero(ahead)) - int(np.count_nonzero(ahead[sel]))  # to pass, not in the QP
+            deltas = self._flight_deltas(ids, ahead[sel], rest, np.sqrt(spread))
+        else:
+            deltas = self._row_deltas(ids, spread)
+        self._risk_base = a[..., 0] * mu_s[..., 0] + a[..., 1] * mu_s[..., 1] + rad_s[:, None]
+        self._risk_sigma = np.sqrt(spread)
+        b = chance.half_space_offsets(a, mu_s, sig_s, rad_s[:, None], cfg.r_safe_m, deltas)
         k = len(ids)
         a_all[:k], b_all[:k], active[:k] = a, b - a @ p0[:2], True
         self.qp.set_obstacles(a_all, b_all, active, ids)
         return tuple(ids), a_all[:len(ids)], b_all[:len(ids)]
 
-    def _row_deltas(self, ids: list[str], a: F64, covs: F64) -> float | F64:
+    def _row_deltas(self, ids: list[str], spread: F64) -> float | F64:
         """delta per obstacle: the configured one, or (risk = obstacle) the budget of each
         obstacle spread over the boundary steps of its encounter (Boole: the probability of
         any collision step is at most their sum), each turned into the row's delta by the
@@ -416,14 +449,51 @@ class SmpcController:
             return cfg.delta
         n0 = cfg.risk_initial_boundary_s / cfg.mpc_dt_s
         n_b = np.array([self.mem.encounters.get(oid, (0.0, n0))[1] for oid in ids])
-        sigma = np.sqrt(np.median(np.maximum(chance.normal_spread(a, covs), 1e-12), axis=1))
+        sigma = np.sqrt(np.median(spread, axis=1))
         d = chance.row_delta_for_collision_risk(cfg.risk_per_obstacle / np.maximum(n_b, 1.0), sigma, cfg.r_safe_m)
         return np.minimum(d, cfg.delta)[:, None]  # never riskier than the per-stage delta
+
+    def _ahead(self, tau: float, means_xy: F64, radii: F64) -> NDArray[np.bool_]:
+        """risk = flight: the obstacles whose edge is within risk_corridor_m of the rest of
+        the path (from progress tau to the goal): the ones the flight has still to pass."""
+        pts = self._path_xy[self._path_t >= tau - 1e-9]
+        if len(pts) == 0:
+            pts = self._path_xy[-1:]
+        d2 = ((means_xy[:, None, :] - pts[None, :, :]) ** 2).sum(axis=2).min(axis=1)
+        return np.asarray(np.sqrt(d2) - radii <= self.cfg.risk_corridor_m + self.cfg.r_safe_m)
+
+    def _flight_deltas(self, ids: list[str], ahead: NDArray[np.bool_], rest: int, sigma: F64) -> F64:
+        """risk = flight (risk allocation): the flight's budget spread evenly over the boundary
+        steps of the whole flight, so that their collision probabilities sum to it (the
+        expected collision steps are the sum over steps; Boole bounds any collision by it).
+        The flight's boundary steps: of each obstacle met so far, its encounter (executed and
+        planned, never decreasing); of one ahead, at least risk_flight_encounter_s; of one
+        ahead that the QP does not consider yet, that assumption. Re-allocated every step as
+        the plan shows encounters longer than assumed or obstacles come into the corridor.
+        Each row's delta from the obstacle's spread (chance.row_delta_for_collision_risk)."""
+        cfg, mem = self.cfg, self.mem
+        n_enc = cfg.risk_flight_encounter_s / cfg.mpc_dt_s
+        met, flown = mem.met_boundary, mem.flown_boundary
+        for i, oid in enumerate(ids):
+            done, total = mem.encounters.get(oid, (0.0, 0.0))
+            met[oid] = max(met.get(oid, 0.0), total, n_enc if ahead[i] else 0.0)
+            flown[oid] = max(flown.get(oid, 0.0), done)
+        steps = sum(met.values()) + float(rest) * n_enc
+        even = cfg.risk_per_flight / max(steps, 1.0)
+        # the ledger's feedback: a flight that has spent more than its share so far (the plan
+        # lags a tightening, an obstacle jumps) spreads what is left over the steps to come;
+        # never above the even share, never below a tenth of it
+        to_come = max(steps - sum(flown.values()), n_enc)
+        mem.step_risk = min(even, max((cfg.risk_per_flight - mem.risk_spent) / to_come, 0.1 * even))
+        sig = np.sqrt(np.median(sigma * sigma, axis=1))
+        d = chance.row_delta_for_collision_risk(np.full(len(ids), mem.step_risk), sig, cfg.r_safe_m)
+        return np.minimum(d, cfg.delta)[:, None]
 
     def _count_encounters(self, ids: tuple[str, ...], boundary: NDArray[np.bool_], dt_tick: float) -> None:
         """risk = obstacle: the boundary steps of each obstacle's encounter, from this plan."""
         enc = self.mem.encounters
-        n0 = self.cfg.risk_initial_boundary_s / self.cfg.mpc_dt_s
+        # the obstacle mode's assumed encounter; the flight mode keeps its assumption apart
+        n0 = self.cfg.risk_initial_boundary_s / self.cfg.mpc_dt_s if self.cfg.risk == "obstacle" else 0.0
         out: dict[str, list[float]] = {}
         for i, oid in enumerate(ids):
             done, total = enc.get(oid, [0.0, n0])
@@ -431,6 +501,14 @@ class SmpcController:
                 done += dt_tick / self.cfg.mpc_dt_s
             out[oid] = [done, max(total, done + float(np.count_nonzero(boundary[i])))]
         self.mem.encounters = out  # the obstacles considered now; the others are forgotten
+
+    def _spend(self, next_xy: F64, a_next: F64, dt_tick: float) -> None:
+        """risk = flight: the expected collision steps of this tick: at the plan's next stage,
+        each considered obstacle's probability of reaching within r_obs (chance.collision_probability),
+        per MPC step flown."""
+        margin = a_next @ next_xy - self._risk_base[:, 0]
+        p = chance.collision_probability(margin, self._risk_sigma[:, 0])
+        self.mem.risk_spent += float(p.sum()) * dt_tick / self.cfg.mpc_dt_s
 
     def _shape(self, phi: float, theta: float, a_z: float, dt: float) -> F64:
         """A command the airframe can follow, whatever produced it (the QP satisfies this by
@@ -520,8 +598,10 @@ class SmpcController:
             resid = a[..., 0] * zs[1:, sts.pos.start] + a[..., 1] * zs[1:, sts.pos.start + 1] - b
             rows_active = int(np.count_nonzero(resid < 1e-3))
             rows = ObstacleRows(ids, a.copy(), b + a @ p0[:2], np.abs(resid) < 1e-3, resid < -1e-3)
-            if cfg.risk == "obstacle":
+            if cfg.risk != "stage":
                 self._count_encounters(ids, resid < 1e-3, self._dt_rate)
+            if cfg.risk == "flight":
+                self._spend(zs[1, sts.pos.start:sts.pos.start + 2] + p0[:2], a[:, 0], self._dt_rate)
             # held off the reference by an obstacle in the near future: freeze integrators
             mem.held = bool((resid[:, :self._near_stages] < 0.05).any())
         else:
@@ -532,7 +612,8 @@ class SmpcController:
                            obstacle_slack_max=max(float(slack_o.max()), 0.0) if n else 0.0,
                            soft_slack_max=max(float(soft.max()), 0.0), progress_s=tau, yaw_enu_rad=yaw,
                            integral=mem.integral.copy(), integral_frozen=frozen, reference_enu_m=r0.copy(),
-                           obstacle_ids=ids, hard_limit=mem.hard_limit)
+                           obstacle_ids=ids, hard_limit=mem.hard_limit, risk_spent=mem.risk_spent,
+                           step_risk=mem.step_risk)
         return StepResult(sp, plan, diag, rows)
 
     def _fallback(self, t: float, state: VehicleState, p0: F64, yaw: float, tau: float, r0: F64,
@@ -569,5 +650,6 @@ class SmpcController:
                            fallback=mode, failures=mem.failures, obstacles_considered=len(ids),
                            obstacle_rows_active=0, obstacle_slack_max=np.nan, soft_slack_max=np.nan, progress_s=tau,
                            yaw_enu_rad=yaw, integral=mem.integral.copy(), integral_frozen=frozen,
-                           reference_enu_m=r0.copy(), obstacle_ids=ids, hard_limit=mem.hard_limit)
+                           reference_enu_m=r0.copy(), obstacle_ids=ids, hard_limit=mem.hard_limit,
+                           risk_spent=mem.risk_spent, step_risk=mem.step_risk)
         return StepResult(sp, out_plan, diag)

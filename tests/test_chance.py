@@ -87,6 +87,23 @@ def test_risk_allocation_inverts_the_collision_probability() -> None:
     assert float(row_delta_for_collision_risk(np.array(0.02), np.array(1.0), 0.0)) == pytest.approx(0.02)
 
 
+def test_collision_probability_of_a_point_on_a_risk_allocated_boundary() -> None:
+    """A point on the boundary of a row tightened for the delta of per-step risk p (its
+    margin beyond r_obs is r_safe + Phi^-1(1 - delta) sigma) has collision probability p: the
+    flight budget's ledger and its allocation are one model. Hand values: margin 0 -> 0.5,
+    margin sigma -> 1 - Phi(1) = 0.158655."""
+    from scipy.stats import norm
+
+    from smpc_offboard.chance import collision_probability, row_delta_for_collision_risk
+
+    assert float(collision_probability(np.array(0.0), np.array(1.0))) == pytest.approx(0.5)
+    assert float(collision_probability(np.array(2.0), np.array(2.0))) == pytest.approx(0.158655, abs=1e-6)
+    for p, sigma, r_safe in ((1e-4, 1.0, 0.5), (3e-3, 0.4, 0.5), (0.02, 1.5, 0.0)):
+        d = float(row_delta_for_collision_risk(np.array(p), np.array(sigma), r_safe))
+        margin = r_safe + norm.isf(d) * sigma
+        assert float(collision_probability(np.array(margin), np.array(sigma))) == pytest.approx(p, rel=1e-9)
+
+
 def test_per_row_deltas_tighten_each_obstacle_by_its_own() -> None:
     from smpc_offboard.chance import half_space_offsets
 

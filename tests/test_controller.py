@@ -413,6 +413,46 @@ def test_risk_per_obstacle_spreads_the_budget_over_the_encounter() -> None:
     assert final[1e-3] > final[0.1] + 0.3 and final[1e-3] == pytest.approx(0.5 * 2.92, abs=0.15)
 
 
+def test_risk_per_flight_spreads_the_budget_over_the_flights_boundary_steps() -> None:
+    """risk = flight: with two obstacles on the path and one far off it, the budget is spread
+    over the assumed encounters of the two (the far one does not count), so each boundary
+    step gets budget / (2 x risk_flight_encounter_s / dt); as the plan rides the first
+    obstacle's boundary for longer than assumed the allocation falls, never rises; the
+    ledger's expected collision steps grow from zero and stay of the budget's order."""
+    budget = 0.01
+    cfg = config_for(SHORT, risk="flight", risk_per_flight=budget, delta=0.5, risk_flight_encounter_s=0.5)
+    mission = Mission(SHORT.mission, SHORT.vehicle.start_enu_m)
+    cov = np.tile(0.25 * np.eye(2), (30, 1, 1))
+    on_path = [ObstaclePrediction(f"o{i}", 1.0, np.tile([x, 0.2], (30, 1)), cov) for i, x in ((1, 6.0), (2, 20.0))]
+    far = ObstaclePrediction("far", 1.0, np.tile([15.0, 15.0], (30, 1)), cov)
+    ctl = SmpcController(cfg, mission)
+    n_enc = cfg.risk_flight_encounter_s / cfg.mpc_dt_s
+    alloc, spent = [], []
+    for i in range(50):  # the vehicle's states given: it stays out of the obstacles
+        st = VehicleState(0.02 * i, [0.05 * i, 0.0, 5.0], [2.5, 0.0, 0.0], [1, 0, 0, 0], armed=True)
+        r = ctl.step(0.02 * i, st, [*on_path, far])
+        assert r.diagnostics.ok
+        alloc.append(r.diagnostics.step_risk)
+        spent.append(r.diagnostics.risk_spent)
+    assert alloc[0] == pytest.approx(budget / (2 * n_enc), rel=1e-9)
+    assert "far" not in ctl.mem.met_boundary or ctl.mem.met_boundary["far"] == 0.0
+    assert np.all(np.diff(alloc) <= 1e-15) and alloc[-1] < 0.6 * alloc[0]  # the encounter outgrew 0.5 s
+    assert ctl.mem.met_boundary["o1"] > 2 * n_enc and ctl.mem.met_boundary["o2"] == n_enc
+    steps = sum(ctl.mem.met_boundary.values())
+    to_come = steps - sum(ctl.mem.flown_boundary.values())
+    # the even share, or less where the ledger shows the flight ahead of it (spent[-2]: the
+    # ledger before the last tick's spending, which the last allocation saw)
+    assert alloc[-1] == pytest.approx(min(budget / steps, (budget - spent[-2]) / to_come), rel=1e-9)
+    assert alloc[-1] <= budget / steps
+    assert spent[0] >= 0.0 and np.all(np.diff(spent) >= 0.0) and 0.0 < spent[-1] < budget
+    # a bigger budget backs off less
+    loose = SmpcController(replace(cfg, risk_per_flight=1.0), mission)
+    st = VehicleState(0.0, [0.0, 0.0, 5.0], [2.5, 0.0, 0.0], [1, 0, 0, 0], armed=True)
+    r_tight, r_loose = ctl.step(1.0, st, on_path), loose.step(0.0, st, on_path)
+    assert r_tight.rows is not None and r_loose.rows is not None
+    assert r_tight.rows.offsets_m[0, 0] > r_loose.rows.offsets_m[0, 0] + 0.3
+
+
 @pytest.mark.parametrize("obstacle_y", [26.0, 27.5])
 def test_converged_linearization_rides_the_nonlinear_distance_constraint(obstacle_y: float) -> None:
     """linearization = converged (sequential convex programming) with covariance 0 is the

@@ -137,11 +137,18 @@ def experiments(fixed: bool = False) -> dict[str, Experiment]:
                    tuple(_s({"risk": "stage", "value": d}, controller={"delta": d}) for d in (0.15, 0.05, 0.01, 0.003))
                    + tuple(_s({"risk": "obstacle", "value": b}, controller={"risk": "obstacle", "risk_per_obstacle": b,
                                                                             "delta": 0.5})
-                           for b in (1.0, 0.1, 0.01, 0.001))),
-        Experiment("risk-headline", "budget 0.01 per obstacle against the default uniform delta 0.05, many seeds",
+                           for b in (1.0, 0.1, 0.01, 0.001))
+                   + tuple(_s({"risk": "flight", "value": b}, controller={"risk": "flight", "risk_per_flight": b,
+                                                                          "delta": 0.5})
+                           for b in (1.0, 0.1, 0.01, 0.001))
+                   + (_s({"risk": "stage", "value": 0.001}, controller={"delta": 0.001}),)),
+        Experiment("risk-headline", "the flight budget 0.01 and the per-obstacle budget 0.01 against the default "
+                   "uniform delta 0.05, many seeds",
                    (_s({"risk": "stage", "value": 0.05}, controller={"delta": 0.05}),
                     _s({"risk": "obstacle", "value": 0.01}, controller={"risk": "obstacle", "risk_per_obstacle": 0.01,
-                                                                         "delta": 0.5})), seeds=300),
+                                                                         "delta": 0.5}),
+                    _s({"risk": "flight", "value": 0.01}, controller={"risk": "flight", "risk_per_flight": 0.01,
+                                                                       "delta": 0.5})), seeds=300),
         Experiment("model", "the attitude prediction model against the full (12-state) one",
                    tuple(_s({"model": m}, controller={"model": m}) for m in ("attitude", "full"))),
     ]
@@ -345,7 +352,8 @@ def plot(exp: Experiment, rows: list[dict[str, Any]], path: Path) -> None:
     fig, ax = plt.subplots(figsize=(7.5, 4.2))
     if exp.name.startswith("risk"):
         floor = 1e-3
-        for kind, style in (("stage", "o-"), ("obstacle", "s")):
+        names = {"stage": "uniform delta (per stage)", "obstacle": "budget per obstacle", "flight": "budget per flight"}
+        for kind, style in (("stage", "o-"), ("obstacle", "s"), ("flight", "D")):
             rs = sorted((r for r in rows if r["risk"] == kind and r["time_to_goal_s"] is not None),
                         key=lambda r: r["time_to_goal_s"])
             if not rs:
@@ -354,8 +362,7 @@ def plot(exp: Experiment, rows: list[dict[str, Any]], path: Path) -> None:
             y = [max(r["collisions_mean"], floor) for r in rs]
             err = [[max(y_ - max(r["collisions_ci95"][0], floor), 0) for y_, r in zip(y, rs, strict=True)],
                    [max(r["collisions_ci95"][1] - y_, 0) for y_, r in zip(y, rs, strict=True)]]
-            ax.errorbar(x, y, yerr=err, fmt=style, capsize=3,
-                        label="uniform delta (per stage)" if kind == "stage" else "budget per obstacle")
+            ax.errorbar(x, y, yerr=err, fmt=style, capsize=3, label=names[kind])
             for xi, yi, r in zip(x, y, rs, strict=True):
                 ax.annotate(f"{r['value']:g}", (xi, yi), textcoords="offset points", xytext=(5, 4), fontsize=8)
         ax.set_yscale("log")

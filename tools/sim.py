@@ -91,6 +91,7 @@ class Flight:
     rows_tight: int = 0            # tight (active) half-space stages whose time fell in the flight
     rows_violated: int = 0         # ... of them, the true obstacle beyond the un-tightened boundary
     hard_limited: int = 0          # ticks whose command the hard speed/box limits clipped
+    risk_spent: float = 0.0        # risk = flight: the controller's expected collision steps at the end
 
     def command_stats(self) -> dict[str, float]:
         """The smoothness figures of issue 10 over the flying ticks: the turn of the tilt
@@ -126,7 +127,8 @@ class Flight:
                 "step_ms_p99": round(float(np.percentile(self.step_ms, 99)), 3) if len(self.step_ms) else None,
                 "sim_speed_x": round(self.sim_speed_x, 2), "boundary_ticks": self.boundary_ticks,
                 "rows_tight": self.rows_tight, "rows_violated": self.rows_violated,
-                "hard_limited": self.hard_limited, **self.command_stats()}
+                "hard_limited": self.hard_limited, "risk_spent": round(self.risk_spent, 5),
+                **self.command_stats()}
 
     def height_lost_m(self) -> float:
         """The height lost: the most the vehicle was below the reference once it had first
@@ -190,6 +192,7 @@ def fly(sc: Scenario, ctl_cfg: ControllerConfig | None = None, opts: SimOptions 
     goal_t: float | None = None
     last_det: dict[str, Detection] = {}
     boundary_ticks = hard_limited = 0
+    risk_spent = 0.0
     tight_rows: list[tuple[float, str, float, float, float]] = []  # (stage time, id, a_x, a_y, b)
     wall0 = time.perf_counter()
     while ap.t < opts.seconds:
@@ -240,6 +243,7 @@ def fly(sc: Scenario, ctl_cfg: ControllerConfig | None = None, opts: SimOptions 
             rec["thr"].append(sp.thrust_normalized)
             rec["fb"].append(d.fallback)
             hard_limited += bool(d.hard_limit)
+            risk_spent = d.risk_spent
             rec["ms"].append(ms)
             rec["ref"].append(d.reference_enu_m)
             if goal_t is None and d.progress_s >= mission.duration_s - 1e-6 and mission.at_goal(st.pos_enu_m):
@@ -263,7 +267,7 @@ def fly(sc: Scenario, ctl_cfg: ControllerConfig | None = None, opts: SimOptions 
     return Flight(t_arr, pos, vel, armed, np.asarray(rec["q"]).reshape(-1, 4), np.asarray(rec["thr"]), rec["fb"],
                   np.asarray(rec["ms"]), np.asarray(rec["ref"]).reshape(-1, 3), obstacles, score, goal_t, wall,
                   ap.t / wall if wall > 0 else float("inf"), tilt, cfg.bounds.max_thrust_normalized,
-                  list(ap.counters.events), boundary_ticks, n_tight, n_viol, hard_limited)
+                  list(ap.counters.events), boundary_ticks, n_tight, n_viol, hard_limited, risk_spent)
 
 
 def row_validity(rows: list[tuple[float, str, float, float, float]],
