@@ -58,11 +58,12 @@ class ControllerConfig:
                         doc="allowed violation probability per row (paper: 0.05-0.35); with risk = obstacle "
                             "or flight, its cap")
     risk: Literal["stage", "obstacle", "flight"] = spec(
-        "obstacle", doc="obstacle (default): risk_per_obstacle, the probability of a collision step per obstacle "
-                        "passed, allocated over the stages the plan spends on its boundary (delta caps each row); "
-                        "flight: risk_per_flight, the expected collision steps of the whole flight, allocated "
-                        "evenly over the boundary steps of the obstacles still to pass and re-allocated each "
-                        "step from what the flight has spent; stage: delta for every row (the paper's)")
+        "flight", doc="flight (default): risk_per_flight, the expected collision steps of the whole flight, "
+                      "allocated evenly over the boundary steps of the obstacles met and still to pass, "
+                      "re-allocated each step and lowered by what the flight has spent; obstacle: "
+                      "risk_per_obstacle, the probability of a collision step per obstacle passed, allocated "
+                      "over the stages the plan spends on its boundary; stage: delta for every row (the "
+                      "paper's). delta caps each row in the budget modes")
     risk_per_obstacle: float = spec(0.01, gt=0.0, le=1.0, doc="risk = obstacle: the budget of each obstacle passed")
     risk_per_flight: float = spec(0.01, gt=0.0, le=10.0,
                                   doc="risk = flight: expected collision steps (10 Hz) of the whole flight")
@@ -425,6 +426,7 @@ class SmpcController:
         a = chance.unit_normals(off[sel], dist[sel])                           # all obstacles at once
         a = chance.steer_dead_ahead_many(a, lin, mu_s, direction, sides, self._min_angle_rad)
         spread = np.maximum(chance.normal_spread(a, sig_s), 1e-12)
+        deltas: float | F64
         if cfg.risk == "flight":
             ahead = self._ahead(tau, mu[:, 0], rad)
             rest = int(np.count_nonzero(ahead)) - int(np.count_nonzero(ahead[sel]))  # to pass, not in the QP

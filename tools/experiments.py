@@ -128,8 +128,9 @@ def experiments(fixed: bool = False) -> dict[str, Experiment]:
                          for e, p in env.items())
                    # the default controller (per-obstacle budget) with the IMM tracker (env1 and env2
                    # share the mission line, so with only the crossing obstacles they are one flight)
-                   + (_s({"env": "env1", "tracker": "auto", "risk": "obstacle"}, env["env1"],
-                         controller={"risk": "obstacle"}, tracker={"model": "auto"}, edit="crossing"),),
+                   + tuple(_s({"env": "env1", "tracker": "auto", "risk": r}, env["env1"],
+                              controller={"risk": r}, tracker={"model": "auto"}, edit="crossing")
+                           for r in ("obstacle", "flight")),
                    seeds=300),
         Experiment("risk-budget", "the per-obstacle risk budget (the probability of a collision step per "
                    "obstacle passed, allocated over its boundary stages) against uniform per-stage deltas, "
@@ -302,6 +303,8 @@ def summarize(exp: Experiment, results: list[dict[str, Any]]) -> list[dict[str, 
                                "time_to_goal_ci95": ([round(v, 2) for v in stats.bootstrap_mean_ci(
                                    [r["goal_time_s"] for r in goals])] if goals else None),
                                "max_speed_m_s": round(max(float(r["max_speed_m_s"]) for r in rs), 3),
+                               # the worst over seeds grows with their number: the median compares rows
+                               "max_speed_median_m_s": round(float(np.median([r["max_speed_m_s"] for r in rs])), 3),
                                "boundary_s_mean": round(float(np.mean([r["boundary_ticks"] for r in rs])) / 50.0, 2),
                                "sim_speed_x": round(float(np.mean([r["sim_speed_x"] for r in rs])), 2)}
         tight = [int(r.get("rows_tight", 0)) for r in rs]
@@ -309,6 +312,9 @@ def summarize(exp: Experiment, results: list[dict[str, Any]]) -> list[dict[str, 
             f, lo, hi = stats.clustered_ratio_ci([int(r.get("rows_violated", 0)) for r in rs], tight)
             row["violation_rate"], row["violation_ci95"] = round(f, 4), [round(lo, 4), round(hi, 4)]
             row["tight_stages"] = sum(tight)
+        spent = [float(r["risk_spent"]) for r in rs if r.get("risk_spent")]
+        if spent:  # risk = flight: the controller's own expected collision steps (its ledger)
+            row["risk_spent_mean"] = round(float(np.mean(spent)), 5)
         if s.key in exp.paper:
             row["paper"] = exp.paper[s.key]
         rows.append(row)
@@ -318,7 +324,7 @@ def summarize(exp: Experiment, results: list[dict[str, Any]]) -> list[dict[str, 
 def markdown(exp: Experiment, rows: list[dict[str, Any]]) -> str:
     swept = list(dict.fromkeys(k for st in exp.settings for k, _ in st.label))  # every label's keys, in order
     cols = swept + ["seeds", "collisions/flight [95 %]", "collision-free", "goal", "time to goal s",
-                    "min clearance m (worst / median)", "max speed m/s"]
+                    "min clearance m (worst / median)", "max speed m/s (worst / median)"]
     if any("violation_rate" in r for r in rows):
         cols.append("violation of tight rows [95 %]")
     if any("paper" in r for r in rows):
@@ -330,7 +336,8 @@ def markdown(exp: Experiment, rows: list[dict[str, Any]]) -> str:
             str(r["seeds"]), f"{r['collisions_mean']:.3g} [{lo:.3g}, {hi:.3g}]",
             f"{100 * r['collision_free_rate']:.0f} %", f"{100 * r['goal_rate']:.0f} %",
             "-" if r["time_to_goal_s"] is None else f"{r['time_to_goal_s']:.1f}",
-            f"{r['min_clearance_m']:.2f} / {r['min_clearance_median_m']:.2f}", f"{r['max_speed_m_s']:.2f}"]
+            f"{r['min_clearance_m']:.2f} / {r['min_clearance_median_m']:.2f}",
+            f"{r['max_speed_m_s']:.2f} / {r['max_speed_median_m_s']:.2f}"]
         if "violation of tight rows [95 %]" in cols:
             cells.append(f"{r['violation_rate']:.3f} [{r['violation_ci95'][0]:.3f}, {r['violation_ci95'][1]:.3f}]"
                          if "violation_rate" in r else "-")
