@@ -130,6 +130,7 @@ class LoopStats:
     overruns: int = 0
     fallbacks: int = 0
     hard_limited: int = 0   # ticks whose command limits.py clipped (speed or box)
+    risk_spent: float = 0.0  # risk = flight: the controller's expected collision steps so far
     stale_events: int = 0
     sent: int = 0
     tick_failures: int = 0
@@ -144,7 +145,7 @@ class LoopStats:
 
         out: dict[str, Any] = {"ticks": self.ticks, "tick_overruns": self.overruns, "setpoints_sent": self.sent,
                                "fallbacks": self.fallbacks, "hard_limited": self.hard_limited,
-                               "stale_events": self.stale_events, "tick_failures": self.tick_failures}
+                               "risk_spent": round(self.risk_spent, 5), "stale_events": self.stale_events, "tick_failures": self.tick_failures}
         for name in ("solve_ms", "step_ms", "tick_ms", "latency_ms"):
             v = getattr(self, name)
             out[f"{name}_p50"], out[f"{name}_p99"] = pct(v, 50), pct(v, 99)
@@ -198,6 +199,7 @@ class ControlLoop:
             stats.step_ms.append(self._last_step_ms)
             stats.fallbacks += d.fallback != "none"
             stats.hard_limited += bool(d.hard_limit)
+            stats.risk_spent = d.risk_spent
         stats.stale_events += out.stale_started
         if out.setpoint is not None and not self.shadow:
             self._send(out.setpoint)
@@ -246,7 +248,7 @@ class ControlLoop:
                            "step_ms": round(self._last_step_ms, 4),
                            "fallback": d.fallback, "rows": d.obstacle_rows_active, "slack": d.obstacle_slack_max,
                            "soft": d.soft_slack_max, "progress": d.progress_s, "ref": d.reference_enu_m,
-                           "integral": d.integral}
+                           "integral": d.integral, "risk_spent": d.risk_spent, "step_risk": d.step_risk}
         truth = self.feed.truth_snapshot() if self.feed is not None else {}
         if truth:
             rec["truth"] = [{"id": k, "pos": v[0], "r": v[1]} for k, v in truth.items()]
