@@ -67,6 +67,12 @@ class ControllerConfig:
     risk_per_obstacle: float = spec(0.01, gt=0.0, le=1.0, doc="risk = obstacle: the budget of each obstacle passed")
     risk_per_flight: float = spec(0.01, gt=0.0, le=10.0,
                                   doc="risk = flight: expected collision steps (10 Hz) of the whole flight")
+    risk_reserve: float = spec(
+        0.5, ge=0.0, lt=1.0,
+        doc="risk = flight: the share of the budget held back from the plan for what its model misses (the "
+            "tracker's covariance is an estimate, the plan lags a tightening): the plan spends at most "
+            "(1 - reserve) x risk_per_flight by its own ledger, so that the budget bounds the collision steps "
+            "rather than equals them")
     risk_corridor_m: float = spec(
         3.0, ge=0.0, doc="risk = flight: an obstacle whose edge is this near the rest of the path is one to pass")
     risk_initial_boundary_s: float = spec(
@@ -465,8 +471,8 @@ class SmpcController:
         return np.asarray(np.sqrt(d2) - radii <= self.cfg.risk_corridor_m + self.cfg.r_safe_m)
 
     def _flight_deltas(self, ids: list[str], ahead: NDArray[np.bool_], rest: int, sigma: F64) -> F64:
-        """risk = flight (risk allocation): the flight's budget spread evenly over the boundary
-        steps of the whole flight, so that their collision probabilities sum to it (the
+        """risk = flight (risk allocation): the flight's budget, less its reserve, spread evenly
+        over the boundary steps of the whole flight, so that their collision probabilities sum to it (the
         expected collision steps are the sum over steps; Boole bounds any collision by it).
         The flight's boundary steps: of each obstacle met so far, its encounter (executed and
         planned, never decreasing); of one ahead, at least risk_flight_encounter_s; of one
@@ -481,12 +487,13 @@ class SmpcController:
             met[oid] = max(met.get(oid, 0.0), total, n_enc if ahead[i] else 0.0)
             flown[oid] = max(flown.get(oid, 0.0), done)
         steps = sum(met.values()) + float(rest) * n_enc
-        even = cfg.risk_per_flight / max(steps, 1.0)
+        budget = (1.0 - cfg.risk_reserve) * cfg.risk_per_flight   # what the plan may spend
+        even = budget / max(steps, 1.0)
         # the ledger's feedback: a flight that has spent more than its share so far (the plan
         # lags a tightening, an obstacle jumps) spreads what is left over the steps to come;
         # never above the even share, never below a tenth of it
         to_come = max(steps - sum(flown.values()), n_enc)
-        mem.step_risk = min(even, max((cfg.risk_per_flight - mem.risk_spent) / to_come, 0.1 * even))
+        mem.step_risk = min(even, max((budget - mem.risk_spent) / to_come, 0.1 * even))
         sig = np.sqrt(np.median(sigma * sigma, axis=1))
         d = chance.row_delta_for_collision_risk(np.full(len(ids), mem.step_risk), sig, cfg.r_safe_m)
         return np.minimum(d, cfg.delta)[:, None]

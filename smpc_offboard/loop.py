@@ -145,7 +145,8 @@ class LoopStats:
 
         out: dict[str, Any] = {"ticks": self.ticks, "tick_overruns": self.overruns, "setpoints_sent": self.sent,
                                "fallbacks": self.fallbacks, "hard_limited": self.hard_limited,
-                               "risk_spent": round(self.risk_spent, 5), "stale_events": self.stale_events, "tick_failures": self.tick_failures}
+                               "risk_spent": round(self.risk_spent, 5), "stale_events": self.stale_events,
+                               "tick_failures": self.tick_failures}
         for name in ("solve_ms", "step_ms", "tick_ms", "latency_ms"):
             v = getattr(self, name)
             out[f"{name}_p50"], out[f"{name}_p99"] = pct(v, 50), pct(v, 99)

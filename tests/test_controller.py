@@ -420,7 +420,8 @@ def test_risk_per_flight_spreads_the_budget_over_the_flights_boundary_steps() ->
     obstacle's boundary for longer than assumed the allocation falls, never rises; the
     ledger's expected collision steps grow from zero and stay of the budget's order."""
     budget = 0.01
-    cfg = config_for(SHORT, risk="flight", risk_per_flight=budget, delta=0.5, risk_flight_encounter_s=0.5)
+    cfg = config_for(SHORT, risk="flight", risk_per_flight=2 * budget, risk_reserve=0.5, delta=0.5,
+                     risk_flight_encounter_s=0.5)   # half of twice the budget: the plan's share
     mission = Mission(SHORT.mission, SHORT.vehicle.start_enu_m)
     cov = np.tile(0.25 * np.eye(2), (30, 1, 1))
     on_path = [ObstaclePrediction(f"o{i}", 1.0, np.tile([x, 0.2], (30, 1)), cov) for i, x in ((1, 6.0), (2, 20.0))]

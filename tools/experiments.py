@@ -149,7 +149,11 @@ def experiments(fixed: bool = False) -> dict[str, Experiment]:
                     _s({"risk": "obstacle", "value": 0.01}, controller={"risk": "obstacle", "risk_per_obstacle": 0.01,
                                                                          "delta": 0.5}),
                     _s({"risk": "flight", "value": 0.01}, controller={"risk": "flight", "risk_per_flight": 0.01,
-                                                                       "delta": 0.5})), seeds=300),
+                                                                       "delta": 0.5}),
+                    # the plan allowed the whole budget (no reserve): its ledger against the realized count
+                    _s({"risk": "flight", "value": 0.01, "reserve": 0.0},
+                       controller={"risk": "flight", "risk_per_flight": 0.01, "delta": 0.5, "risk_reserve": 0.0})),
+                   seeds=300),
         Experiment("model", "the attitude prediction model against the full (12-state) one",
                    tuple(_s({"model": m}, controller={"model": m}) for m in ("attitude", "full"))),
     ]
