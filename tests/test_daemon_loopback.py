@@ -52,8 +52,13 @@ def test_handshake_then_flight_through_obstacles(tmp_path: Path) -> None:
     summary = f.summary()
     assert summary is not None and summary["goal_reached"] and summary["feed"]["rejected"] == {}
     assert summary["exit_code"] == 0 and summary["setpoints_sent"] > 500
+    # the default flight budget (0.01, half of it for the plan): its ledger, in the summary and
+    # in the ticks' records, grew past nought and stayed within the plan's share
+    assert 0.0 < summary["risk_spent"] <= 0.5 * 0.01 * 1.2, summary["risk_spent"]
     recs = list(read_log(f.log))
     assert len(recs) > 200 and any("diag" in r for r in recs)
+    spent = [r["diag"]["risk_spent"] for r in recs if "diag" in r]
+    assert spent[-1] == pytest.approx(summary["risk_spent"], abs=1e-5) and all(np.diff(spent) >= 0)
     files = plot_log(f.log, tmp_path / "plots")
     assert [p.name for p in files] == ["path_2d.png", "path_3d.png", "distance.png", "solve_time.png"]
     assert all(p.stat().st_size > 10_000 for p in files)
