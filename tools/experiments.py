@@ -150,6 +150,11 @@ def experiments(fixed: bool = False) -> dict[str, Experiment]:
                                                                          "delta": 0.5}),
                     _s({"risk": "flight", "value": 0.01}, controller={"risk": "flight", "risk_per_flight": 0.01,
                                                                        "delta": 0.5}),
+                    # the same budget on environment 2 (more obstacles on the line): the promise is the flight's
+                    _s({"risk": "flight", "value": 0.01, "env": "env2"}, "scenarios/env2.toml",
+                       controller={"risk": "flight", "risk_per_flight": 0.01, "delta": 0.5}),
+                    _s({"risk": "stage", "value": 0.05, "env": "env2"}, "scenarios/env2.toml",
+                       controller={"delta": 0.05}),
                     # the plan allowed the whole budget (no reserve): its ledger against the realized count
                     _s({"risk": "flight", "value": 0.01, "reserve": 0.0},
                        controller={"risk": "flight", "risk_per_flight": 0.01, "delta": 0.5, "risk_reserve": 0.0})),
