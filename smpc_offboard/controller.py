@@ -219,9 +219,14 @@ class _Memory:
     step_risk: float = 0.0
     met_boundary: dict[str, float] = field(default_factory=dict)  # id -> its encounter's steps (kept)
     flown_boundary: dict[str, float] = field(default_factory=dict)  # id -> of them, flown (kept)
+    met_folded: float = 0.0    # ... of the ids folded away when there were more than _MET_MAX
+    flown_folded: float = 0.0
     # the vehicle this step (world position and velocity) for the hard limits; and what they did
     now_pos_vel: tuple[F64, F64] | None = None
     hard_limit: str = ""
+
+
+_MET_MAX = 256  # risk = flight: obstacles kept by id in the flight's ledger of encounters
 
 
 class SmpcController:
@@ -486,20 +491,25 @@ class SmpcController:
             done, total = mem.encounters.get(oid, (0.0, 0.0))
             met[oid] = max(met.get(oid, 0.0), total, n_enc if ahead[i] else 0.0)
             flown[oid] = max(flown.get(oid, 0.0), done)
-        steps = sum(met.values()) + float(rest) * n_enc
+        if len(met) > _MET_MAX:  # a flood of ids: the ones not considered now are folded into sums
+            now = set(ids)
+            for oid in [o for o in met if o not in now]:
+                mem.met_folded += met.pop(oid)
+                mem.flown_folded += flown.pop(oid, 0.0)
+        steps = mem.met_folded + sum(met.values()) + float(rest) * n_enc
         budget = (1.0 - cfg.risk_reserve) * cfg.risk_per_flight   # what the plan may spend
         even = budget / max(steps, 1.0)
         # the ledger's feedback: a flight that has spent more than its share so far (the plan
         # lags a tightening, an obstacle jumps) spreads what is left over the steps to come;
         # never above the even share, never below a tenth of it
-        to_come = max(steps - sum(flown.values()), n_enc)
+        to_come = max(steps - mem.flown_folded - sum(flown.values()), n_enc)
         mem.step_risk = min(even, max((budget - mem.risk_spent) / to_come, 0.1 * even))
         sig = np.sqrt(np.median(sigma * sigma, axis=1))
         d = chance.row_delta_for_collision_risk(np.full(len(ids), mem.step_risk), sig, cfg.r_safe_m)
         return np.minimum(d, cfg.delta)[:, None]
 
     def _count_encounters(self, ids: tuple[str, ...], boundary: NDArray[np.bool_], dt_tick: float) -> None:
-        """risk = obstacle: the boundary steps of each obstacle's encounter, from this plan."""
+        """risk = obstacle or flight: the boundary steps of each obstacle's encounter, from this plan."""
         enc = self.mem.encounters
         # the obstacle mode's assumed encounter; the flight mode keeps its assumption apart
         n0 = self.cfg.risk_initial_boundary_s / self.cfg.mpc_dt_s if self.cfg.risk == "obstacle" else 0.0

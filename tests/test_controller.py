@@ -454,6 +454,24 @@ def test_risk_per_flight_spreads_the_budget_over_the_flights_boundary_steps() ->
     assert r_tight.rows.offsets_m[0, 0] > r_loose.rows.offsets_m[0, 0] + 0.3
 
 
+def test_risk_per_flight_ledger_stays_bounded_under_a_flood_of_ids() -> None:
+    """A flood of new obstacle ids (a hostile feed): the flight's ledger keeps at most a few
+    hundred ids, folding the rest into sums, and the allocation only ever falls (every new id
+    ahead is one more assumed encounter)."""
+    cfg = config_for(SHORT, risk="flight", delta=0.5)
+    ctl = SmpcController(cfg, Mission(SHORT.mission, SHORT.vehicle.start_enu_m))
+    cov = np.tile(0.25 * np.eye(2), (30, 1, 1))
+    st = VehicleState(0.0, [0.0, 0.0, 5.0], [2.5, 0.0, 0.0], [1, 0, 0, 0], armed=True)
+    alloc = []
+    for i in range(40):
+        preds = [ObstaclePrediction(f"x{i}-{j}", 0.5, np.tile([8.0 + 2.0 * j, 3.0], (30, 1)), cov) for j in range(10)]
+        r = ctl.step(0.02 * i, st, preds)
+        assert r.diagnostics.ok
+        alloc.append(r.diagnostics.step_risk)
+    assert len(ctl.mem.met_boundary) <= 256 + cfg.max_obstacles and ctl.mem.met_folded > 0.0
+    assert np.all(np.diff(alloc) <= 1e-18) and alloc[-1] > 0.0
+
+
 @pytest.mark.parametrize("obstacle_y", [26.0, 27.5])
 def test_converged_linearization_rides_the_nonlinear_distance_constraint(obstacle_y: float) -> None:
     """linearization = converged (sequential convex programming) with covariance 0 is the
