@@ -58,12 +58,13 @@ class ControllerConfig:
                         doc="allowed violation probability per row (paper: 0.05-0.35); with risk = obstacle "
                             "or flight, its cap")
     risk: Literal["stage", "obstacle", "flight"] = spec(
-        "flight", doc="flight (default): risk_per_flight, the expected collision steps of the whole flight, "
-                      "allocated evenly over the boundary steps of the obstacles met and still to pass, "
-                      "re-allocated each step and lowered by what the flight has spent; obstacle: "
-                      "risk_per_obstacle, the probability of a collision step per obstacle passed, allocated "
-                      "over the stages the plan spends on its boundary; stage: delta for every row (the "
-                      "paper's). delta caps each row in the budget modes")
+        "obstacle", doc="obstacle (default): risk_per_obstacle, the probability of a collision step per obstacle "
+                        "passed, allocated over the stages the plan spends on its boundary; flight: "
+                        "risk_per_flight, the expected collision steps of the whole flight, allocated evenly over "
+                        "the boundary steps of the obstacles met and still to pass, re-allocated each step and "
+                        "lowered by what the flight has spent (environment 1: kept in 300 seeds; environment 2: "
+                        "stuck in its gaps, see docs/results.md); stage: delta for every row (the paper's). "
+                        "delta caps each row in the budget modes")
     risk_per_obstacle: float = spec(0.01, gt=0.0, le=1.0, doc="risk = obstacle: the budget of each obstacle passed")
     risk_per_flight: float = spec(0.01, gt=0.0, le=10.0,
                                   doc="risk = flight: expected collision steps (10 Hz) of the whole flight")
@@ -148,7 +149,7 @@ class Diagnostics:
     reference_enu_m: F64
     obstacle_ids: tuple[str, ...] = ()
     hard_limit: str = ""   # "speed" | "box" when limits.py clipped the command, else ""
-    risk_spent: float = 0.0  # risk = flight: the expected collision steps spent so far
+    risk_spent: float = 0.0  # the ledger: the expected collision steps spent so far (risk = flight reads it)
     step_risk: float = 0.0   # risk = flight: the collision probability allocated per boundary step
 
 
@@ -522,7 +523,7 @@ class SmpcController:
         self.mem.encounters = out  # the obstacles considered now; the others are forgotten
 
     def _spend(self, next_xy: F64, a_next: F64, dt_tick: float) -> None:
-        """risk = flight: the expected collision steps of this tick: at the plan's next stage,
+        """The ledger (read by risk = flight): the expected collision steps of this tick: at the plan's next stage,
         each considered obstacle's probability of reaching within r_obs (chance.collision_probability),
         per MPC step flown."""
         margin = a_next @ next_xy - self._risk_base[:, 0]
@@ -619,8 +620,8 @@ class SmpcController:
             rows = ObstacleRows(ids, a.copy(), b + a @ p0[:2], np.abs(resid) < 1e-3, resid < -1e-3)
             if cfg.risk != "stage":
                 self._count_encounters(ids, resid < 1e-3, self._dt_rate)
-            if cfg.risk == "flight":
-                self._spend(zs[1, sts.pos.start:sts.pos.start + 2] + p0[:2], a[:, 0], self._dt_rate)
+            # the ledger of expected collision steps, in every mode (only the flight budget reads it)
+            self._spend(zs[1, sts.pos.start:sts.pos.start + 2] + p0[:2], a[:, 0], self._dt_rate)
             # held off the reference by an obstacle in the near future: freeze integrators
             mem.held = bool((resid[:, :self._near_stages] < 0.05).any())
         else:

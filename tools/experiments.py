@@ -155,6 +155,8 @@ def experiments(fixed: bool = False) -> dict[str, Experiment]:
                        controller={"risk": "flight", "risk_per_flight": 0.01, "delta": 0.5}),
                     _s({"risk": "stage", "value": 0.05, "env": "env2"}, "scenarios/env2.toml",
                        controller={"delta": 0.05}),
+                    _s({"risk": "obstacle", "value": 0.01, "env": "env2"}, "scenarios/env2.toml",
+                       controller={"risk": "obstacle", "risk_per_obstacle": 0.01, "delta": 0.5}),
                     # the plan allowed the whole budget (no reserve): its ledger against the realized count
                     _s({"risk": "flight", "value": 0.01, "reserve": 0.0},
                        controller={"risk": "flight", "risk_per_flight": 0.01, "delta": 0.5, "risk_reserve": 0.0})),
