@@ -164,16 +164,20 @@ def test_ten_thousand_new_ids_mid_flight_do_not_take_the_flight(tmp_path: Path) 
             t0 = time.monotonic()
             for i in range(10_000):
                 d = Detection(f"flood{i}", time.time(), [float(i % 60) - 15.0, 15.0 + (i % 5) * 0.5], 1.0)
-                s.put(f"smpc/obstacles/flood{i}/detection", wire.encode_detection(d))
+                # BLOCK: the test needs every payload delivered (zenoh's default drops under
+                # congestion, and a session closed at once drops what is still queued: a CI run
+                # delivered 3,549 of 10,000), so the session stays open until the flight ends
+                s.put(f"smpc/obstacles/flood{i}/detection", wire.encode_detection(d),
+                      congestion_control=zenoh.CongestionControl.BLOCK)
             flood_s = time.monotonic() - t0
+            code = f.wait_daemon_exit(90.0)
         finally:
             s.close()
-        code = f.wait_daemon_exit(90.0)
     assert code == 0, f.daemon.output()[-2000:]  # type: ignore[union-attr]
     summary = f.summary()
     assert summary is not None
     feed = summary["feed"]
-    assert feed["tracks"] <= 64 + 1 and feed["evicted"] >= 9_000, (flood_s, feed)
+    assert feed["received"] >= 10_000 and feed["tracks"] <= 64 + 1 and feed["evicted"] >= 9_000, (flood_s, feed)
     m = _mock_exit(f)
     assert m["failsafes"] == 0 and float(m["max_setpoint_gap_s"]) < PROOF_OF_LIFE_S, m  # type: ignore[arg-type]
     sc = f.score()
