@@ -262,6 +262,7 @@ def test_stale_telemetry_hover_then_stop_commanding(tmp_path: Path) -> None:
     assert float(np.min(tr["z_enu_m"][tr["t_unix_s"] > tr["t_unix_s"][0] + 10])) > 1.0  # never fell
 
 
+@pytest.mark.long  # CI time: wgs84 decoding is tests/test_types_wire.py, the GPS placement the two tests above
 def test_flies_from_wgs84_detections(tmp_path: Path) -> None:
     """Detections as lat/lon (the publisher's --frame wgs84): the daemon places them with the
     scenario's anchor and flies around the obstacle as from world ENU ones."""
@@ -300,6 +301,7 @@ def test_flies_from_tracks_alone(tmp_path: Path) -> None:
     assert s.goal_reached and s.collisions == 0 and s.min_clearance_m > 0.0, s
 
 
+@pytest.mark.long  # CI time: the per-id choice is tests/test_sources.py; tracks alone fly above
 def test_flies_from_tracks_and_detections_mixed(tmp_path: Path) -> None:
     """Two obstacles, o1 sent as tracks and o2 as detections (--tracks-only o1): each is
     predicted from its own source and the flight is clear of both."""
