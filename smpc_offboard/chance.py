@@ -51,13 +51,15 @@ def normal_spread(a: F64, covs: F64) -> F64:
 
 
 def half_space_offsets(a: F64, means: F64, covs: F64, radius_m: float | F64,
-                       r_safe_m: float, delta: float | F64) -> F64:
+                       r_safe_m: float, delta: float | F64, spread: F64 | None = None) -> F64:
     """b_k such that the constraint reads a_k^T x_k >= b_k (world frame).
 
     a, means: (..., 2); covs: (..., 2, 2); radius_m and delta (a scalar, or per row as
-    (K, 1) for one per obstacle) broadcast over the leading axes.
+    (K, 1) for one per obstacle) broadcast over the leading axes. spread: normal_spread(a,
+    covs) when the caller has it already (the controller's risk allocation needs it too).
     """
-    spread = normal_spread(a, covs)
+    if spread is None:
+        spread = normal_spread(a, covs)
     k: float | F64 = (tightening_factor(float(delta)) * math.sqrt(2.0) if np.ndim(delta) == 0
                       else _z(np.asarray(delta, dtype=float)))
     back_off = k * np.sqrt(np.maximum(spread, 0.0))

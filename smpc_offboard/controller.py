@@ -437,7 +437,8 @@ class SmpcController:
         self.mem.sides = dict(zip(ids, sides.tolist(), strict=True))
         a = chance.unit_normals(off[sel], dist[sel])                           # all obstacles at once
         a = chance.steer_dead_ahead_many(a, lin, mu_s, direction, sides, self._min_angle_rad)
-        spread = np.maximum(chance.normal_spread(a, sig_s), 1e-12)
+        spread_raw = chance.normal_spread(a, sig_s)
+        spread = np.maximum(spread_raw, 1e-12)
         deltas: float | F64
         if cfg.risk == "flight":
             ahead = self._ahead(tau, mu[:, 0], rad)
@@ -447,7 +448,7 @@ class SmpcController:
             deltas = self._row_deltas(ids, spread)
         self._risk_base = a[..., 0] * mu_s[..., 0] + a[..., 1] * mu_s[..., 1] + rad_s[:, None]
         self._risk_sigma = np.sqrt(spread)
-        b = chance.half_space_offsets(a, mu_s, sig_s, rad_s[:, None], cfg.r_safe_m, deltas)
+        b = chance.half_space_offsets(a, mu_s, sig_s, rad_s[:, None], cfg.r_safe_m, deltas, spread_raw)
         k = len(ids)
         a_all[:k], b_all[:k], active[:k] = a, b - a @ p0[:2], True
         self.qp.set_obstacles(a_all, b_all, active, ids)

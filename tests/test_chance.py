@@ -113,3 +113,22 @@ def test_per_row_deltas_tighten_each_obstacle_by_its_own() -> None:
     b = half_space_offsets(a, mu, cov, 1.0, 0.5, np.array([[0.5], [0.0228]]))
     np.testing.assert_allclose(b[0], 1.5, atol=1e-12)           # delta 0.5: no back-off
     np.testing.assert_allclose(b[1], 1.5 + 2.0, atol=2e-3)      # Phi^-1(1 - 0.0228) = 2
+
+
+def test_half_space_offsets_take_the_callers_spread() -> None:
+    """The controller passes the spread it computed for the allocation: the same offsets,
+    and a different spread is the one used (known answer: back-off z * sqrt(spread))."""
+    from smpc_offboard.chance import half_space_offsets, normal_spread
+
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(2, 4, 2))
+    a /= np.linalg.norm(a, axis=-1, keepdims=True)
+    mu = rng.normal(size=(2, 4, 2))
+    l_ = rng.normal(size=(2, 4, 2, 2))
+    cov = l_ @ np.swapaxes(l_, -1, -2)
+    deltas = np.array([[0.05], [0.01]])
+    own = half_space_offsets(a, mu, cov, 1.0, 0.5, deltas)
+    np.testing.assert_array_equal(half_space_offsets(a, mu, cov, 1.0, 0.5, deltas, normal_spread(a, cov)), own)
+    quadrupled = half_space_offsets(a, mu, cov, 1.0, 0.5, deltas, 4.0 * normal_spread(a, cov))
+    base = np.sum(a * mu, axis=-1) + 1.5
+    np.testing.assert_allclose(quadrupled - base, 2.0 * (own - base), rtol=1e-12)
