@@ -493,3 +493,60 @@ def test_converged_linearization_rides_the_nonlinear_distance_constraint(obstacl
         out[lin] = (float(np.min(np.hypot(*(p - c).T)) - 3.0 - cfg.r_safe_m), float(p[-1, 0]))
     (gap_cur, x_cur), (gap_scp, x_scp) = out["current"], out["converged"]
     assert -0.01 <= gap_scp <= 0.02 and gap_cur > 0.05 and x_scp > x_cur + 0.5, out
+
+
+def _speed_qp(backend: object, sides: int) -> QpForm:
+    """The attitude model at rest, asked to fly 7 m/s at 45 deg (4.95 m/s per axis: inside the
+    6 m/s box) from the start, the horizontal speed polygon on or off."""
+    pr = SmpcProblem(PredictionModel("attitude", QuadParams()), 30, 0.1, 2, QpWeights(),
+                     QpBounds(speed_polygon_sides=sides), hover_thrust_normalized=0.5)
+    qp = make_qp(pr, backend)  # type: ignore[arg-type]
+    lay, b = pr.layout, pr.bounds
+    vb = b.max_vel_m_s
+    hi = lay.soft_columns(position=BIG, velocity=(vb[0], vb[0], vb[1]), tilt=b.max_tilt_rad)
+    qp.set_soft_bounds(np.tile(-hi, (30, 1)), np.tile(hi, (30, 1)))
+    v_ref = np.array([4.95, 4.95, 0.0])
+    z_ref = np.zeros((31, pr.nz))
+    z_ref[:, lay.states.pos] = np.outer(0.1 * np.arange(31), v_ref)
+    z_ref[:, lay.states.vel] = v_ref
+    qp.set_reference(z_ref, np.zeros((30, pr.nu)))
+    qp.set_affine(np.zeros((30, pr.nz)))
+    qp.set_yaw(0.3)   # the polygon is in the QP's (yaw) frame, like the box
+    qp.set_initial(np.zeros(pr.nz))
+    return qp
+
+
+@pytest.mark.parametrize("solver", ["daqp", "osqp"])
+def test_speed_polygon_bounds_the_horizontal_speed_as_a_norm(solver: str) -> None:
+    """The per-axis box lets a diagonal plan reach sqrt(2) x 6 m/s; with the 8-sided polygon
+    (vertices on the circle of 6 m/s, one at 45 deg) the plan's horizontal speed stays at
+    most 6 m/s, and the condensed and sparse forms find the same optimum."""
+    def make() -> object:
+        return (DaqpBackend(primal_tol=1e-9) if solver == "daqp"
+                else OsqpBackend(eps_abs=1e-8, eps_rel=1e-8, max_iter=200000, polish=True))
+    speeds = {}
+    for sides in (0, 8):
+        qp = _speed_qp(make(), sides)
+        sol = qp.solve()
+        assert sol.ok and sol.x is not None, sol.status
+        vel = qp.states(sol.x)[1:, qp.problem.layout.states.vel]
+        speeds[sides] = float(np.max(np.hypot(vel[:, 0], vel[:, 1])))
+        twin = _sparse_twin(qp)
+        ref = twin.solve()
+        assert ref.ok
+        assert sol.objective == pytest.approx(ref.objective, rel=1e-4, abs=1e-3)
+    assert speeds[0] > 6.5           # the box alone: the reference's 7 m/s, nearly
+    assert speeds[8] <= 6.0 + 1e-3   # the polygon: its vertex at 45 deg is 6 m/s
+    assert speeds[8] > 5.9           # and the plan uses it
+
+
+def test_speed_polygon_sides_are_checked() -> None:
+    from smpc_offboard.qp.problem import speed_rows
+    from smpc_offboard.tomlconf import ConfigError
+
+    with pytest.raises(ConfigError, match="speed_polygon_sides"):
+        QpBounds(speed_polygon_sides=3)
+    normals, h = speed_rows(QpBounds(speed_polygon_sides=8))
+    assert normals.shape == (8, 2)
+    assert h == pytest.approx(6.0 * np.cos(np.pi / 8))
+    assert speed_rows(QpBounds())[0].shape == (0, 2)

@@ -159,7 +159,13 @@ def experiments(fixed: bool = False) -> dict[str, Experiment]:
                        controller={"risk": "obstacle", "risk_per_obstacle": 0.01, "delta": 0.5}),
                     # the plan allowed the whole budget (no reserve): its ledger against the realized count
                     _s({"risk": "flight", "value": 0.01, "reserve": 0.0},
-                       controller={"risk": "flight", "risk_per_flight": 0.01, "delta": 0.5, "risk_reserve": 0.0})),
+                       controller={"risk": "flight", "risk_per_flight": 0.01, "delta": 0.5, "risk_reserve": 0.0}),
+                    # the horizontal speed bounded as a norm (an 8-sided polygon), not only per axis
+                    _s({"risk": "stage", "value": 0.05, "speed": "norm"},
+                       controller={"delta": 0.05, "bounds.speed_polygon_sides": 8}),
+                    _s({"risk": "flight", "value": 0.01, "speed": "norm"},
+                       controller={"risk": "flight", "risk_per_flight": 0.01, "delta": 0.5,
+                                   "bounds.speed_polygon_sides": 8})),
                    seeds=300),
         Experiment("model", "the attitude prediction model against the full (12-state) one",
                    tuple(_s({"model": m}, controller={"model": m}) for m in ("attitude", "full"))),

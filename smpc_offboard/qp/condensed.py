@@ -144,6 +144,8 @@ class CondensedQp(QpForm):
         self._active_prev_obs: dict[Any, NDArray[np.bool_]] = {}
         self._active_prev_soft = np.zeros(2 * self._n_soft_rows, dtype=bool)
         self._active_prev_cmd = np.zeros(len(problem.command_g), dtype=bool)
+        self._n_speed_rows = N * len(problem.speed_normals)         # the horizontal speed polygon
+        self._active_prev_speed = np.zeros(self._n_speed_rows, dtype=bool)
         self.rows_used = 0
         self._condense()
         self.set_yaw(0.0)
@@ -210,6 +212,7 @@ class CondensedQp(QpForm):
                                               np.full(lay.n_soft_groups, pr.weights.rho_soft)])
         self._row_layout_cache: dict[int, tuple[F64, NDArray[np.int32], F64, F64]] = {}
         self._soft_margin = np.tile(lay.soft_margin, N)
+        self._vel_group = [g.name for g in lay.soft].index("velocity")
         # the command rows over w
         n_cmd = len(pr.command_g)
         self._cmd_w = np.zeros((n_cmd, n_v + n_slack))
@@ -247,7 +250,13 @@ class CondensedQp(QpForm):
             axis=2).reshape(2 * N * lay.n_soft, -1))
         px = lay.states.pos.start
         self._gam_xy = np.ascontiguousarray(np.concatenate([gam[1:, px], gam[1:, px + 1]]))  # (2N, n_v): x, then y
-        self._w_fixed = np.ascontiguousarray(np.concatenate([w_soft, self._cmd_w]))
+        # speed rows n' v_xy - eps_vel <= h (problem.speed_rows), stage after stage
+        vx = lay.states.vel.start
+        w_speed = np.zeros((self._n_speed_rows, n_v + pr.max_obstacles + lay.n_soft_groups))
+        if self._n_speed_rows:
+            w_speed[:, :n_v] = np.einsum("sj,kjv->ksv", pr.speed_normals, gam[1:, vx:vx + 2]).reshape(-1, n_v)
+            w_speed[:, n_v + pr.max_obstacles + self._vel_group] = -1.0
+        self._w_fixed = np.ascontiguousarray(np.concatenate([w_soft, self._cmd_w, w_speed]))
 
     def _psi_turned(self) -> F64:
         """Psi at the current yaw, ((N+1) nz, N nz), built when first needed."""
@@ -270,12 +279,15 @@ class CondensedQp(QpForm):
         hit = self._row_layout_cache.get(m)
         if hit is None:
             n_s, n_o, n_c = self._n_soft_rows, m * self.problem.n_stages, len(self.problem.command_g)
+            n_sp = self._n_speed_rows
+            speed_margin = self.layout.soft[self._vel_group].row_margin
             margin = np.concatenate([np.full(n_o, self.ROW_MARGIN_OBSTACLE_M), self._soft_margin, self._soft_margin,
-                                     np.full(n_c, self.ROW_MARGIN_COMMAND)])
-            flag = np.concatenate([np.full(n_o + n_s, DAQP_LOWER, np.int32), np.full(n_s + n_c, DAQP_UPPER, np.int32)])
-            lo = np.full(n_o + 2 * n_s + n_c, -DENSE_INF)
-            hi = np.full(n_o + 2 * n_s + n_c, DENSE_INF)
-            hi[n_o + 2 * n_s:] = self.problem.command_h
+                                     np.full(n_c, self.ROW_MARGIN_COMMAND), np.full(n_sp, speed_margin)])
+            flag = np.concatenate([np.full(n_o + n_s, DAQP_LOWER, np.int32),
+                                   np.full(n_s + n_c + n_sp, DAQP_UPPER, np.int32)])
+            lo = np.full(n_o + 2 * n_s + n_c + n_sp, -DENSE_INF)
+            hi = np.full(n_o + 2 * n_s + n_c + n_sp, DENSE_INF)
+            hi[n_o + 2 * n_s:n_o + 2 * n_s + n_c] = self.problem.command_h
             hit = self._row_layout_cache[m] = (margin, flag, lo, hi)
         return hit
 
@@ -316,6 +328,12 @@ class CondensedQp(QpForm):
         np.subtract(self.obstacle_b[act] - ax * free_x, ay * free_y, out=lo_all[:n_obs_rows].reshape(m, N))
         np.subtract(self.soft_lo, free_soft, out=lo_all[n_obs_rows:n_obs_rows + n_s].reshape(N, lay.n_soft))
         np.subtract(self.soft_hi, free_soft, out=hi_all[n_obs_rows + n_s:n_obs_rows + 2 * n_s].reshape(N, lay.n_soft))
+        n_c, n_sp = len(pr.command_g), self._n_speed_rows
+        c0 = n_obs_rows + 2 * n_s            # the first command row; the speed rows follow them
+        if n_sp:
+            vx = lay.states.vel.start
+            free_v = z_free.reshape(N + 1, nz)[1:, vx:vx + 2]               # (N, 2)
+            hi_all[c0 + n_c:] = pr.speed_h - (free_v @ pr.speed_normals.T).ravel()
         fixed_rows, gam_xy = self._w_fixed, self._gam_xy
         # the first input within a tick's rate of the last command; the change penalized
         bl, bu = self._bl.copy(), self._bu.copy()
@@ -355,7 +373,8 @@ class CondensedQp(QpForm):
                 if r is not None:
                     was_obs[r, :-1] = hit[1:]
         was[n_obs_rows:n_obs_rows + 2 * n_s] = self._active_prev_soft
-        was[n_obs_rows + 2 * n_s:] = self._active_prev_cmd
+        was[c0:c0 + n_c] = self._active_prev_cmd
+        was[c0 + n_c:] = self._active_prev_speed
         total_t, total_it = 0.0, 0
         warm = True
         for _round in range(self.MAX_ROUNDS):
@@ -399,7 +418,12 @@ class CondensedQp(QpForm):
         t_lo, t_hi = tight[n_obs_rows:n_obs_rows + n_s], tight[n_obs_rows + n_s:n_obs_rows + 2 * n_s]
         soft_next[:n_s - n_row], soft_next[n_s:-n_row] = t_lo[n_row:], t_hi[n_row:]
         self._active_prev_soft = soft_next
-        self._active_prev_cmd = tight[n_obs_rows + 2 * n_s:].copy()
+        self._active_prev_cmd = tight[c0:c0 + n_c].copy()
+        if n_sp:
+            n_sides = len(pr.speed_normals)
+            speed_next = np.zeros(n_sp, dtype=bool)
+            speed_next[:-n_sides] = tight[c0 + n_c + n_sides:]
+            self._active_prev_speed = speed_next
         x = np.zeros(lay.n_var)
         x[:lay.u0] = z_free + self._gam @ w[:n_v]
         x[lay.u0:lay.sigma0] = self._t_blk @ w[:n_v]

@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 from scipy.linalg import solve_discrete_are
 
 from ..model import GRAVITY_M_S2, PredictionModel
-from ..tomlconf import spec
+from ..tomlconf import ConfigError, spec
 from .layout import QpLayout
 
 F64 = NDArray[np.float64]
@@ -81,7 +81,15 @@ class QpBounds:
     acc_z_range_m_s2: tuple[float, float] = (-7.0, 7.0)
     max_moment_n_m: tuple[float, float, float] = (1.5, 1.5, 0.3)
     max_vel_m_s: tuple[float, float] = (6.0, 3.0)  # horizontal per axis, vertical
+    speed_polygon_sides: int = spec(
+        0, ge=0, le=32, doc="0: the horizontal speed bounded per axis only (up to sqrt(2) max_vel_m_s[0] "
+        "diagonally); 4..32: also as a norm, by a polygon inscribed in the circle max_vel_m_s[0] (PX4's "
+        "MPC_XY_VEL_MAX is a norm)")
     max_rate_rad_s: float = 3.0
+
+    def __post_init__(self) -> None:
+        if 0 < self.speed_polygon_sides < 4:
+            raise ConfigError([("speed_polygon_sides", f"0 (off) or 4..32, got {self.speed_polygon_sides}")])
 
 
 def resolve_blocks(lengths: Sequence[int], n_stages: int) -> tuple[int, ...]:
@@ -108,6 +116,17 @@ def tilt_polygon_normals(sides: int) -> F64:
     the axes, so that a pure roll or pitch reaches the full bound."""
     ang = (np.arange(sides) + 0.5) * (2.0 * math.pi / sides)
     return np.column_stack([np.cos(ang), np.sin(ang)])
+
+
+def speed_rows(bounds: QpBounds) -> tuple[F64, float]:
+    """Rows n_s' v_xy <= h on each stage's horizontal velocity (QP frame): the regular polygon
+    with speed_polygon_sides sides inscribed in the circle |v_xy| <= max_vel_m_s[0], its
+    vertices on the axes (the per-axis box's corners cut off). Soft, with the velocity
+    group's slack. No rows when speed_polygon_sides is 0."""
+    sides = bounds.speed_polygon_sides
+    if sides == 0:
+        return np.zeros((0, 2)), 0.0
+    return tilt_polygon_normals(sides), float(bounds.max_vel_m_s[0] * math.cos(math.pi / sides))
 
 
 def command_rows(bounds: QpBounds, hover_thrust_normalized: float, blocks: Sequence[int],
@@ -186,6 +205,7 @@ class SmpcProblem:
             self.command_g, self.command_h = np.zeros((0, len(self.blocks) * nu)), np.zeros(0)
             self.r_rate = np.zeros(nu)
             self.tick_rate = np.full(nu, INF)
+        self.speed_normals, self.speed_h = speed_rows(bounds)
         self.q_stage = self._stage_q()
         self.r_stage = self._stage_r()
         self.az0, self.bz0 = self.augmented(0.0)

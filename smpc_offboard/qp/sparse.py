@@ -267,6 +267,15 @@ class SparseQp(QpForm):
                 soft_hi_rows.append(row + n + np.arange(n))
                 row += 2 * n
         self._soft_lo_rows, self._soft_hi_rows = np.concatenate(soft_lo_rows), np.concatenate(soft_hi_rows)
+        rows["speed"] = row                                     # n' v_xy - eps_vel <= h, k = 1..N
+        normals = pr.speed_normals
+        vx = lay.states.vel.start
+        e_vel = lay.eps0 + [g.name for g in lay.soft].index("velocity")
+        for k in range(N):
+            for n in normals:
+                ta.add(np.full(2, row), lay.z(k + 1, np.array([vx, vx + 1])), n)
+                ta.add(row, e_vel, -1.0)
+                row += 1
         rows["commands"] = row                                  # G v <= h on each block's first stage
         for i, g in enumerate(pr.command_g):
             cols = np.flatnonzero(g)
@@ -280,6 +289,7 @@ class SparseQp(QpForm):
         self._l[rows["slacks"]:rows["soft"]] = 0.0
         self._l[rows["blocks"]:rows["obstacles"]] = 0.0
         self._u[rows["blocks"]:rows["obstacles"]] = 0.0
+        self._u[rows["speed"]:rows["commands"]] = pr.speed_h
         self._u[rows["commands"]:] = pr.command_h
         lo_u, hi_u = pr.input_bounds()
         self._l[rows["inputs"]:rows["inputs"] + N * nu] = np.tile(lo_u, N)
