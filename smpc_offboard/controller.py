@@ -81,6 +81,11 @@ class ControllerConfig:
     risk_flight_encounter_s: float = spec(
         3.0, gt=0.0, doc="risk = flight: the time on the boundary of each obstacle to pass assumed before the plan "
                          "shows it (env1's encounters last 2-4 s)")
+    recovery_acc_m_s2: float = spec(
+        0.0, ge=0.0, le=20.0,
+        doc="a row the vehicle is already past (inside an obstacle's tightened boundary) asks the plan to leave "
+            "it at this acceleration along the normal from its velocity now, instead of at once; 0: at once "
+            "(the obstacle's one slack then lets every later stage go as deep as the first must)")
     r_safe_m: float = spec(0.5, ge=0.0, doc="drone radius added to each obstacle")
     covariance_source: Literal["predictions", "fixed"] = spec("predictions")
     fixed_covariance_m2: tuple[tuple[float, float], tuple[float, float]] = spec(
@@ -450,7 +455,13 @@ class SmpcController:
         self._risk_sigma = np.sqrt(spread)
         b = chance.half_space_offsets(a, mu_s, sig_s, rad_s[:, None], cfg.r_safe_m, deltas, spread_raw)
         k = len(ids)
-        a_all[:k], b_all[:k], active[:k] = a, b - a @ p0[:2], True
+        b_rel = b - a @ p0[:2]  # > 0: the vehicle is past the row now
+        if cfg.recovery_acc_m_s2 > 0.0 and self.mem.now_pos_vel is not None and (b_rel > 0.0).any():
+            t_k = self._stage_t[1:]
+            v_n = a @ self.mem.now_pos_vel[1][:2]
+            ramp = v_n * t_k + 0.5 * cfg.recovery_acc_m_s2 * t_k * t_k
+            b_rel = np.where(b_rel > 0.0, np.minimum(b_rel, ramp), b_rel)
+        a_all[:k], b_all[:k], active[:k] = a, b_rel, True
         self.qp.set_obstacles(a_all, b_all, active, ids)
         return tuple(ids), a_all[:len(ids)], b_all[:len(ids)]
 

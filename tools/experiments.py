@@ -165,7 +165,14 @@ def experiments(fixed: bool = False) -> dict[str, Experiment]:
                        controller={"delta": 0.05, "bounds.speed_polygon_sides": 8}),
                     _s({"risk": "flight", "value": 0.01, "speed": "norm"},
                        controller={"risk": "flight", "risk_per_flight": 0.01, "delta": 0.5,
-                                   "bounds.speed_polygon_sides": 8})),
+                                   "bounds.speed_polygon_sides": 8}))
+                   # a row the vehicle is already past asks the plan to leave it at 2 m/s^2
+                   # (recovery_acc_m_s2), instead of at once and, by the obstacle's one slack, never
+                   + tuple(_s({"risk": r, "value": v, "recovery": 2.0, **({"env": e} if e != "env1" else {})}, p,
+                              controller={"risk": r, **({"delta": v} if r == "stage" else
+                                                        {f"risk_per_{r}": v, "delta": 0.5}),
+                                          "recovery_acc_m_s2": 2.0})
+                           for e, p in env.items() for r, v in (("stage", 0.05), ("obstacle", 0.01), ("flight", 0.01))),
                    seeds=300),
         Experiment("model", "the attitude prediction model against the full (12-state) one",
                    tuple(_s({"model": m}, controller={"model": m}) for m in ("attitude", "full"))),
