@@ -30,7 +30,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check smpc_offboard mock_vehicle tools tests
-	$(BIN)/mypy smpc_offboard mock_vehicle
+	$(BIN)/mypy smpc_offboard mock_vehicle tools
 	$(BIN)/python -m pytest -m "not long" $(ARGS)
 	$(MAKE) base-check
 

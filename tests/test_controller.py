@@ -550,3 +550,41 @@ def test_speed_polygon_sides_are_checked() -> None:
     assert normals.shape == (8, 2)
     assert h == pytest.approx(6.0 * np.cos(np.pi / 8))
     assert speed_rows(QpBounds())[0].shape == (0, 2)
+
+
+def _inside_step(recovery: float) -> SmpcController:
+    """env1's controller, the vehicle 6.4 m from a static obstacle's centre (radius 5,
+    covariance I: inside its tightened boundary), flying at it at 1 m/s."""
+    sc = load_scenario(ROOT / "scenarios/env1.toml")
+    cfg = replace(config_for(sc), risk="stage", delta=0.05, recovery_acc_m_s2=recovery)
+    ctl = SmpcController(cfg, Mission(sc.mission, sc.vehicle.start_enu_m))
+    st = VehicleState(0.0, [-26.4, 25.0, 10.0], [1.0, 0.0, 0.0], [1, 0, 0, 0], armed=True)
+    preds = [ObstaclePrediction("o", 5.0, np.tile([-20.0, 25.0], (30, 1)), np.tile(np.eye(2), (30, 1, 1)))]
+    ctl.step(0.0, st, preds)
+    ctl.step(0.02, st, preds)
+    return ctl
+
+
+def test_recovery_ramp_replaces_a_row_the_vehicle_is_past() -> None:
+    """Known answer: a row the vehicle violates now becomes min(b, v_n t + a t^2 / 2) relative
+    to it (v_n its velocity along the normal, a = recovery_acc_m_s2); the rows it keeps are
+    unchanged. The ramp is nearly one the plan can fly (slack: centimetres), and the plan
+    leaves the tightened region, where without it the one slack lets every stage stay as deep
+    as the first must (2 m here)."""
+    off, on = _inside_step(0.0), _inside_step(2.0)
+    b0, b1 = off.qp.obstacle_b[0], on.qp.obstacle_b[0]
+    a = on.qp.obstacle_a[0]
+    assert (b0 > 0).sum() >= 10            # the vehicle is past most of the horizon's rows
+    t = 0.1 * np.arange(1, 31)
+    ramp = (a @ np.array([1.0, 0.0])) * t + 0.5 * 2.0 * t * t
+    np.testing.assert_allclose(b1, np.where(b0 > 0, np.minimum(b0, ramp), b0), atol=1e-12)
+    sol_off, sol_on = off.qp.solve(), on.qp.solve()
+    assert sol_off.ok and sol_on.ok
+    slack_on, slack_off = float(on.qp.obstacle_slacks(sol_on.x)[0]), float(off.qp.obstacle_slacks(sol_off.x)[0])
+    assert slack_on < 0.05
+    assert slack_off > 0.3
+    pos = on.qp.states(sol_on.x)[1:, on.model.states.pos][:, :2]
+    margin = np.sum(a * pos, axis=1) - b0
+    assert margin[0] < -1.5 and margin[19] > 0.0   # out of the tightened region within 2 s
+    pos_off = off.qp.states(sol_off.x)[1:, off.model.states.pos][:, :2]
+    assert float(np.sum(a[-1] * pos_off[-1]) - b0[-1]) < -1.5   # without: still inside at 3 s

@@ -40,7 +40,7 @@ from smpc_offboard.scenario import ObstacleSpec, load_scenario
 from smpc_offboard.types import ObstaclePrediction, VehicleState
 from tools.eq3loop import run
 
-DEFAULT = {"model": "attitude", "N": 30, "obstacles": 10}
+DEFAULT: dict[str, Any] = {"model": "attitude", "N": 30, "obstacles": 10}
 
 
 def _scenario(n_obs: int, seed: int) -> Any:
@@ -66,7 +66,7 @@ def record(model: str, n: int, n_obs: int, steps: int, seed: int = 0) -> tuple[A
     for i in range(start, min(start + steps, len(res.t))):
         p = res.pos[i]
         v = (res.pos[min(i + 1, len(res.t) - 1)] - res.pos[i]) * 50.0
-        st = VehicleState(float(res.t[i]), p, v, [1, 0, 0, 0], armed=True)
+        st = VehicleState(float(res.t[i]), p, v, np.array([1.0, 0.0, 0.0, 0.0]), armed=True)
         preds = [ObstaclePrediction(o.id, o.radius_m, np.tile(o.center_enu_m, (n, 1)),
                                     np.tile(np.asarray(o.covariance_m2), (n, 1, 1))) for o in sc.obstacles]
         seq.append((st, preds))
@@ -219,7 +219,8 @@ def main(argv: list[str] | None = None) -> int:
         with open(a.markdown) as fh:
             print(markdown([json.loads(line) for line in fh if line.strip()]))
         return 0
-    configs = [(m, n, k, "default") for m in ("attitude", "full") for n in (20, 30, 50) for k in (0, 3, 10, 30)]
+    configs: list[tuple[str, int, int, str]] = [(m, n, k, "default") for m in ("attitude", "full")
+                                                for n in (20, 30, 50) for k in (0, 3, 10, 30)]
     configs += [(m, 30, 10, "none") for m in ("attitude", "full")]
     if a.quick:
         configs = [(DEFAULT["model"], DEFAULT["N"], DEFAULT["obstacles"], b) for b in ("default", "none")]

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from smpc_offboard import frames
-from smpc_offboard.controller import ControllerConfig, SmpcController
+from smpc_offboard.controller import ControllerConfig, Diagnostics, SmpcController
 from smpc_offboard.frames import euler_zxy_from_matrix, rotation_zxy
 from smpc_offboard.missions import Mission
 from smpc_offboard.model import QuadParams, dynamics_eq3
@@ -84,7 +84,7 @@ class SimResult:
     collisions: int
     min_clearance_m: float
     fallbacks: int
-    diag: list[object] = field(default_factory=list)
+    diag: list[Diagnostics] = field(default_factory=list)
 
 
 def run(sc: Scenario, cfg: ControllerConfig, seconds: float, seed: int = 0, *,

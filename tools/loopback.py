@@ -32,7 +32,8 @@ class LoopbackPorts:
 
     @staticmethod
     def free() -> LoopbackPorts:
-        return LoopbackPorts(*free_ports(4), free_tcp_port())
+        udp = free_ports(4)
+        return LoopbackPorts(udp[0], udp[1], udp[2], udp[3], free_tcp_port())
 
     @staticmethod
     def px4_defaults() -> LoopbackPorts:

@@ -72,4 +72,4 @@ def counts_ci(counts: Sequence[int], level: float = 0.95) -> tuple[float, float]
         return (float("nan"), float("nan"))
     if np.mean(c == 0) >= 0.5:
         return poisson_rate_ci(int(c.sum()), len(c), level)
-    return bootstrap_mean_ci(c, level)
+    return bootstrap_mean_ci(c.astype(float).tolist(), level)
