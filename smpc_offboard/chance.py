@@ -83,6 +83,11 @@ def row_delta_for_collision_risk(p_collision: F64, sigma_m: F64, r_safe_m: float
     return np.clip(ndtr(-(-ndtri(p) - r_safe_m / s)), 1e-9, 0.5)
 
 
+def row_delta_for_back_off(back_off_m: F64, sigma_m: F64) -> F64:
+    """The per-row delta whose back-off Phi^-1(1 - delta) sigma is back_off_m: 1 - Phi(b / sigma)."""
+    return np.asarray(ndtr(-np.asarray(back_off_m, dtype=float) / np.maximum(np.asarray(sigma_m, dtype=float), 1e-6)))
+
+
 def collision_probability(margin_m: F64, sigma_m: F64) -> F64:
     """The probability that the obstacle's true centre is within r_obs of a point whose
     distance along the normal beyond r_obs is margin_m, the obstacle's spread along it

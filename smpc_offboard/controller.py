@@ -81,6 +81,11 @@ class ControllerConfig:
     risk_flight_encounter_s: float = spec(
         3.0, gt=0.0, doc="risk = flight: the time on the boundary of each obstacle to pass assumed before the plan "
                          "shows it (env1's encounters last 2-4 s)")
+    risk_gap_width_m: float = spec(
+        0.0, ge=0.0,
+        doc="risk = flight: where two obstacles leave a gap, each backs off at most so much that a strip this "
+            "wide stays between them (with r_safe); the share of the flight's budget rises there, and the ledger "
+            "shows it; 0: never")
     recovery_acc_m_s2: float = spec(
         0.0, ge=0.0, le=20.0,
         doc="a row the vehicle is already past (inside an obstacle's tightened boundary) asks the plan to leave "
@@ -449,6 +454,8 @@ class SmpcController:
             ahead = self._ahead(tau, mu[:, 0], rad)
             rest = int(np.count_nonzero(ahead)) - int(np.count_nonzero(ahead[sel]))  # to pass, not in the QP
             deltas = self._flight_deltas(ids, ahead[sel], rest, np.sqrt(spread))
+            if cfg.risk_gap_width_m > 0.0 and n_pred > 1:
+                deltas = self._gap_floor(deltas, sel, mu[:, 0], rad, np.sqrt(spread))
         else:
             deltas = self._row_deltas(ids, spread)
         self._risk_base = a[..., 0] * mu_s[..., 0] + a[..., 1] * mu_s[..., 1] + rad_s[:, None]
@@ -520,6 +527,21 @@ class SmpcController:
         sig = np.sqrt(np.median(sigma * sigma, axis=1))
         d = chance.row_delta_for_collision_risk(np.full(len(ids), mem.step_risk), sig, cfg.r_safe_m)
         return np.minimum(d, cfg.delta)[:, None]
+
+    def _gap_floor(self, deltas: F64, sel: NDArray[np.int64], means_xy: F64, radii: F64, sigma: F64) -> F64:
+        """risk = flight: each considered obstacle's row delta raised so that its back-off is at
+        most half of what its nearest neighbour leaves (the gap between their edges, less
+        2 r_safe and risk_gap_width_m): a share too small for a gap would close it, and the plan,
+        held only by the QP's slack, is pulled through it (environment 2)."""
+        cfg = self.cfg
+        d2 = ((means_xy[sel][:, None, :] - means_xy[None, :, :]) ** 2).sum(axis=2)
+        d2[np.arange(len(sel)), sel] = np.inf
+        j = np.argmin(d2, axis=1)
+        gap = np.sqrt(d2[np.arange(len(sel)), j]) - radii[sel] - radii[j]
+        room = 0.5 * (gap - 2.0 * cfg.r_safe_m - cfg.risk_gap_width_m)     # the back-off allowed
+        sig = np.sqrt(np.median(sigma * sigma, axis=1))
+        floor = np.where(room > 0.0, chance.row_delta_for_back_off(room, sig), 0.0)
+        return np.maximum(deltas, np.minimum(floor, cfg.delta)[:, None])
 
     def _count_encounters(self, ids: tuple[str, ...], boundary: NDArray[np.bool_], dt_tick: float) -> None:
         """risk = obstacle or flight: the boundary steps of each obstacle's encounter, from this plan."""

@@ -172,7 +172,13 @@ def experiments(fixed: bool = False) -> dict[str, Experiment]:
                               controller={"risk": r, **({"delta": v} if r == "stage" else
                                                         {f"risk_per_{r}": v, "delta": 0.5}),
                                           "recovery_acc_m_s2": 2.0})
-                           for e, p in env.items() for r, v in (("stage", 0.05), ("obstacle", 0.01), ("flight", 0.01))),
+                           for e, p in env.items() for r, v in (("stage", 0.05), ("obstacle", 0.01), ("flight", 0.01)))
+                   # the flight budget with a gap's floor: no back-off so wide that it closes the gap
+                   # between two obstacles (a 2 m strip kept, risk_gap_width_m)
+                   + tuple(_s({"risk": "flight", "value": 0.01, "gap": 2.0, **({"env": e} if e != "env1" else {})}, p,
+                              controller={"risk": "flight", "risk_per_flight": 0.01, "delta": 0.5,
+                                          "risk_gap_width_m": 2.0})
+                           for e, p in env.items()),
                    seeds=300),
         Experiment("model", "the attitude prediction model against the full (12-state) one",
                    tuple(_s({"model": m}, controller={"model": m}) for m in ("attitude", "full"))),
