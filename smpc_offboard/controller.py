@@ -58,13 +58,13 @@ class ControllerConfig:
                         doc="allowed violation probability per row (paper: 0.05-0.35); with risk = obstacle "
                             "or flight, its cap")
     risk: Literal["stage", "obstacle", "flight"] = spec(
-        "obstacle", doc="obstacle (default): risk_per_obstacle, the probability of a collision step per obstacle "
-                        "passed, allocated over the stages the plan spends on its boundary; flight: "
-                        "risk_per_flight, the expected collision steps of the whole flight, allocated evenly over "
-                        "the boundary steps of the obstacles met and still to pass, re-allocated each step and "
-                        "lowered by what the flight has spent (environment 1: kept in 300 seeds; environment 2: "
-                        "stuck in its gaps, see docs/results.md); stage: delta for every row (the paper's). "
-                        "delta caps each row in the budget modes")
+        "flight", doc="flight (default): risk_per_flight, the expected collision steps of the whole flight, "
+                      "allocated evenly over the boundary steps of the obstacles met and still to pass, "
+                      "re-allocated each step and lowered by what the flight has spent, never so low that it "
+                      "closes a gap between two obstacles (risk_gap_width_m; there the gap sets the risk and the "
+                      "ledger shows it); obstacle: risk_per_obstacle, the probability of a collision step per "
+                      "obstacle passed, allocated over the stages the plan spends on its boundary; stage: delta for "
+                      "every row (the paper's). delta caps each row in the budget modes. See docs/results.md")
     risk_per_obstacle: float = spec(0.01, gt=0.0, le=1.0, doc="risk = obstacle: the budget of each obstacle passed")
     risk_per_flight: float = spec(0.01, gt=0.0, le=10.0,
                                   doc="risk = flight: expected collision steps (10 Hz) of the whole flight")
@@ -82,7 +82,7 @@ class ControllerConfig:
         3.0, gt=0.0, doc="risk = flight: the time on the boundary of each obstacle to pass assumed before the plan "
                          "shows it (env1's encounters last 2-4 s)")
     risk_gap_width_m: float = spec(
-        0.0, ge=0.0,
+        2.0, ge=0.0,
         doc="risk = flight: where two obstacles leave a gap, each backs off at most so much that a strip this "
             "wide stays between them (with r_safe); the share of the flight's budget rises there, and the ledger "
             "shows it; 0: never")

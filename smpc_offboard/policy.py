@@ -89,6 +89,7 @@ class _Memory:
     best_progress_s: float = -math.inf    # the mission's progress, and when it last grew
     best_progress_mono: float | None = None
     stuck_told: bool = False
+    risk_told: bool = False   # risk = flight: the budget's overspend said
 
 
 @dataclass
@@ -163,6 +164,10 @@ class TickPolicy:
             goal = (phase is Phase.FLYING and d.progress_s >= fl.mission.duration_s - 1e-6
                     and fl.mission.at_goal(st.pos_enu_m))
             events += self.solver_events(t, d.ok, d.status, d.fallback)
+            ccfg = fl.controller.cfg
+            if ccfg.risk == "flight" and not mem.risk_told and d.risk_spent > ccfg.risk_per_flight:
+                mem.risk_told = True
+                events.append(ev.RISK_BUDGET_SPENT(t, spent=d.risk_spent, budget=ccfg.risk_per_flight))
             stuck = phase is Phase.FLYING and not goal and self._stuck(inp.t_mono, d.progress_s)
             if stuck and not mem.stuck_told:
                 mem.stuck_told = True

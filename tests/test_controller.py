@@ -588,3 +588,34 @@ def test_recovery_ramp_replaces_a_row_the_vehicle_is_past() -> None:
     assert margin[0] < -1.5 and margin[19] > 0.0   # out of the tightened region within 2 s
     pos_off = off.qp.states(sol_off.x)[1:, off.model.states.pos][:, :2]
     assert float(np.sum(a[-1] * pos_off[-1]) - b0[-1]) < -1.5   # without: still inside at 3 s
+
+
+def _gap_rows(gap_width_m: float) -> np.ndarray:
+    """Back-offs (n, N) of the flight budget's rows for environment 2's first two obstacles
+    (radius 5, covariance I, 8.8 m between their edges), the vehicle at the start."""
+    sc = load_scenario(ROOT / "scenarios/env2.toml")
+    cfg = replace(config_for(sc), risk="flight", delta=0.5, risk_gap_width_m=gap_width_m)
+    ctl = SmpcController(cfg, Mission(sc.mission, sc.vehicle.start_enu_m))
+    p0 = np.array([-40.0, 25.0, 10.0])
+    st = VehicleState(0.0, p0, [1.0, 0.0, 0.0], [1, 0, 0, 0], armed=True)
+    centres = {"o1": (-25.0, 21.0), "o2": (-8.0, 29.0)}
+    preds = [ObstaclePrediction(k, 5.0, np.tile(c, (30, 1)), np.tile(np.eye(2), (30, 1, 1)))
+             for k, c in centres.items()]
+    ctl.step(0.0, st, preds)
+    qp = ctl.qp
+    n = int(qp.obstacle_active.sum())
+    a, b = qp.obstacle_a[:n], qp.obstacle_b[:n] + qp.obstacle_a[:n] @ p0[:2]
+    mu = np.array([centres[k] for k in qp.obstacle_keys[:n]])
+    return b - np.einsum("knj,kj->kn", a, mu) - (5.0 + cfg.r_safe_m)
+
+
+def test_gap_floor_keeps_a_strip_between_two_obstacles() -> None:
+    """Known answer: 18.8 m between the centres, 8.8 m between the edges; with r_safe 0.5 and a
+    2 m strip each may back off (8.8 - 1 - 2) / 2 = 2.9 m (sigma 1 along every normal), where
+    the flight budget's even share alone backs off more and closes the gap."""
+    even, floored = _gap_rows(0.0), _gap_rows(2.0)
+    gap = np.hypot(17.0, 8.0) - 10.0
+    room = 0.5 * (gap - 1.0 - 2.0)
+    assert room == pytest.approx(2.9, abs=0.01)
+    assert float(even.min()) > room + 0.3
+    np.testing.assert_allclose(floored, room, atol=1e-6)

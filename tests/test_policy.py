@@ -271,3 +271,25 @@ def test_timings_percentiles_in_constant_memory_known_answers() -> None:
         assert t.percentile(q) == pytest.approx(float(np.percentile(x, q)), rel=3e-3)
     t.append(float("nan"))   # ignored, not counted
     assert len(t) == 100_000 and math.isnan(Timings().percentile(50))
+
+
+def test_a_spent_flight_budget_is_said_once() -> None:
+    """risk = flight with a budget of 1e-4 expected collision steps, an obstacle 0.5 m from the
+    vehicle held beside it (sigma 0.22 m: about 1 % per MPC step): the ledger passes the budget
+    within a second, and the policy says so once, with the figures."""
+    from dataclasses import replace
+
+    p = TickPolicy(LoopConfig(), FlightConfig(), HOVER, HOVER_N)
+    mission = Mission(SHORT.mission, np.array([0.0, 0.0, 5.0]))
+    cfg = replace(controller_for_scenario(SHORT), risk="flight", risk_per_flight=1e-4)
+    p.start_flight(Flight(mission, SmpcController(cfg, mission), None))
+    near = ObstaclePrediction("n", 2.0, np.tile([0.0, 2.5], (30, 1)), np.tile(0.05 * np.eye(2), (30, 1, 1)))
+    said: list[tuple[int, Event]] = []
+    for i in range(100):   # 2 s
+        inp = _inp(0.02 * i, Phase.FLYING)
+        out = p.tick(TickInput(**{**inp.__dict__, "predictions": (near,)}))
+        said += [(i, e) for e in out.events if e.kind == "risk_budget_spent"]
+    assert len(said) == 1
+    i, e = said[0]
+    assert 0.02 * i < 1.0
+    assert e.fields["budget"] == 1e-4 and e.fields["spent"] > 1e-4

@@ -130,7 +130,11 @@ def experiments(fixed: bool = False) -> dict[str, Experiment]:
                    # share the mission line, so with only the crossing obstacles they are one flight)
                    + tuple(_s({"env": "env1", "tracker": "auto", "risk": r}, env["env1"],
                               controller={"risk": r}, tracker={"model": "auto"}, edit="crossing")
-                           for r in ("obstacle", "flight")),
+                           for r in ("obstacle", "flight"))
+                   # the default since the gap floor: the flight budget with it
+                   + (_s({"env": "env1", "tracker": "auto", "risk": "flight", "gap": 2.0}, env["env1"],
+                         controller={"risk": "flight", "risk_gap_width_m": 2.0}, tracker={"model": "auto"},
+                         edit="crossing"),),
                    seeds=300),
         Experiment("risk-budget", "the per-obstacle risk budget (the probability of a collision step per "
                    "obstacle passed, allocated over its boundary stages) against uniform per-stage deltas, "
@@ -228,8 +232,9 @@ def run_one(setting: Setting, seed: int) -> dict[str, Any]:
     sc = load_scenario(REPO_ROOT / setting.scenario)
     if setting.edit:
         sc = EDITS[setting.edit](sc)
-    # the paper's per-stage risk unless a setting says otherwise, whatever the default is
-    ctl = _section(ControllerConfig, (("risk", "stage"), *setting.controller), "controller")
+    # the paper's per-stage risk, and no gap floor (risk = flight before it existed), unless a
+    # setting says otherwise, whatever the defaults are: recorded rows stay reproducible
+    ctl = _section(ControllerConfig, (("risk", "stage"), ("risk_gap_width_m", 0.0), *setting.controller), "controller")
     trk = _section(TrackerConfig, setting.tracker, "tracker")
     fl = fly(sc, ctl, SimOptions(seed=seed, **dict(setting.sim)), trk)
     s = fl.summary()
