@@ -183,6 +183,13 @@ class StepResult:
     rows: ObstacleRows | None = None
 
 
+def _row_median(x: F64) -> F64:
+    """np.median(x, axis=1), bit for bit, without its overhead (30 us on the step's (K, N))."""
+    s = np.sort(x, axis=1)
+    h = s.shape[1] // 2
+    return s[:, h] if s.shape[1] % 2 else (s[:, h - 1] + s[:, h]) / 2.0
+
+
 def _clamp(x: float, lo: float, hi: float) -> float:
     """np.clip for one float (a tenth of its cost); NaN goes to lo, never through."""
     return lo if not x >= lo else (hi if x > hi else x)
@@ -274,6 +281,7 @@ class SmpcController:
         # per obstacle considered at the last rows: a'mu + r_obs and sqrt(a' Sigma a), (K, N)
         self._risk_base: F64 = np.zeros((0, config.horizon))
         self._risk_sigma: F64 = np.zeros((0, config.horizon))
+        self._flight_sigma: F64 = np.zeros(0)   # risk = flight: each considered obstacle's spread (its median)
 
     @property
     def stage_offsets_s(self) -> F64:
@@ -455,7 +463,7 @@ class SmpcController:
             rest = int(np.count_nonzero(ahead)) - int(np.count_nonzero(ahead[sel]))  # to pass, not in the QP
             deltas = self._flight_deltas(ids, ahead[sel], rest, np.sqrt(spread))
             if cfg.risk_gap_width_m > 0.0 and n_pred > 1:
-                deltas = self._gap_floor(deltas, sel, mu[:, 0], rad, np.sqrt(spread))
+                deltas = self._gap_floor(deltas, sel, mu[:, 0], rad, self._flight_sigma)
         else:
             deltas = self._row_deltas(ids, spread)
         self._risk_base = a[..., 0] * mu_s[..., 0] + a[..., 1] * mu_s[..., 1] + rad_s[:, None]
@@ -482,7 +490,7 @@ class SmpcController:
             return cfg.delta
         n0 = cfg.risk_initial_boundary_s / cfg.mpc_dt_s
         n_b = np.array([self.mem.encounters.get(oid, (0.0, n0))[1] for oid in ids])
-        sigma = np.sqrt(np.median(spread, axis=1))
+        sigma = np.sqrt(_row_median(spread))
         d = chance.row_delta_for_collision_risk(cfg.risk_per_obstacle / np.maximum(n_b, 1.0), sigma, cfg.r_safe_m)
         return np.minimum(d, cfg.delta)[:, None]  # never riskier than the per-stage delta
 
@@ -524,11 +532,12 @@ class SmpcController:
         # never above the even share, never below a tenth of it
         to_come = max(steps - mem.flown_folded - sum(flown.values()), n_enc)
         mem.step_risk = min(even, max((budget - mem.risk_spent) / to_come, 0.1 * even))
-        sig = np.sqrt(np.median(sigma * sigma, axis=1))
+        sig = np.sqrt(_row_median(sigma * sigma))
+        self._flight_sigma = sig
         d = chance.row_delta_for_collision_risk(np.full(len(ids), mem.step_risk), sig, cfg.r_safe_m)
         return np.minimum(d, cfg.delta)[:, None]
 
-    def _gap_floor(self, deltas: F64, sel: NDArray[np.int64], means_xy: F64, radii: F64, sigma: F64) -> F64:
+    def _gap_floor(self, deltas: F64, sel: NDArray[np.int64], means_xy: F64, radii: F64, sig: F64) -> F64:
         """risk = flight: each considered obstacle's row delta raised so that its back-off is at
         most half of what its nearest neighbour leaves (the gap between their edges, less
         2 r_safe and risk_gap_width_m): a share too small for a gap would close it, and the plan,
@@ -538,8 +547,7 @@ class SmpcController:
         d2[np.arange(len(sel)), sel] = np.inf
         j = np.argmin(d2, axis=1)
         gap = np.sqrt(d2[np.arange(len(sel)), j]) - radii[sel] - radii[j]
-        room = 0.5 * (gap - 2.0 * cfg.r_safe_m - cfg.risk_gap_width_m)     # the back-off allowed
-        sig = np.sqrt(np.median(sigma * sigma, axis=1))
+        room = 0.5 * (gap - 2.0 * cfg.r_safe_m - cfg.risk_gap_width_m)     # the back-off allowed (sig: per obstacle)
         floor = np.where(room > 0.0, chance.row_delta_for_back_off(room, sig), 0.0)
         return np.maximum(deltas, np.minimum(floor, cfg.delta)[:, None])
 

@@ -362,6 +362,8 @@ def markdown(exp: Experiment, rows: list[dict[str, Any]]) -> str:
                     "min clearance m (worst / median)", "max speed m/s (worst / median)"]
     if any("violation_rate" in r for r in rows):
         cols.append("violation of tight rows [95 %]")
+    if any("risk_spent_mean" in r for r in rows):
+        cols.append("ledger/flight")   # the controller's own expected collision steps (rows flown since it exists)
     if any("paper" in r for r in rows):
         cols.append("paper")
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
@@ -376,6 +378,8 @@ def markdown(exp: Experiment, rows: list[dict[str, Any]]) -> str:
         if "violation of tight rows [95 %]" in cols:
             cells.append(f"{r['violation_rate']:.3f} [{r['violation_ci95'][0]:.3f}, {r['violation_ci95'][1]:.3f}]"
                          if "violation_rate" in r else "-")
+        if "ledger/flight" in cols:
+            cells.append(f"{r['risk_spent_mean']:.3g}" if "risk_spent_mean" in r else "-")
         if "paper" in cols:
             cells.append(r.get("paper", ""))
         lines.append("| " + " | ".join(cells) + " |")
