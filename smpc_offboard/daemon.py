@@ -43,6 +43,18 @@ from .types import VehicleState
 log = logging.getLogger("smpc_offboard.daemon")
 
 
+_STDOUT_LOCK = threading.Lock()
+
+
+def _stdout_line(line: str) -> None:
+    """One line for programs on stdout, whole: the control loop and the procedure emit from
+    their own threads, and print() writes the text and its newline apart (two events once
+    shared a line, and a reader missed one)."""
+    with _STDOUT_LOCK:
+        sys.stdout.write(line + "\n")
+        sys.stdout.flush()
+
+
 class FlightAbort(Exception):
     def __init__(self, code: int, reason: str) -> None:
         super().__init__(reason)
@@ -56,7 +68,7 @@ class Daemon:
                  clock: Clock | None = None, out: Callable[[str], None] | None = None) -> None:
         self.cfg = cfg
         self.clock = clock or SystemClock()
-        self._out = out or (lambda line: print(line, flush=True))
+        self._out = out or _stdout_line
         self.no_arm = no_arm or not cfg.flight.arm
         self.shadow = shadow or cfg.flight.shadow
         self.mission_spec, env = resolve_mission(cfg)

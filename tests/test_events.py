@@ -59,3 +59,46 @@ def test_every_daemon_kind_renders_from_its_own_fields() -> None:
     for k in kinds:
         sample = {f: 1.5 for f in k.fields}
         assert "{" not in k(0.0, **sample).text, k.name
+
+
+class _YieldingOut:
+    """A stdout that lets other threads run between writes, as a pipe under load does."""
+
+    def __init__(self) -> None:
+        self.parts: list[str] = []
+
+    def write(self, s: str) -> int:
+        import time
+
+        self.parts.append(s)
+        time.sleep(0)
+        return len(s)
+
+    def flush(self) -> None:
+        pass
+
+
+def test_event_lines_from_three_threads_stay_whole(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The daemon's control loop and procedure both emit: every EVENT line must reach stdout
+    whole. print() writes the text and the newline apart, so two lines could share one (a CI
+    run missed an event that way); the daemon's writer holds a lock over one write."""
+    import sys
+    import threading
+
+    from smpc_offboard.daemon import _stdout_line
+
+    out = _YieldingOut()
+    monkeypatch.setattr(sys, "stdout", out)
+    line = Event("status", 1.0, {"phase": "flying"}).line()
+
+    def run() -> None:
+        for _ in range(300):
+            _stdout_line(line)
+
+    threads = [threading.Thread(target=run) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    lines = "".join(out.parts).splitlines()
+    assert len(lines) == 900 and all(ln == line for ln in lines)
