@@ -281,7 +281,6 @@ class SmpcController:
         # per obstacle considered at the last rows: a'mu + r_obs and sqrt(a' Sigma a), (K, N)
         self._risk_base: F64 = np.zeros((0, config.horizon))
         self._risk_sigma: F64 = np.zeros((0, config.horizon))
-        self._flight_sigma: F64 = np.zeros(0)   # risk = flight: each considered obstacle's spread (its median)
 
     @property
     def stage_offsets_s(self) -> F64:
@@ -461,9 +460,11 @@ class SmpcController:
         if cfg.risk == "flight":
             ahead = self._ahead(tau, mu[:, 0], rad)
             rest = int(np.count_nonzero(ahead)) - int(np.count_nonzero(ahead[sel]))  # to pass, not in the QP
-            deltas = self._flight_deltas(ids, ahead[sel], rest, np.sqrt(spread))
+            s = np.sqrt(spread)
+            sig_obs = np.sqrt(_row_median(s * s))     # each obstacle's spread along its normals (median)
+            deltas = self._flight_deltas(ids, ahead[sel], rest, sig_obs)
             if cfg.risk_gap_width_m > 0.0 and n_pred > 1:
-                deltas = self._gap_floor(deltas, sel, mu[:, 0], rad, self._flight_sigma)
+                deltas = self._gap_floor(deltas, sel, mu[:, 0], rad, sig_obs)
         else:
             deltas = self._row_deltas(ids, spread)
         self._risk_base = a[..., 0] * mu_s[..., 0] + a[..., 1] * mu_s[..., 1] + rad_s[:, None]
@@ -503,7 +504,7 @@ class SmpcController:
         d2 = ((means_xy[:, None, :] - pts[None, :, :]) ** 2).sum(axis=2).min(axis=1)
         return np.asarray(np.sqrt(d2) - radii <= self.cfg.risk_corridor_m + self.cfg.r_safe_m)
 
-    def _flight_deltas(self, ids: list[str], ahead: NDArray[np.bool_], rest: int, sigma: F64) -> F64:
+    def _flight_deltas(self, ids: list[str], ahead: NDArray[np.bool_], rest: int, sig: F64) -> F64:
         """risk = flight (risk allocation): the flight's budget, less its reserve, spread evenly
         over the boundary steps of the whole flight, so that their collision probabilities sum to it (the
         expected collision steps are the sum over steps; Boole bounds any collision by it).
@@ -532,8 +533,6 @@ class SmpcController:
         # never above the even share, never below a tenth of it
         to_come = max(steps - mem.flown_folded - sum(flown.values()), n_enc)
         mem.step_risk = min(even, max((budget - mem.risk_spent) / to_come, 0.1 * even))
-        sig = np.sqrt(_row_median(sigma * sigma))
-        self._flight_sigma = sig
         d = chance.row_delta_for_collision_risk(np.full(len(ids), mem.step_risk), sig, cfg.r_safe_m)
         return np.minimum(d, cfg.delta)[:, None]
 
@@ -547,7 +546,7 @@ class SmpcController:
         d2[np.arange(len(sel)), sel] = np.inf
         j = np.argmin(d2, axis=1)
         gap = np.sqrt(d2[np.arange(len(sel)), j]) - radii[sel] - radii[j]
-        room = 0.5 * (gap - 2.0 * cfg.r_safe_m - cfg.risk_gap_width_m)     # the back-off allowed (sig: per obstacle)
+        room = 0.5 * (gap - 2.0 * cfg.r_safe_m - cfg.risk_gap_width_m)     # the back-off allowed
         floor = np.where(room > 0.0, chance.row_delta_for_back_off(room, sig), 0.0)
         return np.maximum(deltas, np.minimum(floor, cfg.delta)[:, None])
 

@@ -212,7 +212,7 @@ class CondensedQp(QpForm):
                                               np.full(lay.n_soft_groups, pr.weights.rho_soft)])
         self._row_layout_cache: dict[int, tuple[F64, NDArray[np.int32], F64, F64]] = {}
         self._soft_margin = np.tile(lay.soft_margin, N)
-        self._vel_group = [g.name for g in lay.soft].index("velocity")
+        self._vel_group = lay.soft_group_index("velocity")
         # the command rows over w
         n_cmd = len(pr.command_g)
         self._cmd_w = np.zeros((n_cmd, n_v + n_slack))

@@ -91,6 +91,10 @@ class QpLayout:
     def soft_margin(self) -> NDArray[np.float64]:
         return np.array([self.soft[g].row_margin for g in self.soft_group_of])
 
+    def soft_group_index(self, name: str) -> int:
+        """The slack (group) number of a soft-bound group, by name."""
+        return [g.name for g in self.soft].index(name)
+
     def soft_column_of(self, states: slice) -> slice:
         """Columns of the soft bounds that bound these (soft-bounded, contiguous) model states."""
         cols = [int(np.flatnonzero(self.soft_states == i)[0]) for i in range(states.start, states.stop)]

@@ -270,7 +270,7 @@ class SparseQp(QpForm):
         rows["speed"] = row                                     # n' v_xy - eps_vel <= h, k = 1..N
         normals = pr.speed_normals
         vx = lay.states.vel.start
-        e_vel = lay.eps0 + [g.name for g in lay.soft].index("velocity")
+        e_vel = lay.eps0 + lay.soft_group_index("velocity")
         for k in range(N):
             for n in normals:
                 ta.add(np.full(2, row), lay.z(k + 1, np.array([vx, vx + 1])), n)
