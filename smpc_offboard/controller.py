@@ -108,6 +108,10 @@ class ControllerConfig:
     integral_limit: float = spec(3.0, ge=0.0, doc="clamp of each integrator, m s")
     integral_freeze_distance_m: float = spec(1.5, gt=0.0, doc="freeze integrators beyond this")
     reference_lead_s: float = spec(1.0, gt=0.0, doc="max reference lead over the vehicle")
+    reference_cross_track_max_m: float = spec(
+        1.0, ge=0.0, doc="each stage's reference at most this far across the path from the vehicle (0: off): "
+                         "a detour's way back is pulled by this, not by the whole detour, which made the plan "
+                         "sprint around the obstacle to get back")
     yaw_policy: Literal["path", "fixed"] = spec("path")
     yaw_enu_rad: float = spec(0.0, doc="yaw_policy = fixed")
     yaw_rate_limit_rad_s: float = spec(1.0, gt=0.0)
@@ -196,6 +200,27 @@ def _clamp(x: float, lo: float, hi: float) -> float:
 
 
 DENSE_MAX_INPUTS = 120  # condensed QP wins below this many decision inputs (after blocking), sparse above
+
+
+def _clamp_cross_track(rel: F64, vel: F64, limit_m: float) -> F64:
+    """Stage references (rows of rel, from the vehicle) with their horizontal component across
+    the reference's direction of travel shortened to limit_m; stages at rest kept."""
+    v = vel[:, :2]
+    speed = np.hypot(v[:, 0], v[:, 1])
+    moving = speed > 1e-6
+    if not moving.any():
+        return rel
+    u = np.zeros_like(v)
+    u[moving] = v[moving] / speed[moving, None]
+    r = rel[:, :2]
+    cross = r - np.sum(r * u, axis=1)[:, None] * u
+    n = np.hypot(cross[:, 0], cross[:, 1])
+    over = moving & (n > limit_m)
+    if not over.any():
+        return rel
+    out = rel.copy()
+    out[over, :2] -= cross[over] * (1.0 - limit_m / n[over])[:, None]
+    return out
 
 
 def resolve_solver(cfg: ControllerConfig) -> str:
@@ -339,6 +364,8 @@ class SmpcController:
 
         # references in the QP frame (centred on the current position)
         rel = ref.pos_enu_m - p0
+        if cfg.reference_cross_track_max_m > 0.0:
+            rel = _clamp_cross_track(rel, ref.vel_enu_m_s, cfg.reference_cross_track_max_m)
         att_ref, u_ref = self.model.reference(ref.acc_enu_m_s2, ref.vel_enu_m_s, yaw)
         lay = self.problem.layout
         sts = lay.states

@@ -77,6 +77,10 @@ def _s(label: dict[str, Any], scenario: str = "scenarios/env1.toml", *, controll
                    tuple((sim or {}).items()), edit)
 
 
+# the two defaults that came with the reference's cross-track clamp, for the rows that fly them
+DEFAULT_SINCE_CLAMP: dict[str, Any] = {"reference_cross_track_max_m": 1.0, "hard_limits.horizontal_speed": "norm"}
+
+
 def _fixed(c: float) -> dict[str, Any]:
     return {"covariance_source": "fixed", "fixed_covariance_m2": [[c, 0.0], [0.0, c]]}
 
@@ -134,7 +138,11 @@ def experiments(fixed: bool = False) -> dict[str, Experiment]:
                    # the default since the gap floor: the flight budget with it
                    + (_s({"env": "env1", "tracker": "auto", "risk": "flight", "gap": 2.0}, env["env1"],
                          controller={"risk": "flight", "risk_gap_width_m": 2.0}, tracker={"model": "auto"},
-                         edit="crossing"),),
+                         edit="crossing"),
+                      # the default since the reference's cross-track clamp (and the hard speed as a norm)
+                      _s({"env": "env1", "tracker": "auto", "risk": "flight", "gap": 2.0, "cross_track": 1.0},
+                         env["env1"], controller={**DEFAULT_SINCE_CLAMP, "risk": "flight", "risk_gap_width_m": 2.0},
+                         tracker={"model": "auto"}, edit="crossing")),
                    seeds=300),
         Experiment("risk-budget", "the per-obstacle risk budget (the probability of a collision step per "
                    "obstacle passed, allocated over its boundary stages) against uniform per-stage deltas, "
@@ -182,7 +190,15 @@ def experiments(fixed: bool = False) -> dict[str, Experiment]:
                    + tuple(_s({"risk": "flight", "value": 0.01, "gap": 2.0, **({"env": e} if e != "env1" else {})}, p,
                               controller={"risk": "flight", "risk_per_flight": 0.01, "delta": 0.5,
                                           "risk_gap_width_m": 2.0})
-                           for e, p in env.items()),
+                           for e, p in env.items())
+                   # the default since the reference's cross-track clamp (and the hard speed as a norm),
+                   # against delta 0.05 with the same clamp
+                   + tuple(_s({"risk": r, "value": v, **({"gap": 2.0} if r == "flight" else {}), "cross_track": 1.0,
+                               **({"env": e} if e != "env1" else {})}, p,
+                              controller={**DEFAULT_SINCE_CLAMP, **(
+                                  {"risk": "flight", "risk_per_flight": v, "delta": 0.5, "risk_gap_width_m": 2.0}
+                                  if r == "flight" else {"delta": v})})
+                           for e, p in env.items() for r, v in (("flight", 0.01), ("stage", 0.05))),
                    seeds=300),
         Experiment("model", "the attitude prediction model against the full (12-state) one",
                    tuple(_s({"model": m}, controller={"model": m}) for m in ("attitude", "full"))),
@@ -225,6 +241,11 @@ def _section(cls: type, pairs: Iterable[tuple[str, Any]], where: str) -> Any:
     return load_section(cls, data, where, "experiment")
 
 
+BASELINE: tuple[tuple[str, Any], ...] = (("risk", "stage"), ("risk_gap_width_m", 0.0),
+                                         ("hard_limits.horizontal_speed", "axis"),
+                                         ("reference_cross_track_max_m", 0.0))
+
+
 def run_one(setting: Setting, seed: int) -> dict[str, Any]:
     """One seeded flight of a setting: its summary (tools.sim), the label and the seed."""
     from tools.sim import SimOptions, fly
@@ -232,9 +253,10 @@ def run_one(setting: Setting, seed: int) -> dict[str, Any]:
     sc = load_scenario(REPO_ROOT / setting.scenario)
     if setting.edit:
         sc = EDITS[setting.edit](sc)
-    # the paper's per-stage risk, and no gap floor (risk = flight before it existed), unless a
+    # the paper's per-stage risk, no gap floor (risk = flight before it existed), the hard
+    # speed per axis (before the norm) and no cross-track clamp of the reference, unless a
     # setting says otherwise, whatever the defaults are: recorded rows stay reproducible
-    ctl = _section(ControllerConfig, (("risk", "stage"), ("risk_gap_width_m", 0.0), *setting.controller), "controller")
+    ctl = _section(ControllerConfig, (*BASELINE, *setting.controller), "controller")
     trk = _section(TrackerConfig, setting.tracker, "tracker")
     fl = fly(sc, ctl, SimOptions(seed=seed, **dict(setting.sim)), trk)
     s = fl.summary()
