@@ -7,6 +7,7 @@ from scipy.spatial.transform import Rotation
 
 from smpc_offboard.config import controller_for_scenario as config_for
 from smpc_offboard.controller import ControllerConfig, SmpcController
+from smpc_offboard.frames import euler_zxy_from_quat
 from smpc_offboard.missions import Mission
 from smpc_offboard.model import PredictionModel, QuadParams
 from smpc_offboard.qp import (
@@ -310,9 +311,15 @@ def test_full_model_flies_the_short_scenario() -> None:
     """The paper's 12-state model, setpoint led by the attitude loop's lag: goal, no collision."""
     res = run(SHORT, config_for(SHORT, model="full"), 20.0, seed=2)
     assert res.goal_reached and res.collisions == 0 and res.fallbacks == 0
-    far = np.abs(res.pos[:, 0] - 15.0) > 6.0
     airborne = res.pos[:, 2] > 4.0
-    assert float(np.max(np.abs(res.pos[far & airborne, 1]))) < 0.6  # no weaving away from the obstacle
+    before = airborne & (res.pos[:, 0] < 9.0)
+    assert float(np.max(np.abs(res.pos[before, 1]))) < 0.6  # no weaving before the obstacle
+    # after it, back to the path without weaving: |y| shrinks (the reference's cross-track
+    # clamp pulls at about 1 m/s), never overshoots to the other side, and is on the path at the goal
+    y = res.pos[airborne & (res.pos[:, 0] > 21.0), 1]
+    side = np.sign(y[0])
+    assert abs(y[0]) > 1.0 and np.all(np.diff(np.abs(y)) < 0.02) and float(np.max(-side * y)) < 0.3, y[[0, -1]]
+    assert abs(float(y[-1])) < 0.3
 
 
 def test_auto_solver_choice() -> None:
@@ -619,3 +626,48 @@ def test_gap_floor_keeps_a_strip_between_two_obstacles() -> None:
     assert room == pytest.approx(2.9, abs=0.01)
     assert float(even.min()) > room + 0.3
     np.testing.assert_allclose(floored, room, atol=1e-6)
+
+
+def test_cross_track_clamp_known_answers() -> None:
+    """Each stage's reference is brought to within the limit across its direction of travel
+    from the vehicle; along the path, in altitude and at rest it is kept."""
+    from smpc_offboard.controller import _clamp_cross_track
+
+    rel = np.array([[3.0, 9.0, 1.0], [6.0, -0.5, 0.0], [0.0, 9.0, 0.0], [4.0, 3.0, 0.0]])
+    vel = np.array([[3.0, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 3.0, 0.0]])
+    out = _clamp_cross_track(rel, vel, 1.0)
+    assert np.allclose(out, [[3.0, 1.0, 1.0], [6.0, -0.5, 0.0], [0.0, 9.0, 0.0], [1.0, 3.0, 0.0]])
+    assert np.array_equal(_clamp_cross_track(rel, np.zeros_like(vel), 1.0), rel)
+
+
+def _return_from_offset(cross_track_m: float, seconds: float = 10.0) -> tuple[float, float, float]:
+    """A point mass (the setpoint's tilt gives the acceleration) started 9 m beside env1's path
+    at its speed, no obstacle: (max lateral speed, max speed, last time more than 0.5 m off)."""
+    sc = load_scenario(ROOT / "scenarios/env1.toml")
+    cfg = replace(config_for(sc), reference_cross_track_max_m=cross_track_m)
+    ctl = SmpcController(cfg, Mission(sc.mission, np.array([-45.0, 25.0, 10.0])))
+    pos, vel = np.array([-45.0, 16.0, 10.0]), np.array([3.0, 0.0, 0.0])
+    drag = cfg.params.drag_coefficient / cfg.params.mass_kg
+    dt, v_lat, v_max, off_t = 0.02, 0.0, 0.0, 0.0
+    for k in range(int(seconds / dt)):
+        t = k * dt
+        r = ctl.step(t, VehicleState(t, pos, vel, [1, 0, 0, 0], armed=True, landed=False), [])
+        phi, theta, psi = euler_zxy_from_quat(r.setpoint.q_enu_flu)
+        c, s = np.cos(psi), np.sin(psi)
+        acc = 9.80665 * np.array([s * phi + c * theta, s * theta - c * phi, 0.0]) - drag * vel
+        vel = vel + acc * dt
+        vel[2] = 0.0
+        pos = pos + vel * dt
+        v_lat, v_max = max(v_lat, abs(float(vel[1]))), max(v_max, float(np.hypot(vel[0], vel[1])))
+        off_t = t if abs(pos[1] - 25.0) > 0.5 else off_t
+    return v_lat, v_max, off_t
+
+
+def test_the_cross_track_clamp_brings_a_detour_back_without_a_sprint() -> None:
+    """Without the clamp the whole 9 m pulls: the plan sprints back at the speed bound (6 m/s
+    across, 6.7 in all). With the default 1 m it comes back at about 1.1 m/s, on the path
+    within 9 s, never faster than the mission's 3 m/s and a little."""
+    v_lat, v_max, off_t = _return_from_offset(1.0)
+    assert 0.8 < v_lat < 1.4 and v_max < 3.5 and off_t < 9.0, (v_lat, v_max, off_t)
+    v_lat0, v_max0, off_t0 = _return_from_offset(0.0)
+    assert v_lat0 > 5.0 and v_max0 > 6.0 and off_t0 < 3.5, (v_lat0, v_max0, off_t0)

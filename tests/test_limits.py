@@ -53,6 +53,30 @@ def test_limit_acceleration_brakes_what_is_over_and_leaves_the_rest() -> None:
     assert why == "box" and acc[0] == pytest.approx(-6.0)
 
 
+def test_the_horizontal_hard_speed_is_a_norm() -> None:
+    """PX4's MPC_XY_VEL_MAX bounds |v_xy|: diagonally at 4.5 m/s per axis (6.36 m/s) with more
+    asked along the velocity, the along part is clipped to (6 - 6.364) / 0.5 = -0.728 m/s^2 and
+    the part across it (a turn) kept; per axis (the old form) nothing is over."""
+    pos, dt = np.array([50.0, 25.0, 10.0]), 0.02
+    vel = np.array([4.5, 4.5, 0.0])
+    u = vel[:2] / np.hypot(4.5, 4.5)
+    across = np.array([-u[1], u[0]])
+    asked = np.zeros(3)
+    asked[:2] = 1.0 * u + 0.7 * across
+    acc, why = limit_acceleration(asked, pos, vel, VMAX, LO, HI, LIM, dt)
+    assert why == "speed"
+    assert float(acc[:2] @ u) == pytest.approx((6.0 - np.hypot(4.5, 4.5)) / 0.5)
+    assert float(acc[:2] @ across) == pytest.approx(0.7) and acc[2] == 0.0
+    acc, why = limit_acceleration(asked, pos, vel, VMAX, LO, HI, replace(LIM, horizontal_speed="axis"), dt)
+    assert why == "" and np.array_equal(acc, asked)
+    # under the norm, nothing is touched; braking harder than asked is left as it is
+    acc, why = limit_acceleration(asked, pos, np.array([4.0, 4.0, 0.0]), VMAX, LO, HI, LIM, dt)
+    assert why == "" and np.array_equal(acc, asked)
+    brake = np.array([-3.0 * u[0], -3.0 * u[1], 0.0])
+    acc, why = limit_acceleration(brake, pos, vel, VMAX, LO, HI, LIM, dt)
+    assert why == "" and np.array_equal(acc, brake)
+
+
 def _fly(hostile: ObstaclePrediction | None, enabled: bool, seconds: float = 25.0) -> tuple[float, float, int]:
     """A point-mass plant (the setpoint's tilt gives the acceleration, altitude held) under
     the env1 controller: (max speed m/s, farthest outside the box m, ticks hard-limited)."""
@@ -87,12 +111,13 @@ def test_an_obstacle_that_demands_a_sprint_leaves_the_vehicle_braking() -> None:
     """Issue 13's radius-10^6 detection, as a prediction (the feed's plausibility refuses it;
     this is the layer behind): its half-spaces push the plan out of the box at any speed.
     Without the hard limits the vehicle sprints (14 m/s) and leaves the box by 55 m; with them
-    it stays under 1.1 x 6 m/s per axis (9.3 m/s horizontally; 9.1 measured) and within 2.5 m of the box
-    (its 1 m margin and the tilt-rate-limited braking)."""
+    it stays near 1.1 x 6 = 6.6 m/s horizontally (the norm; 7.1 measured, the tilt's rate limit
+    lets it overshoot; per axis it was 9.1) and within 2.5 m of the box (its 1 m margin and the
+    tilt-rate-limited braking)."""
     n = 30
     hostile = ObstaclePrediction("big", 1e6, np.tile([-40.0, 25.5], (n, 1)), np.tile(0.1 * np.eye(2), (n, 1, 1)))
     vmax, out, limited = _fly(hostile, enabled=True)
-    assert vmax <= 1.1 * 6.0 * np.sqrt(2) and out <= 2.5 and limited > 0, (vmax, out, limited)
+    assert vmax <= 7.5 and out <= 2.5 and limited > 0, (vmax, out, limited)
     vmax_free, out_free, _ = _fly(hostile, enabled=False)
     assert out_free > 20.0 and vmax_free > 10.0, (vmax_free, out_free)
 
