@@ -205,21 +205,24 @@ DENSE_MAX_INPUTS = 120  # condensed QP wins below this many decision inputs (aft
 def _clamp_cross_track(rel: F64, vel: F64, limit_m: float) -> F64:
     """Stage references (rows of rel, from the vehicle) with their horizontal component across
     the reference's direction of travel shortened to limit_m; stages at rest kept."""
-    v = vel[:, :2]
-    speed = np.hypot(v[:, 0], v[:, 1])
+    vx, vy = vel[:, 0], vel[:, 1]
+    speed = np.hypot(vx, vy)
     moving = speed > 1e-6
     if not moving.any():
         return rel
-    u = np.zeros_like(v)
-    u[moving] = v[moving] / speed[moving, None]
-    r = rel[:, :2]
-    cross = r - np.sum(r * u, axis=1)[:, None] * u
-    n = np.hypot(cross[:, 0], cross[:, 1])
+    sp = np.where(moving, speed, 1.0)
+    ux, uy = vx / sp, vy / sp                  # the direction of travel (arbitrary at rest, masked)
+    rx, ry = rel[:, 0], rel[:, 1]
+    along = rx * ux + ry * uy
+    cx, cy = rx - along * ux, ry - along * uy  # the part across it
+    n = np.hypot(cx, cy)
     over = moving & (n > limit_m)
     if not over.any():
         return rel
     out = rel.copy()
-    out[over, :2] -= cross[over] * (1.0 - limit_m / n[over])[:, None]
+    f = 1.0 - limit_m / n[over]
+    out[over, 0] -= cx[over] * f
+    out[over, 1] -= cy[over] * f
     return out
 
 
