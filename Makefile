@@ -45,7 +45,7 @@ bench: $(STAMP)
 
 # the tables and charts of docs/results.md, from the recorded sweeps (docs/results/*.jsonl)
 EXPERIMENTS := environments covariance-sweep tolerance-sweep chance-validity linearization tracker-covariance \
-	crossing risk-budget risk-headline model
+	crossing risk-budget risk-time risk-headline model
 results: $(STAMP)
 	@for e in $(EXPERIMENTS); do \
 		if [ -f docs/results/$$e.jsonl ]; then \

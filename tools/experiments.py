@@ -155,6 +155,17 @@ def experiments(fixed: bool = False) -> dict[str, Experiment]:
                                                                           "delta": 0.5})
                            for b in (1.0, 0.1, 0.01, 0.001))
                    + (_s({"risk": "stage", "value": 0.001}, controller={"delta": 0.001}),)),
+        # the risk-time chart again at the current default (the reference's cross-track clamp,
+        # the hard speed as a norm; the flight budget with its gap floor)
+        Experiment("risk-time", "uniform per-stage deltas against flight budgets at the current default, "
+                   "environment 1",
+                   tuple(_s({"risk": "stage", "value": d}, controller={**DEFAULT_SINCE_CLAMP, "delta": d})
+                         for d in (0.15, 0.05, 0.01, 0.003, 0.001))
+                   + tuple(_s({"risk": "flight", "value": b},
+                              controller={**DEFAULT_SINCE_CLAMP, "risk": "flight", "risk_per_flight": b, "delta": 0.5,
+                                          "risk_gap_width_m": 2.0})
+                           for b in (1.0, 0.1, 0.01, 0.001)),
+                   seeds=20),
         Experiment("risk-headline", "the flight budget 0.01 and the per-obstacle budget 0.01 against the default "
                    "uniform delta 0.05, many seeds",
                    (_s({"risk": "stage", "value": 0.05}, controller={"delta": 0.05}),
