@@ -160,7 +160,7 @@ def experiments(fixed: bool = False) -> dict[str, Experiment]:
         Experiment("risk-time", "uniform per-stage deltas against flight budgets at the current default, "
                    "environment 1",
                    tuple(_s({"risk": "stage", "value": d}, controller={**DEFAULT_SINCE_CLAMP, "delta": d})
-                         for d in (0.15, 0.05, 0.01, 0.003, 0.001))
+                         for d in (0.15, 0.05, 0.01, 0.003, 0.001, 0.0003))
                    + tuple(_s({"risk": "flight", "value": b},
                               controller={**DEFAULT_SINCE_CLAMP, "risk": "flight", "risk_per_flight": b, "delta": 0.5,
                                           "risk_gap_width_m": 2.0})
