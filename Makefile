@@ -31,7 +31,7 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check smpc_offboard mock_vehicle tools tests
 	$(BIN)/mypy smpc_offboard mock_vehicle tools
-	$(BIN)/python -m pytest -m "not long" $(ARGS)
+	$(BIN)/python -m pytest -m "not long" -n auto --dist loadgroup $(ARGS)
 	$(MAKE) base-check
 
 base-check: $(BASE_STAMP)
