@@ -53,15 +53,14 @@ def limit_acceleration(acc: F64, pos: F64, vel: F64, v_max: F64, lo: F64, hi: F6
     within dt_s (the control step), (v_allowed - v) / lookahead instead; and why ("speed",
     "box" or "" when untouched)."""
     t = lim.lookahead_s
-    out, norm_hit = acc, False
+    norm_hit = False
     if lim.horizontal_speed == "norm":
-        out, norm_hit = _limit_horizontal_norm(acc, vel, float(v_max[0]), t, dt_s)
+        acc, norm_hit = _limit_horizontal_norm(acc, vel, float(v_max[0]), t, dt_s)
     v_lo, v_hi = allowed_velocity(pos, v_max, lo, hi, lim)
-    v_next = vel + out * dt_s
+    v_next = vel + acc * dt_s
     over_hi, over_lo = v_next > v_hi, v_next < v_lo
     if not (over_hi.any() or over_lo.any()):
-        return out, "speed" if norm_hit else ""
-    acc = out
+        return acc, "speed" if norm_hit else ""
     out = acc.copy()
     out[over_hi] = np.minimum(acc[over_hi], (v_hi[over_hi] - vel[over_hi]) / t)
     out[over_lo] = np.maximum(acc[over_lo], (v_lo[over_lo] - vel[over_lo]) / t)

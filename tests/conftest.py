@@ -2,18 +2,18 @@ import os
 import sys
 from pathlib import Path
 
+import pytest
+
 os.environ.setdefault("MAVLINK20", "1")
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 
-def pytest_collection_modifyitems(config, items):  # type: ignore[no-untyped-def]
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Under pytest-xdist (`make test` runs two workers), the tests that start real child
     processes run one after another on one worker (`--dist loadgroup`), so two loopback flights
     never share the cores; the pure tests spread over the rest."""
-    import pytest
-
     for item in items:
         if item.get_closest_marker("loopback") or item.path.name in SPAWNING:
             item.add_marker(pytest.mark.xdist_group("processes"))
