@@ -180,7 +180,7 @@ class Autopilot:
         self._stream_start = -np.inf
         self._last_pol = -np.inf
         self._rate_int = np.zeros(3)
-        self._prev_rates = np.zeros(3)
+        self._prev_rates = [0.0, 0.0, 0.0]  # the body rates at the last step (D term)
         self._hold_pos: F64 = st.pos_enu_m.copy()
         self._hold_yaw = yaw
         self._landed_since = 0.0
@@ -191,7 +191,8 @@ class Autopilot:
         self._home = st.pos_enu_m.copy()
         self.refused_modes: set[str] = set()  # fault injection (mock-vehicle --refuse-mode)
         self._mixer_for: Airframe | None = None
-        self._e_inv: F64 = np.zeros((4, 4))
+        self._e_inv: list[tuple[float, ...]] = []
+        self._m_max = (0.0, 0.0, 0.0)
 
     # --- events -------------------------------------------------------------------------
     def emit(self, kind: EventKind, **fields: Any) -> None:
@@ -410,41 +411,51 @@ class Autopilot:
             out.append(min(max(sgn * e * float(pr[gain]), -m), m))
         return np.array(out)
 
-    def _rate_control(self, rate_sp: F64, dt: float, thrust: float) -> F64:
-        """Body-rate PID (PX4 gains, normalized torque out)."""
+    def _rate_control(self, rate_sp: F64, dt: float, thrust: float) -> tuple[float, float, float]:
+        """Body-rate PID (PX4 gains, normalized torque out), in scalar math: it runs at the
+        autopilot's rate, where numpy's per-call cost on 3-vectors is most of the work."""
         w = self.plant.state.rates_flu_rad_s
-        pr = self.params
-        kp = np.array([pr["MC_ROLLRATE_P"], pr["MC_PITCHRATE_P"], pr["MC_YAWRATE_P"]])
-        ki = np.array([pr["MC_ROLLRATE_I"], pr["MC_PITCHRATE_I"], pr["MC_YAWRATE_I"]])
-        kd = np.array([pr["MC_ROLLRATE_D"], pr["MC_PITCHRATE_D"], pr["MC_YAWRATE_D"]])
-        err = rate_sp - w
-        dw = (w - self._prev_rates) / dt
-        self._prev_rates = w.copy()
-        if not self.landed and thrust > 0.1:  # PX4 freezes the integrator on the ground
-            self._rate_int = np.clip(self._rate_int + ki * err * dt, -0.3, 0.3)
-        return kp * err + self._rate_int - kd * dw
+        pr, ri, prev = self.params, self._rate_int, self._prev_rates
+        integrate = not self.landed and thrust > 0.1  # PX4 freezes the integrator on the ground
+        out = []
+        for i, axis in enumerate(("ROLL", "PITCH", "YAW")):
+            wi = float(w[i])
+            err = float(rate_sp[i]) - wi
+            dw = (wi - prev[i]) / dt
+            prev[i] = wi
+            if integrate:
+                ri[i] = min(max(ri[i] + float(pr[f"MC_{axis}RATE_I"]) * err * dt, -0.3), 0.3)
+            out.append(float(pr[f"MC_{axis}RATE_P"]) * err + ri[i] - float(pr[f"MC_{axis}RATE_D"]) * dw)
+        return out[0], out[1], out[2]
 
-    def _mix(self, thrust: float, torque: F64) -> F64:
-        """Normalized collective + torques -> rotor commands; roll/pitch before yaw."""
+    def _mix(self, thrust: float, torque: tuple[float, float, float]) -> F64:
+        """Normalized collective + torques -> rotor commands; roll/pitch before yaw.
+
+        Scalar math (250 Hz); the allocation's 4x4 products are summed in the order of the
+        BLAS kernel that numpy used here before ((0 + 2) + (1 + 3)), so that recorded flights
+        replay bit for bit."""
         af = self.af
         fmax = af.rotor_max_thrust_n
-        arm = float(np.max(np.abs(af.rotor_pos_flu_m)))
-        layout_gain = np.sqrt(2.0) if af.layout == "x" else 1.0
-        m_max = np.array([fmax * arm * layout_gain, fmax * arm * layout_gain,
-                          4 * fmax * af.yaw_moment_coefficient_m])
         if self._mixer_for is not af:  # the airframe's fixed allocation, inverted once
-            self._mixer_for, self._e_inv = af, np.asarray(np.linalg.pinv(af.effectiveness()), dtype=np.float64)
-        e_inv = self._e_inv
-        total = 4 * fmax * thrust
-        f_rp = e_inv @ np.array([total, *(torque[:2] * m_max[:2]), 0.0])
+            arm = float(np.max(np.abs(af.rotor_pos_flu_m)))
+            gain = float(np.sqrt(2.0)) if af.layout == "x" else 1.0
+            self._m_max = (fmax * arm * gain, fmax * arm * gain, 4 * fmax * af.yaw_moment_coefficient_m)
+            e_inv = np.asarray(np.linalg.pinv(af.effectiveness()), dtype=np.float64)
+            self._mixer_for, self._e_inv = af, [tuple(float(v) for v in row) for row in e_inv]
+        m_max, e_inv = self._m_max, self._e_inv
+        v0, v1, v2, v3 = 4 * fmax * thrust, torque[0] * m_max[0], torque[1] * m_max[1], 0.0
+        f_rp = [(e[0] * v0 + e[2] * v2) + (e[1] * v1 + e[3] * v3) for e in e_inv]
         # desaturate roll/pitch by shifting the collective within limits
         lo, hi = af.rotor_min_thrust_n, fmax
-        over, under = float(np.max(f_rp) - hi), float(lo - np.min(f_rp))
+        over, under = max(f_rp) - hi, lo - min(f_rp)
         if over > 0 and under <= 0:
-            f_rp -= min(over, -under + 0.0) if under < 0 else over
+            shift = min(over, -under + 0.0) if under < 0 else over
+            f_rp = [f - shift for f in f_rp]
         elif under > 0 and over <= 0:
-            f_rp += min(under, -over)
-        f_yaw = e_inv @ np.array([0.0, 0.0, 0.0, torque[2] * m_max[2]])
+            shift = min(under, -over)
+            f_rp = [f + shift for f in f_rp]
+        y3 = torque[2] * m_max[2]
+        f_yaw = [(e[0] * 0.0 + e[2] * 0.0) + (e[1] * 0.0 + e[3] * y3) for e in e_inv]
         # scale yaw so no rotor saturates further
         k = 1.0
         for i in range(4):
@@ -452,8 +463,7 @@ class Autopilot:
                 k = min(k, max(hi - f_rp[i], 0.0) / f_yaw[i])
             elif f_yaw[i] < -1e-12:
                 k = min(k, max(f_rp[i] - lo, 0.0) / -f_yaw[i])
-        f = np.clip(f_rp + k * f_yaw, lo, hi)
-        return _inverse_curve(af, f)
+        return _inverse_curve(af, [min(max(a + k * y, lo), hi) for a, y in zip(f_rp, f_yaw, strict=True)])
 
     # --- the step -----------------------------------------------------------------------
     def step(self, dt: float | None = None) -> None:
@@ -576,10 +586,11 @@ def _qmul(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, float, flo
             aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
 
 
-def _inverse_curve(af: Airframe, f: F64) -> F64:
+def _inverse_curve(af: Airframe, f: list[float]) -> F64:
     """Rotor command for a wanted thrust (the mixer's assumption of the curve)."""
-    x = np.clip(f / af.rotor_max_thrust_n, 0.0, 1.0)
-    k = af.thrust_model_factor
+    fmax, k = af.rotor_max_thrust_n, af.thrust_model_factor
+    x = [min(max(v / fmax, 0.0), 1.0) for v in f]
     if k < 1e-9:
-        return x
-    return (-(1 - k) + np.sqrt((1 - k) ** 2 + 4 * k * x)) / (2 * k)
+        return np.array(x)
+    c, k4, k2 = (1 - k) ** 2, 4 * k, 2 * k
+    return np.array([(-(1 - k) + math.sqrt(c + k4 * v)) / k2 for v in x])

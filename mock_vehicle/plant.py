@@ -9,6 +9,7 @@ gimbal lock); `eq3_euler_rhs` keeps the paper's Z-X-Y Euler form for comparison.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -61,11 +62,14 @@ class Airframe:
         x, y = self.rotor_pos_flu_m[:, 0], self.rotor_pos_flu_m[:, 1]
         return np.vstack([np.ones(4), y, -x, self.rotor_yaw_sign * self.yaw_moment_coefficient_m])
 
-    def thrust_curve(self, cmd: F64) -> F64:
-        """Rotor thrust from normalized command (PX4's THR_MDL_FAC model)."""
-        c = np.clip(cmd, 0.0, 1.0)
-        k = self.thrust_model_factor
-        return self.rotor_max_thrust_n * (k * c * c + (1.0 - k) * c)
+    def thrust_curve(self, cmd: Iterable[float]) -> list[float]:
+        """Rotor thrusts from normalized commands (PX4's THR_MDL_FAC model), in scalar math."""
+        k, fmax = self.thrust_model_factor, self.rotor_max_thrust_n
+        out = []
+        for v in cmd:
+            c = min(max(float(v), 0.0), 1.0)
+            out.append(fmax * (k * c * c + (1.0 - k) * c))
+        return out
 
     def hover_command(self) -> float:
         """The normalized command at which four rotors carry the weight."""
@@ -145,17 +149,19 @@ class Plant:
                 (fc[0] - f0) / tau, (fc[1] - f1) / tau, (fc[2] - f2) / tau, (fc[3] - f3) / tau]
 
     def step(self, dt: float, rotor_cmd: F64) -> None:
-        fc = self.af.thrust_curve(np.asarray(rotor_cmd, float)).tolist()
+        fc = self.af.thrust_curve(rotor_cmd)
         x0 = self.state.vector().tolist()
         rhs, h = self._rhs, 0.5 * dt
         k1 = rhs(x0, fc)
         k2 = rhs([a + h * b for a, b in zip(x0, k1, strict=True)], fc)
         k3 = rhs([a + h * b for a, b in zip(x0, k2, strict=True)], fc)
         k4 = rhs([a + dt * b for a, b in zip(x0, k3, strict=True)], fc)
-        c = dt / 6.0
-        x = np.array([a + c * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-                      for a, b1, b2, b3, b4 in zip(x0, k1, k2, k3, k4, strict=True)])
-        st = PlantState.from_vector(x)
+        c6 = dt / 6.0
+        x = [a + c6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(x0, k1, k2, k3, k4, strict=True)]
+        qw, qx, qy, qz = x[6:10]
+        n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)   # np.linalg.norm's sum, in its order
+        st = PlantState(np.array(x[0:3]), np.array(x[3:6]), np.array([qw / n, qx / n, qy / n, qz / n]),
+                        np.array(x[10:13]), np.array(x[13:17]))
         # Ground contact: the vehicle rests on z = 0 and never sinks; on contact it is
         # levelled (keeping its heading) unless the rotors lift it.
         weight = self.af.mass_kg * G
