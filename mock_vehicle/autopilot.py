@@ -440,8 +440,8 @@ class Autopilot:
             arm = float(np.max(np.abs(af.rotor_pos_flu_m)))
             gain = float(np.sqrt(2.0)) if af.layout == "x" else 1.0
             self._m_max = (fmax * arm * gain, fmax * arm * gain, 4 * fmax * af.yaw_moment_coefficient_m)
-            e_inv = np.asarray(np.linalg.pinv(af.effectiveness()), dtype=np.float64)
-            self._mixer_for, self._e_inv = af, [tuple(float(v) for v in row) for row in e_inv]
+            pinv = np.asarray(np.linalg.pinv(af.effectiveness()), dtype=np.float64)
+            self._mixer_for, self._e_inv = af, [tuple(float(v) for v in row) for row in pinv]
         m_max, e_inv = self._m_max, self._e_inv
         v0, v1, v2, v3 = 4 * fmax * thrust, torque[0] * m_max[0], torque[1] * m_max[1], 0.0
         f_rp = [(e[0] * v0 + e[2] * v2) + (e[1] * v1 + e[3] * v3) for e in e_inv]
