@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 from smpc_offboard.scenario import DetectorSpec, ObstacleSpec
 
 F64 = NDArray[np.float64]
+_ZERO2 = np.zeros(2)
 
 
 @dataclass
@@ -45,6 +46,14 @@ class SimDetection:
     covariance_m2: F64
 
 
+def normal_factor(cov: F64) -> F64:
+    """The factor with which numpy's Generator.multivariate_normal (its default 'svd') turns
+    standard normals z into a draw, mean + z @ factor, bit for bit: an SVD per covariance
+    instead of per draw (a redraw at 10 Hz per obstacle, a motion step per 10 ms)."""
+    u, s, _vh = np.linalg.svd(np.asarray(cov, float))
+    return np.asarray((u * np.sqrt(s)).T)
+
+
 class ObstacleWorld:
     """True obstacle motion. `advance(t)` moves every obstacle to time t (monotonic)."""
 
@@ -55,6 +64,7 @@ class ObstacleWorld:
         self.t0 = t0
         self.max_step = max_step_s
         self.obs = []
+        self._factors: dict[tuple[float, ...], F64] = {}  # normal_factor per covariance
         for o in obstacles:
             c = np.asarray(o.center_enu_m, float)
             ob = TrueObstacle(o, c.copy(), np.asarray(o.velocity_enu_m_s, float).copy(), t0)
@@ -64,8 +74,7 @@ class ObstacleWorld:
     def _redraw_due(self, t: float) -> None:
         for ob in self.obs:  # `redrawn` stays set until the consumer clears it
             if ob.spec.motion == "gaussian" and t >= ob.next_redraw_s - 1e-9:
-                mean = np.asarray(ob.spec.center_enu_m, float)
-                ob.pos = self.rng.multivariate_normal(mean, np.asarray(ob.spec.covariance_m2, float))
+                ob.pos = self._draw(np.asarray(ob.spec.center_enu_m, float), ob.spec.covariance_m2)
                 # a fixed schedule t0 + n / redraw_hz, by index so rounding never accumulates
                 period = 1.0 / ob.spec.redraw_hz
                 ob.redraws = max(ob.redraws + 1, int(np.floor((t - self.t0) / period + 1e-9)) + 1)
@@ -103,12 +112,22 @@ class ObstacleWorld:
             q = s.accel_noise_m_s2 ** 2
             cov = q * np.array([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]])
             for ax in range(2):
-                w = self.rng.multivariate_normal(np.zeros(2), cov)
+                w = self._draw(_ZERO2, cov)
                 ob.pos[ax] += ob.vel[ax] * dt + w[0]
                 ob.vel[ax] += w[1]
             sp = float(np.linalg.norm(ob.vel))
             if sp > s.max_speed_m_s:
                 ob.vel *= s.max_speed_m_s / sp
+
+    def _draw(self, mean: F64, cov: F64 | tuple[tuple[float, float], tuple[float, float]]) -> F64:
+        """self.rng.multivariate_normal(mean, cov), the same draw, with the factor kept."""
+        key = tuple(np.asarray(cov, float).ravel().tolist())
+        fac = self._factors.get(key)
+        if fac is None:
+            if len(self._factors) >= 256:  # the motion step's dt varies a little: stay bounded
+                self._factors.clear()
+            fac = self._factors[key] = normal_factor(np.asarray(cov, float))
+        return np.asarray(mean + self.rng.standard_normal(2) @ fac)
 
     def truth(self) -> list[tuple[str, F64, float, F64]]:
         return [(ob.spec.id, ob.pos.copy(), ob.spec.radius_m, ob.vel.copy()) for ob in self.obs]

@@ -49,6 +49,8 @@ log = logging.getLogger("smpc_offboard.tracker")
 # state order of the velocity models: [x, vx, y, vy]
 _POS, _VEL = [0, 2], [1, 3]
 _H4 = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
+_EYE2 = np.eye(2)
+_EYE2.setflags(write=False)
 
 
 @dataclass(frozen=True)
@@ -85,6 +87,7 @@ class Track:
     n_innov: int = 0
     last_nis: float = float("nan")
     imm: Any = None           # auto: the IMMEstimator over (static, constant velocity)
+    estimate: TrackEstimate | None = None  # the read-out of the filter as it is (None: to be made)
 
 
 def _static4_fq(dt: float, drift_m2_s: float) -> tuple[F64, F64]:
@@ -121,7 +124,7 @@ def predict_estimate(est: TrackEstimate, t: float, stage_offsets_s: F64, cfg: Tr
     tau = np.asarray(stage_offsets_s, dtype=float)
     h = np.maximum(t - est.stamp + tau, 0.0)     # time from the estimate to each stage
     unseen = max(t - est.seen, 0.0)
-    eye = np.eye(2)
+    eye = _EYE2
     if est.velocity_enu_m_s is None:
         m = np.repeat(est.position_enu_m[None, :], len(tau), axis=0)
         c = est.position_cov_m2[None] + (cfg.drift_m2_s * h)[:, None, None] * eye
@@ -218,6 +221,7 @@ class ObstacleTracker:
         if dt < -cfg.max_lateness_s:
             self.rejected_late += 1
             return False
+        tr.estimate = None  # the filter changes below
         kf, imm = tr.kf, tr.imm
         if dt > 0:
             if imm is not None:
@@ -281,7 +285,13 @@ class ObstacleTracker:
 
     # --- read-outs ------------------------------------------------------------------------
     def estimate(self, tr: Track) -> TrackEstimate:
-        """The track at its filter time, as a TrackEstimate (a copy: safe outside a lock)."""
+        """The track at its filter time, as a TrackEstimate (a copy: safe outside a lock); made
+        once per update (it is read every control tick, the filter changes per detection)."""
+        if tr.estimate is None:
+            tr.estimate = self._read_out(tr)
+        return tr.estimate
+
+    def _read_out(self, tr: Track) -> TrackEstimate:
         cfg = self.cfg
         if cfg.model == "static":
             kf = tr.kf

@@ -74,7 +74,7 @@ class ObstaclePrediction:
     def __post_init__(self) -> None:
         m = frozen_array(self.means_enu_m, (-1, 2), "means_enu_m")
         c = frozen_array(self.covs_enu_m2, (m.shape[0], 2, 2), "covs_enu_m2")
-        if not (np.isfinite(self.radius_m) and self.radius_m > 0):
+        if not (math.isfinite(self.radius_m) and self.radius_m > 0):
             raise ValueError(f"radius_m: must be positive, got {self.radius_m}")
         _set(self, "means_enu_m", m)
         _set(self, "covs_enu_m2", c)

@@ -185,3 +185,22 @@ def test_auto_predicts_a_crossing_obstacle_along_its_path() -> None:
     inside = sum(_prediction_nees(CROSSING, seed, "auto", 3.0, 10.0)[0] <= chi2.ppf(0.99, 2) for seed in range(20))
     behind = [_prediction_nees(CROSSING, seed, "static", 3.0, 10.0)[1] for seed in range(8)]
     assert inside >= 19 and float(np.median(behind)) > 2.0, (inside, np.median(behind))
+
+
+@pytest.mark.parametrize("model", ["static", "constant_velocity", "auto"])
+def test_the_read_out_is_kept_between_updates_and_made_again_after_one(model: str) -> None:
+    tr = ObstacleTracker(TrackerConfig(model=model))
+    cov = 0.04 * np.eye(2)
+    for k in range(12):
+        tr.update(Detection("a", T0 + 0.1 * k, np.array([1.0 + 0.1 * k, 2.0]), 1.0, cov))
+    first = tr.estimates()[0]
+    assert tr.estimates()[0] is first  # read every tick: made once per update
+    assert not tr.update(Detection("a", T0 - 5.0, np.array([9.0, 9.0]), 1.0, cov))  # rejected: kept
+    assert tr.estimates()[0] is first
+    tr.update(Detection("a", T0 + 1.2, np.array([3.0, 2.0]), 1.5, cov))
+    after = tr.estimates()[0]
+    assert after.stamp == pytest.approx(T0 + 1.2) and after.radius_m == 1.5
+    fresh = tr._read_out(tr.tracks["a"])
+    np.testing.assert_array_equal(after.position_enu_m, fresh.position_enu_m)
+    np.testing.assert_array_equal(after.position_cov_m2, fresh.position_cov_m2)
+    assert not np.array_equal(after.position_enu_m, first.position_enu_m)

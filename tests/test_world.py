@@ -1,6 +1,6 @@
 import numpy as np
 
-from mock_vehicle.world import Detector, ObstacleWorld
+from mock_vehicle.world import Detector, ObstacleWorld, normal_factor
 from smpc_offboard.scenario import DetectorSpec, ObstacleSpec
 
 
@@ -16,6 +16,18 @@ def test_gaussian_redraws_on_schedule_with_the_given_covariance() -> None:
     assert len(np.unique(p[:, 0])) == len(p)  # a new draw every 0.1 s
     np.testing.assert_allclose(p.mean(axis=0), [1.0, 2.0], atol=0.06)
     np.testing.assert_allclose(np.cov(p.T), [[2.0, 0.5], [0.5, 1.0]], atol=0.12)
+
+
+def test_the_kept_factor_draws_what_numpys_multivariate_normal_draws() -> None:
+    # the world keeps one factor per covariance; its draws must be numpy's own, bit for bit
+    # (recorded flights replay), for the paper's covariance and the motion step's
+    for cov in (np.array([[2.0, 0.5], [0.5, 1.0]]), 0.04 * np.eye(2),
+                0.09 * np.array([[1e-6 / 3, 1e-4 / 2], [1e-4 / 2, 1e-2]])):
+        a, b = np.random.default_rng(11), np.random.default_rng(11)
+        mean = np.array([3.0, -2.0])
+        fac = normal_factor(cov)
+        for _ in range(2000):
+            assert np.array_equal(a.multivariate_normal(mean, cov), mean + b.standard_normal(2) @ fac)
 
 
 def test_random_walk_and_constant_velocity_bounded() -> None:
