@@ -4,6 +4,8 @@ local NED / body FRD with (w, x, y, z) quaternions."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -22,39 +24,54 @@ def flu_frd(v: F64) -> F64:
     return np.array([v[0], -v[1], -v[2]])
 
 
+Rows = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
+
+
+def _dcm_rows(q: F64) -> Rows:
+    """quat_to_dcm in scalar math (the autopilot converts at its rate)."""
+    w, x, y, z = (float(v) for v in q)
+    return ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+            (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+            (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+
+
 def quat_to_dcm(q: F64) -> F64:
-    w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(_dcm_rows(q))
 
 
-def dcm_to_quat(r: F64) -> F64:
-    tr = r[0, 0] + r[1, 1] + r[2, 2]
+def dcm_to_quat(r: F64 | Rows) -> F64:
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = r.tolist() if isinstance(r, np.ndarray) else r
+    tr = a00 + a11 + a22
     if tr > 0:
-        s = 2.0 * np.sqrt(tr + 1.0)
-        q = np.array([0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s])
-    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
-        q = np.array([(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s])
-    elif r[1, 1] > r[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
-        q = np.array([(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s])
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = (0.25 * s, (a21 - a12) / s, (a02 - a20) / s, (a10 - a01) / s)
+    elif a00 > a11 and a00 > a22:
+        s = 2.0 * math.sqrt(1.0 + a00 - a11 - a22)
+        q = ((a21 - a12) / s, 0.25 * s, (a01 + a10) / s, (a02 + a20) / s)
+    elif a11 > a22:
+        s = 2.0 * math.sqrt(1.0 + a11 - a00 - a22)
+        q = ((a02 - a20) / s, (a01 + a10) / s, 0.25 * s, (a12 + a21) / s)
     else:
-        s = 2.0 * np.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
-        q = np.array([(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s])
-    q = q / np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
+        s = 2.0 * math.sqrt(1.0 + a22 - a00 - a11)
+        q = ((a10 - a01) / s, (a02 + a20) / s, (a12 + a21) / s, 0.25 * s)
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    w, x, y, z = q[0] / n, q[1] / n, q[2] / n, q[3] / n
+    return np.array((w, x, y, z) if w >= 0 else (-w, -x, -y, -z))
+
+
+def _flip_frames(q: F64) -> F64:
+    """dcm_to_quat(_T @ quat_to_dcm(q) @ _B), the products with the two signed permutations
+    written out: rows x and y swapped, row z negated (_T); columns y and z negated (_B)."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = _dcm_rows(q)
+    return dcm_to_quat(((r10, -r11, -r12), (r00, -r01, -r02), (-r20, r21, r22)))
 
 
 def q_enu_flu_to_ned_frd(q: F64) -> F64:
-    return dcm_to_quat(_T @ quat_to_dcm(q) @ _B)
+    return _flip_frames(q)
 
 
 def q_ned_frd_to_enu_flu(q: F64) -> F64:
-    return dcm_to_quat(_T @ quat_to_dcm(q) @ _B)
+    return _flip_frames(q)
 
 
 def euler_ned_frd(q_ned_frd: F64) -> tuple[float, float, float]:

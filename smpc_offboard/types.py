@@ -54,9 +54,11 @@ class VehicleState:
         n = float(np.linalg.norm(q))
         if not 0.9 < n < 1.1:
             raise ValueError(f"q_enu_flu: not a unit quaternion (norm {n:.3f})")
-        _set(self, "q_enu_flu", frozen_array(q / n, (4,), "q_enu_flu"))
+        q = q / n  # a new array, finite: frozen here
+        q.setflags(write=False)
+        _set(self, "q_enu_flu", q)
         _set(self, "rates_flu_rad_s", frozen_array(self.rates_flu_rad_s, (3,), "rates_flu_rad_s"))
-        if not np.isfinite(self.t):
+        if not math.isfinite(self.t):
             raise ValueError("t: non-finite")
 
 

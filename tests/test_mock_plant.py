@@ -273,3 +273,19 @@ def test_scalar_plant_derivatives_are_the_vector_equations() -> None:
         dq = 0.5 * fr.quat_mul(q, np.array([0.0, *w]))
         ref = np.concatenate([v, acc, dq, dw, (f_cmd - f) / af.motor_time_constant_s])
         np.testing.assert_allclose(pl.derivatives(x, f_cmd), ref, rtol=1e-12, atol=1e-9)
+
+
+def test_the_written_out_frame_flip_is_the_matrix_product() -> None:
+    # the mock turns ENU/FLU attitudes into NED/FRD as T R B (T, B the signed permutations);
+    # the scalar form must give the product's quaternion exactly, level and tilted
+    rng = np.random.default_rng(4)
+    for i in range(3000):
+        q = rng.normal(size=4)
+        if i % 2:
+            q = np.array([np.cos(q[0]), 0.0, 0.0, np.sin(q[0])])  # yaw only
+        q /= np.linalg.norm(q)
+        r = fr._T @ fr.quat_to_dcm(q) @ fr._B
+        want = fr.dcm_to_quat(r)
+        np.testing.assert_array_equal(fr.q_enu_flu_to_ned_frd(q), want)
+        np.testing.assert_allclose(fr.quat_to_dcm(want), r, atol=1e-12)
+        np.testing.assert_allclose(fr.q_ned_frd_to_enu_flu(want), q if q[0] >= 0 else -q, atol=1e-12)
