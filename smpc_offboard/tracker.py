@@ -17,8 +17,9 @@ Models:
   and a crossing one are each predicted by the model that explains their detections.
 
 Every track is read out as a `TrackEstimate` (types.py, the track payload's content) and
-predicted over the horizon from it by `predict_estimate`, the one home of the prediction:
-the daemon predicts the tracks it receives from a tracker publisher the same way.
+predicted over the horizon from it by `predict_many` (`predict_estimate` for one), the one
+home of the prediction: the daemon predicts the tracks it receives from a tracker publisher
+the same way.
 
 Tracks start at the first valid detection, keep predicting with growing covariance while
 unobserved (after `unobserved_grace_s`), and are removed after `max_age_s` without
@@ -121,38 +122,62 @@ def predict_estimate(est: TrackEstimate, t: float, stage_offsets_s: F64, cfg: Tr
     (mu_cv q h^3/3 + mu_static drift h) I (moment matching at the stamp). A silent sensor then
     widens it once the grace has passed: C += g (unseen + tau - grace) I.
     """
+    m, c = predict_many([est], t, stage_offsets_s, cfg)
+    return m[0], c[0]
+
+
+def predict_many(ests: Sequence[TrackEstimate], t: float, stage_offsets_s: F64,
+                  cfg: TrackerConfig) -> tuple[F64, F64]:
+    """predict_estimate for K estimates at once, (K, N, 2) and (K, N, 2, 2): the same
+    operations element by element (it runs every tick for every track), grouped by whether
+    the estimate has a velocity."""
     tau = np.asarray(stage_offsets_s, dtype=float)
-    h = np.maximum(t - est.stamp + tau, 0.0)     # time from the estimate to each stage
-    unseen = max(t - est.seen, 0.0)
+    k, n = len(ests), len(tau)
+    m_all, c_all = np.empty((k, n, 2)), np.empty((k, n, 2, 2))
     eye = _EYE2
-    if est.velocity_enu_m_s is None:
-        m = np.repeat(est.position_enu_m[None, :], len(tau), axis=0)
-        c = est.position_cov_m2[None] + (cfg.drift_m2_s * h)[:, None, None] * eye
-    else:
-        assert est.velocity_cov_m2_s2 is not None and est.position_velocity_cov_m2_s is not None
-        m = est.position_enu_m[None, :] + h[:, None] * est.velocity_enu_m_s[None, :]
-        ppv = est.position_velocity_cov_m2_s
-        q = cfg.accel_noise_m_s2 ** 2
-        growth = q * h ** 3 / 3
-        if est.model == "auto" and est.mode_probabilities:
-            mu = dict(est.mode_probabilities)
-            growth = mu.get("constant_velocity", 1.0) * growth + mu.get("static", 0.0) * cfg.drift_m2_s * h
-        c = (est.position_cov_m2[None] + h[:, None, None] * (ppv + ppv.T)[None]
-             + (h * h)[:, None, None] * est.velocity_cov_m2_s2[None] + growth[:, None, None] * eye)
-    if unseen > cfg.unobserved_grace_s:
-        c = c + (cfg.unobserved_growth_m2_s * (unseen + tau - cfg.unobserved_grace_s))[:, None, None] * eye
-    c = 0.5 * (c + np.transpose(c, (0, 2, 1)))
-    return m, c
+    still = [i for i, e in enumerate(ests) if e.velocity_enu_m_s is None]
+    moving = [i for i, e in enumerate(ests) if e.velocity_enu_m_s is not None]
+    for rows in (still, moving):
+        if not rows:
+            continue
+        grp = [ests[i] for i in rows]
+        stamp = np.array([e.stamp for e in grp])
+        h = np.maximum((t - stamp)[:, None] + tau[None, :], 0.0)     # time from the estimate to each stage
+        pc = np.array([e.position_cov_m2 for e in grp])
+        pos = np.array([e.position_enu_m for e in grp])
+        if rows is still:
+            m = np.repeat(pos[:, None, :], n, axis=1)
+            c = pc[:, None] + (cfg.drift_m2_s * h)[:, :, None, None] * eye
+        else:
+            vel = np.array([e.velocity_enu_m_s for e in grp])
+            ppv = np.array([e.position_velocity_cov_m2_s for e in grp])
+            vc = np.array([e.velocity_cov_m2_s2 for e in grp])
+            m = pos[:, None, :] + h[:, :, None] * vel[:, None, :]
+            q = cfg.accel_noise_m_s2 ** 2
+            growth = q * h ** 3 / 3
+            mixed = [j for j, e in enumerate(grp) if e.model == "auto" and e.mode_probabilities]
+            if mixed:
+                mus = [dict(grp[j].mode_probabilities) for j in mixed]
+                mu_cv = np.array([mu.get("constant_velocity", 1.0) for mu in mus])[:, None]
+                mu_st = np.array([mu.get("static", 0.0) for mu in mus])[:, None]
+                growth[mixed] = mu_cv * growth[mixed] + mu_st * cfg.drift_m2_s * h[mixed]
+            c = (pc[:, None] + h[:, :, None, None] * (ppv + np.transpose(ppv, (0, 2, 1)))[:, None]
+                 + (h * h)[:, :, None, None] * vc[:, None] + growth[:, :, None, None] * eye)
+        unseen = np.maximum(t - np.array([e.seen for e in grp]), 0.0)
+        late = np.flatnonzero(unseen > cfg.unobserved_grace_s)
+        if len(late):
+            c[late] = c[late] + (cfg.unobserved_growth_m2_s * (unseen[late, None] + tau[None, :]
+                                                               - cfg.unobserved_grace_s))[:, :, None, None] * eye
+        m_all[rows] = m
+        c_all[rows] = 0.5 * (c + np.transpose(c, (0, 1, 3, 2)))
+    return m_all, c_all
 
 
 def predict_estimates(ests: Sequence[TrackEstimate], t: float, stage_offsets_s: F64,
                       cfg: TrackerConfig, sources: Sequence[str] | None = None) -> list[ObstaclePrediction]:
-    out = []
-    for i, e in enumerate(ests):
-        m, c = predict_estimate(e, t, stage_offsets_s, cfg)
-        out.append(ObstaclePrediction(e.obstacle_id, e.radius_m, m, c, source=sources[i] if sources else "detections",
-                                      mode_probabilities=e.mode_probabilities))
-    return out
+    m, c = predict_many(ests, t, stage_offsets_s, cfg)
+    return [ObstaclePrediction(e.obstacle_id, e.radius_m, m[i], c[i], source=sources[i] if sources else "detections",
+                               mode_probabilities=e.mode_probabilities) for i, e in enumerate(ests)]
 
 
 class ObstacleTracker:
@@ -322,8 +347,6 @@ class ObstacleTracker:
 
     def snapshot(self, t: float) -> list[tuple[str, float, F64, F64]]:
         """(id, radius, mean now, position covariance now) per track, for publishing."""
-        out = []
-        for e in self.estimates():
-            m, c = predict_estimate(e, t, np.zeros(1), self.cfg)
-            out.append((e.obstacle_id, e.radius_m, m[0], c[0]))
-        return out
+        ests = self.estimates()
+        m, c = predict_many(ests, t, np.zeros(1), self.cfg)
+        return [(e.obstacle_id, e.radius_m, m[i, 0], c[i, 0]) for i, e in enumerate(ests)]

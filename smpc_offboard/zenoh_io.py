@@ -24,7 +24,7 @@ import zenoh
 from . import sources as src
 from . import wire
 from .sources import ObstacleSources, SourcesConfig
-from .tracker import ObstacleTracker, predict_estimate
+from .tracker import ObstacleTracker, predict_many
 from .types import Detection, ObstaclePrediction, TrackEstimate
 
 log = logging.getLogger("smpc_offboard.zenoh")
@@ -194,12 +194,9 @@ class ObstacleFeed:
         """(id, radius, mean at t, covariance at t) of every obstacle, from its chosen source."""
         with self.lock:
             ests = self.sources.estimates(self._clock())
-        now = np.zeros(1)
-        out = []
-        for _, e in ests:  # predict_estimate alone: no ObstaclePrediction copies (this runs in the tick)
-            m, c = predict_estimate(e, t, now, self.tracker.cfg)
-            out.append((e.obstacle_id, e.radius_m, m[0], c[0]))
-        return out
+        # predict_many alone: no ObstaclePrediction copies (this runs in the tick)
+        m, c = predict_many([e for _, e in ests], t, np.zeros(1), self.tracker.cfg)
+        return [(e.obstacle_id, e.radius_m, m[i, 0], c[i, 0]) for i, (_, e) in enumerate(ests)]
 
     def truth_snapshot(self) -> dict[str, tuple[tuple[float, float], float]]:
         with self.lock:

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from smpc_offboard import wire
 from smpc_offboard.sources import ObstacleSources, SourcesConfig, preselect
-from smpc_offboard.tracker import ObstacleTracker, TrackerConfig, predict_estimate
+from smpc_offboard.tracker import ObstacleTracker, TrackerConfig, predict_estimate, predict_many
 from smpc_offboard.types import Detection, TrackEstimate
 from smpc_offboard.zenoh_io import ObstacleFeed
 
@@ -64,6 +64,34 @@ def test_prediction_of_an_estimate_known_answers() -> None:
     late = TrackEstimate("a", 100.0, 1.0, [1.0, 2.0], c0, last_seen=100.0)
     _, c = predict_estimate(late, 103.0, np.array([1.0]), cfg)
     np.testing.assert_allclose(c[0], c0 + 0.01 * 4.0 * np.eye(2) + 0.2 * (3.0 + 1.0 - 1.0) * np.eye(2))
+
+
+def test_a_mixed_batch_is_predicted_as_each_estimate_alone() -> None:
+    """predict_many groups estimates (held, moving, mixed modes, unobserved): each row equals
+    predict_estimate of that estimate alone, bit for bit, in the order given."""
+    cfg = TrackerConfig(drift_m2_s=0.01, accel_noise_m_s2=0.5, unobserved_grace_s=1.0, unobserved_growth_m2_s=0.2)
+    c0 = np.array([[0.3, 0.1], [0.1, 0.2]])
+    vc, xc = 0.04 * np.eye(2), np.array([[0.01, 0.003], [-0.002, 0.02]])
+    ests = [TrackEstimate("a", 100.0, 1.0, [1.0, 2.0], c0),
+            TrackEstimate("b", 99.5, 1.0, [0.0, 0.0], c0, model="constant_velocity", velocity_enu_m_s=[1.0, -2.0],
+                          velocity_cov_m2_s2=vc, position_velocity_cov_m2_s=xc),
+            TrackEstimate("c", 100.1, 2.0, [5.0, 2.0], 2 * c0, last_seen=97.0),
+            TrackEstimate("d", 100.0, 1.0, [3.0, 1.0], c0, model="auto", velocity_enu_m_s=[0.2, 0.1],
+                          velocity_cov_m2_s2=vc, position_velocity_cov_m2_s=xc,
+                          mode_probabilities=(("static", 0.7), ("constant_velocity", 0.3)), last_seen=98.5),
+            TrackEstimate("e", 100.0, 1.0, [3.0, 1.0], c0, model="auto", velocity_enu_m_s=[0.2, 0.1],
+                          velocity_cov_m2_s2=vc, position_velocity_cov_m2_s=xc)]
+    offs = np.linspace(0.1, 2.0, 20)
+    m, c = predict_many(ests, 100.4, offs, cfg)
+    assert m.shape == (5, 20, 2) and c.shape == (5, 20, 2, 2)
+    for i, e in enumerate(ests):
+        mi, ci = predict_estimate(e, 100.4, offs, cfg)
+        np.testing.assert_array_equal(m[i], mi)
+        np.testing.assert_array_equal(c[i], ci)
+    # the mixture's growth differs from the plain constant-velocity growth (d against e)
+    assert not np.array_equal(c[3], c[4])
+    m0, c0_ = predict_many([], 100.0, offs, cfg)
+    assert m0.shape == (0, 20, 2) and c0_.shape == (0, 20, 2, 2)
 
 
 def _track(oid: str = "o1", **kw: object) -> bytes:
