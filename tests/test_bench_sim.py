@@ -1,0 +1,44 @@
+"""tools.bench_sim: its timers add up and come off again, its figures are consistent."""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+
+import pytest
+
+from smpc_offboard.controller import SmpcController
+from tools import bench_sim, sim
+
+
+def test_the_timers_add_up_and_are_removed() -> None:
+    class Part:
+        def work(self, n: int) -> int:
+            return sum(range(n))
+
+    original = Part.work
+    acc: defaultdict[str, float] = defaultdict(float)
+    with bench_sim.timed(((Part, "work", "w"),), acc):
+        assert Part().work(10_000) == sum(range(10_000))
+        first = acc["w"]
+        assert first > 0.0
+        Part().work(10)
+        assert acc["w"] > first
+    assert Part.work is original
+    with pytest.raises(RuntimeError), bench_sim.timed(((Part, "work", "w"),), acc):
+        raise RuntimeError("a flight that fails")
+    assert Part.work is original  # restored on an error too
+
+
+def test_a_short_run_reports_consistent_figures(capsys: pytest.CaptureFixture[str]) -> None:
+    step, state = SmpcController.step, sim._state
+    assert bench_sim.main(["scenarios/short.toml", "--seeds", "1", "--repeats", "1", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert SmpcController.step is step and sim._state is state
+    assert out["sim_speed_x_median"] == out["sim_speed_x"][0] > 0.5
+    shares = out["share_pct"]
+    assert shares["controller step"] > 10.0 and shares["autopilot and plant (250 Hz)"] > 5.0
+    assert all(v >= 0.0 for v in shares.values())
+    assert sum(shares.values()) == pytest.approx(100.0, abs=0.2)
+    # the controller is one part of the flight: the speed it alone allows is above the flight's
+    assert out["controller_cap_x"] > out["timed_flight_speed_x"]
