@@ -254,7 +254,7 @@ class ObstacleTracker:
                 imm.filters[1].F, imm.filters[1].Q = _cv_fq(dt, cfg.accel_noise_m_s2)
                 imm.predict()
             else:
-                kf.F, kf.Q = (np.eye(2), np.eye(2) * cfg.drift_m2_s * dt) if cfg.model == "static" \
+                kf.F, kf.Q = (_EYE2, _EYE2 * cfg.drift_m2_s * dt) if cfg.model == "static" \
                     else _cv_fq(dt, cfg.accel_noise_m_s2)
                 kf.predict()
             tr.t = d.stamp
@@ -272,7 +272,7 @@ class ObstacleTracker:
             p_prior = kf.P if cfg.model == "static" else kf.P[np.ix_(_POS, _POS)]
             nu = (z.ravel() - (kf.H @ kf.x).ravel())
             w = max(1.0 / (tr.n_innov + 1), 1.0 / cfg.spread_window)
-            tr.vv_sum = (1 - w) * tr.vv_sum + w * np.outer(nu, nu)
+            tr.vv_sum = (1 - w) * tr.vv_sum + w * (nu[:, None] * nu[None, :])  # np.outer's product
             tr.corr_sum = (1 - w) * tr.corr_sum + w * (p_prior + r)
             tr.n_innov += 1
             if tr.n_innov >= 10:
