@@ -28,6 +28,7 @@ detections, with a warning.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections import deque
@@ -91,17 +92,29 @@ class Track:
     estimate: TrackEstimate | None = None  # the read-out of the filter as it is (None: to be made)
 
 
+# The transition and process noise of a detection interval, kept per (dt, parameter): scipy's
+# block_diag and filterpy's Q_continuous_white_noise cost ~0.17 ms a call, per detection and
+# model, and a detector's intervals take a handful of values (16 in a crossing flight). The
+# arrays are read-only, shared by the tracks (filterpy only reads F and Q).
+@functools.lru_cache(maxsize=256)
 def _static4_fq(dt: float, drift_m2_s: float) -> tuple[F64, F64]:
     """auto's static member in the 4-state layout: position random walk, velocity held at 0."""
     f1 = np.array([[1.0, 0.0], [0.0, 0.0]])
     q1 = np.diag([drift_m2_s * dt, 1e-9])
-    return block_diag(f1, f1), block_diag(q1, q1)
+    return _frozen(block_diag(f1, f1)), _frozen(block_diag(q1, q1))
 
 
+@functools.lru_cache(maxsize=256)
 def _cv_fq(dt: float, accel_noise_m_s2: float) -> tuple[F64, F64]:
     f1 = np.array([[1.0, dt], [0.0, 1.0]])
     q = Q_continuous_white_noise(dim=2, dt=dt, spectral_density=accel_noise_m_s2 ** 2, block_size=2)
-    return block_diag(f1, f1), np.asarray(q)
+    return _frozen(block_diag(f1, f1)), _frozen(np.array(q, dtype=float))
+
+
+def _frozen(a: F64) -> F64:
+    a = np.asarray(a, dtype=float)
+    a.setflags(write=False)
+    return a
 
 
 def _cv_estimate(oid: str, stamp: float, last_seen: float, radius_m: float, x: F64, p: F64, model: str,

@@ -204,3 +204,18 @@ def test_the_read_out_is_kept_between_updates_and_made_again_after_one(model: st
     np.testing.assert_array_equal(after.position_enu_m, fresh.position_enu_m)
     np.testing.assert_array_equal(after.position_cov_m2, fresh.position_cov_m2)
     assert not np.array_equal(after.position_enu_m, first.position_enu_m)
+
+
+def test_the_interval_matrices_are_kept_and_cannot_be_changed() -> None:
+    from smpc_offboard.tracker import _cv_fq, _static4_fq
+
+    f, q = _cv_fq(0.05, 0.3)
+    assert _cv_fq(0.05, 0.3)[0] is f  # kept per (dt, parameter)
+    np.testing.assert_array_equal(f, [[1, 0.05, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0.05], [0, 0, 0, 1]])
+    # white-noise acceleration, PSD 0.09: [[dt^3/3, dt^2/2], [dt^2/2, dt]] per axis
+    np.testing.assert_allclose(q[:2, :2], 0.09 * np.array([[0.05 ** 3 / 3, 0.05 ** 2 / 2], [0.05 ** 2 / 2, 0.05]]))
+    fs, qs = _static4_fq(0.05, 0.002)
+    np.testing.assert_allclose(np.diag(qs), [0.002 * 0.05, 1e-9, 0.002 * 0.05, 1e-9])
+    for a in (f, q, fs, qs):
+        with pytest.raises(ValueError):
+            a[0, 0] = 2.0  # shared by every track: read-only
