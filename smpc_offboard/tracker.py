@@ -140,7 +140,7 @@ def predict_estimate(est: TrackEstimate, t: float, stage_offsets_s: F64, cfg: Tr
 
 
 def predict_many(ests: Sequence[TrackEstimate], t: float, stage_offsets_s: F64,
-                  cfg: TrackerConfig) -> tuple[F64, F64]:
+                 cfg: TrackerConfig) -> tuple[F64, F64]:
     """predict_estimate for K estimates at once, (K, N, 2) and (K, N, 2, 2): the same
     operations element by element (it runs every tick for every track), grouped by whether
     the estimate has a velocity."""
@@ -148,9 +148,8 @@ def predict_many(ests: Sequence[TrackEstimate], t: float, stage_offsets_s: F64,
     k, n = len(ests), len(tau)
     m_all, c_all = np.empty((k, n, 2)), np.empty((k, n, 2, 2))
     eye = _EYE2
-    still = [i for i, e in enumerate(ests) if e.velocity_enu_m_s is None]
-    moving = [i for i, e in enumerate(ests) if e.velocity_enu_m_s is not None]
-    for rows in (still, moving):
+    for with_velocity in (False, True):
+        rows = [i for i, e in enumerate(ests) if (e.velocity_enu_m_s is not None) == with_velocity]
         if not rows:
             continue
         grp = [ests[i] for i in rows]
@@ -158,7 +157,7 @@ def predict_many(ests: Sequence[TrackEstimate], t: float, stage_offsets_s: F64,
         h = np.maximum((t - stamp)[:, None] + tau[None, :], 0.0)     # time from the estimate to each stage
         pc = np.array([e.position_cov_m2 for e in grp])
         pos = np.array([e.position_enu_m for e in grp])
-        if rows is still:
+        if not with_velocity:
             m = np.repeat(pos[:, None, :], n, axis=1)
             c = pc[:, None] + (cfg.drift_m2_s * h)[:, :, None, None] * eye
         else:
