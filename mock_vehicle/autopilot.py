@@ -241,12 +241,14 @@ class Autopilot:
         rates_set = rates_frd is not None and not (type_mask & 1) and not (type_mask & 2)
         q = None
         if not ign_att:
-            if q_ned_frd is None or not np.all(np.isfinite(q_ned_frd)) or \
-                    not 0.5 < float(np.linalg.norm(q_ned_frd)) < 1.5:
+            qa = None if q_ned_frd is None else np.asarray(q_ned_frd, float)
+            n = float(np.linalg.norm(qa)) if qa is not None and qa.shape == (4,) else math.nan
+            if not 0.5 < n < 1.5:  # NaN and inf fail this too
                 c.setpoints_out_of_range += 1
                 return False
-            q = fr.q_ned_frd_to_enu_flu(np.asarray(q_ned_frd, float) / np.linalg.norm(q_ned_frd))
-        if not ign_thr and (not np.isfinite(thrust_normalized) or not -1e-6 <= thrust_normalized <= 1.0 + 1e-6):
+            assert qa is not None
+            q = fr.q_ned_frd_to_enu_flu(qa / n)
+        if not ign_thr and (not math.isfinite(thrust_normalized) or not -1e-6 <= thrust_normalized <= 1.0 + 1e-6):
             c.setpoints_out_of_range += 1
             return False
         rates = None
@@ -266,7 +268,7 @@ class Autopilot:
             c.setpoints_no_proof_of_life += 1
         prev = self._sp
         self._sp = OffboardSetpoint(self.t, q if q is not None else (prev.q_enu_flu if prev else None),
-                                    None if ign_thr else float(np.clip(thrust_normalized, 0.0, 1.0)),
+                                    None if ign_thr else min(max(float(thrust_normalized), 0.0), 1.0),
                                     rates)
         if ign_thr and prev is not None:
             self._sp.thrust = prev.thrust

@@ -289,3 +289,21 @@ def test_the_written_out_frame_flip_is_the_matrix_product() -> None:
         np.testing.assert_array_equal(fr.q_enu_flu_to_ned_frd(q), want)
         np.testing.assert_allclose(fr.quat_to_dcm(want), r, atol=1e-12)
         np.testing.assert_allclose(fr.q_ned_frd_to_enu_flu(want), q if q[0] >= 0 else -q, atol=1e-12)
+
+
+def test_an_absurd_attitude_target_is_rejected_and_counted() -> None:
+    ap = Autopilot(SC, seed=0)
+    level = np.array([1.0, 0.0, 0.0, 0.0])
+    assert ap.on_attitude_target(level, 0.3, 7)
+    kept = ap._sp
+    bad = [(np.array([np.nan, 0.0, 0.0, 0.0]), 0.3), (np.array([np.inf, 0.0, 0.0, 0.0]), 0.3),
+           (np.zeros(4), 0.3), (np.array([2.0, 0.0, 0.0, 0.0]), 0.3), (np.array([1.0, 0.0, 0.0]), 0.3),
+           (None, 0.3), (level, float("nan")), (level, 1.5), (level, -0.1)]
+    for i, (q, thrust) in enumerate(bad, start=1):
+        assert not ap.on_attitude_target(q, thrust, 7), (q, thrust)
+        assert ap.counters.setpoints_out_of_range == i
+        assert ap._sp is kept  # never steers
+    # a slightly unnormalized quaternion is normalized, a thrust within rounding of 1 clipped
+    assert ap.on_attitude_target(np.array([1.02, 0.0, 0.0, 0.0]), 1.0 + 5e-7, 7)
+    assert ap._sp is not None and ap._sp.thrust == 1.0
+    np.testing.assert_allclose(np.linalg.norm(ap._sp.q_enu_flu), 1.0, rtol=1e-12)
