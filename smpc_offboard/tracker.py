@@ -43,7 +43,7 @@ from numpy.typing import NDArray
 from scipy.linalg import block_diag
 
 from .tomlconf import spec
-from .types import Detection, ObstaclePrediction, TrackEstimate
+from .types import Detection, ObstaclePrediction, TrackEstimate, frozen_array
 
 F64 = NDArray[np.float64]
 log = logging.getLogger("smpc_offboard.tracker")
@@ -101,20 +101,14 @@ def _static4_fq(dt: float, drift_m2_s: float) -> tuple[F64, F64]:
     """auto's static member in the 4-state layout: position random walk, velocity held at 0."""
     f1 = np.array([[1.0, 0.0], [0.0, 0.0]])
     q1 = np.diag([drift_m2_s * dt, 1e-9])
-    return _frozen(block_diag(f1, f1)), _frozen(block_diag(q1, q1))
+    return frozen_array(block_diag(f1, f1), (4, 4), "F"), frozen_array(block_diag(q1, q1), (4, 4), "Q")
 
 
 @functools.lru_cache(maxsize=256)
 def _cv_fq(dt: float, accel_noise_m_s2: float) -> tuple[F64, F64]:
     f1 = np.array([[1.0, dt], [0.0, 1.0]])
     q = Q_continuous_white_noise(dim=2, dt=dt, spectral_density=accel_noise_m_s2 ** 2, block_size=2)
-    return _frozen(block_diag(f1, f1)), _frozen(np.array(q, dtype=float))
-
-
-def _frozen(a: F64) -> F64:
-    a = np.asarray(a, dtype=float)
-    a.setflags(write=False)
-    return a
+    return frozen_array(block_diag(f1, f1), (4, 4), "F"), frozen_array(q, (4, 4), "Q")
 
 
 def _cv_estimate(oid: str, stamp: float, last_seen: float, radius_m: float, x: F64, p: F64, model: str,
