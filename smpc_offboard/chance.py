@@ -68,7 +68,7 @@ def half_space_offsets(a: F64, means: F64, covs: F64, radius_m: float | F64,
 
 def _z(delta: F64) -> F64:
     """Phi^-1(1 - delta) = sqrt(2) erfinv(1 - 2 delta), delta in (0, 0.5]."""
-    return np.sqrt(2.0) * erfinv(1.0 - 2.0 * np.clip(delta, 1e-12, 0.5))
+    return np.sqrt(2.0) * erfinv(1.0 - 2.0 * np.minimum(np.maximum(delta, 1e-12), 0.5))
 
 
 def row_delta_for_collision_risk(p_collision: F64, sigma_m: F64, r_safe_m: float) -> F64:
@@ -76,11 +76,11 @@ def row_delta_for_collision_risk(p_collision: F64, sigma_m: F64, r_safe_m: float
     obstacle within r_obs, not r_obs + r_safe) with probability p_collision per stage:
         P(collision) = 1 - Phi(Phi^-1(1 - delta) + r_safe / sigma)
     so delta = 1 - Phi(Phi^-1(1 - p) - r_safe / sigma), clipped to (0, 0.5]."""
-    p = np.clip(np.asarray(p_collision, dtype=float), 1e-12, 0.5)
+    p = np.minimum(np.maximum(np.asarray(p_collision, dtype=float), 1e-12), 0.5)
     s = np.maximum(np.asarray(sigma_m, dtype=float), 1e-6)
     # scipy.special's ufuncs (scipy.stats.norm costs ~0.5 ms a call in the control step):
     # Phi^-1(1 - p) = -ndtri(p), 1 - Phi(x) = ndtr(-x)
-    return np.clip(ndtr(-(-ndtri(p) - r_safe_m / s)), 1e-9, 0.5)
+    return np.minimum(np.maximum(ndtr(-(-ndtri(p) - r_safe_m / s)), 1e-9), 0.5)
 
 
 def row_delta_for_back_off(back_off_m: F64, sigma_m: F64) -> F64:

@@ -288,8 +288,12 @@ class SmpcController:
                                    config.weights, config.bounds, config.input_blocks, config.hover_thrust_normalized)
         self.qp = make_qp(self.problem, backend or make_backend(config))
         b = config.bounds
-        self._tilt_normals = tilt_polygon_normals(b.tilt_polygon_sides)
+        self._tilt_normals = tilt_polygon_normals(b.tilt_polygon_sides).tolist()  # (phi, theta) per edge
         self._tilt_apothem = b.max_tilt_rad * math.cos(math.pi / b.tilt_polygon_sides)
+        vb = config.bounds.max_vel_m_s
+        self._hard_v_max = config.hard_limits.speed_margin * np.array([vb[0], vb[0], vb[1]])
+        self._box_lo = np.asarray(config.bounds_min_enu_m, float)
+        self._box_hi = np.asarray(config.bounds_max_enu_m, float)
         self._dt_rate = config.mpc_dt_s  # the time since the last command (set each step)
         self._acc_cap = b.max_thrust_normalized * GRAVITY_M_S2 / config.hover_thrust_normalized  # thrust cap, m/s^2
         self.mem = _Memory()
@@ -349,7 +353,7 @@ class SmpcController:
         airborne = state.armed and state.landed is not True
         frozen = (not airborne) or mem.held or math.sqrt(float(err @ err)) > cfg.integral_freeze_distance_m
         if not frozen:
-            mem.integral = np.clip(mem.integral + dt_tick * err, -cfg.integral_limit, cfg.integral_limit)
+            mem.integral = np.minimum(np.maximum(mem.integral + dt_tick * err, -cfg.integral_limit), cfg.integral_limit)
 
         x0 = self.model.state_from(np.zeros(3), np.asarray(state.vel_enu_m_s), phi, theta, psi_dev,
                                    np.asarray(state.rates_flu_rad_s))
@@ -460,14 +464,10 @@ class SmpcController:
         if lin is None:
             lin = self._lin_points(t, p0)
         n_pred = len(predictions)
-        mu = np.empty((n_pred, N, 2))
-        sig = np.empty((n_pred, N, 2, 2))
-        for i, pr in enumerate(predictions):
-            if pr.stages == N:
-                mu[i], sig[i] = pr.means_enu_m, pr.covs_enu_m2
-            else:  # hold the last prediction if the horizon differs
-                idx = np.minimum(np.arange(N), pr.stages - 1)
-                mu[i], sig[i] = pr.means_enu_m[idx], pr.covs_enu_m2[idx]
+        # each prediction over the horizon: its last stage held if it has fewer
+        held = [slice(None) if pr.stages == N else np.minimum(np.arange(N), pr.stages - 1) for pr in predictions]
+        mu = np.stack([pr.means_enu_m[h][:N] for pr, h in zip(predictions, held, strict=True)])
+        sig = np.stack([pr.covs_enu_m2[h][:N] for pr, h in zip(predictions, held, strict=True)])
         if cfg.covariance_source == "fixed":
             sig[:] = np.asarray(cfg.fixed_covariance_m2)
         rad = np.array([pr.radius_m for pr in predictions])
@@ -614,8 +614,7 @@ class SmpcController:
             theta = _clamp(theta, prev[1] - st, prev[1] + st)
             sa = b.max_acc_z_rate_m_s3 * dt + 1e-9
             a_z = _clamp(a_z, prev[2] - sa, prev[2] + sa)
-        n = self._tilt_normals
-        gauge = max(float(n[i, 0] * phi + n[i, 1] * theta) for i in range(len(n))) / self._tilt_apothem
+        gauge = max(n0 * phi + n1 * theta for n0, n1 in self._tilt_normals) / self._tilt_apothem
         if gauge > 1.0:  # radially back onto the polygon
             phi, theta = phi / gauge, theta / gauge
         lo_az = b.acc_z_range_m_s2[0]
@@ -632,10 +631,7 @@ class SmpcController:
         g, c, s = GRAVITY_M_S2, math.cos(yaw), math.sin(yaw)
         drag = self.cfg.params.drag_coefficient / self.cfg.params.mass_kg
         acc = np.array([g * (s * phi + c * theta), g * (s * theta - c * phi), a_z]) - drag * vel
-        vb = self.cfg.bounds.max_vel_m_s
-        v_max = lim.speed_margin * np.array([vb[0], vb[0], vb[1]])
-        out, why = limits.limit_acceleration(acc, pos, vel, v_max, np.asarray(self.cfg.bounds_min_enu_m, float),
-                                             np.asarray(self.cfg.bounds_max_enu_m, float), lim,
+        out, why = limits.limit_acceleration(acc, pos, vel, self._hard_v_max, self._box_lo, self._box_hi, lim,
                                              max(self._dt_rate, 1e-3))
         if not why:
             return phi, theta, a_z

@@ -15,6 +15,7 @@ The tilt and thrust caps are the controller's `_shape`, applied after this. Pure
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -40,10 +41,19 @@ class HardLimits:
 def allowed_velocity(pos: F64, v_max: F64, lo: F64, hi: F64, lim: HardLimits) -> tuple[F64, F64]:
     """Per axis, (lowest, highest) velocity allowed at pos: the speed limit, tightened toward
     each face of the box to the speed that can stop in the distance left."""
-    d_hi = np.maximum(hi + lim.box_margin_m - pos, 0.0)
-    d_lo = np.maximum(pos - (lo - lim.box_margin_m), 0.0)
-    v_hi = np.minimum(v_max, np.sqrt(2.0 * lim.brake_acc_m_s2 * d_hi))
-    v_lo = -np.minimum(v_max, np.sqrt(2.0 * lim.brake_acc_m_s2 * d_lo))
+    v_lo, v_hi = _allowed(list(pos), list(v_max), list(lo), list(hi), lim)
+    return np.array(v_lo), np.array(v_hi)
+
+
+def _allowed(pos: list[float], v_max: list[float], lo: list[float], hi: list[float],
+             lim: HardLimits) -> tuple[list[float], list[float]]:
+    """allowed_velocity on lists, in scalar math (it runs every control tick, where numpy's
+    per-call cost is most of it); the same operations in the same order, so the same bits."""
+    m, b2 = lim.box_margin_m, 2.0 * lim.brake_acc_m_s2
+    v_lo, v_hi = [], []
+    for p, v, l, h in zip(pos, v_max, lo, hi, strict=True):
+        v_hi.append(min(v, math.sqrt(b2 * max(h + m - p, 0.0))))
+        v_lo.append(-min(v, math.sqrt(b2 * max(p - (l - m), 0.0))))
     return v_lo, v_hi
 
 
@@ -56,11 +66,13 @@ def limit_acceleration(acc: F64, pos: F64, vel: F64, v_max: F64, lo: F64, hi: F6
     norm_hit = False
     if lim.horizontal_speed == "norm":
         acc, norm_hit = _limit_horizontal_norm(acc, vel, float(v_max[0]), t, dt_s)
-    v_lo, v_hi = allowed_velocity(pos, v_max, lo, hi, lim)
+    vl, vh = _allowed(pos.tolist(), v_max.tolist(), lo.tolist(), hi.tolist(), lim)
+    # the check in scalar math (a flight inside its limits goes no further); the clip in arrays
+    if not any(x > h or x < l for x, l, h in zip((vel + acc * dt_s).tolist(), vl, vh, strict=True)):
+        return acc, "speed" if norm_hit else ""
+    v_lo, v_hi = np.array(vl), np.array(vh)
     v_next = vel + acc * dt_s
     over_hi, over_lo = v_next > v_hi, v_next < v_lo
-    if not (over_hi.any() or over_lo.any()):
-        return acc, "speed" if norm_hit else ""
     out = acc.copy()
     out[over_hi] = np.minimum(acc[over_hi], (v_hi[over_hi] - vel[over_hi]) / t)
     out[over_lo] = np.maximum(acc[over_lo], (v_lo[over_lo] - vel[over_lo]) / t)
@@ -72,10 +84,12 @@ def _limit_horizontal_norm(acc: F64, vel: F64, v_max: float, t: float, dt_s: flo
     """The acceleration with its horizontal component along the velocity clipped to
     (v_max - |v_xy|) / t where it would carry |v_xy| past v_max within dt_s; the component
     across the velocity (a turn) is kept. Whether it clipped."""
+    # np.hypot of floats (libm's hypot; math.hypot rounds differently in the last bit)
+    v0, v1, a0, a1 = float(vel[0]), float(vel[1]), float(acc[0]), float(acc[1])
+    if float(np.hypot(v0 + a0 * dt_s, v1 + a1 * dt_s)) <= v_max:
+        return acc, False
     v_next = vel[:2] + acc[:2] * dt_s
     speed = float(np.hypot(vel[0], vel[1]))
-    if float(np.hypot(v_next[0], v_next[1])) <= v_max:
-        return acc, False
     u = vel[:2] / speed if speed > 1e-9 else v_next / float(np.hypot(v_next[0], v_next[1]))
     along = float(acc[:2] @ u)
     allowed = min(along, (v_max - speed) / t)

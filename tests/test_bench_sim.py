@@ -42,3 +42,8 @@ def test_a_short_run_reports_consistent_figures(capsys: pytest.CaptureFixture[st
     assert sum(shares.values()) == pytest.approx(100.0, abs=0.2)
     # the controller is one part of the flight: the speed it alone allows is above the flight's
     assert out["controller_cap_x"] > out["timed_flight_speed_x"]
+    # the parts' wall ms per simulated second add up to the flight's (1000 / its speed)
+    per_s = out["ms_per_sim_s"]
+    assert set(per_s) == set(shares) and all(v >= 0.0 for v in per_s.values())
+    assert sum(per_s.values()) == pytest.approx(1000.0 / out["timed_flight_speed_x"], rel=0.02)
+    assert out["goal_ms_per_sim_s"] == 50.0

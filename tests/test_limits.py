@@ -126,3 +126,57 @@ def test_a_normal_flight_is_untouched_by_the_hard_limits() -> None:
     """No obstacle: the QP's own bounds keep it inside; the hard limits never act."""
     vmax, out, limited = _fly(None, enabled=True)
     assert limited == 0 and vmax <= 6.6 and out <= 0.0, (vmax, out, limited)
+
+
+def _limit_in_arrays(acc: np.ndarray, pos: np.ndarray, vel: np.ndarray, v_max: np.ndarray, lo: np.ndarray,
+                     hi: np.ndarray, lim: HardLimits, dt_s: float) -> tuple[np.ndarray, str]:
+    """limit_acceleration as it was written in numpy arrays throughout (the scalar check must
+    give the same bits and the same reason)."""
+    t = lim.lookahead_s
+    norm_hit = False
+    if lim.horizontal_speed == "norm":
+        v_next = vel[:2] + acc[:2] * dt_s
+        speed = float(np.hypot(vel[0], vel[1]))
+        if float(np.hypot(v_next[0], v_next[1])) > v_max[0]:
+            u = vel[:2] / speed if speed > 1e-9 else v_next / float(np.hypot(v_next[0], v_next[1]))
+            along = float(acc[:2] @ u)
+            allowed = min(along, (float(v_max[0]) - speed) / t)
+            if allowed != along:
+                acc = acc.copy()
+                acc[:2] += (allowed - along) * u
+                norm_hit = True
+    d_hi = np.maximum(hi + lim.box_margin_m - pos, 0.0)
+    d_lo = np.maximum(pos - (lo - lim.box_margin_m), 0.0)
+    v_hi = np.minimum(v_max, np.sqrt(2.0 * lim.brake_acc_m_s2 * d_hi))
+    v_lo = -np.minimum(v_max, np.sqrt(2.0 * lim.brake_acc_m_s2 * d_lo))
+    v_next3 = vel + acc * dt_s
+    over_hi, over_lo = v_next3 > v_hi, v_next3 < v_lo
+    if not (over_hi.any() or over_lo.any()):
+        return acc, "speed" if norm_hit else ""
+    out = acc.copy()
+    out[over_hi] = np.minimum(acc[over_hi], (v_hi[over_hi] - vel[over_hi]) / t)
+    out[over_lo] = np.maximum(acc[over_lo], (v_lo[over_lo] - vel[over_lo]) / t)
+    box = (over_hi & (v_hi < v_max)) | (over_lo & (v_lo > -v_max))
+    return out, "box" if box.any() else "speed"
+
+
+def test_the_scalar_check_gives_the_array_forms_bits() -> None:
+    """limit_acceleration decides "untouched" in scalar math (it runs every tick): on 20,000
+    seeded draws, inside, at and past the speed and the box, its output and reason are the
+    array form's, bit for bit, with both horizontal-speed kinds."""
+    rng = np.random.default_rng(7)
+    seen: set[str] = set()
+    for i in range(20000):
+        lim = LIM if i % 2 else HardLimits(speed_margin=1.0, horizontal_speed="axis", lookahead_s=0.5)
+        pos = rng.uniform([-5.0, -5.0, -5.0], [105.0, 55.0, 25.0])
+        vel = rng.normal(0.0, 4.0, 3)
+        acc = rng.normal(0.0, 5.0, 3)
+        dt = float(rng.choice([0.001, 0.02, 0.1]))
+        got, why = limit_acceleration(acc, pos, vel, VMAX, LO, HI, lim, dt)
+        want, why_want = _limit_in_arrays(acc, pos, vel, VMAX, LO, HI, lim, dt)
+        assert why == why_want and got.tobytes() == want.tobytes(), (i, got, want, why, why_want)
+        assert np.array_equal(allowed_velocity(pos, VMAX, LO, HI, lim)[1],
+                              np.minimum(VMAX, np.sqrt(2.0 * lim.brake_acc_m_s2
+                                                       * np.maximum(HI + lim.box_margin_m - pos, 0.0))))
+        seen.add(why)
+    assert seen == {"", "speed", "box"}, seen

@@ -36,6 +36,8 @@ from smpc_offboard.scenario import load_scenario
 from smpc_offboard.tracker import ObstacleTracker
 from tools import sim
 
+GOAL_X = 20.0  # issue 12: simulated seconds per wall second, one core, env1, default controller
+
 # what is timed: (owner, attribute, part)
 PARTS: tuple[tuple[Any, str, str], ...] = (
     (SmpcController, "step", "controller step"),
@@ -103,19 +105,25 @@ def main(argv: list[str] | None = None) -> int:
     shares = {part: round(100.0 * s / fl.wall_s, 1) for part, s in sorted(acc.items(), key=lambda kv: -kv[1])}
     shares["the rest (the loop, recording, scoring)"] = round(100.0 - sum(shares.values()), 1)
     step_s = acc["controller step"]
+    # wall ms per simulated second, per part; the 20x goal allows 1000 / 20 = 50 ms in all
+    ms_per_sim_s = {part: round(1000.0 * s / sim_s, 1) for part, s in sorted(acc.items(), key=lambda kv: -kv[1])}
+    ms_per_sim_s["the rest (the loop, recording, scoring)"] = round(
+        1000.0 * fl.wall_s / sim_s - sum(ms_per_sim_s.values()), 1)
     out = {"scenario": sc.name, "seeds": a.seeds, "repeats": a.repeats,
            "sim_speed_x_median": round(statistics.median(speeds), 2),
            "sim_speed_x": [round(s, 2) for s in speeds],
            "timed_flight_speed_x": round(fl.sim_speed_x, 2), "share_pct": shares,
            "controller_cap_x": round(sim_s / step_s, 1) if step_s > 0 else None,
-           "controller_step_ms_p50": round(float(statistics.median(fl.step_ms)), 3)}
+           "controller_step_ms_p50": round(float(statistics.median(fl.step_ms)), 3),
+           "ms_per_sim_s": ms_per_sim_s, "goal_ms_per_sim_s": round(1000.0 / GOAL_X, 1)}
     if a.json:
         print(json.dumps(out))
         return 0
     print(f"median over {a.seeds} seeds: {out['sim_speed_x_median']}x real time")
-    print(f"seed 1 with its parts timed: {out['timed_flight_speed_x']}x; share of the wall time:")
+    print(f"seed 1 with its parts timed: {out['timed_flight_speed_x']}x; share of the wall time, and wall ms per "
+          f"simulated second (the {GOAL_X:g}x goal allows {out['goal_ms_per_sim_s']} ms in all):")
     for part, pct in shares.items():
-        print(f"  {pct:5.1f} %  {part}")
+        print(f"  {pct:5.1f} %  {ms_per_sim_s[part]:6.1f} ms  {part}")
     print(f"the controller's step alone allows {out['controller_cap_x']}x "
           f"(step median {out['controller_step_ms_p50']} ms at 50 Hz)")
     return 0

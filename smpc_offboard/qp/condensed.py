@@ -354,7 +354,7 @@ class CondensedQp(QpForm):
         if prev is not None:  # the previous plan one stage on, last input held
             u_prev = self._t_blk @ prev[:n_v]
             w_guess[:n_v] = self._t_avg @ np.concatenate([u_prev[nu:], u_prev[-nu:]])
-            w_guess[:n_v] = np.clip(w_guess[:n_v], bl[:n_v], bu[:n_v])
+            w_guess[:n_v] = np.minimum(np.maximum(w_guess[:n_v], bl[:n_v]), bu[:n_v])
             guess[:n_v][w_guess[:n_v] <= bl[:n_v] + 1e-9] = DAQP_LOWER
             guess[:n_v][w_guess[:n_v] >= bu[:n_v] - 1e-9] = DAQP_UPPER
             guess[n_v:][prev[n_v:] <= 1e-9] = DAQP_LOWER

@@ -206,6 +206,7 @@ class SmpcProblem:
             self.r_rate = np.zeros(nu)
             self.tick_rate = np.full(nu, INF)
         self.speed_normals, self.speed_h = speed_rows(bounds)
+        self._input_bounds = self._make_input_bounds()
         self.q_stage = self._stage_q()
         self.r_stage = self._stage_r()
         self.az0, self.bz0 = self.augmented(0.0)
@@ -247,15 +248,21 @@ class SmpcProblem:
         return np.array([w.r_full[0], w.r_full[1], w.r_full[1], w.r_full[1]])
 
     def input_bounds(self) -> tuple[F64, F64]:
-        """The hard bounds of every input."""
+        """The hard bounds of every input (read-only: made once, read every step)."""
+        return self._input_bounds
+
+    def _make_input_bounds(self) -> tuple[F64, F64]:
         b = self.bounds
         if self.model.kind == "attitude":
             t = b.max_tilt_rad
-            return (np.array([-t, -t, b.acc_z_range_m_s2[0]]), np.array([t, t, b.acc_z_range_m_s2[1]]))
-        m = self.model.params.mass_kg
-        mm = np.asarray(b.max_moment_n_m)
-        return (np.array([m * b.acc_z_range_m_s2[0], *(-mm)]),
-                np.array([m * b.acc_z_range_m_s2[1], *mm]))
+            lo, hi = np.array([-t, -t, b.acc_z_range_m_s2[0]]), np.array([t, t, b.acc_z_range_m_s2[1]])
+        else:
+            m = self.model.params.mass_kg
+            mm = np.asarray(b.max_moment_n_m)
+            lo, hi = np.array([m * b.acc_z_range_m_s2[0], *(-mm)]), np.array([m * b.acc_z_range_m_s2[1], *mm])
+        lo.setflags(write=False)
+        hi.setflags(write=False)
+        return lo, hi
 
     def augmented(self, psi: float) -> tuple[F64, F64]:
         """(Az, Bz) of the state-and-integral system at yaw psi (the paper's eq. 3 linearized
