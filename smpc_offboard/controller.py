@@ -9,6 +9,7 @@ start and re-linearization), the side chosen per obstacle, the failure count.
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -309,7 +310,7 @@ class SmpcController:
         self._soft_pos = lay.soft_column_of(lay.states.pos)  # the position columns of the soft bounds
         self._min_angle_rad = math.radians(config.dead_ahead_min_angle_deg)
         # risk = flight: the path's horizontal points every ~1 m and their progress times
-        self._path_xy, self._path_t = mission.points[::4, :2].copy(), mission.times[::4].copy()
+        self._path_xy, self._path_t_list = mission.points[::4, :2].copy(), mission.times[::4].tolist()
         # per obstacle considered at the last rows: a'mu + r_obs and sqrt(a' Sigma a), (K, N)
         self._risk_base: F64 = np.zeros((0, config.horizon))
         self._risk_sigma: F64 = np.zeros((0, config.horizon))
@@ -528,7 +529,7 @@ class SmpcController:
     def _ahead(self, tau: float, means_xy: F64, radii: F64) -> NDArray[np.bool_]:
         """risk = flight: the obstacles whose edge is within risk_corridor_m of the rest of
         the path (from progress tau to the goal): the ones the flight has still to pass."""
-        pts = self._path_xy[self._path_t >= tau - 1e-9]
+        pts = self._path_xy[bisect.bisect_left(self._path_t_list, tau - 1e-9):]  # times sorted: a view
         if len(pts) == 0:
             pts = self._path_xy[-1:]
         d2 = ((means_xy[:, None, :] - pts[None, :, :]) ** 2).sum(axis=2).min(axis=1)
@@ -586,11 +587,12 @@ class SmpcController:
         # the obstacle mode's assumed encounter; the flight mode keeps its assumption apart
         n0 = self.cfg.risk_initial_boundary_s / self.cfg.mpc_dt_s if self.cfg.risk == "obstacle" else 0.0
         out: dict[str, list[float]] = {}
-        for i, oid in enumerate(ids):
+        now, steps = boundary[:, 0].tolist(), np.count_nonzero(boundary, axis=1).tolist()
+        for oid, on, n_steps in zip(ids, now, steps, strict=True):
             done, total = enc.get(oid, [0.0, n0])
-            if boundary[i, 0]:
+            if on:
                 done += dt_tick / self.cfg.mpc_dt_s
-            out[oid] = [done, max(total, done + float(np.count_nonzero(boundary[i])))]
+            out[oid] = [done, max(total, done + float(n_steps))]
         self.mem.encounters = out  # the obstacles considered now; the others are forgotten
 
     def _spend(self, next_xy: F64, a_next: F64, dt_tick: float) -> None:

@@ -118,7 +118,9 @@ class Mission:
         acc = np.empty_like(vel)
         if len(tau) > 1:
             dtau = tau[1:] - tau[:-1]
-            inv = np.divide(1.0, dtau, out=np.zeros_like(dtau), where=dtau > 1e-9)  # held clock: 0
+            # held clock: 0 (np.divide's where= costs more than the division when nothing is held)
+            inv = 1.0 / dtau if dtau.min() > 1e-9 else np.divide(1.0, dtau, out=np.zeros_like(dtau),
+                                                                  where=dtau > 1e-9)
             acc[:-1] = (vel[1:] - vel[:-1]) * inv[:, None]
             acc[-1] = acc[-2]
         else:
