@@ -67,11 +67,11 @@ def limit_acceleration(acc: F64, pos: F64, vel: F64, v_max: F64, lo: F64, hi: F6
     if lim.horizontal_speed == "norm":
         acc, norm_hit = _limit_horizontal_norm(acc, vel, float(v_max[0]), t, dt_s)
     vl, vh = _allowed(pos.tolist(), v_max.tolist(), lo.tolist(), hi.tolist(), lim)
+    v_next = vel + acc * dt_s
     # the check in scalar math (a flight inside its limits goes no further); the clip in arrays
-    if not any(x > h or x < l for x, l, h in zip((vel + acc * dt_s).tolist(), vl, vh, strict=True)):
+    if not any(x > h or x < l for x, l, h in zip(v_next.tolist(), vl, vh, strict=True)):
         return acc, "speed" if norm_hit else ""
     v_lo, v_hi = np.array(vl), np.array(vh)
-    v_next = vel + acc * dt_s
     over_hi, over_lo = v_next > v_hi, v_next < v_lo
     out = acc.copy()
     out[over_hi] = np.minimum(acc[over_hi], (v_hi[over_hi] - vel[over_hi]) / t)
