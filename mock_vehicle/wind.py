@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.signal import cont2discrete, tf2ss
 
 from smpc_offboard.scenario import WindSpec
 
@@ -23,6 +22,10 @@ class DrydenWind:
         self.rng = np.random.default_rng(seed)
         self.dt = dt_s
         v = airspeed_m_s
+        # here, not at the top: scipy.signal costs about a second of the mock's start-up, and
+        # only a flight with wind needs it
+        from scipy.signal import cont2discrete, tf2ss
+
         self.filters = []
         for axis in range(3):
             s, length = spec.sigma_m_s[axis], spec.length_scale_m[axis]

@@ -1,3 +1,5 @@
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -39,3 +41,14 @@ def test_plus_layout_is_the_papers_allocation() -> None:
     ex = x.effectiveness()
     assert np.allclose(ex[3], km * np.array([-1, -1, 1, 1]))
     assert np.allclose(ex[1] @ np.ones(4), 0.0) and np.allclose(ex[2] @ np.ones(4), 0.0)
+
+
+def test_the_mock_starts_without_scipy_signal() -> None:
+    """scipy.signal (about 1.7 s of the mock's start-up here) is imported only by a flight with
+    wind: the mock's entry module loads without it, and a DrydenWind brings it in."""
+    code = ("import sys, mock_vehicle.__main__; print('scipy.signal' in sys.modules); "
+            "from mock_vehicle.wind import DrydenWind; from smpc_offboard.scenario import WindSpec; "
+            "DrydenWind(WindSpec(enabled=True), 0.01, seed=1); print('scipy.signal' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.stdout.split() == ["False", "True"], out
