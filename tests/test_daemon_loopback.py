@@ -249,9 +249,15 @@ def test_no_arm_waits_for_the_pilot_then_flies(tmp_path: Path) -> None:
 
 
 def test_stale_telemetry_hover_then_stop_commanding(tmp_path: Path) -> None:
-    """Telemetry stops: a level hover for a short while, then no setpoints; PX4's offboard-loss
-    failsafe takes over, and the daemon does not fight it when telemetry returns."""
-    with Flight(tmp_path, mock_args=["--telemetry-gap", "9:4"]) as f:
+    """Telemetry stops in flight: a level hover for a short while, then no setpoints; PX4's
+    offboard-loss failsafe takes over, and the daemon does not fight it when telemetry returns.
+    The gap (all of the mock's streams, HEARTBEAT too) is in the mock's time: it starts at 12 s,
+    3 s after the vehicle is in the air here (9 s). At 9 s, a loaded CI machine still had the
+    daemon waiting for the HEARTBEAT that confirms arming, and the gap fell before the flight."""
+    gap_s = 12.0
+    with Flight(tmp_path, mock_args=["--telemetry-gap", f"{gap_s:g}:4"]) as f:
+        t_air = f.mock.wait_event("mock.in_air", 20.0).t  # type: ignore[union-attr]
+        assert t_air < gap_s - 0.5, f"in the air at {t_air:.1f} s: the gap at {gap_s:g} s would not be in flight"
         t_fs = f.mock.wait_event("mock.failsafe", 15.0).t  # type: ignore[union-attr]
         code = f.wait_daemon_exit(20.0)
     d = f.daemon
@@ -260,9 +266,9 @@ def test_stale_telemetry_hover_then_stop_commanding(tmp_path: Path) -> None:
     assert "telemetry stale" in d.events("stopped_commanding")[0]["why"]
     assert code == 3 and [e["mode"] for e in d.events("left_offboard")] == ["POSCTL"]
     # stale after 0.3 s, hover 0.5 s, then 1.0 s without setpoints: about 1.8 s after the gap began
-    assert 9.0 + 1.0 < t_fs < 9.0 + 3.0
+    assert gap_s + 1.0 < t_fs < gap_s + 3.0
     tr = f.truth()
-    assert float(np.min(tr["z_enu_m"][tr["t_unix_s"] > tr["t_unix_s"][0] + 10])) > 1.0  # never fell
+    assert float(np.min(tr["z_enu_m"][tr["t_unix_s"] > tr["t_unix_s"][0] + gap_s])) > 1.0  # never fell
 
 
 @pytest.mark.long  # CI time: wgs84 decoding is tests/test_types_wire.py, the GPS placement the two tests above
