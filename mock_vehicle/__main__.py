@@ -26,6 +26,7 @@ from smpc_offboard.scenario import load_scenario
 from smpc_offboard.tomlconf import ConfigError
 
 from . import events as mev
+from . import kernels
 from .autopilot import Autopilot, Mode
 from .endpoint import Endpoint, UdpLink
 
@@ -137,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
                 (args.remote_host, args.gcs_remote_port or 14550 + i), sysid, bind_host=args.bind, signing_key=key),
     ]
     ap.listeners.append(emit)
+    kernels.warm_up()  # before READY: the first real-time step must not wait for the compiler
     ep = Endpoint(ap, links)
     for gap in args.telemetry_gap:
         try:

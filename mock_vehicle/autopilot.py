@@ -25,6 +25,7 @@ from smpc_offboard.scenario import Scenario
 
 from . import events as ev
 from . import frames as fr
+from . import kernels
 from .plant import Airframe, G, Plant, PlantState
 from .wind import DrydenWind
 
@@ -75,6 +76,21 @@ OBL_ACTIONS = {0: Mode.POSCTL, 1: Mode.ALTCTL, 2: Mode.POSCTL, 3: Mode.AUTO_RTL,
 
 INT_PARAMS = {"COM_OBL_RC_ACT", "COM_RCL_EXCEPT", "COM_RC_IN_MODE", "MAV_SYS_ID", "MAV_TYPE",
               "SYS_AUTOSTART"}
+
+
+class ParamTable(dict[str, float]):
+    """PX4's parameters by name; `version` counts the writes, so that values derived from
+    them (the inner loops' gain vectors) are rebuilt only after a PARAM_SET or an edit."""
+
+    version = 0
+
+    def __setitem__(self, name: str, value: float) -> None:
+        super().__setitem__(name, value)
+        self.version += 1
+
+    def update(self, *args: Any, **kwargs: Any) -> None:
+        super().update(*args, **kwargs)
+        self.version += 1
 
 
 def default_params(af: Airframe, sysid: int) -> dict[str, float]:
@@ -157,7 +173,9 @@ class Autopilot:
         self.dt = 1.0 / rate_hz
         self.t = 0.0
         self.sysid = sysid
-        self.params = default_params(self.af, sysid)
+        self.params = ParamTable(default_params(self.af, sysid))
+        self._gains_at = -1  # params.version of _gains
+        self._gains: tuple[F64, F64, F64] = (np.zeros(3), np.zeros(3), np.zeros((3, 3)))
         self.armed = False
         self.mode = Mode.POSCTL
         self.landed = True
@@ -180,7 +198,7 @@ class Autopilot:
         self._stream_start = -np.inf
         self._last_pol = -np.inf
         self._rate_int = np.zeros(3)
-        self._prev_rates = [0.0, 0.0, 0.0]  # the body rates at the last step (D term)
+        self._prev_rates = np.zeros(3)  # the body rates at the last step (D term)
         self._hold_pos: F64 = st.pos_enu_m.copy()
         self._hold_yaw = yaw
         self._landed_since = 0.0
@@ -191,8 +209,9 @@ class Autopilot:
         self._home = st.pos_enu_m.copy()
         self.refused_modes: set[str] = set()  # fault injection (mock-vehicle --refuse-mode)
         self._mixer_for: Airframe | None = None
-        self._e_inv: list[tuple[float, ...]] = []
-        self._m_max = (0.0, 0.0, 0.0)
+        self._e_inv = np.zeros((4, 4))
+        self._m_max = np.zeros(3)
+        self._curve = np.zeros(4)
 
     # --- events -------------------------------------------------------------------------
     def emit(self, kind: EventKind, **fields: Any) -> None:
@@ -376,96 +395,46 @@ class Autopilot:
         thrust = self.hover_thrust_normalized * float(f @ zb) / G
         return q, float(np.clip(thrust, 0.0, 1.0))
 
-    def attitude_control(self, q_sp: F64) -> F64:
-        """PX4's AttitudeControl: tilt first, yaw weighted; returns the body-rate setpoint.
-
-        Scalar math (it runs at the autopilot's rate): the reduced attitude is the shortest
-        rotation taking the thrust axis ez to the desired one ezd; the yaw is mixed in by
-        MC_YAW_WEIGHT; the error quaternion times the P gains, clipped to the rate limits."""
-        qw, qx, qy, qz = (float(v) for v in self.plant.state.q_enu_flu)
-        dw, dx, dy, dz = (float(v) for v in q_sp)
-        # the third columns of the two rotation matrices
-        ex, ey, ez = 2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), 1 - 2 * (qx * qx + qy * qy)
-        fx, fy, fz = 2 * (dx * dz + dw * dy), 2 * (dy * dz - dw * dx), 1 - 2 * (dx * dx + dy * dy)
-        ax, ay, az = ey * fz - ez * fy, ez * fx - ex * fz, ex * fy - ey * fx   # ez x ezd
-        cosang = min(max(ex * fx + ey * fy + ez * fz, -1.0), 1.0)
-        rw = math.sqrt(max((1 + cosang) / 2, 0.0))
-        if rw > 1e-6:
-            r = (rw, ax / (2 * rw), ay / (2 * rw), az / (2 * rw))
-        else:
-            r = (0.0, 1.0, 0.0, 0.0)
-        n = math.sqrt(sum(c * c for c in r))
-        red = _qmul((r[0] / n, r[1] / n, r[2] / n, r[3] / n), (qw, qx, qy, qz))  # the reduced attitude setpoint
-        mix = _qmul((red[0], -red[1], -red[2], -red[3]), (dw, dx, dy, dz))
-        if mix[0] < 0:
-            mix = (-mix[0], -mix[1], -mix[2], -mix[3])
-        w = float(self.params["MC_YAW_WEIGHT"])
-        mix_w = (math.cos(w * math.acos(min(max(mix[0], -1.0), 1.0))), 0.0, 0.0,
-                 math.sin(w * math.asin(min(max(mix[3], -1.0), 1.0))))
-        qd = _qmul(red, mix_w)
-        qe = _qmul((qw, -qx, -qy, -qz), qd)
-        sgn = -2.0 if qe[0] < 0 else 2.0
+    def _inner_gains(self) -> tuple[F64, F64, F64]:
+        """The attitude P gains, the rate limits (rad/s) and the rate PID gains (rows roll,
+        pitch, yaw of P, I, D), from the parameters as they are now."""
         pr = self.params
-        out = []
-        for e, gain, lim in ((qe[1], "MC_ROLL_P", "MC_ROLLRATE_MAX"), (qe[2], "MC_PITCH_P", "MC_PITCHRATE_MAX"),
-                             (qe[3], "MC_YAW_P", "MC_YAWRATE_MAX")):
-            m = math.radians(float(pr[lim]))
-            out.append(min(max(sgn * e * float(pr[gain]), -m), m))
-        return np.array(out)
+        if self._gains_at != pr.version:
+            axes = ("ROLL", "PITCH", "YAW")
+            self._gains = (np.array([float(pr[f"MC_{a}_P"]) for a in axes]),
+                           np.array([math.radians(float(pr[f"MC_{a}RATE_MAX"])) for a in axes]),
+                           np.array([[float(pr[f"MC_{a}RATE_{term}"]) for term in "PID"] for a in axes]))
+            self._gains_at = pr.version
+        return self._gains
 
-    def _rate_control(self, rate_sp: F64, dt: float, thrust: float) -> tuple[float, float, float]:
-        """Body-rate PID (PX4 gains, normalized torque out), in scalar math: it runs at the
-        autopilot's rate, where numpy's per-call cost on 3-vectors is most of the work."""
-        w = self.plant.state.rates_flu_rad_s
-        pr, ri, prev = self.params, self._rate_int, self._prev_rates
+    def attitude_control(self, q_sp: F64) -> F64:
+        """PX4's AttitudeControl: tilt first, yaw weighted; returns the body-rate setpoint
+        (kernels.attitude_rates)."""
+        p_gains, limits, _ = self._inner_gains()
+        return kernels.attitude_rates(self.plant.state.q_enu_flu, np.asarray(q_sp, float),
+                                      float(self.params["MC_YAW_WEIGHT"]), p_gains, limits)
+
+    def _rate_control(self, rate_sp: F64, dt: float, thrust: float) -> F64:
+        """Body-rate PID (PX4 gains, normalized torque out; kernels.rate_pid)."""
         integrate = not self.landed and thrust > 0.1  # PX4 freezes the integrator on the ground
-        out = []
-        for i, axis in enumerate(("ROLL", "PITCH", "YAW")):
-            wi = float(w[i])
-            err = float(rate_sp[i]) - wi
-            dw = (wi - prev[i]) / dt
-            prev[i] = wi
-            if integrate:
-                ri[i] = min(max(ri[i] + float(pr[f"MC_{axis}RATE_I"]) * err * dt, -0.3), 0.3)
-            out.append(float(pr[f"MC_{axis}RATE_P"]) * err + ri[i] - float(pr[f"MC_{axis}RATE_D"]) * dw)
-        return out[0], out[1], out[2]
+        return kernels.rate_pid(self.plant.state.rates_flu_rad_s, np.asarray(rate_sp, float), float(dt),
+                                integrate, self._inner_gains()[2], self._rate_int, self._prev_rates)
 
-    def _mix(self, thrust: float, torque: tuple[float, float, float]) -> F64:
-        """Normalized collective + torques -> rotor commands; roll/pitch before yaw.
-
-        Scalar math (250 Hz); the allocation's 4x4 products are summed in the order of the
-        BLAS kernel that numpy used here before ((0 + 2) + (1 + 3)), so that recorded flights
-        replay bit for bit."""
+    def _mix(self, thrust: float, torque: F64) -> F64:
+        """Normalized collective + torques -> rotor commands; roll/pitch before yaw
+        (kernels.mix; the airframe's allocation inverted once)."""
         af = self.af
         fmax = af.rotor_max_thrust_n
-        if self._mixer_for is not af:  # the airframe's fixed allocation, inverted once
+        if self._mixer_for is not af:
             arm = float(np.max(np.abs(af.rotor_pos_flu_m)))
             gain = float(np.sqrt(2.0)) if af.layout == "x" else 1.0
-            self._m_max = (fmax * arm * gain, fmax * arm * gain, 4 * fmax * af.yaw_moment_coefficient_m)
-            pinv = np.asarray(np.linalg.pinv(af.effectiveness()), dtype=np.float64)
-            self._mixer_for, self._e_inv = af, [tuple(float(v) for v in row) for row in pinv]
-        m_max, e_inv = self._m_max, self._e_inv
-        v0, v1, v2, v3 = 4 * fmax * thrust, torque[0] * m_max[0], torque[1] * m_max[1], 0.0
-        f_rp = [(e[0] * v0 + e[2] * v2) + (e[1] * v1 + e[3] * v3) for e in e_inv]
-        # desaturate roll/pitch by shifting the collective within limits
-        lo, hi = af.rotor_min_thrust_n, fmax
-        over, under = max(f_rp) - hi, lo - min(f_rp)
-        if over > 0 and under <= 0:
-            shift = min(over, -under + 0.0) if under < 0 else over
-            f_rp = [f - shift for f in f_rp]
-        elif under > 0 and over <= 0:
-            shift = min(under, -over)
-            f_rp = [f + shift for f in f_rp]
-        y3 = torque[2] * m_max[2]
-        f_yaw = [(e[0] * 0.0 + e[2] * 0.0) + (e[1] * 0.0 + e[3] * y3) for e in e_inv]
-        # scale yaw so no rotor saturates further
-        k = 1.0
-        for i in range(4):
-            if f_yaw[i] > 1e-12:
-                k = min(k, max(hi - f_rp[i], 0.0) / f_yaw[i])
-            elif f_yaw[i] < -1e-12:
-                k = min(k, max(f_rp[i] - lo, 0.0) / -f_yaw[i])
-        return _inverse_curve(af, [min(max(a + k * y, lo), hi) for a, y in zip(f_rp, f_yaw, strict=True)])
+            self._m_max = np.array([fmax * arm * gain, fmax * arm * gain, 4 * fmax * af.yaw_moment_coefficient_m])
+            self._e_inv = np.ascontiguousarray(np.linalg.pinv(af.effectiveness()), dtype=np.float64)
+            k = af.thrust_model_factor
+            self._curve = np.array([(1 - k) ** 2, 4 * k, 2 * k, -(1 - k)], dtype=np.float64)
+            self._mixer_for = af
+        return kernels.mix(float(thrust), torque, self._m_max, self._e_inv, float(af.rotor_min_thrust_n),
+                           float(fmax), float(fmax), float(af.thrust_model_factor), self._curve)
 
     # --- the step -----------------------------------------------------------------------
     def step(self, dt: float | None = None) -> None:
@@ -578,21 +547,3 @@ class Autopilot:
     @property
     def home_enu_m(self) -> F64:
         return self._home.copy()
-
-
-def _qmul(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, float, float, float]:
-    """fr.quat_mul on tuples of floats (the attitude controller's scalar path)."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
-
-
-def _inverse_curve(af: Airframe, f: list[float]) -> F64:
-    """Rotor command for a wanted thrust (the mixer's assumption of the curve)."""
-    fmax, k = af.rotor_max_thrust_n, af.thrust_model_factor
-    x = [min(max(v / fmax, 0.0), 1.0) for v in f]
-    if k < 1e-9:
-        return np.array(x)
-    c, k4, k2 = (1 - k) ** 2, 4 * k, 2 * k
-    return np.array([(-(1 - k) + math.sqrt(c + k4 * v)) / k2 for v in x])

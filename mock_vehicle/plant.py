@@ -1,5 +1,6 @@
 """The true vehicle: the paper's rigid-body dynamics (eq. 1-2), four lagged rotors, drag,
-ground contact, gusts. World ENU, body FLU, SI units. Fixed-step RK4; no clock.
+ground contact, gusts. World ENU, body FLU, SI units. Fixed-step RK4 (compiled:
+mock_vehicle.kernels); no clock.
 
 State: position p, velocity v (world), attitude quaternion q (FLU body in ENU, w first),
 body rates w (FLU), rotor thrusts F (4). The attitude is integrated as a quaternion (no
@@ -8,8 +9,6 @@ gimbal lock); `eq3_euler_rhs` keeps the paper's Z-X-Y Euler form for comparison.
 
 from __future__ import annotations
 
-import math
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -17,10 +16,11 @@ from numpy.typing import NDArray
 
 from smpc_offboard.scenario import VehicleSpec
 
+from . import kernels
 from .frames import quat_to_dcm
+from .kernels import G
 
 F64 = NDArray[np.float64]
-G = 9.80665
 _GRAVITY_ENU = np.array([0.0, 0.0, G])
 
 
@@ -62,15 +62,6 @@ class Airframe:
         x, y = self.rotor_pos_flu_m[:, 0], self.rotor_pos_flu_m[:, 1]
         return np.vstack([np.ones(4), y, -x, self.rotor_yaw_sign * self.yaw_moment_coefficient_m])
 
-    def thrust_curve(self, cmd: Iterable[float]) -> list[float]:
-        """Rotor thrusts from normalized commands (PX4's THR_MDL_FAC model), in scalar math."""
-        k, fmax = self.thrust_model_factor, self.rotor_max_thrust_n
-        out = []
-        for v in cmd:
-            c = min(max(float(v), 0.0), 1.0)
-            out.append(fmax * (k * c * c + (1.0 - k) * c))
-        return out
-
     def hover_command(self) -> float:
         """The normalized command at which four rotors carry the weight."""
         need = self.mass_kg * G / (4 * self.rotor_max_thrust_n)
@@ -107,61 +98,24 @@ class Plant:
         self.wind_enu_m_s = np.zeros(3)
         self.on_ground = bool(self.state.pos_enu_m[2] <= 0.0)
         self._E = airframe.effectiveness()
-        # the constants of _rhs, as floats
-        self._mass = float(airframe.mass_kg)
-        self._inertia = tuple(float(v) for v in airframe.inertia_kg_m2)
-        self._drag = float(airframe.drag_coefficient) / self._mass
-        self._tau = float(airframe.motor_time_constant_s)
-        self._moments = tuple(tuple(float(v) for v in row) for row in self._E[1:])
+        # the constants of the kernels (mock_vehicle.kernels), as one float vector
+        self._body = np.array([airframe.mass_kg, *np.asarray(airframe.inertia_kg_m2, float),
+                               airframe.drag_coefficient / airframe.mass_kg, airframe.motor_time_constant_s,
+                               *self._E[1:].ravel()], dtype=np.float64)
+        k = float(airframe.thrust_model_factor)
+        self._curve = (k, 1.0 - k, float(airframe.rotor_max_thrust_n))
 
     def derivatives(self, x: F64, f_cmd: F64) -> F64:
         """dx/dt of the 17-state vector [p, v, q, w, F] (the rigid body and the motors)."""
-        return np.array(self._rhs(x.tolist(), np.asarray(f_cmd, float).tolist()))
-
-    def _rhs(self, x: list[float], fc: list[float]) -> list[float]:
-        """The derivatives in scalar math: at 250 Hz x RK4 this runs 1000 times a simulated
-        second, where numpy's per-call overhead on 3-vectors costs more than the arithmetic."""
-        px, py, pz, vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, f0, f1, f2, f3 = x
-        m, (ix, iy, iz), cd, tau = self._mass, self._inertia, self._drag, self._tau
-        n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-        nw, nx, ny, nz = qw / n, qx / n, qy / n, qz / n
-        # the thrust axis (body z) in ENU: the rotation matrix's third column
-        zx, zy, zz = 2 * (nx * nz + nw * ny), 2 * (ny * nz - nw * nx), 1 - 2 * (nx * nx + ny * ny)
-        ta = (f0 + f1 + f2 + f3) / m
-        wnd = self.wind_enu_m_s
-        ax = zx * ta - cd * (vx - wnd[0])
-        ay = zy * ta - cd * (vy - wnd[1])
-        az = zz * ta - G - cd * (vz - wnd[2])
-        (e1, e2, e3) = self._moments
-        mx = e1[0] * f0 + e1[1] * f1 + e1[2] * f2 + e1[3] * f3
-        my = e2[0] * f0 + e2[1] * f1 + e2[2] * f2 + e2[3] * f3
-        mz = e3[0] * f0 + e3[1] * f1 + e3[2] * f2 + e3[3] * f3
-        hx, hy, hz = ix * wx, iy * wy, iz * wz           # Euler: I dw = M - w x (I w)
-        dwx = (mx - (wy * hz - wz * hy)) / ix
-        dwy = (my - (wz * hx - wx * hz)) / iy
-        dwz = (mz - (wx * hy - wy * hx)) / iz
-        # dq = q * (0, w) / 2 (the body rates in FLU)
-        dqw = -0.5 * (qx * wx + qy * wy + qz * wz)
-        dqx = 0.5 * (qw * wx + qy * wz - qz * wy)
-        dqy = 0.5 * (qw * wy - qx * wz + qz * wx)
-        dqz = 0.5 * (qw * wz + qx * wy - qy * wx)
-        return [vx, vy, vz, ax, ay, az, dqw, dqx, dqy, dqz, dwx, dwy, dwz,
-                (fc[0] - f0) / tau, (fc[1] - f1) / tau, (fc[2] - f2) / tau, (fc[3] - f3) / tau]
+        out = np.empty(17)
+        kernels.rigid_body_rhs(np.asarray(x, float), np.asarray(f_cmd, float), self._body,
+                               np.asarray(self.wind_enu_m_s, float), out)
+        return out
 
     def step(self, dt: float, rotor_cmd: F64) -> None:
-        fc = self.af.thrust_curve(rotor_cmd)
-        x0 = self.state.vector().tolist()
-        rhs, h = self._rhs, 0.5 * dt
-        k1 = rhs(x0, fc)
-        k2 = rhs([a + h * b for a, b in zip(x0, k1, strict=True)], fc)
-        k3 = rhs([a + h * b for a, b in zip(x0, k2, strict=True)], fc)
-        k4 = rhs([a + dt * b for a, b in zip(x0, k3, strict=True)], fc)
-        c6 = dt / 6.0
-        x = [a + c6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(x0, k1, k2, k3, k4, strict=True)]
-        qw, qx, qy, qz = x[6:10]
-        n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)   # np.linalg.norm's sum, in its order
-        st = PlantState(np.array(x[0:3]), np.array(x[3:6]), np.array([qw / n, qx / n, qy / n, qz / n]),
-                        np.array(x[10:13]), np.array(x[13:17]))
+        fc = kernels.thrust_curve(np.asarray(rotor_cmd, float), *self._curve)
+        x = kernels.rk4_step(self.state.vector(), fc, self._body, np.asarray(self.wind_enu_m_s, float), float(dt))
+        st = PlantState(x[0:3], x[3:6], x[6:10], x[10:13], x[13:17])
         # Ground contact: the vehicle rests on z = 0 and never sinks; on contact it is
         # levelled (keeping its heading) unless the rotors lift it.
         weight = self.af.mass_kg * G

@@ -1,0 +1,112 @@
+"""Known answers for the mock's compiled kernels (mock_vehicle.kernels)."""
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from mock_vehicle import kernels
+from mock_vehicle.autopilot import Autopilot
+from mock_vehicle.plant import Airframe, Plant, PlantState
+from smpc_offboard.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+SC = load_scenario(ROOT / "scenarios/short.toml")
+P_GAINS = np.array([6.5, 6.5, 2.8])
+LIMITS = np.radians([220.0, 220.0, 200.0])
+
+
+def _about(axis: int, angle: float) -> np.ndarray:
+    q = np.zeros(4)
+    q[0], q[1 + axis] = math.cos(angle / 2), math.sin(angle / 2)
+    return q
+
+
+def test_attitude_rates_known_answers() -> None:
+    level = np.array([1.0, 0.0, 0.0, 0.0])
+    assert np.array_equal(kernels.attitude_rates(level, level, 0.4, P_GAINS, LIMITS), np.zeros(3))
+    # a roll error: the tilt is corrected in full, 2 sin(theta / 2) P
+    r = kernels.attitude_rates(level, _about(0, 0.1), 0.4, P_GAINS, LIMITS)
+    np.testing.assert_allclose(r, [2 * math.sin(0.05) * 6.5, 0.0, 0.0], atol=1e-12)
+    # a yaw error: weighted by MC_YAW_WEIGHT, 2 sin(w psi / 2) P_yaw
+    r = kernels.attitude_rates(level, _about(2, 0.5), 0.4, P_GAINS, LIMITS)
+    np.testing.assert_allclose(r, [0.0, 0.0, 2 * math.sin(0.4 * 0.25) * 2.8], atol=1e-12)
+    # a large pitch error: clipped to the rate limit
+    r = kernels.attitude_rates(level, _about(1, -2.5), 0.4, P_GAINS, LIMITS)
+    np.testing.assert_allclose(r, [0.0, -LIMITS[1], 0.0], atol=1e-12)
+
+
+def test_rate_pid_terms_and_integrator_clip() -> None:
+    gains = np.array([[0.15, 0.2, 0.003], [0.15, 0.2, 0.003], [0.2, 0.1, 0.0]])
+    ri, prev = np.zeros(3), np.zeros(3)
+    w, sp = np.array([0.1, -0.2, 0.0]), np.array([0.5, 0.5, 0.5])
+    out = kernels.rate_pid(w, sp, 0.004, True, gains, ri, prev)
+    err = sp - w
+    np.testing.assert_allclose(ri, gains[:, 1] * err * 0.004, rtol=1e-15)
+    np.testing.assert_allclose(out, gains[:, 0] * err + ri - gains[:, 2] * w / 0.004, rtol=1e-14)
+    assert np.array_equal(prev, w)
+    for _ in range(20000):  # a held error winds the integrator up to its clip, and no further
+        kernels.rate_pid(w, sp, 0.004, True, gains, ri, prev)
+    assert np.array_equal(ri, np.full(3, 0.3))
+    frozen = ri.copy()
+    kernels.rate_pid(w, -sp, 0.004, False, gains, ri, prev)
+    assert np.array_equal(ri, frozen)
+
+
+@pytest.mark.parametrize("curve", [0.0, 0.6])
+def test_mixer_round_trip_and_saturation(curve: float) -> None:
+    sc = replace(SC, vehicle=replace(SC.vehicle, thrust_model_factor=curve))
+    ap = Autopilot(sc, seed=0)
+    af = ap.af
+    thrust = 0.55
+    cmd = ap._mix(thrust, np.zeros(3))
+    assert np.ptp(cmd) < 1e-12
+    assert (cmd[0] == pytest.approx(thrust)) == (curve == 0.0)  # the curve's inverse is used
+    f = kernels.thrust_curve(cmd, af.thrust_model_factor, 1.0 - af.thrust_model_factor, af.rotor_max_thrust_n)
+    np.testing.assert_allclose(f, thrust * af.rotor_max_thrust_n, rtol=1e-12)
+    # a roll torque, unsaturated: the rotors' moments are that torque times the axis' maximum
+    cmd = ap._mix(thrust, np.array([0.05, 0.0, 0.0]))
+    f = kernels.thrust_curve(cmd, af.thrust_model_factor, 1.0 - af.thrust_model_factor, af.rotor_max_thrust_n)
+    wrench = af.effectiveness() @ f
+    np.testing.assert_allclose(wrench, [4 * af.rotor_max_thrust_n * thrust, 0.05 * ap._m_max[0], 0.0, 0.0],
+                               atol=1e-9)
+    # everything at once: every rotor inside its limits, roll kept ahead of yaw
+    cmd = ap._mix(0.95, np.array([0.8, 0.0, 1.0]))
+    assert np.all((cmd >= 0.0) & (cmd <= 1.0 + 1e-12))  # the curve's inverse at 1 rounds to 1 + 1 ulp
+    f = kernels.thrust_curve(cmd, af.thrust_model_factor, 1.0 - af.thrust_model_factor, af.rotor_max_thrust_n)
+    wrench = af.effectiveness() @ f
+    assert wrench[1] == pytest.approx(0.8 * ap._m_max[0], rel=1e-9)
+    assert abs(wrench[3]) < 1.0 * ap._m_max[2]
+
+
+def test_rk4_step_against_an_adaptive_integrator() -> None:
+    af = Airframe.from_spec(SC.vehicle)
+    st = PlantState()
+    st.pos_enu_m = np.array([0.0, 0.0, 100.0])
+    st.q_enu_flu = _about(0, 0.2)
+    st.rates_flu_rad_s = np.array([0.5, -1.0, 2.0])
+    st.rotor_thrust_n = np.array([2.0, 3.0, 2.5, 2.2])
+    p = Plant(af, st)
+    p.wind_enu_m_s = np.array([1.0, -2.0, 0.0])
+    cmd = np.array([0.7, 0.4, 0.6, 0.5])
+    fc = kernels.thrust_curve(cmd, af.thrust_model_factor, 1.0 - af.thrust_model_factor, af.rotor_max_thrust_n)
+    x0 = st.vector()
+    ref = solve_ivp(lambda _t, x: p.derivatives(x, fc), (0.0, 1.0), x0, rtol=1e-11, atol=1e-12).y[:, -1]
+    for _ in range(250):
+        p.step(0.004, cmd)
+    x1 = p.state.vector()
+    np.testing.assert_allclose(x1[:6], ref[:6], atol=1e-7)
+    q_ref = ref[6:10] / np.linalg.norm(ref[6:10])
+    np.testing.assert_allclose(x1[6:10] * np.sign(x1[6] * q_ref[0]), q_ref, atol=1e-7)
+    np.testing.assert_allclose(x1[10:], ref[10:], atol=1e-7)
+    assert np.linalg.norm(x1[6:10]) == pytest.approx(1.0, abs=1e-15)
+
+
+def test_warm_up_compiles_every_kernel() -> None:
+    kernels.warm_up()
+    for k in (kernels.rigid_body_rhs, kernels.rk4_step, kernels.thrust_curve, kernels.attitude_rates,
+              kernels.rate_pid, kernels.mix):
+        assert len(k.signatures) >= 1, k
