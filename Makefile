@@ -10,6 +10,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[test,bench]'
+	$(BIN)/python -m mock_vehicle.kernels   # numba's cache, so that no flight waits for the compiler
 	touch $(STAMP)
 
 # a venv with `pip install .` alone (no extras, not editable): what a user gets
@@ -20,6 +21,7 @@ $(BASE_STAMP): pyproject.toml $(shell find smpc_offboard mock_vehicle -name '*.p
 	$(PY) -m venv $(BASE)
 	$(BASE)/bin/pip install -q --upgrade pip
 	$(BASE)/bin/pip install -q .
+	cd /tmp && $(abspath $(BASE))/bin/python -m mock_vehicle.kernels
 	touch $(BASE_STAMP)
 
 .PHONY: install demo test bench long base-check results

@@ -206,3 +206,11 @@ def warm_up() -> None:
     rates = attitude_rates(x[6:10], x[6:10], 0.4, np.ones(3), np.ones(3))
     torque = rate_pid(zeros3, rates, 0.004, True, np.ones((3, 3)), np.zeros(3), np.zeros(3))
     mix(0.5, torque, np.ones(3), np.eye(4), 0.0, 1.0, 1.0, 0.0, np.ones(4))
+
+
+if __name__ == "__main__":  # `python -m mock_vehicle.kernels`: fill the cache (make install does)
+    import time
+
+    t0 = time.perf_counter()
+    warm_up()
+    print(f"mock_vehicle.kernels: compiled or loaded from the cache in {time.perf_counter() - t0:.1f} s")
