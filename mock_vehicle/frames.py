@@ -9,6 +9,8 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
+from . import kernels
+
 F64 = NDArray[np.float64]
 _T = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # ENU <-> NED
 _B = np.diag([1.0, -1.0, -1.0])                                     # FLU <-> FRD
@@ -84,11 +86,8 @@ def euler_ned_frd(q_ned_frd: F64) -> tuple[float, float, float]:
 
 
 def quat_mul(a: F64, b: F64) -> F64:
-    """Hamilton product a * b (w first): b's rotation, then a's."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
+    """Hamilton product a * b (w first): b's rotation, then a's (kernels.quat_mul)."""
+    return np.array(kernels.quat_mul(*(float(v) for v in a), *(float(v) for v in b)))
 
 
 def quat_conj(q: F64) -> F64:

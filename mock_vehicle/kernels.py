@@ -93,8 +93,9 @@ def thrust_curve(cmd: np.ndarray, k: float, one_minus_k: float, fmax: float) -> 
 
 
 @njit(cache=True)
-def _qmul(aw: float, ax: float, ay: float, az: float,
-          bw: float, bx: float, by: float, bz: float) -> tuple[float, float, float, float]:
+def quat_mul(aw: float, ax: float, ay: float, az: float,
+             bw: float, bx: float, by: float, bz: float) -> tuple[float, float, float, float]:
+    """The Hamilton product a * b (w first): b's rotation, then a's (the mock's one home of it)."""
     return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
             aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
 
@@ -120,14 +121,14 @@ def attitude_rates(q: np.ndarray, q_sp: np.ndarray, yaw_weight: float, gains: np
     else:
         r0, r1, r2, r3 = 0.0, 1.0, 0.0, 0.0
     n = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2 + r3 * r3)
-    red = _qmul(r0 / n, r1 / n, r2 / n, r3 / n, qw, qx, qy, qz)  # the reduced attitude setpoint
-    mix = _qmul(red[0], -red[1], -red[2], -red[3], dw, dx, dy, dz)
+    red = quat_mul(r0 / n, r1 / n, r2 / n, r3 / n, qw, qx, qy, qz)  # the reduced attitude setpoint
+    mix = quat_mul(red[0], -red[1], -red[2], -red[3], dw, dx, dy, dz)
     if mix[0] < 0:
         mix = (-mix[0], -mix[1], -mix[2], -mix[3])
     mw = math.cos(yaw_weight * math.acos(min(max(mix[0], -1.0), 1.0)))
     mz = math.sin(yaw_weight * math.asin(min(max(mix[3], -1.0), 1.0)))
-    qd = _qmul(red[0], red[1], red[2], red[3], mw, 0.0, 0.0, mz)
-    qe = _qmul(qw, -qx, -qy, -qz, qd[0], qd[1], qd[2], qd[3])
+    qd = quat_mul(red[0], red[1], red[2], red[3], mw, 0.0, 0.0, mz)
+    qe = quat_mul(qw, -qx, -qy, -qz, qd[0], qd[1], qd[2], qd[3])
     sgn = -2.0 if qe[0] < 0 else 2.0
     out = np.empty(3)
     e = (qe[1], qe[2], qe[3])
@@ -203,6 +204,7 @@ def warm_up() -> None:
     zeros3 = np.zeros(3)
     rk4_step(x, thrust_curve(np.zeros(4), 0.0, 1.0, 1.0), body, zeros3, 0.004)
     rigid_body_rhs(x, np.zeros(4), body, zeros3, np.empty(17))
+    quat_mul(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
     rates = attitude_rates(x[6:10], x[6:10], 0.4, np.ones(3), np.ones(3))
     torque = rate_pid(zeros3, rates, 0.004, True, np.ones((3, 3)), np.zeros(3), np.zeros(3))
     mix(0.5, torque, np.ones(3), np.eye(4), 0.0, 1.0, 1.0, 0.0, np.ones(4))

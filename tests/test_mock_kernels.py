@@ -107,6 +107,28 @@ def test_rk4_step_against_an_adaptive_integrator() -> None:
 
 def test_warm_up_compiles_every_kernel() -> None:
     kernels.warm_up()
-    for k in (kernels.rigid_body_rhs, kernels.rk4_step, kernels.thrust_curve, kernels.attitude_rates,
-              kernels.rate_pid, kernels.mix):
+    for k in (kernels.rigid_body_rhs, kernels.rk4_step, kernels.thrust_curve, kernels.quat_mul,
+              kernels.attitude_rates, kernels.rate_pid, kernels.mix):
         assert len(k.signatures) >= 1, k
+
+
+def test_a_parameter_write_reaches_the_inner_loops() -> None:
+    """The gain vectors are rebuilt after PARAM_SET (ParamTable.version), not kept stale."""
+    ap = Autopilot(SC, seed=0)
+    q_sp = _about(0, 0.1)
+    before = ap.attitude_control(q_sp)
+    v0 = ap.params.version
+    ap.params["MC_ROLL_P"] = 2.0 * float(ap.params["MC_ROLL_P"])
+    assert ap.params.version == v0 + 1
+    np.testing.assert_allclose(ap.attitude_control(q_sp), 2.0 * before, rtol=1e-15)
+    ap.params.update({"MC_ROLLRATE_MAX": 1.0})  # the rate limit, in deg/s
+    np.testing.assert_allclose(ap.attitude_control(q_sp)[0], math.radians(1.0), rtol=1e-15)
+    w_sp = np.array([0.2, 0.0, 0.0])
+    ap.landed = False  # in the air: the integrator runs
+    t0 = ap._rate_control(w_sp, 0.004, 0.5)[0]
+    ap.params["MC_ROLLRATE_P"] = 0.0
+    ap.params["MC_ROLLRATE_D"] = 0.0
+    ap._prev_rates[:] = 0.0
+    t1 = ap._rate_control(w_sp, 0.004, 0.5)[0]
+    i_gain = float(ap.params["MC_ROLLRATE_I"])
+    assert t0 > 0.0 and t1 == ap._rate_int[0] == pytest.approx(2 * i_gain * 0.2 * 0.004, rel=1e-12)  # I alone
