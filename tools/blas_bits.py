@@ -47,12 +47,16 @@ def count_mismatches(draws: int, seed: int = 1) -> list[dict[str, Any]]:
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m tools.blas_bits", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--draws", type=int, default=2000, help="operand draws per shape (two products each)")
     ap.add_argument("--json", action="store_true")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     rows = count_mismatches(args.draws)
     blas = {"numpy": np.show_config(mode="dicts")["Build Dependencies"]["blas"].get("version"),
             "scipy": scipy.show_config(mode="dicts")["Build Dependencies"]["blas"].get("version")}
