@@ -30,7 +30,7 @@ import sys
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -41,6 +41,9 @@ from smpc_offboard.tomlconf import load_section
 from smpc_offboard.tracker import TrackerConfig
 from tools import stats
 from tools.procs import REPO_ROOT
+
+if TYPE_CHECKING:
+    from tools.sim import Flight
 
 RESULTS = REPO_ROOT / "runs" / "experiments"
 TIMING_KEYS = ("sim_speed_x", "step_ms_p50", "step_ms_p99", "wall_s")  # vary run to run: not results
@@ -257,8 +260,8 @@ BASELINE: tuple[tuple[str, Any], ...] = (("risk", "stage"), ("risk_gap_width_m",
                                          ("reference_cross_track_max_m", 0.0))
 
 
-def run_one(setting: Setting, seed: int) -> dict[str, Any]:
-    """One seeded flight of a setting: its summary (tools.sim), the label and the seed."""
+def fly_setting(setting: Setting, seed: int) -> Flight:
+    """One seeded flight of a setting (tools.sim.fly), configured as the recorded rows were."""
     from tools.sim import SimOptions, fly
 
     sc = load_scenario(REPO_ROOT / setting.scenario)
@@ -269,7 +272,12 @@ def run_one(setting: Setting, seed: int) -> dict[str, Any]:
     # setting says otherwise, whatever the defaults are: recorded rows stay reproducible
     ctl = _section(ControllerConfig, (*BASELINE, *setting.controller), "controller")
     trk = _section(TrackerConfig, setting.tracker, "tracker")
-    fl = fly(sc, ctl, SimOptions(seed=seed, **dict(setting.sim)), trk)
+    return fly(sc, ctl, SimOptions(seed=seed, **dict(setting.sim)), trk)
+
+
+def run_one(setting: Setting, seed: int) -> dict[str, Any]:
+    """One seeded flight of a setting: its summary (tools.sim), the label and the seed."""
+    fl = fly_setting(setting, seed)
     s = fl.summary()
     return {"key": setting.key, "label": dict(setting.label), "seed": seed, "wall_s": round(fl.wall_s, 3),
             **{k: (v.item() if hasattr(v, "item") else v) for k, v in s.items()}}
