@@ -18,7 +18,7 @@ import numpy as np
 from smpc_offboard.events import Event
 from smpc_offboard.missions import Mission
 from smpc_offboard.scenario import load_scenario
-from tools.procs import REPO_ROOT, Child, Children, free_ports, free_tcp_port, start_child
+from tools.procs import REPO_ROOT, Child, Children, free_ports, free_tcp_port, spawn_child, start_child
 from tools.scoring import Score, read_vehicle_truth, score
 
 
@@ -91,22 +91,27 @@ class LoopbackFlight:
         return [] if self.seed is None else ["--seed", str(self.seed)]
 
     def __enter__(self) -> LoopbackFlight:
-        """Start the children in order (mock, daemon, publisher); a failed start stops them all."""
+        """Start the children (the mock, a relay and the daemon together, since the daemon waits
+        for the vehicle's heartbeat whenever it comes; then the publisher, whose READY waits for
+        the daemon's zenoh peer); a failed start stops them all."""
         p = self.ports
         self.t0 = time.monotonic()
         # with a relay, the mock sends to the relay, which forwards to the daemon's port
         mock_to = p.off_remote if self.relay_args is None else free_ports(1)[0]
         try:
-            self.mock = self.kids.add(start_child("mock-vehicle", "mock_vehicle", [
+            self.mock = self.kids.add(spawn_child("mock-vehicle", "mock_vehicle", [
                 "--scenario", self.scenario, "--truth-log", str(self.vt), *self._seed(),
                 "--offboard-local-port", str(p.off_local), "--offboard-remote-port", str(mock_to),
                 "--gcs-local-port", str(p.gcs_local), "--gcs-remote-port", str(p.gcs_remote), *self.mock_args]))
             if self.relay_args is not None:
-                self.relay = self.kids.add(start_child("udp-relay", "tools.udp_relay", [
+                self.relay = self.kids.add(spawn_child("udp-relay", "tools.udp_relay", [
                     "--listen", str(mock_to), "--daemon", f"127.0.0.1:{p.off_remote}", *self._seed(),
                     *self.relay_args]))
             if self.start_daemon:
-                self.start_the_daemon()
+                self.daemon = self.kids.add(self._spawn_daemon())
+            for child in (self.mock, self.relay, self.daemon):
+                if child is not None:
+                    child.wait_ready()
             if self.start_publisher:
                 self.start_the_publisher()
         except BaseException:
@@ -114,10 +119,13 @@ class LoopbackFlight:
             raise
         return self
 
-    def start_the_daemon(self) -> None:
-        self.daemon = self.kids.add(start_child("smpc-offboard", "smpc_offboard", [
+    def _spawn_daemon(self) -> Child:
+        return spawn_child("smpc-offboard", "smpc_offboard", [
             "run", "--scenario", self.scenario, "--connection", f"udpin:127.0.0.1:{self.ports.off_remote}",
-            "--zenoh-listen", self.endpoint, "--log", str(self.log), *self.daemon_args], echo=self.echo_daemon))
+            "--zenoh-listen", self.endpoint, "--log", str(self.log), *self.daemon_args], echo=self.echo_daemon)
+
+    def start_the_daemon(self) -> None:
+        self.daemon = self.kids.add(self._spawn_daemon()).wait_ready()
 
     def start_the_publisher(self) -> None:
         """Started after the daemon: its READY waits for the daemon's zenoh peer."""

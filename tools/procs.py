@@ -125,6 +125,16 @@ class Child:
                                      "last output:\n" + "\n".join(items[-30:]))
                 self._cond.wait(min(left, 0.2))
 
+    def wait_ready(self, timeout_s: float = 30.0) -> Child:
+        """Wait for the READY line and parse it into `ready`; a child that fails to say it is stopped."""
+        try:
+            line = self.wait_for("READY ", timeout_s)
+        except ChildError:
+            self.stop(2.0)
+            raise
+        self.ready = parse_ready(line[line.index("READY "):].strip())
+        return self
+
     def output(self) -> str:
         with self._cond:
             return "\n".join(self.lines)
@@ -175,9 +185,10 @@ class Child:
         return int(self.proc.returncode)
 
 
-def start_child(name: str, module: str, args: list[str], *, ready_timeout_s: float = 30.0,
-                env: dict[str, str] | None = None, echo: bool = False) -> Child:
-    """Start `python -m module args` from the repo root and wait for its READY line."""
+def spawn_child(name: str, module: str, args: list[str], *, env: dict[str, str] | None = None,
+                echo: bool = False) -> Child:
+    """Start `python -m module args` from the repo root, without waiting: `Child.wait_ready`
+    waits for its READY line (so that children that need not wait for each other start together)."""
     full_env = dict(os.environ)
     full_env["PYTHONUNBUFFERED"] = "1"
     full_env.setdefault("MAVLINK20", "1")
@@ -191,13 +202,13 @@ def start_child(name: str, module: str, args: list[str], *, ready_timeout_s: flo
     child = Child(name, proc, echo=echo)
     child._reader = threading.Thread(target=child._read, name=f"read-{name}", daemon=True)
     child._reader.start()
-    try:
-        line = child.wait_for("READY ", ready_timeout_s)
-    except ChildError:
-        child.stop(2.0)
-        raise
-    child.ready = parse_ready(line[line.index("READY "):].strip())
     return child
+
+
+def start_child(name: str, module: str, args: list[str], *, ready_timeout_s: float = 30.0,
+                env: dict[str, str] | None = None, echo: bool = False) -> Child:
+    """Start `python -m module args` from the repo root and wait for its READY line."""
+    return spawn_child(name, module, args, env=env, echo=echo).wait_ready(ready_timeout_s)
 
 
 class Children:
