@@ -103,7 +103,7 @@ class Plant:
                                airframe.drag_coefficient / airframe.mass_kg, airframe.motor_time_constant_s,
                                *self._E[1:].ravel()], dtype=np.float64)
         k = float(airframe.thrust_model_factor)
-        self._curve = (k, 1.0 - k, float(airframe.rotor_max_thrust_n))
+        self._thrust_args = (k, 1.0 - k, float(airframe.rotor_max_thrust_n))  # kernels.thrust_curve's
 
     def derivatives(self, x: F64, f_cmd: F64) -> F64:
         """dx/dt of the 17-state vector [p, v, q, w, F] (the rigid body and the motors)."""
@@ -113,7 +113,7 @@ class Plant:
         return out
 
     def step(self, dt: float, rotor_cmd: F64) -> None:
-        fc = kernels.thrust_curve(np.asarray(rotor_cmd, float), *self._curve)
+        fc = kernels.thrust_curve(np.asarray(rotor_cmd, float), *self._thrust_args)
         x = kernels.rk4_step(self.state.vector(), fc, self._body, np.asarray(self.wind_enu_m_s, float), float(dt))
         st = PlantState(x[0:3], x[3:6], x[6:10], x[10:13], x[13:17])
         # Ground contact: the vehicle rests on z = 0 and never sinks; on contact it is
