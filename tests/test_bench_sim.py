@@ -47,3 +47,25 @@ def test_a_short_run_reports_consistent_figures(capsys: pytest.CaptureFixture[st
     assert set(per_s) == set(shares) and all(v >= 0.0 for v in per_s.values())
     assert sum(per_s.values()) == pytest.approx(1000.0 / out["timed_flight_speed_x"], rel=0.02)
     assert out["goal_ms_per_sim_s"] == 50.0
+    # the caps of a free controller (its steps replayed) and a free tracker too: each above the last
+    assert out["controller_free_x"] > out["timed_flight_speed_x"]
+    assert out["controller_and_tracker_free_x"] > out["controller_free_x"]
+    # DAQP's own time is a part of the controller's step
+    assert 0.0 < out["solver_own_ms_per_sim_s"] < per_s["controller step"]
+
+
+def test_a_replayed_flight_is_the_flight_bit_for_bit() -> None:
+    """The replay behind the caps flies the recorded trajectory (replay_speed checks positions;
+    here the whole digest), and restores what it patched."""
+    from smpc_offboard.scenario import load_scenario
+    from smpc_offboard.tracker import ObstacleTracker
+    from tools import digests
+
+    sc = load_scenario("scenarios/short.toml")
+    plain = sim.fly(sc, None, sim.SimOptions(seed=3))
+    step, update, predictions = SmpcController.step, ObstacleTracker.update, sim._predictions
+    speed, replay = bench_sim.replay_speed(sc, 3, controller=True, tracker=True)
+    assert SmpcController.step is step and ObstacleTracker.update is update and sim._predictions is predictions
+    assert speed > 0.0
+    assert digests.digest(replay) == digests.digest(plain)
+    assert len(plain.t) > 100

@@ -10,6 +10,13 @@ tracker's updates and predictions, the world and detector, the daemon-side conve
 the share of each and the peer figure: the speed the controller's step alone allows (simulated
 seconds over the seconds spent in it), the cap of any plant, however cheap. The timers cost
 about 1 us a call, so that flight runs a few per cent slower than the untimed ones.
+
+The other side of that cap, the speed with the controller free: seed 1 flown again with each
+step's result replayed from the first flight (the flight is deterministic, so the replay flies
+the same bits, and it is checked to), then with the tracker's predictions replayed and its
+updates skipped too. What is left is the cost of everything a faster controller, or a faster
+tracker, cannot take off; DAQP's own solve time (its figure, per simulated second) is what a
+compiled step would still pay.
 """
 
 from __future__ import annotations
@@ -20,6 +27,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse
+import gc
 import json
 import statistics
 import sys
@@ -29,12 +37,15 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
+import numpy as np
+
 from mock_vehicle.autopilot import Autopilot
 from mock_vehicle.world import Detector, ObstacleWorld
 from smpc_offboard.controller import SmpcController
 from smpc_offboard.scenario import load_scenario
 from smpc_offboard.tracker import ObstacleTracker
 from tools import sim
+from tools.sim import Flight
 
 GOAL_X = 20.0  # issue 12: simulated seconds per wall second, one core, env1, default controller
 
@@ -74,6 +85,84 @@ def timed(parts: tuple[tuple[Any, str, str], ...], acc: defaultdict[str, float])
     finally:
         for owner, name, f in saved:
             setattr(owner, name, f)
+
+
+@contextmanager
+def solver_tally() -> Iterator[dict[str, float]]:
+    """DAQP's own solve time (the QpSolution's figure) summed over the flights inside, and the
+    simulated seconds of the controller's steps (the first to the last)."""
+    tally = {"solver_s": 0.0, "sim_s": 0.0}
+    step = SmpcController.step
+    first: list[float] = []
+
+    def step_t(self: SmpcController, t: float, *a: Any, **k: Any) -> Any:
+        out = step(self, t, *a, **k)
+        tally["solver_s"] += out.diagnostics.solve_time_s
+        if not first:
+            first.append(t)
+        tally["sim_s"] = t - first[0]
+        return out
+
+    SmpcController.step = step_t  # type: ignore[method-assign]
+    try:
+        yield tally
+    finally:
+        SmpcController.step = step  # type: ignore[method-assign]
+
+
+@contextmanager
+def replayed(controller: bool, tracker: bool) -> Iterator[dict[str, list[Any]]]:
+    """Record, then replay: the first flight inside records each controller step's result and
+    each tick's predictions; a second flight inside (after `tape["replay"] = [True]`) returns them
+    in order instead of computing them (the tracker's updates skipped when tracker is set)."""
+    tape: dict[str, list[Any]] = {"step": [], "pred": [], "replay": []}
+    step, predictions, update = SmpcController.step, sim._predictions, ObstacleTracker.update
+    cursor = {"step": 0, "pred": 0}
+
+    def take(kind: str) -> Any:
+        i = cursor[kind]
+        cursor[kind] = i + 1
+        return tape[kind][i]
+
+    def step_r(self: SmpcController, *a: Any, **k: Any) -> Any:
+        if tape["replay"] and controller:
+            return take("step")
+        out = step(self, *a, **k)
+        tape["step"].append(out)
+        return out
+
+    def predictions_r(*a: Any, **k: Any) -> Any:
+        if tape["replay"] and tracker:
+            return take("pred")
+        out = predictions(*a, **k)
+        tape["pred"].append(out)
+        return out
+
+    def update_r(self: ObstacleTracker, d: Any) -> bool:
+        return True if tape["replay"] and tracker else update(self, d)
+
+    SmpcController.step, sim._predictions, ObstacleTracker.update = step_r, predictions_r, update_r  # type: ignore[method-assign,assignment]
+    try:
+        yield tape
+    finally:
+        SmpcController.step, sim._predictions, ObstacleTracker.update = step, predictions, update  # type: ignore[method-assign,assignment]
+
+
+def replay_speed(sc: Any, seed: int, controller: bool, tracker: bool) -> tuple[float, Flight]:
+    """The speed of seed's flight with the controller's steps (and the tracker's work, if
+    tracker) replayed from a recorded flight; raises if the replay's trajectory differs."""
+    with replayed(controller, tracker) as tape:
+        ref = sim.fly(sc, None, sim.SimOptions(seed=seed))
+        tape["replay"].append(True)
+        gc.collect()
+        gc.freeze()  # the tape's objects out of the collector's walks: they would slow the replay
+        try:
+            fl = sim.fly(sc, None, sim.SimOptions(seed=seed))
+        finally:
+            gc.unfreeze()
+    if not (np.array_equal(fl.t, ref.t) and np.array_equal(fl.pos_enu_m, ref.pos_enu_m)):
+        raise RuntimeError("the replayed flight left the recorded one: the simulator is not deterministic")
+    return fl.sim_speed_x, fl
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -116,6 +205,15 @@ def main(argv: list[str] | None = None) -> int:
            "controller_cap_x": round(sim_s / step_s, 1) if step_s > 0 else None,
            "controller_step_ms_p50": round(float(statistics.median(fl.step_ms)), 3),
            "ms_per_sim_s": ms_per_sim_s, "goal_ms_per_sim_s": round(1000.0 / GOAL_X, 1)}
+    solver_s = 0.0  # DAQP's own solve time over the timed flight (its figure, not the wall)
+    with solver_tally() as tally:
+        sim.fly(sc, None, sim.SimOptions(seed=1))
+        solver_s, tally_sim_s = tally["solver_s"], tally["sim_s"]
+    out["solver_own_ms_per_sim_s"] = round(1000.0 * solver_s / tally_sim_s, 1) if tally_sim_s > 0 else None
+    free_ctl, _ = replay_speed(sc, 1, controller=True, tracker=False)
+    free_both, _ = replay_speed(sc, 1, controller=True, tracker=True)
+    out["controller_free_x"] = round(free_ctl, 2)
+    out["controller_and_tracker_free_x"] = round(free_both, 2)
     if a.json:
         print(json.dumps(out))
         return 0
@@ -126,6 +224,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {pct:5.1f} %  {ms_per_sim_s[part]:6.1f} ms  {part}")
     print(f"the controller's step alone allows {out['controller_cap_x']}x "
           f"(step median {out['controller_step_ms_p50']} ms at 50 Hz)")
+    print(f"with the controller free (its steps replayed): {out['controller_free_x']}x; with the tracker free too: "
+          f"{out['controller_and_tracker_free_x']}x (the cap of any controller and tracker, however fast)")
+    print(f"DAQP's own solve time: {out['solver_own_ms_per_sim_s']} ms per simulated second (what a compiled step "
+          f"would still pay)")
     return 0
 
 
