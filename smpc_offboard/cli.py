@@ -7,12 +7,9 @@
 
 from __future__ import annotations
 
-import os
+from .numeric_env import pin_numerics
 
-# The QPs' matrices are small: one BLAS thread is faster at the tail and far more
-# deterministic for a control loop than threads contending for two cores (tools.bench_solver).
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+pin_numerics()  # before numpy: one BLAS thread (a control loop's); the machine's own kernels
 
 import argparse
 import logging

@@ -16,13 +16,6 @@ default move blocking; the N = 30, 10-obstacle ones are also run with an input p
 
 from __future__ import annotations
 
-import os
-
-# The QPs' matrices are small: one BLAS thread is faster at the tail and far more
-# deterministic for a control loop than threads contending for two cores (tools.bench_solver).
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
-
 import argparse
 import json
 import sys

@@ -10,11 +10,6 @@ products whose bits differ. Prints one line per shape; exit code 1 if any differ
 
 from __future__ import annotations
 
-import os
-
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
-
 import argparse
 import json
 import sys

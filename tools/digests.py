@@ -10,21 +10,19 @@ per-stage risk, crossing obstacles with the IMM tracker, the true covariance and
 as the predictions, the full model, the deterministic baseline, the current-point
 linearization). Each flight's digest covers its times, true positions and velocities, the
 setpoints, the references, the fallbacks and its counters. The stored digests
-(docs/results/digests.json) were made with this machine's numpy and BLAS, which the file
-names: on another build they may differ without any change of the code. `check` exits 1 if
-any digest differs.
+(docs/results/digests.json) were made with the numpy and BLAS the file names, OpenBLAS's
+Haswell kernels and numpy's AVX2 code, which the tools hold to on any AVX2 machine
+(smpc_offboard.numeric_env); on another build they may differ without any change of the
+code. `check` exits 1 if any digest differs.
 """
 
 from __future__ import annotations
 
-import os
-
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
-
 import argparse
 import hashlib
+import importlib
 import json
+import os
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -80,9 +78,21 @@ def fly_case(case: tuple[str, str, int]) -> dict[str, Any]:
 
 
 def build() -> dict[str, str]:
-    """What the digests depend on besides the code."""
+    """What the digests depend on besides the code: numpy and its BLAS, the kernels OpenBLAS
+    runs (numpy's and scipy's, which numba's products use) and numpy's SIMD code on this CPU
+    (smpc_offboard.numeric_env holds both to what the stored digests were made with)."""
+    import scipy.linalg  # noqa: F401  (scipy's OpenBLAS loaded, to be named)
+    from threadpoolctl import threadpool_info
+
     cfg = np.show_config(mode="dicts")
-    return {"numpy": np.__version__, "blas": str(cfg["Build Dependencies"]["blas"].get("version"))}
+    cores = sorted({str(i.get("architecture")) for i in threadpool_info() if i.get("internal_api") == "openblas"})
+    try:
+        um = importlib.import_module("numpy._core._multiarray_umath")
+        simd = [f for f in um.__cpu_dispatch__ if um.__cpu_features__.get(f)]
+    except (ImportError, AttributeError):  # numpy's private names moved: say so, do not fail
+        simd = ["unknown"]
+    return {"numpy": np.__version__, "blas": str(cfg["Build Dependencies"]["blas"].get("version")),
+            "blas_cores": " ".join(cores), "numpy_simd": " ".join(simd) or "baseline"}
 
 
 def build_parser() -> argparse.ArgumentParser:

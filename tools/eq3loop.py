@@ -6,13 +6,6 @@ it; `tools.sim` flies the mock vehicle's full plant and autopilot instead, and
 
 from __future__ import annotations
 
-import os
-
-# The QPs' matrices are small: one BLAS thread is faster at the tail and far more
-# deterministic for a control loop than threads contending for two cores (tools.bench_solver).
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
-
 from collections.abc import Callable
 from dataclasses import dataclass, field
 

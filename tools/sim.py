@@ -13,11 +13,6 @@ Collisions are counted by `tools.scoring.score_tracks`, the scorer of the loopba
 
 from __future__ import annotations
 
-import os
-
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
-
 import argparse
 import json
 import math
