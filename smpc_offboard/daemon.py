@@ -37,6 +37,7 @@ from .link.mavlink import VehicleLink
 from .loop import Clock, ControlLoop, SystemClock
 from .missions import Mission
 from .policy import Flight, Phase, TickOutput, TickPolicy
+from .qp import kernels as qp_kernels
 from .tracker import ObstacleTracker
 from .types import VehicleState
 
@@ -154,6 +155,7 @@ class Daemon:
             self.emit(ev.FOXGLOVE(now(), host=host, port=self.live.port))
         if cfg.zenoh.enabled:  # before the handshake: a bad zenoh config is said at once
             self._open_zenoh()
+        qp_kernels.warm_up()  # the condensed QP's compiled kernels loaded now, not in the first tick
         try:
             self.link.open()
         except SigningKeyError as e:

@@ -19,12 +19,13 @@ from typing import Any, NamedTuple, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
+from . import kernels
+from .kernels import DAQP_LOWER, DAQP_UPPER  # DAQP's sense flags of an active lower / upper bound
 from .problem import F64, QpForm, QpSolution, SmpcProblem
 
 DAQP_STATUS = {1: "solved", 2: "solved soft", -1: "primal infeasible", -2: "cycling", -3: "unbounded",
                -4: "iteration limit", -5: "nonconvex", -6: "overdetermined initial set"}
 DENSE_INF = 1e30  # DAQP's infinity
-DAQP_UPPER, DAQP_LOWER = 1, 3  # DAQP's sense flags of an active upper / lower bound
 
 
 class DenseResult(NamedTuple):
@@ -139,7 +140,9 @@ class CondensedQp(QpForm):
         # the soft-bounded states as a slice when they are contiguous (a view, not a copy)
         self._soft_cols: slice | NDArray[np.int64] = (
             slice(int(soft[0]), int(soft[-1]) + 1) if np.array_equal(soft, np.arange(soft[0], soft[-1] + 1)) else soft)
+        self._soft_idx = np.asarray(soft, dtype=np.int64)            # the same, for the kernels
         self._n_soft_rows = N * lay.n_soft                          # per side (lower, upper)
+        self._no_input, self._no_w = np.zeros(problem.nu), np.zeros(0)  # the kernels' "none"
         self._w_prev: F64 | None = None
         self._active_prev_obs: dict[Any, NDArray[np.bool_]] = {}
         self._active_prev_soft = np.zeros(2 * self._n_soft_rows, dtype=bool)
@@ -304,30 +307,26 @@ class CondensedQp(QpForm):
 
     def _solve(self) -> QpSolution:
         pr, lay = self.problem, self.layout
-        N, M, nz, nu, nx = pr.n_stages, pr.max_obstacles, pr.nz, pr.nu, pr.nx
+        N, nz, nu, nx = pr.n_stages, pr.nz, pr.nu, pr.nx
         n_v = pr.n_moves * nu
-        n_w = n_v + M + lay.n_soft_groups
+        n_w = n_v + pr.max_obstacles + lay.n_soft_groups
         n_s = self._n_soft_rows
-        z0, zr, ur, c = self.z0, self.z_ref.ravel(), self.u_ref.ravel(), self.known_terms
+        c = self.known_terms
         if self.known_terms_int_only:                                      # states with v = 0
-            z_free = self._phi @ z0 + self._psi_int @ c[:, nx:].ravel()
+            psi, c_vec = self._psi_int, c[:, nx:].ravel()
         else:
-            z_free = self._phi @ z0 + self._psi_turned() @ c.ravel()
-        dz = z_free - zr
-        f = self._f_slack.copy()
-        f[:n_v] = self._q_lin @ dz - self._r_lin @ ur
-        free_soft = z_free.reshape(N + 1, nz)[1:, self._soft_cols]        # (N, n_soft)
+            psi, c_vec = self._psi_turned(), c.ravel()
+        zr = self.z_ref.ravel()
+        z_free, dz, f = kernels.free_response(self._phi, self.z0, psi, c_vec, zr, self._q_lin, self._r_lin,
+                                              self.u_ref.ravel(), self._f_slack, n_v)
         act = np.flatnonzero(self.obstacle_active)
         m = len(act)
-        ax, ay = self.obstacle_a[act, :, 0], self.obstacle_a[act, :, 1]   # (m, N)
-        px = lay.states.pos.start
-        free_x, free_y = z_free.reshape(N + 1, nz)[1:, px], z_free.reshape(N + 1, nz)[1:, px + 1]
+        obs_a = self.obstacle_a
         # bounds of every candidate row in w (the free response moved to the right side)
         margin, flag, lo_all, hi_all = self._row_layout(m)
         n_obs_rows = m * N
-        np.subtract(self.obstacle_b[act] - ax * free_x, ay * free_y, out=lo_all[:n_obs_rows].reshape(m, N))
-        np.subtract(self.soft_lo, free_soft, out=lo_all[n_obs_rows:n_obs_rows + n_s].reshape(N, lay.n_soft))
-        np.subtract(self.soft_hi, free_soft, out=hi_all[n_obs_rows + n_s:n_obs_rows + 2 * n_s].reshape(N, lay.n_soft))
+        kernels.row_bounds(z_free, nz, lay.states.pos.start, obs_a, self.obstacle_b, act, self._soft_idx,
+                           self.soft_lo, self.soft_hi, lo_all, hi_all)
         n_c, n_sp = len(pr.command_g), self._n_speed_rows
         c0 = n_obs_rows + 2 * n_s            # the first command row; the speed rows follow them
         if n_sp:
@@ -338,30 +337,13 @@ class CondensedQp(QpForm):
         # the first input within a tick's rate of the last command; the change penalized
         bl, bu = self._bl.copy(), self._bu.copy()
         bl[:nu], bu[:nu] = self.first_input_bounds()
-        if self.u_prev is not None:
-            f[:nu] -= 2.0 * pr.r_rate * self.u_prev
-
-        def values(w: F64) -> F64:
-            """Every candidate row at w: obstacle rows from the predicted positions (their
-            matrix is built for the kept rows only), soft and command rows from their fixed matrix."""
-            pxy = gam_xy @ w[:n_v]                                         # (2N,): x then y
-            v_obs = ax * pxy[:N] + ay * pxy[N:] + w[n_v + act][:, None]
-            return np.concatenate([v_obs.ravel(), fixed_rows @ w])
-
         prev = self._w_prev
-        w_guess = np.zeros(n_w)
-        guess = np.zeros(n_w, dtype=np.int32)
-        if prev is not None:  # the previous plan one stage on, last input held
-            u_prev = self._t_blk @ prev[:n_v]
-            w_guess[:n_v] = self._t_avg @ np.concatenate([u_prev[nu:], u_prev[-nu:]])
-            w_guess[:n_v] = np.minimum(np.maximum(w_guess[:n_v], bl[:n_v]), bu[:n_v])
-            guess[:n_v][w_guess[:n_v] <= bl[:n_v] + 1e-9] = DAQP_LOWER
-            guess[:n_v][w_guess[:n_v] >= bu[:n_v] - 1e-9] = DAQP_UPPER
-            guess[n_v:][prev[n_v:] <= 1e-9] = DAQP_LOWER
-        else:  # slacks start at zero: the L1 cost would add them one DAQP iteration at a time
-            guess[n_v:] = DAQP_LOWER
-        v = values(w_guess)
-        keep = (v - lo_all < margin) | (hi_all - v < margin)
+        up = self.u_prev
+        w_guess, guess = kernels.first_guess(f, bl, bu, nu, n_v, pr.r_rate, self._no_input if up is None else up,
+                                             up is not None, self._no_w if prev is None else prev, prev is not None,
+                                             self._t_blk, self._t_avg)
+        v = kernels.row_values(w_guess, n_v, gam_xy, obs_a, act, fixed_rows)
+        keep = kernels.near_bounds(v, lo_all, hi_all, margin)
         # rows binding at the previous solution, one stage on
         was = np.zeros(len(v), dtype=bool)
         keys = self.obstacle_keys
@@ -378,20 +360,9 @@ class CondensedQp(QpForm):
         total_t, total_it = 0.0, 0
         warm = True
         for _round in range(self.MAX_ROUNDS):
-            idx = np.flatnonzero(keep)
-            n_o = int(np.searchsorted(idx, n_obs_rows))
-            a_rows = np.empty((len(idx), n_w))
-            a_rows[n_o:] = fixed_rows[idx[n_o:] - n_obs_rows]
-            if n_o:
-                r_obs, k_obs = np.divmod(idx[:n_o], N)
-                a_rows[:n_o, :n_v] = (ax[r_obs, k_obs, None] * gam_xy[k_obs]
-                                      + ay[r_obs, k_obs, None] * gam_xy[N + k_obs])
-                a_rows[:n_o, n_v:] = 0.0
-                a_rows[np.arange(n_o), n_v + act[r_obs]] = 1.0             # the obstacle's slack
-            sense = np.concatenate([guess, np.where(was[idx], flag[idx], 0)]) if warm else \
-                np.zeros(n_w + len(idx), dtype=np.int32)
-            res = self.backend.solve_dense(f, a_rows, np.concatenate([bu, hi_all[idx]]),
-                                           np.concatenate([bl, lo_all[idx]]), sense)
+            a_rows, bu_k, bl_k, sense = kernels.kept_rows(keep, n_obs_rows, N, n_v, n_w, fixed_rows, obs_a, act,
+                                                          gam_xy, guess, was, flag, warm, bl, bu, lo_all, hi_all)
+            res = self.backend.solve_dense(f, a_rows, bu_k, bl_k, sense)
             total_t += res.solve_time_s
             total_it += res.iterations
             w = res.w
@@ -400,16 +371,14 @@ class CondensedQp(QpForm):
                     warm = False
                     continue
                 return QpSolution(None, False, res.status, total_it, total_t, np.nan)
-            v = values(w)
-            add = ((v < lo_all - 1e-7) | (v > hi_all + 1e-7)) & ~keep
-            if not add.any():
+            v = kernels.row_values(w, n_v, gam_xy, obs_a, act, fixed_rows)
+            if not kernels.add_violated(v, lo_all, hi_all, keep):
                 break
-            keep |= add
         else:
             return QpSolution(None, False, "row generation did not converge", total_it, total_t, np.nan)
-        self.rows_used = len(idx)
+        self.rows_used = len(a_rows)
         self._w_prev = w
-        tight = keep & ((v - lo_all < 1e-7) | (hi_all - v < 1e-7))
+        tight = kernels.tight_rows(v, lo_all, hi_all, keep)
         tight_o = tight[:n_obs_rows].reshape(m, N)
         self._active_prev_obs = {keys[act[r]]: tight_o[r] for r in np.flatnonzero(tight_o.any(axis=1)).tolist()
                                  if act[r] < len(keys)}
@@ -424,10 +393,7 @@ class CondensedQp(QpForm):
             speed_next = np.zeros(n_sp, dtype=bool)
             speed_next[:-n_sides] = tight[c0 + n_c + n_sides:]
             self._active_prev_speed = speed_next
-        x = np.zeros(lay.n_var)
-        x[:lay.u0] = z_free + self._gam @ w[:n_v]
-        x[lay.u0:lay.sigma0] = self._t_blk @ w[:n_v]
-        x[lay.sigma0:] = w[n_v:]
+        x = kernels.sparse_vector(z_free, self._gam, self._t_blk, w, n_v, lay.u0, lay.sigma0, lay.n_var)
         h = self._h
 
         def objective() -> float:
