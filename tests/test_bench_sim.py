@@ -64,8 +64,9 @@ def test_a_replayed_flight_is_the_flight_bit_for_bit() -> None:
     sc = load_scenario("scenarios/short.toml")
     plain = sim.fly(sc, None, sim.SimOptions(seed=3))
     step, update, predictions = SmpcController.step, ObstacleTracker.update, sim._predictions
-    speed, replay = bench_sim.replay_speed(sc, 3, controller=True, tracker=True)
+    caps = bench_sim.replay_speeds(sc, 3)
     assert SmpcController.step is step and ObstacleTracker.update is update and sim._predictions is predictions
-    assert speed > 0.0
-    assert digests.digest(replay) == digests.digest(plain)
-    assert len(plain.t) > 100
+    assert caps["controller_free_x"] > 0.0 and caps["controller_and_tracker_free_x"] > 0.0
+    assert digests.digest(caps["controller_flight"]) == digests.digest(plain)
+    assert digests.digest(caps["both_flight"]) == digests.digest(plain)
+    assert caps["solver_own_ms_per_sim_s"] > 0.0 and len(plain.t) > 100

@@ -40,7 +40,6 @@ from smpc_offboard.controller import SmpcController
 from smpc_offboard.scenario import load_scenario
 from smpc_offboard.tracker import ObstacleTracker
 from tools import sim
-from tools.sim import Flight
 
 GOAL_X = 20.0  # issue 12: simulated seconds per wall second, one core, env1, default controller
 
@@ -83,58 +82,36 @@ def timed(parts: tuple[tuple[Any, str, str], ...], acc: defaultdict[str, float])
 
 
 @contextmanager
-def solver_tally() -> Iterator[dict[str, float]]:
-    """DAQP's own solve time (the QpSolution's figure) summed over the flights inside, and the
-    simulated seconds of the controller's steps (the first to the last)."""
-    tally = {"solver_s": 0.0, "sim_s": 0.0}
-    step = SmpcController.step
-    first: list[float] = []
-
-    def step_t(self: SmpcController, t: float, *a: Any, **k: Any) -> Any:
-        out = step(self, t, *a, **k)
-        tally["solver_s"] += out.diagnostics.solve_time_s
-        if not first:
-            first.append(t)
-        tally["sim_s"] = t - first[0]
-        return out
-
-    SmpcController.step = step_t  # type: ignore[method-assign]
-    try:
-        yield tally
-    finally:
-        SmpcController.step = step  # type: ignore[method-assign]
-
-
-@contextmanager
-def replayed(controller: bool, tracker: bool) -> Iterator[dict[str, list[Any]]]:
-    """Record, then replay: the first flight inside records each controller step's result and
-    each tick's predictions; a second flight inside (after `tape["replay"] = [True]`) returns them
-    in order instead of computing them (the tracker's updates skipped when tracker is set)."""
-    tape: dict[str, list[Any]] = {"step": [], "pred": [], "replay": []}
+def replayed() -> Iterator[dict[str, Any]]:
+    """Record, then replay: a flight inside with tape["mode"] = "record" records each controller
+    step's result and each tick's predictions; with "controller" a flight gets the steps from the
+    tape instead of computing them, with "both" the predictions too (the tracker's updates
+    skipped). Setting the mode starts the tape again from its beginning (replay_speeds does)."""
+    tape: dict[str, Any] = {"step": [], "pred": [], "mode": "record", "cursor": {"step": 0, "pred": 0}}
     step, predictions, update = SmpcController.step, sim._predictions, ObstacleTracker.update
-    cursor = {"step": 0, "pred": 0}
 
     def take(kind: str) -> Any:
-        i = cursor[kind]
-        cursor[kind] = i + 1
+        i = tape["cursor"][kind]
+        tape["cursor"][kind] = i + 1
         return tape[kind][i]
 
     def step_r(self: SmpcController, *a: Any, **k: Any) -> Any:
-        if tape["replay"] and controller:
+        if tape["mode"] != "record":
             return take("step")
         out = step(self, *a, **k)
         tape["step"].append(out)
         return out
 
     def predictions_r(*a: Any, **k: Any) -> Any:
-        if tape["replay"] and tracker:
+        if tape["mode"] == "both":
             return take("pred")
         out = predictions(*a, **k)
-        tape["pred"].append(out)
+        if tape["mode"] == "record":
+            tape["pred"].append(out)
         return out
 
     def update_r(self: ObstacleTracker, d: Any) -> bool:
-        return True if tape["replay"] and tracker else update(self, d)
+        return True if tape["mode"] == "both" else update(self, d)
 
     SmpcController.step, sim._predictions, ObstacleTracker.update = step_r, predictions_r, update_r  # type: ignore[method-assign,assignment]
     try:
@@ -143,21 +120,28 @@ def replayed(controller: bool, tracker: bool) -> Iterator[dict[str, list[Any]]]:
         SmpcController.step, sim._predictions, ObstacleTracker.update = step, predictions, update  # type: ignore[method-assign,assignment]
 
 
-def replay_speed(sc: Any, seed: int, controller: bool, tracker: bool) -> tuple[float, Flight]:
-    """The speed of seed's flight with the controller's steps (and the tracker's work, if
-    tracker) replayed from a recorded flight; raises if the replay's trajectory differs."""
-    with replayed(controller, tracker) as tape:
+def replay_speeds(sc: Any, seed: int) -> dict[str, Any]:
+    """seed's flight recorded once, then flown with the controller's steps replayed, then with
+    the tracker's work replayed too: their speeds, DAQP's own solve time per simulated second
+    (the recorded steps' figure) and the flights; raises if a replay leaves the recording."""
+    out: dict[str, Any] = {}
+    with replayed() as tape:
         ref = sim.fly(sc, None, sim.SimOptions(seed=seed))
-        tape["replay"].append(True)
+        sim_s = float(ref.t[-1] - ref.t[0]) if len(ref.t) > 1 else 0.0
+        solver_s = sum(r.diagnostics.solve_time_s for r in tape["step"])
+        out["solver_own_ms_per_sim_s"] = round(1000.0 * solver_s / sim_s, 1) if sim_s > 0 else None
         gc.collect()
-        gc.freeze()  # the tape's objects out of the collector's walks: they would slow the replay
+        gc.freeze()  # the tape's objects out of the collector's walks: they would slow the replays
         try:
-            fl = sim.fly(sc, None, sim.SimOptions(seed=seed))
+            for mode, key in (("controller", "controller_free_x"), ("both", "controller_and_tracker_free_x")):
+                tape["mode"], tape["cursor"] = mode, {"step": 0, "pred": 0}
+                fl = sim.fly(sc, None, sim.SimOptions(seed=seed))
+                if not (np.array_equal(fl.t, ref.t) and np.array_equal(fl.pos_enu_m, ref.pos_enu_m)):
+                    raise RuntimeError("the replayed flight left the recorded one: the simulator is not deterministic")
+                out[key], out[f"{mode}_flight"] = round(fl.sim_speed_x, 2), fl
         finally:
             gc.unfreeze()
-    if not (np.array_equal(fl.t, ref.t) and np.array_equal(fl.pos_enu_m, ref.pos_enu_m)):
-        raise RuntimeError("the replayed flight left the recorded one: the simulator is not deterministic")
-    return fl.sim_speed_x, fl
+    return out
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -200,15 +184,8 @@ def main(argv: list[str] | None = None) -> int:
            "controller_cap_x": round(sim_s / step_s, 1) if step_s > 0 else None,
            "controller_step_ms_p50": round(float(statistics.median(fl.step_ms)), 3),
            "ms_per_sim_s": ms_per_sim_s, "goal_ms_per_sim_s": round(1000.0 / GOAL_X, 1)}
-    solver_s = 0.0  # DAQP's own solve time over the timed flight (its figure, not the wall)
-    with solver_tally() as tally:
-        sim.fly(sc, None, sim.SimOptions(seed=1))
-        solver_s, tally_sim_s = tally["solver_s"], tally["sim_s"]
-    out["solver_own_ms_per_sim_s"] = round(1000.0 * solver_s / tally_sim_s, 1) if tally_sim_s > 0 else None
-    free_ctl, _ = replay_speed(sc, 1, controller=True, tracker=False)
-    free_both, _ = replay_speed(sc, 1, controller=True, tracker=True)
-    out["controller_free_x"] = round(free_ctl, 2)
-    out["controller_and_tracker_free_x"] = round(free_both, 2)
+    caps = replay_speeds(sc, 1)
+    out.update({k: caps[k] for k in ("solver_own_ms_per_sim_s", "controller_free_x", "controller_and_tracker_free_x")})
     if a.json:
         print(json.dumps(out))
         return 0
