@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from . import compiled, geodesy, px4
 from . import daemon_events as ev
-from . import geodesy, px4
 from .config import DaemonConfig, controller_with_environment, resolve_mission, world_anchor
 from .controller import SmpcController
 from .events import Event, ready_line
@@ -37,7 +37,6 @@ from .link.mavlink import VehicleLink
 from .loop import Clock, ControlLoop, SystemClock
 from .missions import Mission
 from .policy import Flight, Phase, TickOutput, TickPolicy
-from .qp import kernels as qp_kernels
 from .tracker import ObstacleTracker
 from .types import VehicleState
 
@@ -155,7 +154,7 @@ class Daemon:
             self.emit(ev.FOXGLOVE(now(), host=host, port=self.live.port))
         if cfg.zenoh.enabled:  # before the handshake: a bad zenoh config is said at once
             self._open_zenoh()
-        qp_kernels.warm_up()  # the condensed QP's compiled kernels loaded now, not in the first tick
+        compiled.warm_up()  # the core's compiled kernels (QP, tracker) loaded now, not in the first tick
         try:
             self.link.open()
         except SigningKeyError as e:

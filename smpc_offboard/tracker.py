@@ -42,6 +42,7 @@ from filterpy.kalman import IMMEstimator, KalmanFilter
 from numpy.typing import NDArray
 from scipy.linalg import block_diag
 
+from . import tracker_kernels
 from .tomlconf import spec
 from .types import Detection, ObstaclePrediction, TrackEstimate, frozen_array
 
@@ -253,6 +254,9 @@ class ObstacleTracker:
             self.rejected_late += 1
             return False
         tr.estimate = None  # the filter changes below
+        if cfg.model == "static":
+            self._update_static(tr, d, r, dt)
+            return True
         kf, imm = tr.kf, tr.imm
         if dt > 0:
             if imm is not None:
@@ -260,11 +264,10 @@ class ObstacleTracker:
                 imm.filters[1].F, imm.filters[1].Q = _cv_fq(dt, cfg.accel_noise_m_s2)
                 imm.predict()
             else:
-                kf.F, kf.Q = (_EYE2, _EYE2 * cfg.drift_m2_s * dt) if cfg.model == "static" \
-                    else _cv_fq(dt, cfg.accel_noise_m_s2)
+                kf.F, kf.Q = _cv_fq(dt, cfg.accel_noise_m_s2)
                 kf.predict()
             tr.t = d.stamp
-        elif dt < 0 and cfg.model != "static":
+        elif dt < 0:
             # late detection: use it at the filter's time, its noise inflated by the motion
             # over the lag (position uncertainty of a lagged measurement).
             lag = -dt
@@ -272,34 +275,42 @@ class ObstacleTracker:
             r = r + lag * lag * p[np.ix_(_VEL, _VEL)] + cfg.accel_noise_m_s2 ** 2 * lag ** 3 / 3 * np.eye(2)
         tr.radius_m = d.radius_m
         z = d.position_enu_m.reshape(2, 1)
-        if cfg.model in ("static", "auto"):
-            # spread of the static model: windowed average of innovation outer products,
-            # minus P- and R (its measurement noise is then R + S)
-            p_prior = kf.P if cfg.model == "static" else kf.P[np.ix_(_POS, _POS)]
+        if imm is not None:
+            # the static member's spread (its measurement noise is then R + S)
             nu = (z.ravel() - (kf.H @ kf.x).ravel())
             w = max(1.0 / (tr.n_innov + 1), 1.0 / cfg.spread_window)
-            tr.vv_sum = (1 - w) * tr.vv_sum + w * (nu[:, None] * nu[None, :])  # np.outer's product
-            tr.corr_sum = (1 - w) * tr.corr_sum + w * (p_prior + r)
             tr.n_innov += 1
-            if tr.n_innov >= 10:
-                s = tr.vv_sum - tr.corr_sum
-                s = 0.5 * (s + s.T)
-                ev, evec = np.linalg.eigh(s)
-                tr.spread = (evec * np.maximum(ev, 0.0)) @ evec.T
-            else:
-                tr.spread = np.eye(2) * cfg.initial_spread_m2
-        if imm is not None:
+            tr.vv_sum, tr.corr_sum, tr.spread = tracker_kernels.spread_update(
+                nu, kf.P[np.ix_(_POS, _POS)], r, tr.vv_sum, tr.corr_sum, w, tr.n_innov >= 10, cfg.initial_spread_m2)
             imm.filters[0].R = r + tr.spread
             imm.filters[1].R = r
             imm.update(z)
             best = imm.filters[int(np.argmax(imm.mu))]
             tr.last_nis = float(best.mahalanobis) ** 2
         else:
-            kf.update(z, R=r + tr.spread if cfg.model == "static" else r)
+            kf.update(z, R=r)
             tr.last_nis = float(kf.mahalanobis) ** 2  # normalized innovation squared, y' S^-1 y (filterpy's S, y)
         tr.last_seen = max(tr.last_seen, d.stamp)
         tr.updates += 1
         return True
+
+    def _update_static(self, tr: Track, d: Detection, r: F64, dt: float) -> None:
+        """The static model's update, compiled (tracker_kernels.static_update: filterpy's
+        predict and update with F = H = I, the same bits), its x and P kept in the track's
+        KalmanFilter for the read-outs."""
+        cfg, kf = self.cfg, tr.kf
+        if dt > 0:
+            tr.t = d.stamp
+        tr.radius_m = d.radius_m
+        w = max(1.0 / (tr.n_innov + 1), 1.0 / cfg.spread_window)
+        tr.n_innov += 1
+        x, p, tr.vv_sum, tr.corr_sum, tr.spread, nis = tracker_kernels.static_update(
+            kf.x.ravel(), kf.P, d.position_enu_m, r, cfg.drift_m2_s * dt, dt > 0, tr.vv_sum, tr.corr_sum, w,
+            tr.n_innov >= 10, cfg.initial_spread_m2)
+        kf.x, kf.P = x.reshape(2, 1), p
+        tr.last_nis = math.sqrt(nis) ** 2  # as filterpy's mahalanobis squared, bit for bit
+        tr.last_seen = max(tr.last_seen, d.stamp)
+        tr.updates += 1
 
     def expire(self, t: float) -> list[str]:
         """Remove tracks unobserved for max_age_s; returns their ids (each logged)."""

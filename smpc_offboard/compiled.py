@@ -1,0 +1,22 @@
+"""The core's compiled kernels (numba), all loaded at once.
+
+`warm_up()` loads every kernel from numba's cache (compiling the ones the cache lacks), so
+that no control tick waits for the compiler; the daemon calls it before its READY line.
+`python -m smpc_offboard.compiled` fills the cache (make install does). No clock here: this
+is the core.
+"""
+
+from __future__ import annotations
+
+from . import tracker_kernels
+from .qp import kernels as qp_kernels
+
+
+def warm_up() -> None:
+    qp_kernels.warm_up()
+    tracker_kernels.warm_up()
+
+
+if __name__ == "__main__":
+    warm_up()
+    print("smpc_offboard kernels (condensed QP, tracker): compiled, or loaded from numba's cache")

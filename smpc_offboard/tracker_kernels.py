@@ -1,0 +1,82 @@
+"""The static tracker's per-detection arithmetic, compiled (numba).
+
+The default tracker model (`static`) runs a 2-state Kalman filter per obstacle with H = F = I,
+and estimates the obstacle's spread from the innovations (tracker.py). filterpy did that
+with some forty small numpy calls per detection, whose per-call cost was most of the
+simulator's tracker time (a detector at 20 Hz over seven obstacles is 140 updates per
+simulated second). `static_update` is the same arithmetic in one call.
+
+The bits are filterpy's: the same IEEE operations in the same order (no fast-math), with the
+identity products (F x, F P F', H x, P H', H P H', K H) left out, which is exact for finite
+values; the 2x2 products go to BLAS's gemm and gemv, as numpy's do, with the same operand
+layouts; numpy's inv is LAPACK's gesv against the identity, and its eigh syevd with the lower
+triangle, as numba's solve and eigh are. tests/test_tracker_kernels.py holds the kernel to
+filterpy's KalmanFilter bit for bit, and `python -m tools.digests check` holds the flights.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def static_update(x: np.ndarray, p: np.ndarray, z: np.ndarray, r: np.ndarray, q_var: float, predict: bool,
+                  vv_sum: np.ndarray, corr_sum: np.ndarray, w: float, estimate_spread: bool,
+                  initial_spread_m2: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    """One detection z folded into the static filter (x (2,), P (2,2)): the random-walk
+    prediction P + q I when `predict` (the detection is newer), the spread's running sums
+    (weight w) and the spread S = <v v'> - <P- + R> clipped PSD once `estimate_spread`
+    (initial_spread_m2 I before), then filterpy's update with measurement noise R + S
+    (Joseph form). Returns x, P, the two sums, S and y' S^-1 y (filterpy's mahalanobis is
+    its square root)."""
+    if predict:
+        p = p + np.array([[q_var, 0.0], [0.0, q_var]])  # filterpy's F P F' + Q with F = I
+    nu = z - x
+    vv_sum, corr_sum, spread = spread_update(nu, p, r, vv_sum, corr_sum, w, estimate_spread, initial_spread_m2)
+    r_total = r + spread
+    s_inn = p + r_total                                  # H P H' + R
+    si = np.ascontiguousarray(np.linalg.solve(s_inn, np.eye(2)))  # numpy's inv: gesv against I, C order
+    k = p @ si                                           # P H' S^-1
+    x_new = x + k @ nu                                   # gemv: filterpy's y is a column
+    i_kh = np.eye(2) - k
+    p_new = (i_kh @ p) @ i_kh.T + (k @ r_total) @ k.T    # Joseph form
+    return x_new, p_new, vv_sum, corr_sum, spread, _nis(nu, si)
+
+
+@njit(cache=True)
+def spread_update(nu: np.ndarray, p_prior: np.ndarray, r: np.ndarray, vv_sum: np.ndarray, corr_sum: np.ndarray,
+                  w: float, estimate_spread: bool, initial_spread_m2: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The obstacle's spread around the static mean, from the innovations nu (2,): E[v v'] =
+    P- + R + S, so S = <v v'> - <P- + R> over a window (running sums of weight w), symmetrized
+    and clipped PSD; initial_spread_m2 I until `estimate_spread`. Returns the sums and S.
+    The static model's (static_update) and the auto model's static member's (tracker.py)."""
+    vv_sum = (1 - w) * vv_sum + w * (nu.reshape(2, 1) * nu.reshape(1, 2))  # np.outer's product
+    corr_sum = (1 - w) * corr_sum + w * (p_prior + r)
+    if estimate_spread:
+        s = vv_sum - corr_sum
+        s = 0.5 * (s + s.T)
+        ev, evec_f = np.linalg.eigh(s)
+        evec = np.ascontiguousarray(evec_f)  # numpy's layout, so that the product below is its gemm
+        return vv_sum, corr_sum, (evec * np.maximum(ev, 0.0)) @ evec.T
+    return vv_sum, corr_sum, np.eye(2) * initial_spread_m2
+
+
+@njit(cache=True)
+def _nis(nu: np.ndarray, si: np.ndarray) -> float:
+    """y' S^-1 y as numpy forms filterpy's dot(dot(y.T, SI), y): a row times a matrix (gemv on
+    the transpose), then a row times a column (ddot)."""
+    row = np.dot(nu, si)
+    return float(np.dot(row, nu))
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the kernels with the tracker's argument types."""
+    eye = np.eye(2)
+    z = np.ones(2)
+    z.setflags(write=False)  # a Detection's position is read-only: its own specialization
+    for spread in (False, True):
+        static_update(np.zeros(2), eye.copy(), z, 0.04 * eye, 0.001, spread, np.zeros((2, 2)),
+                      np.zeros((2, 2)), 0.5, spread, 1.0)
+        spread_update(np.ones(2), eye.copy(), 0.04 * eye, np.zeros((2, 2)), np.zeros((2, 2)), 0.5, spread, 1.0)
