@@ -134,57 +134,47 @@ def predict_estimate(est: TrackEstimate, t: float, stage_offsets_s: F64, cfg: Tr
     return m[0], c[0]
 
 
+# an estimate as tracker_kernels.predict_rows reads it: stamp, last seen, position (2), its
+# covariance (4), velocity (2), E[dp dv'] (4), the velocity's covariance (4) (zeros without a
+# velocity), has a velocity, mixed (auto with mode probabilities), mu_cv, mu_st
+_ROW = 22
+
+
+@functools.lru_cache(maxsize=1024)  # estimates are immutable and hashed by identity; a track's lives per update
+def _row(e: TrackEstimate) -> F64:
+    row = np.zeros(_ROW)
+    row[0], row[1], row[20] = e.stamp, e.seen, 1.0
+    row[2:4], row[4:8] = e.position_enu_m, e.position_cov_m2.ravel()
+    if e.velocity_enu_m_s is not None:
+        assert e.position_velocity_cov_m2_s is not None and e.velocity_cov_m2_s2 is not None
+        row[8:10], row[10:14] = e.velocity_enu_m_s, e.position_velocity_cov_m2_s.ravel()
+        row[14:18], row[18] = e.velocity_cov_m2_s2.ravel(), 1.0
+        if e.model == "auto" and e.mode_probabilities:
+            mu = dict(e.mode_probabilities)
+            row[19:22] = 1.0, mu.get("constant_velocity", 1.0), mu.get("static", 0.0)
+    row.setflags(write=False)
+    return row
+
+
 def predict_many(ests: Sequence[TrackEstimate], t: float, stage_offsets_s: F64,
                  cfg: TrackerConfig) -> tuple[F64, F64]:
     """predict_estimate for K estimates at once, (K, N, 2) and (K, N, 2, 2): the same
-    operations element by element (it runs every tick for every track), grouped by whether
-    the estimate has a velocity."""
+    operations element by element (it runs every tick for every track), in one compiled call
+    (tracker_kernels.predict_rows) on the estimates' rows (each made once)."""
     tau = np.asarray(stage_offsets_s, dtype=float)
-    k, n = len(ests), len(tau)
-    m_all, c_all = np.empty((k, n, 2)), np.empty((k, n, 2, 2))
-    eye = _EYE2
-    for with_velocity in (False, True):
-        rows = [i for i, e in enumerate(ests) if (e.velocity_enu_m_s is not None) == with_velocity]
-        if not rows:
-            continue
-        grp = [ests[i] for i in rows]
-        stamp = np.array([e.stamp for e in grp])
-        h = np.maximum((t - stamp)[:, None] + tau[None, :], 0.0)     # time from the estimate to each stage
-        pc = np.array([e.position_cov_m2 for e in grp])
-        pos = np.array([e.position_enu_m for e in grp])
-        if not with_velocity:
-            m = np.repeat(pos[:, None, :], n, axis=1)
-            c = pc[:, None] + (cfg.drift_m2_s * h)[:, :, None, None] * eye
-        else:
-            vel = np.array([e.velocity_enu_m_s for e in grp])
-            ppv = np.array([e.position_velocity_cov_m2_s for e in grp])
-            vc = np.array([e.velocity_cov_m2_s2 for e in grp])
-            m = pos[:, None, :] + h[:, :, None] * vel[:, None, :]
-            q = cfg.accel_noise_m_s2 ** 2
-            growth = q * h ** 3 / 3
-            mixed = [j for j, e in enumerate(grp) if e.model == "auto" and e.mode_probabilities]
-            if mixed:
-                mus = [dict(grp[j].mode_probabilities) for j in mixed]
-                mu_cv = np.array([mu.get("constant_velocity", 1.0) for mu in mus])[:, None]
-                mu_st = np.array([mu.get("static", 0.0) for mu in mus])[:, None]
-                growth[mixed] = mu_cv * growth[mixed] + mu_st * cfg.drift_m2_s * h[mixed]
-            c = (pc[:, None] + h[:, :, None, None] * (ppv + np.transpose(ppv, (0, 2, 1)))[:, None]
-                 + (h * h)[:, :, None, None] * vc[:, None] + growth[:, :, None, None] * eye)
-        unseen = np.maximum(t - np.array([e.seen for e in grp]), 0.0)
-        late = np.flatnonzero(unseen > cfg.unobserved_grace_s)
-        if len(late):
-            c[late] = c[late] + (cfg.unobserved_growth_m2_s * (unseen[late, None] + tau[None, :]
-                                                               - cfg.unobserved_grace_s))[:, :, None, None] * eye
-        m_all[rows] = m
-        c_all[rows] = 0.5 * (c + np.transpose(c, (0, 1, 3, 2)))
-    return m_all, c_all
+    if not ests:
+        return np.empty((0, len(tau), 2)), np.empty((0, len(tau), 2, 2))
+    rows = np.array([_row(e) for e in ests])
+    return tracker_kernels.predict_rows(float(t), tau, rows, cfg.drift_m2_s, cfg.accel_noise_m_s2 ** 2,
+                                        cfg.unobserved_grace_s, cfg.unobserved_growth_m2_s)
 
 
 def predict_estimates(ests: Sequence[TrackEstimate], t: float, stage_offsets_s: F64,
                       cfg: TrackerConfig, sources: Sequence[str] | None = None) -> list[ObstaclePrediction]:
     m, c = predict_many(ests, t, stage_offsets_s, cfg)
-    return [ObstaclePrediction(e.obstacle_id, e.radius_m, m[i], c[i], source=sources[i] if sources else "detections",
-                               mode_probabilities=e.mode_probabilities) for i, e in enumerate(ests)]
+    return ObstaclePrediction.many([e.obstacle_id for e in ests], [e.radius_m for e in ests], m, c,
+                                   sources if sources else ["detections"] * len(ests),
+                                   [e.mode_probabilities for e in ests])
 
 
 class ObstacleTracker:

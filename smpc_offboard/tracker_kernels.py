@@ -16,6 +16,8 @@ filterpy's KalmanFilter bit for bit, and `python -m tools.digests check` holds t
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -71,6 +73,54 @@ def _nis(nu: np.ndarray, si: np.ndarray) -> float:
     return float(np.dot(row, nu))
 
 
+@njit(cache=True)
+def predict_rows(t: float, tau: np.ndarray, rows: np.ndarray, drift_m2_s: float, q: float, grace_s: float,
+                 growth_unseen_m2_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """tracker.predict_many's arithmetic for K estimates, one row each (tracker._row: stamp,
+    last seen, position, its covariance, velocity, E[dp dv'], the velocity's covariance, has a
+    velocity, mixed, the auto model's mu_cv and mu_st): means (K, N, 2) and covariances
+    (K, N, 2, 2) at t + tau. Element by element, in the order of the numpy it replaced (h^3 as
+    pow, as numpy's power)."""
+    k_n, n = rows.shape[0], tau.shape[0]
+    m = np.empty((k_n, n, 2))
+    c = np.empty((k_n, n, 2, 2))
+    eye = np.eye(2)
+    for i in range(k_n):
+        row = rows[i]
+        stamp, pos, pc, vel = row[0], row[2:4], row[4:8].reshape(2, 2), row[8:10]
+        ppv, vc = row[10:14].reshape(2, 2), row[14:18].reshape(2, 2)
+        has_velocity, mixed, mu_cv, mu_st = row[18] != 0.0, row[19] != 0.0, row[20], row[21]
+        unseen = np.maximum(t - row[1], 0.0)
+        for k in range(n):
+            h = np.maximum((t - stamp) + tau[k], 0.0)
+            if has_velocity:
+                g = q * math.pow(h, 3.0) / 3
+                if mixed:
+                    g = mu_cv * g + mu_st * drift_m2_s * h
+                hh = h * h
+                for a in range(2):
+                    m[i, k, a] = pos[a] + h * vel[a]
+                    for b in range(2):
+                        c[i, k, a, b] = ((pc[a, b] + h * (ppv[a, b] + ppv[b, a])) + hh * vc[a, b]) + g * eye[a, b]
+            else:
+                g = drift_m2_s * h
+                for a in range(2):
+                    m[i, k, a] = pos[a]
+                    for b in range(2):
+                        c[i, k, a, b] = pc[a, b] + g * eye[a, b]
+            if unseen > grace_s:
+                g = growth_unseen_m2_s * ((unseen + tau[k]) - grace_s)
+                for a in range(2):
+                    for b in range(2):
+                        c[i, k, a, b] = c[i, k, a, b] + g * eye[a, b]
+            c01, c10 = c[i, k, 0, 1], c[i, k, 1, 0]
+            c[i, k, 0, 0] = 0.5 * (c[i, k, 0, 0] + c[i, k, 0, 0])
+            c[i, k, 1, 1] = 0.5 * (c[i, k, 1, 1] + c[i, k, 1, 1])
+            c[i, k, 0, 1] = 0.5 * (c01 + c10)
+            c[i, k, 1, 0] = 0.5 * (c10 + c01)
+    return m, c
+
+
 def warm_up() -> None:
     """Compile (or load from numba's cache) the kernels with the tracker's argument types."""
     eye = np.eye(2)
@@ -80,3 +130,4 @@ def warm_up() -> None:
         static_update(np.zeros(2), eye.copy(), z, 0.04 * eye, 0.001, spread, np.zeros((2, 2)),
                       np.zeros((2, 2)), 0.5, spread, 1.0)
         spread_update(np.ones(2), eye.copy(), 0.04 * eye, np.zeros((2, 2)), np.zeros((2, 2)), 0.5, spread, 1.0)
+    predict_rows(1.0, np.ones(3), np.ones((2, 22)), 0.1, 0.1, 1.0, 0.1)

@@ -7,6 +7,7 @@ controller cannot change under it. World ENU / body FLU, SI units; quaternions a
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -84,6 +85,27 @@ class ObstaclePrediction:
     @property
     def stages(self) -> int:
         return int(self.means_enu_m.shape[0])
+
+    @classmethod
+    def many(cls, ids: Sequence[str], radii_m: Sequence[float], means_enu_m: FloatArray, covs_enu_m2: FloatArray,
+             sources: Sequence[str], modes: Sequence[tuple[tuple[str, float], ...]]) -> list[ObstaclePrediction]:
+        """K predictions from stacked means (K, N, 2) and covariances (K, N, 2, 2), checked as
+        the constructor checks each (shapes, finite, positive radii) but once for all: each
+        prediction's arrays are read-only views of one read-only copy (a tracker makes K of
+        them every tick)."""
+        m = frozen_array(means_enu_m, (len(ids), -1, 2), "means_enu_m")
+        c = frozen_array(covs_enu_m2, (len(ids), m.shape[1], 2, 2), "covs_enu_m2")
+        if not len(radii_m) == len(sources) == len(modes) == len(ids):
+            raise ValueError("ids, radii, sources and modes: one each per prediction")
+        out = []
+        for i, r in enumerate(radii_m):
+            if not (math.isfinite(r) and r > 0):
+                raise ValueError(f"radius_m: must be positive, got {r}")
+            p = object.__new__(cls)  # the fields set as __init__ would, the checks above done for all
+            p.__dict__.update(obstacle_id=ids[i], radius_m=r, means_enu_m=m[i], covs_enu_m2=c[i], source=sources[i],
+                              mode_probabilities=modes[i])
+            out.append(p)
+        return out
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,4 +1,5 @@
-"""smpc_offboard.tracker_kernels: the static tracker's compiled update gives filterpy's bits.
+"""smpc_offboard.tracker_kernels: the static tracker's compiled update gives filterpy's bits, the
+predictions numpy's.
 
 The reference below is the static model's update as tracker.py made it before the kernel:
 filterpy's KalmanFilter predict and update (F = H = I, measurement noise R + S) and the spread
@@ -7,14 +8,22 @@ a stamp and late detections among them, and must agree with it bit for bit after
 
 from __future__ import annotations
 
+import json
 import math
+import subprocess
+import sys
+from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from smpc_offboard import tracker_kernels
-from smpc_offboard.tracker import ObstacleTracker, TrackerConfig
-from smpc_offboard.types import Detection
+from smpc_offboard.tracker import ObstacleTracker, TrackerConfig, predict_many
+from smpc_offboard.types import Detection, TrackEstimate
+
+ROOT = Path(__file__).resolve().parents[1]
+F64 = np.ndarray
 
 
 def same_bits(a: np.ndarray, b: np.ndarray) -> bool:
@@ -113,3 +122,104 @@ def test_spread_is_clipped_psd_and_initial_before_ten() -> None:
     _, _, s = tracker_kernels.spread_update(np.array([3.0, 0.0]), eye, 0.1 * eye, np.zeros((2, 2)),
                                             np.zeros((2, 2)), 1.0, False, 0.7)
     assert np.array_equal(s, 0.7 * eye)
+
+
+def _reference_predict_many(ests: Sequence[TrackEstimate], t: float, stage_offsets_s: F64,
+                            cfg: TrackerConfig) -> tuple[F64, F64]:
+    """tracker.predict_many before tracker_kernels.predict_rows, in numpy."""
+    tau = np.asarray(stage_offsets_s, dtype=float)
+    k, n = len(ests), len(tau)
+    m_all, c_all = np.empty((k, n, 2)), np.empty((k, n, 2, 2))
+    eye = np.eye(2)
+    for with_velocity in (False, True):
+        rows = [i for i, e in enumerate(ests) if (e.velocity_enu_m_s is not None) == with_velocity]
+        if not rows:
+            continue
+        grp = [ests[i] for i in rows]
+        stamp = np.array([e.stamp for e in grp])
+        h = np.maximum((t - stamp)[:, None] + tau[None, :], 0.0)     # time from the estimate to each stage
+        pc = np.array([e.position_cov_m2 for e in grp])
+        pos = np.array([e.position_enu_m for e in grp])
+        if not with_velocity:
+            m = np.repeat(pos[:, None, :], n, axis=1)
+            c = pc[:, None] + (cfg.drift_m2_s * h)[:, :, None, None] * eye
+        else:
+            vel = np.array([e.velocity_enu_m_s for e in grp])
+            ppv = np.array([e.position_velocity_cov_m2_s for e in grp])
+            vc = np.array([e.velocity_cov_m2_s2 for e in grp])
+            m = pos[:, None, :] + h[:, :, None] * vel[:, None, :]
+            q = cfg.accel_noise_m_s2 ** 2
+            growth = q * h ** 3 / 3
+            mixed = [j for j, e in enumerate(grp) if e.model == "auto" and e.mode_probabilities]
+            if mixed:
+                mus = [dict(grp[j].mode_probabilities) for j in mixed]
+                mu_cv = np.array([mu.get("constant_velocity", 1.0) for mu in mus])[:, None]
+                mu_st = np.array([mu.get("static", 0.0) for mu in mus])[:, None]
+                growth[mixed] = mu_cv * growth[mixed] + mu_st * cfg.drift_m2_s * h[mixed]
+            c = (pc[:, None] + h[:, :, None, None] * (ppv + np.transpose(ppv, (0, 2, 1)))[:, None]
+                 + (h * h)[:, :, None, None] * vc[:, None] + growth[:, :, None, None] * eye)
+        unseen = np.maximum(t - np.array([e.seen for e in grp]), 0.0)
+        late = np.flatnonzero(unseen > cfg.unobserved_grace_s)
+        if len(late):
+            c[late] = c[late] + (cfg.unobserved_growth_m2_s * (unseen[late, None] + tau[None, :]
+                                                               - cfg.unobserved_grace_s))[:, :, None, None] * eye
+        m_all[rows] = m
+        c_all[rows] = 0.5 * (c + np.transpose(c, (0, 1, 3, 2)))
+    return m_all, c_all
+
+
+def _estimates(rng: np.random.Generator, k: int) -> list[TrackEstimate]:
+    out = []
+    for i in range(k):
+        a = rng.normal(size=(2, 2)) * 0.3
+        pc = a @ a.T + 0.01 * np.eye(2)
+        stamp = 100.0 + rng.uniform(-0.5, 0.3)
+        seen = stamp - (rng.uniform(0.0, 4.0) if i % 3 == 0 else 0.0)  # some unobserved past the grace
+        kind = i % 4
+        if kind == 0:
+            out.append(TrackEstimate(f"s{i}", stamp, 1.0, rng.normal(size=2) * 10, pc, last_seen=seen))
+            continue
+        b = rng.normal(size=(2, 2)) * 0.1
+        vc, xc = b @ b.T, rng.normal(size=(2, 2)) * 0.02
+        modes = (("static", float(rng.random())), ("constant_velocity", 0.0)) if kind == 3 else ()
+        if modes:
+            modes = (modes[0], ("constant_velocity", 1.0 - modes[0][1]))
+        out.append(TrackEstimate(f"v{i}", stamp, 2.0, rng.normal(size=2) * 10, pc,
+                                 model="auto" if kind >= 2 else "constant_velocity",
+                                 velocity_enu_m_s=rng.normal(size=2), velocity_cov_m2_s2=vc,
+                                 position_velocity_cov_m2_s=xc, mode_probabilities=modes, last_seen=seen))
+    return out
+
+
+def prediction_mismatches() -> dict[str, int]:
+    """predict_many (one compiled call) against its numpy form: held, moving, mixed (auto with
+    modes), auto without modes, unobserved past the grace; stages before an estimate's stamp
+    (h clipped at 0) among them. The counts of elements compared and of those that differ."""
+    rng = np.random.default_rng(20261219)
+    cfg = TrackerConfig(drift_m2_s=0.01, accel_noise_m_s2=0.5, unobserved_grace_s=1.0, unobserved_growth_m2_s=0.2)
+    compared = differ = 0
+    for trial in range(50):
+        ests = _estimates(rng, 1 + trial % 9)
+        offs = np.concatenate([[-0.4, 0.0], np.linspace(0.1, 3.0, 30)])
+        t = 100.0 + rng.uniform(-0.2, 0.5)
+        m, c = predict_many(ests, t, offs, cfg)
+        m_ref, c_ref = _reference_predict_many(ests, t, offs, cfg)
+        assert m.shape == m_ref.shape and c.shape == c_ref.shape
+        np.testing.assert_allclose(c, c_ref, rtol=1e-14, atol=1e-15)  # within rounding, whatever numpy's power
+        compared += m.size + c.size
+        differ += int(np.count_nonzero(m != m_ref) + np.count_nonzero(c != c_ref))
+    return {"compared": compared, "differ": differ}
+
+
+def test_predictions_are_the_numpy_ones_bit_for_bit() -> None:
+    """Bit for bit where numpy's power is libm's pow, as in the tools (smpc_offboard.numeric_env's
+    reproducible pin, which the recorded results were made under): a child process that imports
+    `tools` first. (Here, unpinned on an AVX-512 machine, numpy's h**3 is its own SIMD pow, one
+    ulp off libm's now and then: prediction_mismatches checks closeness then.)"""
+    code = ("import json, tools; from tests.test_tracker_kernels import prediction_mismatches as f; "
+            "print(json.dumps(f()))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                         check=True)
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["compared"] == 46_080 and got["differ"] == 0, got
+    assert prediction_mismatches()["compared"] == got["compared"]

@@ -38,6 +38,32 @@ ids = st.text(alphabet="abcdefghijklmnopqrstuvwxyz0123456789_-", min_size=1, max
 num = st.floats(-1e4, 1e4, allow_nan=False, allow_infinity=False)
 
 
+def test_predictions_made_many_at_once_are_the_constructors() -> None:
+    rng = np.random.default_rng(7)
+    m, c = rng.normal(size=(3, 5, 2)), rng.normal(size=(3, 5, 2, 2))
+    modes = ((), (("static", 0.3), ("constant_velocity", 0.7)), ())
+    many = ObstaclePrediction.many(["a", "b", "c"], [1.0, 2.0, 0.5], m, c, ["detections", "track", "detections"], modes)
+    for i, p in enumerate(many):
+        one = ObstaclePrediction(("a", "b", "c")[i], (1.0, 2.0, 0.5)[i], m[i], c[i],
+                                 source=("detections", "track", "detections")[i], mode_probabilities=modes[i])
+        assert {k: v for k, v in vars(p).items() if "_enu_" not in k} == \
+            {k: v for k, v in vars(one).items() if "_enu_" not in k}
+        assert np.array_equal(p.means_enu_m, one.means_enu_m) and np.array_equal(p.covs_enu_m2, one.covs_enu_m2)
+        assert not p.means_enu_m.flags.writeable and not p.covs_enu_m2.flags.writeable and p.stages == 5
+        with pytest.raises(ValueError):
+            p.means_enu_m.setflags(write=True)  # a view of the read-only copy: cannot be made writable
+    m[0, 0, 0] = 99.0
+    assert many[0].means_enu_m[0, 0] != 99.0  # a copy, not the caller's array
+    with pytest.raises(ValueError, match="covs_enu_m2: expected shape 3x5x2x2"):
+        ObstaclePrediction.many(["a", "b", "c"], [1.0] * 3, m, c[:, :4], ["d"] * 3, [()] * 3)
+    with pytest.raises(ValueError, match="means_enu_m: non-finite"):
+        ObstaclePrediction.many(["a"], [1.0], np.full((1, 5, 2), np.nan), c[:1], ["d"], [()])
+    with pytest.raises(ValueError, match="radius_m: must be positive"):
+        ObstaclePrediction.many(["a", "b"], [1.0, 0.0], m[:2], c[:2], ["d"] * 2, [()] * 2)
+    with pytest.raises(ValueError, match="one each per prediction"):
+        ObstaclePrediction.many(["a", "b"], [1.0], m[:2], c[:2], ["d"] * 2, [()] * 2)
+
+
 @settings(max_examples=200, deadline=None)
 @given(ids, st.floats(1.0, 2e9), num, num, st.floats(0.01, 100),
        st.one_of(st.none(), st.tuples(st.floats(0, 10), st.floats(0, 10), st.floats(-1, 1))))
