@@ -18,6 +18,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.special import erfinv, ndtr, ndtri
 
+from . import chance_kernels as ck
+
 F64 = NDArray[np.float64]
 
 
@@ -37,17 +39,16 @@ def normals(lin_points: F64, means: F64) -> F64:
 def unit_normals(offsets: F64, lengths: F64) -> F64:
     """`normals` from offsets pbar - mu (..., 2) and their lengths (...), when the caller has
     them already (the controller ranks obstacles by them)."""
-    out = offsets / np.maximum(lengths, 1e-12)[..., None]
-    degenerate = lengths <= 1e-9
-    if degenerate.any():
-        out[degenerate] = (0.0, 1.0)
-    return out
+    lead = np.shape(lengths)
+    out = ck.unit_normals(np.asarray(offsets, float).reshape(1, -1, 2), np.asarray(lengths, float).reshape(1, -1))
+    return out.reshape(*lead, 2)
 
 
 def normal_spread(a: F64, covs: F64) -> F64:
     """a^T Sigma a: the obstacle's variance along each normal, (...)."""
-    ax, ay = a[..., 0], a[..., 1]
-    return ax * ax * covs[..., 0, 0] + ax * ay * (covs[..., 0, 1] + covs[..., 1, 0]) + ay * ay * covs[..., 1, 1]
+    lead = np.shape(a)[:-1]
+    out = ck.normal_spread(np.asarray(a, float).reshape(1, -1, 2), np.asarray(covs, float).reshape(1, -1, 2, 2))
+    return out.reshape(lead)
 
 
 def half_space_offsets(a: F64, means: F64, covs: F64, radius_m: float | F64,
@@ -61,13 +62,17 @@ def half_space_offsets(a: F64, means: F64, covs: F64, radius_m: float | F64,
     if spread is None:
         spread = normal_spread(a, covs)
     k: float | F64 = (tightening_factor(float(delta)) * math.sqrt(2.0) if np.ndim(delta) == 0
-                      else _z(np.asarray(delta, dtype=float)))
-    back_off = k * np.sqrt(np.maximum(spread, 0.0))
-    return a[..., 0] * means[..., 0] + a[..., 1] * means[..., 1] + (radius_m + r_safe_m) + back_off
+                      else back_off_factor(np.asarray(delta, dtype=float)))
+    lead = np.shape(a)[:-1]
+    # element by element: each (obstacle, stage) as an obstacle of one stage
+    b, _ = ck.offsets(np.asarray(a, float).reshape(-1, 1, 2), np.asarray(means, float).reshape(-1, 1, 2),
+                      np.broadcast_to(np.asarray(radius_m, float), lead).ravel(), float(r_safe_m),
+                      np.broadcast_to(np.asarray(k, float), lead).ravel(), np.asarray(spread, float).reshape(-1, 1))
+    return b.reshape(lead)
 
 
-def _z(delta: F64) -> F64:
-    """Phi^-1(1 - delta) = sqrt(2) erfinv(1 - 2 delta), delta in (0, 0.5]."""
+def back_off_factor(delta: F64) -> F64:
+    """Phi^-1(1 - delta) = sqrt(2) erfinv(1 - 2 delta), delta in (0, 0.5] (clipped there)."""
     return np.sqrt(2.0) * erfinv(1.0 - 2.0 * np.minimum(np.maximum(delta, 1e-12), 0.5))
 
 
@@ -110,22 +115,20 @@ def steer_dead_ahead(a: F64, lin_points: F64, means: F64, direction_xy: F64, sid
 
 def steer_dead_ahead_many(a: F64, lin_points: F64, means: F64, direction_xy: F64, sides: F64,
                           min_angle_rad: float) -> F64:
-    """`steer_dead_ahead` for K obstacles at once: a, means (K, N, 2), sides (K,)."""
+    """`steer_dead_ahead` for K obstacles at once: a, means (K, N, 2), sides (K,). (The angle
+    of each normal from the backward direction, positive toward the chosen side, against
+    min_angle_rad: chance_kernels.steer_dead_ahead.)"""
+    dx, dy = unit_direction(direction_xy)
+    return ck.steer_dead_ahead(np.ascontiguousarray(a, float), np.ascontiguousarray(lin_points, float),
+                               np.ascontiguousarray(means, float), dx, dy, np.asarray(sides, float), min_angle_rad,
+                               math.cos(min_angle_rad), math.sin(min_angle_rad))
+
+
+def unit_direction(direction_xy: F64) -> tuple[float, float]:
+    """The direction of travel as a unit vector (its length floored at 1e-12), in Python's
+    arithmetic (math.hypot is not libm's hypot: the rows' bits depend on it)."""
     norm = max(math.hypot(direction_xy[0], direction_xy[1]), 1e-12)
-    dx, dy = float(direction_xy[0]) / norm, float(direction_xy[1]) / norm
-    ahead = (lin_points - means) @ np.array([dx, dy]) < 0.0
-    if not ahead.any():
-        return a
-    # angle of the normal from the backward direction, positive toward the chosen side
-    frame = np.array([[-dx, -dy], [-dy, dx]]).T                      # columns: back, left
-    along = a @ frame                                                 # (K, N, 2)
-    alpha = np.arctan2(sides[:, None] * along[..., 1], along[..., 0])
-    fix = ahead & (alpha < min_angle_rad)
-    if not fix.any():
-        return a
-    c, s = math.cos(min_angle_rad), math.sin(min_angle_rad)
-    turned = c * np.array([-dx, -dy]) + s * sides[:, None, None] * np.array([-dy, dx])   # (K, 1, 2)
-    return np.where(fix[..., None], turned, a)
+    return float(direction_xy[0]) / norm, float(direction_xy[1]) / norm
 
 
 def choose_side(rel_xy: F64, direction_xy: F64, previous: float | None, hysteresis_m: float) -> float:
@@ -137,11 +140,9 @@ def choose_side(rel_xy: F64, direction_xy: F64, previous: float | None, hysteres
 
 def choose_sides(rel_xy: F64, direction_xy: F64, previous: F64, hysteresis_m: float) -> F64:
     """`choose_side` for K obstacles: rel_xy (K, 2), previous (K,) with 0 for no choice yet."""
-    norm = max(math.hypot(direction_xy[0], direction_xy[1]), 1e-12)
-    lateral = rel_xy @ np.array([-direction_xy[1] / norm, direction_xy[0] / norm])
-    fresh = np.where(lateral >= 0.0, 1.0, -1.0)
-    flip = lateral * previous < -hysteresis_m
-    return np.where(previous == 0.0, fresh, np.where(flip, -previous, previous))
+    dx, dy = unit_direction(direction_xy)
+    return ck.choose_sides(np.ascontiguousarray(rel_xy, float), np.array([-dy, dx]), np.asarray(previous, float),
+                           float(hysteresis_m))
 
 
 def violation_rate(x: F64, a: F64, samples: F64, radius_total_m: float) -> float:

@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import chance, frames, limits
+from . import chance_kernels as ck
 from .frames import euler_zxy_from_quat, quat_zxy
 from .limits import HardLimits
 from .missions import Mission, Reference
@@ -309,6 +310,7 @@ class SmpcController:
         self._soft_lo, self._soft_hi = np.tile(lo, (config.horizon, 1)), np.tile(hi, (config.horizon, 1))
         self._soft_pos = lay.soft_column_of(lay.states.pos)  # the position columns of the soft bounds
         self._min_angle_rad = math.radians(config.dead_ahead_min_angle_deg)
+        self._cos_min_angle, self._sin_min_angle = math.cos(self._min_angle_rad), math.sin(self._min_angle_rad)
         # risk = flight: the path's horizontal points every ~1 m and their progress times
         self._path_xy, self._path_t_list = mission.points[::4, :2].copy(), mission.times[::4].tolist()
         # per obstacle considered at the last rows: a'mu + r_obs and sqrt(a' Sigma a), (K, N)
@@ -472,20 +474,20 @@ class SmpcController:
         if cfg.covariance_source == "fixed":
             sig[:] = np.asarray(cfg.fixed_covariance_m2)
         rad = np.array([pr.radius_m for pr in predictions])
-        off = lin - mu                                                       # (K, N, 2)
-        dist = np.hypot(off[..., 0], off[..., 1])
-        clearance = dist.min(axis=1) - rad
+        lin = np.ascontiguousarray(lin, dtype=float)
+        off, dist, clearance = ck.clearances(lin, mu, rad)                     # (K, N, 2), (K, N), (K,)
         sel = np.argsort(clearance)[:M]
-        direction = self.mission.direction_xy(tau)
+        dx, dy = chance.unit_direction(self.mission.direction_xy(tau))
         mu_s, sig_s, rad_s = mu[sel], sig[sel], rad[sel]                      # (K, N, 2), (K, N, 2, 2), (K,)
         ids = [predictions[j].obstacle_id for j in sel]
         prev_sides = np.array([self.mem.sides.get(oid, 0.0) for oid in ids])
-        sides = chance.choose_sides(p0[:2] - mu_s[:, 0], direction, prev_sides, cfg.side_hysteresis_m)
+        # the passing sides, the unit normals (steered round an obstacle dead ahead: eq. 4's
+        # linearization) and a' Sigma a (eq. 6), in one compiled call
+        sides, a, spread_raw = ck.normals_and_spread(p0[:2], mu_s, sig_s, off[sel], dist[sel], lin, dx, dy,
+                                                     np.array([-dy, dx]), prev_sides, cfg.side_hysteresis_m,
+                                                     self._min_angle_rad, self._cos_min_angle, self._sin_min_angle)
         # remember the sides of the obstacles considered now, forget the others
         self.mem.sides = dict(zip(ids, sides.tolist(), strict=True))
-        a = chance.unit_normals(off[sel], dist[sel])                           # all obstacles at once
-        a = chance.steer_dead_ahead_many(a, lin, mu_s, direction, sides, self._min_angle_rad)
-        spread_raw = chance.normal_spread(a, sig_s)
         spread = np.maximum(spread_raw, 1e-12)
         deltas: float | F64
         if cfg.risk == "flight":
@@ -498,16 +500,15 @@ class SmpcController:
                 deltas = self._gap_floor(deltas, sel, mu[:, 0], rad, sig_obs)
         else:
             deltas = self._row_deltas(ids, spread)
-        self._risk_base = a[..., 0] * mu_s[..., 0] + a[..., 1] * mu_s[..., 1] + rad_s[:, None]
+        # eq. 5-6: b = a' mu + r_obs + r_safe + Phi^-1(1 - delta) sqrt(a' Sigma a), per obstacle's delta
+        z = np.full(len(ids), self._kfac * math.sqrt(2.0)) if np.ndim(deltas) == 0 else \
+            chance.back_off_factor(np.asarray(deltas, dtype=float)).reshape(-1)
+        b, self._risk_base = ck.offsets(a, mu_s, rad_s, cfg.r_safe_m, z, spread_raw)
         self._risk_sigma = np.sqrt(spread)
-        b = chance.half_space_offsets(a, mu_s, sig_s, rad_s[:, None], cfg.r_safe_m, deltas, spread_raw)
         k = len(ids)
-        b_rel = b - a @ p0[:2]  # > 0: the vehicle is past the row now
-        if cfg.recovery_acc_m_s2 > 0.0 and self.mem.now_pos_vel is not None and (b_rel > 0.0).any():
-            t_k = self._stage_t[1:]
-            v_n = a @ self.mem.now_pos_vel[1][:2]
-            ramp = v_n * t_k + 0.5 * cfg.recovery_acc_m_s2 * t_k * t_k
-            b_rel = np.where(b_rel > 0.0, np.minimum(b_rel, ramp), b_rel)
+        now = self.mem.now_pos_vel
+        b_rel = ck.relative_offsets(a, b, p0[:2], now[1][:2] if now is not None else p0[:2], self._stage_t[1:],
+                                    cfg.recovery_acc_m_s2 if now is not None else 0.0)
         a_all[:k], b_all[:k], active[:k] = a, b_rel, True
         self.qp.set_obstacles(a_all, b_all, active, ids)
         return tuple(ids), a_all[:len(ids)], b_all[:len(ids)]
