@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 
 from . import chance, frames, limits
 from . import chance_kernels as ck
+from . import missions_kernels as mk
 from .frames import euler_zxy_from_quat, quat_zxy
 from .limits import HardLimits
 from .missions import Mission, Reference
@@ -204,30 +205,6 @@ def _clamp(x: float, lo: float, hi: float) -> float:
 DENSE_MAX_INPUTS = 120  # condensed QP wins below this many decision inputs (after blocking), sparse above
 
 
-def _clamp_cross_track(rel: F64, vel: F64, limit_m: float) -> F64:
-    """Stage references (rows of rel, from the vehicle) with their horizontal component across
-    the reference's direction of travel shortened to limit_m; stages at rest kept."""
-    vx, vy = vel[:, 0], vel[:, 1]
-    speed = np.hypot(vx, vy)
-    moving = speed > 1e-6
-    if not moving.any():
-        return rel
-    sp = np.where(moving, speed, 1.0)
-    ux, uy = vx / sp, vy / sp                  # the direction of travel (arbitrary at rest, masked)
-    rx, ry = rel[:, 0], rel[:, 1]
-    along = rx * ux + ry * uy
-    cx, cy = rx - along * ux, ry - along * uy  # the part across it
-    n = np.hypot(cx, cy)
-    over = moving & (n > limit_m)
-    if not over.any():
-        return rel
-    out = rel.copy()
-    f = 1.0 - limit_m / n[over]
-    out[over, 0] -= cx[over] * f
-    out[over, 1] -= cy[over] * f
-    return out
-
-
 def resolve_solver(cfg: ControllerConfig) -> str:
     if cfg.solver != "auto":
         return cfg.solver
@@ -375,7 +352,7 @@ class SmpcController:
         # references in the QP frame (centred on the current position)
         rel = ref.pos_enu_m - p0
         if cfg.reference_cross_track_max_m > 0.0:
-            rel = _clamp_cross_track(rel, ref.vel_enu_m_s, cfg.reference_cross_track_max_m)
+            rel = mk.clamp_cross_track(rel, ref.vel_enu_m_s, cfg.reference_cross_track_max_m)
         att_ref, u_ref = self.model.reference(ref.acc_enu_m_s2, ref.vel_enu_m_s, yaw)
         lay = self.problem.layout
         sts = lay.states

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from . import missions_kernels as mk
 from .scenario import MissionSpec
 
 F64 = NDArray[np.float64]
@@ -107,26 +108,10 @@ class Mission:
         self._times_list = self.times.tolist()  # bisect on scalars: a tick-rate lookup
 
     def sample(self, tau: F64) -> Reference:
-        """Positions, velocities and accelerations at progress times tau (K,)."""
-        tau = np.minimum(np.maximum(np.asarray(tau, dtype=float), 0.0), self.duration_s)
-        # times[0] = 0 <= tau: the segment index is never negative
-        idx = np.minimum(np.searchsorted(self.times, tau, side="right") - 1, len(self.times) - 2)
-        frac = (tau - self.times[idx]) / self._seg_dt[idx]
-        pos = self.points[idx] + frac[:, None] * self._seg_d[idx]
-        vel = self._seg_vel[idx]
-        vel[tau >= self.duration_s - 1e-9] = 0.0
-        acc = np.empty_like(vel)
-        if len(tau) > 1:
-            dtau = tau[1:] - tau[:-1]
-            # held clock: 0 (np.divide's where= costs more than the division when nothing is held)
-            inv = 1.0 / dtau if dtau.min() > 1e-9 else np.divide(1.0, dtau, out=np.zeros_like(dtau),
-                                                                  where=dtau > 1e-9)
-            acc[:-1] = (vel[1:] - vel[:-1]) * inv[:, None]
-            acc[-1] = acc[-2]
-        else:
-            acc[:] = 0.0
-        # bounded: corners are not infinitely sharp for the vehicle
-        np.minimum(np.maximum(acc, -3.0, out=acc), 3.0, out=acc)
+        """Positions, velocities and accelerations at progress times tau (K,) (compiled:
+        missions_kernels.sample)."""
+        pos, vel, acc = mk.sample(np.ascontiguousarray(tau, dtype=float), self.times, self.duration_s, self.points,
+                                  self._seg_dt, self._seg_d, self._seg_vel)
         return Reference(pos, vel, acc)
 
     def project(self, pos_enu_m: ArrayLike, tau_hint: float, window_s: tuple[float, float] = (
@@ -136,16 +121,9 @@ class Mission:
         lo = bisect.bisect_left(self._times_list, tau_hint + window_s[0])
         hi = max(lo + 2, bisect.bisect_left(self._times_list, tau_hint + window_s[1]) + 1)
         hi = min(hi, len(self.times))
-        a = self.points[lo:hi - 1]
-        if len(a) == 0:
+        if hi - 1 <= lo:
             return min(max(float(tau_hint), 0.0), self.duration_s)
-        ab = self._seg_d[lo:hi - 1]
-        denom = np.maximum(self._seg_dd[lo:hi - 1], 1e-12)
-        f = np.minimum(np.maximum(np.einsum("ij,ij->i", p - a, ab) / denom, 0.0), 1.0)
-        off = a + f[:, None] * ab - p
-        i = int(np.argmin(np.einsum("ij,ij->i", off, off)))
-        t0, t1 = self.times[lo + i], self.times[lo + i + 1]
-        return float(t0 + f[i] * (t1 - t0))
+        return float(mk.project(p, self.points, self._seg_d, self._seg_dd, self.times, lo, hi))
 
     def direction_xy(self, tau: float) -> F64:
         """Unit horizontal direction of travel at tau (vertical legs look ahead to the next)."""

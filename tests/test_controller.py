@@ -631,7 +631,7 @@ def test_gap_floor_keeps_a_strip_between_two_obstacles() -> None:
 def test_cross_track_clamp_known_answers() -> None:
     """Each stage's reference is brought to within the limit across its direction of travel
     from the vehicle; along the path, in altitude and at rest it is kept."""
-    from smpc_offboard.controller import _clamp_cross_track
+    from smpc_offboard.missions_kernels import clamp_cross_track as _clamp_cross_track
 
     rel = np.array([[3.0, 9.0, 1.0], [6.0, -0.5, 0.0], [0.0, 9.0, 0.0], [4.0, 3.0, 0.0]])
     vel = np.array([[3.0, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 3.0, 0.0]])
