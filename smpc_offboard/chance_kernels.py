@@ -166,6 +166,42 @@ def relative_offsets(a: np.ndarray, b: np.ndarray, p0_xy: np.ndarray, vel_xy: np
     return out
 
 
+@njit(cache=True)
+def nearest_d2(points: np.ndarray, others: np.ndarray) -> np.ndarray:
+    """Per point (K, 2), the least squared distance to the others (M, 2): numpy's
+    ((p[:, None] - o[None]) ** 2).sum(axis=2).min(axis=1)."""
+    out = np.empty(points.shape[0])
+    for i in range(points.shape[0]):
+        best = np.inf
+        for j in range(others.shape[0]):
+            dx, dy = points[i, 0] - others[j, 0], points[i, 1] - others[j, 1]
+            d2 = dx * dx + dy * dy
+            if d2 < best or j == 0:  # np.min's first element, then the smaller
+                best = d2
+        out[i] = best
+    return out
+
+
+@njit(cache=True)
+def gap_room(means_xy: np.ndarray, radii: np.ndarray, sel: np.ndarray, r_safe_m: float, gap_width_m: float
+             ) -> np.ndarray:
+    """Per considered obstacle sel[i], half of what its nearest neighbour's edge leaves for the
+    vehicle: 0.5 ((|mu_i - mu_j| - r_i - r_j) - 2 r_safe - gap_width), j the nearest other
+    (the first of equals, as np.argmin)."""
+    out = np.empty(sel.shape[0])
+    for i in range(sel.shape[0]):
+        s = sel[i]
+        best, jb = np.inf, -1
+        for j in range(means_xy.shape[0]):
+            dx, dy = means_xy[s, 0] - means_xy[j, 0], means_xy[s, 1] - means_xy[j, 1]
+            d2 = np.inf if j == s else dx * dx + dy * dy
+            if d2 < best or jb < 0:
+                best, jb = d2, j
+        gap = np.sqrt(best) - radii[s] - radii[jb]
+        out[i] = 0.5 * (gap - 2.0 * r_safe_m - gap_width_m)
+    return out
+
+
 def warm_up() -> None:
     """Compile (or load from numba's cache) the kernels with the controller's argument types."""
     k, n = 2, 3
@@ -178,3 +214,5 @@ def warm_up() -> None:
                                           np.zeros(k), 1.0, 0.3, 0.9, 0.3)
     b, _ = offsets(a, mu, np.ones(k), 0.5, np.ones(k), spread)
     relative_offsets(a, b, p0[:2], p0[:2], np.ones(n), 1.0)
+    nearest_d2(np.ones((k, 2)), np.zeros((n, 2)))
+    gap_room(np.ones((k, 2)), np.ones(k), np.arange(k), 0.5, 1.0)

@@ -510,7 +510,7 @@ class SmpcController:
         pts = self._path_xy[bisect.bisect_left(self._path_t_list, tau - 1e-9):]  # times sorted: a view
         if len(pts) == 0:
             pts = self._path_xy[-1:]
-        d2 = ((means_xy[:, None, :] - pts[None, :, :]) ** 2).sum(axis=2).min(axis=1)
+        d2 = ck.nearest_d2(np.ascontiguousarray(means_xy), pts)
         return np.asarray(np.sqrt(d2) - radii <= self.cfg.risk_corridor_m + self.cfg.r_safe_m)
 
     def _flight_deltas(self, ids: list[str], ahead: NDArray[np.bool_], rest: int, sig: F64) -> F64:
@@ -551,11 +551,7 @@ class SmpcController:
         2 r_safe and risk_gap_width_m): a share too small for a gap would close it, and the plan,
         held only by the QP's slack, is pulled through it (environment 2)."""
         cfg = self.cfg
-        d2 = ((means_xy[sel][:, None, :] - means_xy[None, :, :]) ** 2).sum(axis=2)
-        d2[np.arange(len(sel)), sel] = np.inf
-        j = np.argmin(d2, axis=1)
-        gap = np.sqrt(d2[np.arange(len(sel)), j]) - radii[sel] - radii[j]
-        room = 0.5 * (gap - 2.0 * cfg.r_safe_m - cfg.risk_gap_width_m)     # the back-off allowed
+        room = ck.gap_room(np.ascontiguousarray(means_xy), radii, sel, cfg.r_safe_m, cfg.risk_gap_width_m)
         floor = np.where(room > 0.0, chance.row_delta_for_back_off(room, sig), 0.0)
         return np.maximum(deltas, np.minimum(floor, cfg.delta)[:, None])
 

@@ -142,3 +142,27 @@ def test_chance_functions_keep_their_shapes() -> None:
     np.testing.assert_allclose(s, 4.0 * n[0, :, 0] ** 2 + n[0, :, 1] ** 2)
     b = chance.half_space_offsets(np.array([1.0, 0.0]), np.array([2.0, 5.0]), np.eye(2), 1.0, 0.5, 0.5)
     assert b.shape == () and math.isclose(float(b), 3.5)
+
+
+def test_nearest_distances_are_numpys() -> None:
+    """The risk allocation's distances (the controller's _ahead and _gap_floor before the
+    kernels): bit for bit, element-wise arithmetic only (no BLAS, no SIMD-dependent ufunc)."""
+    rng = np.random.default_rng(20261219)
+    for trial in range(100):
+        k = 1 + trial % 7
+        means = rng.normal(size=(k, N, 2)) * 20.0
+        means_xy = means[:, 0]                        # a strided view, as the controller's
+        path = rng.normal(size=(40, 2)) * 30.0
+        d2 = ck.nearest_d2(np.ascontiguousarray(means_xy), path)
+        assert np.array_equal(d2, ((means_xy[:, None, :] - path[None, :, :]) ** 2).sum(axis=2).min(axis=1))
+        if k < 2:
+            continue
+        radii, sel = rng.uniform(0.5, 5.0, k), rng.permutation(k)[:max(1, k - 1)]
+        if trial % 5 == 0:
+            means_xy = np.round(means_xy / 10.0) * 10.0   # ties: the first nearest, as np.argmin
+        room = ck.gap_room(np.ascontiguousarray(means_xy), radii, sel, 0.4, 2.0)
+        ref = ((means_xy[sel][:, None, :] - means_xy[None, :, :]) ** 2).sum(axis=2)
+        ref[np.arange(len(sel)), sel] = np.inf
+        j = np.argmin(ref, axis=1)
+        gap = np.sqrt(ref[np.arange(len(sel)), j]) - radii[sel] - radii[j]
+        assert np.array_equal(room, 0.5 * (gap - 2.0 * 0.4 - 2.0)), trial
