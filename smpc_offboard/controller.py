@@ -445,9 +445,10 @@ class SmpcController:
             lin = self._lin_points(t, p0)
         n_pred = len(predictions)
         # each prediction over exactly N stages: its last held if it has fewer, its first N if more
-        held = [slice(None) if pr.stages == N else np.minimum(np.arange(N), pr.stages - 1) for pr in predictions]
-        mu = np.stack([pr.means_enu_m[h] for pr, h in zip(predictions, held, strict=True)])
-        sig = np.stack([pr.covs_enu_m2[h] for pr, h in zip(predictions, held, strict=True)])
+        mu, sig = np.empty((n_pred, N, 2)), np.empty((n_pred, N, 2, 2))
+        for i, pr in enumerate(predictions):
+            h = slice(None) if pr.stages == N else np.minimum(np.arange(N), pr.stages - 1)
+            mu[i], sig[i] = pr.means_enu_m[h], pr.covs_enu_m2[h]
         if cfg.covariance_source == "fixed":
             sig[:] = np.asarray(cfg.fixed_covariance_m2)
         rad = np.array([pr.radius_m for pr in predictions])
