@@ -4,8 +4,6 @@ local NED / body FRD with (w, x, y, z) quaternions."""
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numpy.typing import NDArray
 
@@ -30,11 +28,9 @@ Rows = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float
 
 
 def _dcm_rows(q: F64) -> Rows:
-    """quat_to_dcm in scalar math (the autopilot converts at its rate)."""
+    """quat_to_dcm as rows of floats (kernels.dcm_rows)."""
     w, x, y, z = (float(v) for v in q)
-    return ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
-            (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
-            (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+    return kernels.dcm_rows(w, x, y, z)
 
 
 def quat_to_dcm(q: F64) -> F64:
@@ -42,30 +38,17 @@ def quat_to_dcm(q: F64) -> F64:
 
 
 def dcm_to_quat(r: F64 | Rows) -> F64:
+    """The unit quaternion (w >= 0) of a rotation matrix (kernels.dcm_to_quat)."""
     (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = r.tolist() if isinstance(r, np.ndarray) else r
-    tr = a00 + a11 + a22
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = (0.25 * s, (a21 - a12) / s, (a02 - a20) / s, (a10 - a01) / s)
-    elif a00 > a11 and a00 > a22:
-        s = 2.0 * math.sqrt(1.0 + a00 - a11 - a22)
-        q = ((a21 - a12) / s, 0.25 * s, (a01 + a10) / s, (a02 + a20) / s)
-    elif a11 > a22:
-        s = 2.0 * math.sqrt(1.0 + a11 - a00 - a22)
-        q = ((a02 - a20) / s, (a01 + a10) / s, 0.25 * s, (a12 + a21) / s)
-    else:
-        s = 2.0 * math.sqrt(1.0 + a22 - a00 - a11)
-        q = ((a10 - a01) / s, (a02 + a20) / s, (a12 + a21) / s, 0.25 * s)
-    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    w, x, y, z = q[0] / n, q[1] / n, q[2] / n, q[3] / n
-    return np.array((w, x, y, z) if w >= 0 else (-w, -x, -y, -z))
+    return np.array(kernels.dcm_to_quat(float(a00), float(a01), float(a02), float(a10), float(a11), float(a12),
+                                        float(a20), float(a21), float(a22)))
 
 
 def _flip_frames(q: F64) -> F64:
     """dcm_to_quat(_T @ quat_to_dcm(q) @ _B), the products with the two signed permutations
-    written out: rows x and y swapped, row z negated (_T); columns y and z negated (_B)."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = _dcm_rows(q)
-    return dcm_to_quat(((r10, -r11, -r12), (r00, -r01, -r02), (-r20, r21, r22)))
+    written out (kernels.flip_frames): rows x and y swapped, row z negated (_T); columns y and z
+    negated (_B)."""
+    return np.array(kernels.flip_frames(*(float(v) for v in q)))
 
 
 def q_enu_flu_to_ned_frd(q: F64) -> F64:

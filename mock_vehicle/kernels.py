@@ -195,6 +195,46 @@ def mix(thrust: float, torque: np.ndarray, m_max: np.ndarray, e_inv: np.ndarray,
     return out
 
 
+@njit(cache=True)
+def dcm_rows(w: float, x: float, y: float, z: float) -> tuple[tuple[float, float, float], tuple[float, float, float],
+                                                              tuple[float, float, float]]:
+    """The rotation matrix of the unit quaternion (w, x, y, z), as rows."""
+    return ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+            (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+            (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+
+
+@njit(cache=True)
+def dcm_to_quat(a00: float, a01: float, a02: float, a10: float, a11: float, a12: float, a20: float, a21: float,
+                a22: float) -> tuple[float, float, float, float]:
+    """The unit quaternion (w >= 0) of a rotation matrix (Shepperd's branches on the largest
+    diagonal term)."""
+    tr = a00 + a11 + a22
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q0, q1, q2, q3 = 0.25 * s, (a21 - a12) / s, (a02 - a20) / s, (a10 - a01) / s
+    elif a00 > a11 and a00 > a22:
+        s = 2.0 * math.sqrt(1.0 + a00 - a11 - a22)
+        q0, q1, q2, q3 = (a21 - a12) / s, 0.25 * s, (a01 + a10) / s, (a02 + a20) / s
+    elif a11 > a22:
+        s = 2.0 * math.sqrt(1.0 + a11 - a00 - a22)
+        q0, q1, q2, q3 = (a02 - a20) / s, (a01 + a10) / s, 0.25 * s, (a12 + a21) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + a22 - a00 - a11)
+        q0, q1, q2, q3 = (a10 - a01) / s, (a02 + a20) / s, (a12 + a21) / s, 0.25 * s
+    n = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+    w, x, y, z = q0 / n, q1 / n, q2 / n, q3 / n
+    return (w, x, y, z) if w >= 0 else (-w, -x, -y, -z)
+
+
+@njit(cache=True)
+def flip_frames(w: float, x: float, y: float, z: float) -> tuple[float, float, float, float]:
+    """ENU/FLU <-> NED/FRD of an attitude quaternion: dcm_to_quat(T R(q) B), T swapping rows x
+    and y and negating row z, B negating columns y and z."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = dcm_rows(w, x, y, z)
+    return dcm_to_quat(r10, -r11, -r12, r00, -r01, -r02, -r20, r21, r22)
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel now, not at the first step: a process
     that runs in real time calls this before it says it is ready (about 0.5 s, LLVM's start-up)."""
@@ -208,6 +248,8 @@ def warm_up() -> None:
     rates = attitude_rates(x[6:10], x[6:10], 0.4, np.ones(3), np.ones(3))
     torque = rate_pid(zeros3, rates, 0.004, True, np.ones((3, 3)), np.zeros(3), np.zeros(3))
     mix(0.5, torque, np.ones(3), np.eye(4), 0.0, 1.0, 1.0, 0.0, np.ones(4))
+    flip_frames(1.0, 0.0, 0.0, 0.0)
+    dcm_to_quat(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 
 
 if __name__ == "__main__":  # `python -m mock_vehicle.kernels`: fill the cache (make install does)

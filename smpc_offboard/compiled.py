@@ -8,7 +8,7 @@ is the core.
 
 from __future__ import annotations
 
-from . import chance_kernels, missions_kernels, tracker_kernels
+from . import chance_kernels, frames, missions_kernels, tracker_kernels
 from .qp import kernels as qp_kernels
 
 
@@ -16,9 +16,10 @@ def warm_up() -> None:
     qp_kernels.warm_up()
     chance_kernels.warm_up()
     missions_kernels.warm_up()
+    frames.warm_up()
     tracker_kernels.warm_up()
 
 
 if __name__ == "__main__":
     warm_up()
-    print("smpc_offboard kernels (QP, chance constraints, mission, tracker): compiled or loaded from the cache")
+    print("smpc_offboard kernels (QP, chance, mission, tracker, frames): compiled or loaded from the cache")

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
@@ -76,3 +77,23 @@ def test_closed_form_attitude_flip_is_scipys_composition(q: tuple) -> None:
     ref = (r_ned_enu * frames.rotation_from_wxyz(q) * r_flu_frd).as_matrix()
     np.testing.assert_allclose(frames.rotation_from_wxyz(frames.q_enu_flu_to_ned_frd(q)).as_matrix(), ref, atol=1e-12)
     assert frames.q_enu_flu_to_ned_frd(q)[0] >= 0.0
+
+
+def test_the_compiled_flip_is_the_numpy_one_bit_for_bit() -> None:
+    """frames._flip_attitude (compiled) against its numpy form before the kernel."""
+    import math
+
+
+
+    def numpy_form(q: np.ndarray) -> np.ndarray:
+        w, x, y, z = (float(v) for v in q)
+        r = np.array([-w - z, -x - y, y - x, z - w]) * (1.0 / math.sqrt(2.0))
+        r /= math.sqrt(float(r @ r))
+        return r if r[0] >= 0 else -r
+
+    rng = np.random.default_rng(20261219)
+    for q in rng.normal(size=(20000, 4)):
+        assert frames._flip_attitude(q).tobytes() == numpy_form(q).tobytes()
+    for bad in (np.zeros(4), np.full(4, np.nan), np.zeros(3)):
+        with pytest.raises(ValueError, match="not a quaternion"):
+            frames._flip_attitude(bad)

@@ -132,3 +132,52 @@ def test_a_parameter_write_reaches_the_inner_loops() -> None:
     t1 = ap._rate_control(w_sp, 0.004, 0.5)[0]
     i_gain = float(ap.params["MC_ROLLRATE_I"])
     assert t0 > 0.0 and t1 == ap._rate_int[0] == pytest.approx(2 * i_gain * 0.2 * 0.004, rel=1e-12)  # I alone
+
+
+def _rows_py(w: float, x: float, y: float, z: float) -> tuple[tuple[float, ...], ...]:
+    """mock_vehicle.frames' quaternion -> matrix before the kernels, in Python floats."""
+    return ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+            (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+            (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+
+
+def _quat_py(r: tuple[tuple[float, ...], ...]) -> tuple[float, ...]:
+    """mock_vehicle.frames.dcm_to_quat before the kernels, in Python floats."""
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = r
+    tr = a00 + a11 + a22
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = (0.25 * s, (a21 - a12) / s, (a02 - a20) / s, (a10 - a01) / s)
+    elif a00 > a11 and a00 > a22:
+        s = 2.0 * math.sqrt(1.0 + a00 - a11 - a22)
+        q = ((a21 - a12) / s, 0.25 * s, (a01 + a10) / s, (a02 + a20) / s)
+    elif a11 > a22:
+        s = 2.0 * math.sqrt(1.0 + a11 - a00 - a22)
+        q = ((a02 - a20) / s, (a01 + a10) / s, 0.25 * s, (a12 + a21) / s)
+    else:
+        s = 2.0 * math.sqrt(1.0 + a22 - a00 - a11)
+        q = ((a10 - a01) / s, (a02 + a20) / s, (a12 + a21) / s, 0.25 * s)
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    w, x, y, z = q[0] / n, q[1] / n, q[2] / n, q[3] / n
+    return (w, x, y, z) if w >= 0 else (-w, -x, -y, -z)
+
+
+def test_frame_flips_are_the_python_ones_bit_for_bit() -> None:
+    """kernels.dcm_rows, dcm_to_quat and flip_frames against the scalar Python they replaced,
+    over every branch of the matrix-to-quaternion (random attitudes, and the half turns that
+    make each diagonal term the largest)."""
+    rng = np.random.default_rng(20261219)
+    qs = [q / np.linalg.norm(q) for q in rng.normal(size=(20000, 4))]
+    qs += [np.array(v, float) for v in ((1, 0, 0, 0), (0, 1, 0, 0), (0, 0, 1, 0), (0, 0, 0, 1), (0, 1, 1, 0))]
+    branches = set()
+    for q in qs:
+        w, x, y, z = (float(v) for v in q)
+        r = _rows_py(w, x, y, z)
+        assert kernels.dcm_rows(w, x, y, z) == r
+        assert kernels.dcm_to_quat(*(v for row in r for v in row)) == _quat_py(r)
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r
+        flipped = ((r10, -r11, -r12), (r00, -r01, -r02), (-r20, r21, r22))
+        assert kernels.flip_frames(w, x, y, z) == _quat_py(flipped)
+        tr = r00 + r11 + r22
+        branches.add(0 if tr > 0 else 1 if r00 > r11 and r00 > r22 else 2 if r11 > r22 else 3)
+    assert branches == {0, 1, 2, 3}
