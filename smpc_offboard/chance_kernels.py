@@ -202,6 +202,32 @@ def gap_room(means_xy: np.ndarray, radii: np.ndarray, sel: np.ndarray, r_safe_m:
     return out
 
 
+@njit(cache=True)
+def plan_rows(a: np.ndarray, b_rel: np.ndarray, z_pos: np.ndarray, p0_xy: np.ndarray, near: int
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, bool]:
+    """Where the solved plan lies on its obstacle rows. z_pos (N, 2): the plan's horizontal
+    positions at stages 1..N in the QP's frame. Returns the residuals a' x - b (K, N), the
+    rows' offsets in the world (b + a' p0), the rows the plan is on (|r| < 1 mm) and past
+    (r < -1 mm), its boundary steps (r < 1 mm), their count, and whether any of the first
+    `near` stages is within 5 cm of its row (the integrators are then frozen)."""
+    k_n, n = b_rel.shape
+    resid = np.empty((k_n, n))
+    b_world = np.empty((k_n, n))
+    tight = np.empty((k_n, n), dtype=np.bool_)
+    inside = np.empty((k_n, n), dtype=np.bool_)
+    boundary = np.empty((k_n, n), dtype=np.bool_)
+    count, held = 0, False
+    for i in range(k_n):
+        b_world[i] = b_rel[i] + a[i] @ p0_xy  # matmul's per-obstacle gemv
+        for k in range(n):
+            r = a[i, k, 0] * z_pos[k, 0] + a[i, k, 1] * z_pos[k, 1] - b_rel[i, k]
+            resid[i, k] = r
+            tight[i, k], inside[i, k], boundary[i, k] = abs(r) < 1e-3, r < -1e-3, r < 1e-3
+            count += r < 1e-3
+            held = held or (k < near and r < 0.05)
+    return resid, b_world, tight, inside, boundary, count, held
+
+
 def warm_up() -> None:
     """Compile (or load from numba's cache) the kernels with the controller's argument types."""
     k, n = 2, 3
@@ -215,4 +241,5 @@ def warm_up() -> None:
     b, _ = offsets(a, mu, np.ones(k), 0.5, np.ones(k), spread)
     relative_offsets(a, b, p0[:2], p0[:2], np.ones(n), 1.0)
     nearest_d2(np.ones((k, 2)), np.zeros((n, 2)))
+    plan_rows(a, b, np.ones((n, 2)), p0[:2], 1)
     gap_room(np.ones((k, 2)), np.ones(k), np.arange(k), 0.5, 1.0)

@@ -659,15 +659,16 @@ class SmpcController:
         rows_active = 0
         rows = None
         if n:
-            resid = a[..., 0] * zs[1:, sts.pos.start] + a[..., 1] * zs[1:, sts.pos.start + 1] - b
-            rows_active = int(np.count_nonzero(resid < 1e-3))
-            rows = ObstacleRows(ids, a.copy(), b + a @ p0[:2], np.abs(resid) < 1e-3, resid < -1e-3)
+            px = sts.pos.start
+            _, b_world, tight, inside, boundary, rows_active, held = ck.plan_rows(
+                a, b, np.ascontiguousarray(zs[1:, px:px + 2]), p0[:2], self._near_stages)
+            rows = ObstacleRows(ids, a.copy(), b_world, tight, inside)
             if cfg.risk != "stage":
-                self._count_encounters(ids, resid < 1e-3, self._dt_rate)
+                self._count_encounters(ids, boundary, self._dt_rate)
             # the ledger of expected collision steps, in every mode (only the flight budget reads it)
-            self._spend(zs[1, sts.pos.start:sts.pos.start + 2] + p0[:2], a[:, 0], self._dt_rate)
+            self._spend(zs[1, px:px + 2] + p0[:2], a[:, 0], self._dt_rate)
             # held off the reference by an obstacle in the near future: freeze integrators
-            mem.held = bool((resid[:, :self._near_stages] < 0.05).any())
+            mem.held = bool(held)
         else:
             mem.held = False
         soft = qp.soft_slacks(sol.x)

@@ -58,7 +58,17 @@ def _ref_rows(p0, vel, mu, sig, rad, lin, direction, prev, hyst, min_angle, r_sa
         v_n = a @ vel[:2]
         ramp = v_n * stage_t + 0.5 * rec * stage_t * stage_t
         b_rel = np.where(b_rel > 0.0, np.minimum(b_rel, ramp), b_rel)
-    return [off, dist, clearance, sides, a, spread, b, base, b_rel]
+    # the solved plan on its rows (the controller's _accept before plan_rows)
+    z = _plan(lin, p0)
+    resid = a[..., 0] * z[:, 0] + a[..., 1] * z[:, 1] - b_rel
+    plan = [resid, b_rel + a @ p0[:2], np.abs(resid) < 1e-3, resid < -1e-3, resid < 1e-3,
+            np.array([np.count_nonzero(resid < 1e-3)]), np.array([(resid[:, :10] < 0.05).any()])]
+    return [off, dist, clearance, sides, a, spread, b, base, b_rel, *plan]
+
+
+def _plan(lin: np.ndarray, p0: np.ndarray) -> np.ndarray:
+    """A plan near the linearization points, in the QP's frame (from the vehicle)."""
+    return np.ascontiguousarray(lin - p0[:2] + 0.3 * np.sin(np.arange(len(lin)))[:, None])
 
 
 def _case(rng: np.random.Generator, trial: int):
@@ -91,20 +101,26 @@ def _kernel_rows(p0, vel, mu, sig, rad, lin, direction, prev, hyst, min_angle, r
                                              hyst, min_angle, math.cos(min_angle), math.sin(min_angle))
     b, base = ck.offsets(a, mu, rad, r_safe, z, spread)
     b_rel = ck.relative_offsets(a, b, p0[:2], vel[:2], stage_t, rec)
-    return [off, dist, clearance, sides, a, spread, b, base, b_rel]
+    resid, b_world, tight, inside, boundary, count, held = ck.plan_rows(a, b_rel, _plan(lin, p0), p0[:2], 10)
+    plan = [resid, b_world, tight, inside, boundary, np.array([count]), np.array([held])]
+    return [off, dist, clearance, sides, a, spread, b, base, b_rel, *plan]
 
 
 def row_mismatches() -> dict[str, int]:
     """Elements compared and differing, kernels against the numpy forms, over 200 seeded
     cases; and how many cases steered a normal, kept a side, and relaxed a row."""
     rng = np.random.default_rng(20261219)
-    out = {"compared": 0, "differ": 0, "steered": 0, "flipped_or_kept": 0, "relaxed": 0, "degenerate": 0}
+    out = {"compared": 0, "differ": 0, "steered": 0, "flipped_or_kept": 0, "relaxed": 0, "degenerate": 0,
+           "on_rows": 0}
     for trial in range(200):
         case = _case(rng, trial)
         got, want = _kernel_rows(*case), _ref_rows(*case)
         for g, w in zip(got, want, strict=True):
             assert g.shape == w.shape
-            np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-12)
+            if g.dtype == np.bool_:
+                assert np.array_equal(g, w)  # a row at its threshold to the last bit would be a flake; none is
+            else:
+                np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-12)
             out["compared"] += w.size
             out["differ"] += int(np.count_nonzero(g != w))
         a, off, dist = got[4], got[0], got[1]
@@ -114,6 +130,7 @@ def row_mismatches() -> dict[str, int]:
         out["degenerate"] += bool(np.any(dist <= 1e-9))
         b_plain = got[6] - np.einsum("knj,j->kn", a, case[0][:2])
         out["relaxed"] += bool(np.any(np.abs(got[8] - b_plain) > 1e-9))
+        out["on_rows"] += int(got[11].sum())
     return out
 
 
@@ -122,10 +139,11 @@ def test_rows_are_the_numpy_ones_bit_for_bit() -> None:
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300,
                          check=True)
     got = json.loads(out.stdout.strip().splitlines()[-1])
-    assert got["compared"] == 200 * K * (N * 2 + N + 1 + N * 2 + N + N * 3) + 200 * K, got
+    assert got["compared"] == 200 * (K * (N * 2 + N + 1 + N * 2 + N + N * 3 + 5 * N) + K + 2), got
     assert got["differ"] == 0, got
     # every branch taken in many cases
     assert got["steered"] > 50 and got["flipped_or_kept"] > 150 and got["relaxed"] > 20 and got["degenerate"] == 50, got
+    assert got["on_rows"] > 0, got  # some plan stages within 1 mm of their row
     here = row_mismatches()  # unpinned: within rounding (asserted inside)
     assert here["compared"] == got["compared"]
 
