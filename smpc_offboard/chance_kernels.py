@@ -111,6 +111,28 @@ def normal_spread(a: np.ndarray, covs: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
+def row_median(x: np.ndarray) -> np.ndarray:
+    """np.median(x, axis=1) of a (K, N) array, bit for bit: the middle of each sorted row, or
+    the mean of the two middle ones, (lo + hi) / 2."""
+    k_n, n = x.shape
+    out = np.empty(k_n)
+    h = n // 2
+    for i in range(k_n):
+        s = np.sort(x[i])
+        out[i] = s[h] if n % 2 else (s[h - 1] + s[h]) / 2.0
+    return out
+
+
+@njit(cache=True)
+def spreads(spread_raw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """From a' Sigma a (K, N): floored at 1e-12, its square root sigma (the obstacle's spread
+    along each normal, m), and each obstacle's median over the stages, sqrt(median(sigma^2))."""
+    spread = np.maximum(spread_raw, 1e-12)
+    sigma = np.sqrt(spread)
+    return spread, sigma, np.sqrt(row_median(sigma * sigma))
+
+
+@njit(cache=True)
 def normals_and_spread(p0_xy: np.ndarray, mu: np.ndarray, sig: np.ndarray, off: np.ndarray, dist: np.ndarray,
                        lin: np.ndarray, dx: float, dy: float, lateral_xy: np.ndarray, previous: np.ndarray,
                        hysteresis_m: float, min_angle_rad: float, cos_min: float, sin_min: float
@@ -241,5 +263,6 @@ def warm_up() -> None:
     b, _ = offsets(a, mu, np.ones(k), 0.5, np.ones(k), spread)
     relative_offsets(a, b, p0[:2], p0[:2], np.ones(n), 1.0)
     nearest_d2(np.ones((k, 2)), np.zeros((n, 2)))
+    spreads(spread)
     plan_rows(a, b, np.ones((n, 2)), p0[:2], 1)
     gap_room(np.ones((k, 2)), np.ones(k), np.arange(k), 0.5, 1.0)

@@ -190,13 +190,6 @@ class StepResult:
     rows: ObstacleRows | None = None
 
 
-def _row_median(x: F64) -> F64:
-    """np.median(x, axis=1), bit for bit, without its overhead (30 us on the step's (K, N))."""
-    s = np.sort(x, axis=1)
-    h = s.shape[1] // 2
-    return s[:, h] if s.shape[1] % 2 else (s[:, h - 1] + s[:, h]) / 2.0
-
-
 def _clamp(x: float, lo: float, hi: float) -> float:
     """np.clip for one float (a tenth of its cost); NaN goes to lo, never through."""
     return lo if not x >= lo else (hi if x > hi else x)
@@ -466,13 +459,11 @@ class SmpcController:
                                                      self._min_angle_rad, self._cos_min_angle, self._sin_min_angle)
         # remember the sides of the obstacles considered now, forget the others
         self.mem.sides = dict(zip(ids, sides.tolist(), strict=True))
-        spread = np.maximum(spread_raw, 1e-12)
+        spread, sigma, sig_obs = ck.spreads(spread_raw)  # sig_obs: each obstacle's along its normals (median)
         deltas: float | F64
         if cfg.risk == "flight":
             ahead = self._ahead(tau, mu[:, 0], rad)
             rest = int(np.count_nonzero(ahead)) - int(np.count_nonzero(ahead[sel]))  # to pass, not in the QP
-            s = np.sqrt(spread)
-            sig_obs = np.sqrt(_row_median(s * s))     # each obstacle's spread along its normals (median)
             deltas = self._flight_deltas(ids, ahead[sel], rest, sig_obs)
             if cfg.risk_gap_width_m > 0.0 and n_pred > 1:
                 deltas = self._gap_floor(deltas, sel, mu[:, 0], rad, sig_obs)
@@ -482,7 +473,7 @@ class SmpcController:
         z = np.full(len(ids), self._kfac * math.sqrt(2.0)) if np.ndim(deltas) == 0 else \
             chance.back_off_factor(np.asarray(deltas, dtype=float)).reshape(-1)
         b, self._risk_base = ck.offsets(a, mu_s, rad_s, cfg.r_safe_m, z, spread_raw)
-        self._risk_sigma = np.sqrt(spread)
+        self._risk_sigma = sigma
         k = len(ids)
         now = self.mem.now_pos_vel
         b_rel = ck.relative_offsets(a, b, p0[:2], now[1][:2] if now is not None else p0[:2], self._stage_t[1:],
@@ -501,7 +492,7 @@ class SmpcController:
             return cfg.delta
         n0 = cfg.risk_initial_boundary_s / cfg.mpc_dt_s
         n_b = np.array([self.mem.encounters.get(oid, (0.0, n0))[1] for oid in ids])
-        sigma = np.sqrt(_row_median(spread))
+        sigma = np.sqrt(ck.row_median(spread))
         d = chance.row_delta_for_collision_risk(cfg.risk_per_obstacle / np.maximum(n_b, 1.0), sigma, cfg.r_safe_m)
         return np.minimum(d, cfg.delta)[:, None]  # never riskier than the per-stage delta
 

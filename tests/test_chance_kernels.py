@@ -184,3 +184,20 @@ def test_nearest_distances_are_numpys() -> None:
         j = np.argmin(ref, axis=1)
         gap = np.sqrt(ref[np.arange(len(sel)), j]) - radii[sel] - radii[j]
         assert np.array_equal(room, 0.5 * (gap - 2.0 * 0.4 - 2.0)), trial
+
+
+def test_spreads_and_row_median_are_numpys() -> None:
+    """The risk allocation's spreads (the controller's before the kernel): np.median's bits,
+    odd and even stage counts, ties and the 1e-12 floor among them."""
+    rng = np.random.default_rng(20261219)
+    for trial in range(200):
+        n = 29 + trial % 4
+        raw = rng.gamma(0.5, 1.0, size=(1 + trial % 6, n))
+        raw[:, ::7] = 0.0 if trial % 3 == 0 else raw[:, ::7]
+        if trial % 5 == 0:
+            raw[:, : n // 2] = raw[0, 0]  # ties
+        assert np.array_equal(ck.row_median(raw), np.median(raw, axis=1))
+        spread, sigma, sig_obs = ck.spreads(raw)
+        want = np.maximum(raw, 1e-12)
+        assert np.array_equal(spread, want) and np.array_equal(sigma, np.sqrt(want))
+        assert np.array_equal(sig_obs, np.sqrt(np.median(np.sqrt(want) * np.sqrt(want), axis=1)))
