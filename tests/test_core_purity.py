@@ -7,7 +7,7 @@ import pytest
 
 PKG = Path(__file__).resolve().parents[1] / "smpc_offboard"
 CORE = ["types", "frames", "scenario", "tomlconf", "wire", "model", "missions", "chance", "limits",
-        "qp", "controller", "tracker", "sources", "px4", "config", "geodesy", "policy", "events"]
+        "qp", "controller", "tracker", "sources", "px4", "config", "geodesy", "policy", "events", "compiled"]
 FORBIDDEN = {"pymavlink", "zenoh", "socket", "threading", "time", "datetime", "asyncio",
              "select", "subprocess", "selectors", "_thread", "signal", "multiprocessing",
              "mock_vehicle", "tools"}
