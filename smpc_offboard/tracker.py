@@ -52,8 +52,6 @@ log = logging.getLogger("smpc_offboard.tracker")
 # state order of the velocity models: [x, vx, y, vy]
 _POS, _VEL = [0, 2], [1, 3]
 _H4 = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
-_EYE2 = np.eye(2)
-_EYE2.setflags(write=False)
 
 
 @dataclass(frozen=True)
