@@ -61,14 +61,21 @@ def half_space_offsets(a: F64, means: F64, covs: F64, radius_m: float | F64,
     """
     if spread is None:
         spread = normal_spread(a, covs)
-    k: float | F64 = (tightening_factor(float(delta)) * math.sqrt(2.0) if np.ndim(delta) == 0
-                      else back_off_factor(np.asarray(delta, dtype=float)))
+    k = back_off_factors(delta)
     lead = np.shape(a)[:-1]
     # element by element: each (obstacle, stage) as an obstacle of one stage
     b, _ = ck.offsets(np.asarray(a, float).reshape(-1, 1, 2), np.asarray(means, float).reshape(-1, 1, 2),
                       np.broadcast_to(np.asarray(radius_m, float), lead).ravel(), float(r_safe_m),
                       np.broadcast_to(np.asarray(k, float), lead).ravel(), np.asarray(spread, float).reshape(-1, 1))
     return b.reshape(lead)
+
+
+def back_off_factors(delta: float | F64) -> float | F64:
+    """Phi^-1(1 - delta), the back-off per sqrt(a' Sigma a): for one delta as
+    tightening_factor(delta) sqrt(2), for an array of them (one per obstacle) element-wise."""
+    if np.ndim(delta) == 0:
+        return tightening_factor(float(delta)) * math.sqrt(2.0)
+    return back_off_factor(np.asarray(delta, dtype=float))
 
 
 def back_off_factor(delta: F64) -> F64:

@@ -270,7 +270,7 @@ class SmpcController:
         self._acc_cap = b.max_thrust_normalized * GRAVITY_M_S2 / config.hover_thrust_normalized  # thrust cap, m/s^2
         self.mem = _Memory()
         self._stage_t: F64 = config.mpc_dt_s * np.arange(config.horizon + 1, dtype=np.float64)
-        self._kfac = chance.tightening_factor(config.delta)
+        chance.tightening_factor(config.delta)  # raises for a delta outside (0, 0.5]: at construction
         self._stages_ahead = np.arange(1, config.horizon + 1)
         self._near_stages = max(1, int(round(1.0 / config.mpc_dt_s)))
         vb, tilt = config.bounds.max_vel_m_s, config.bounds.max_tilt_rad
@@ -470,8 +470,7 @@ class SmpcController:
         else:
             deltas = self._row_deltas(ids, spread)
         # eq. 5-6: b = a' mu + r_obs + r_safe + Phi^-1(1 - delta) sqrt(a' Sigma a), per obstacle's delta
-        z = np.full(len(ids), self._kfac * math.sqrt(2.0)) if np.ndim(deltas) == 0 else \
-            chance.back_off_factor(np.asarray(deltas, dtype=float)).reshape(-1)
+        z = np.broadcast_to(chance.back_off_factors(deltas), (len(ids), 1)).ravel()  # one per obstacle
         b, self._risk_base = ck.offsets(a, mu_s, rad_s, cfg.r_safe_m, z, spread_raw)
         self._risk_sigma = sigma
         k = len(ids)
