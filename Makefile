@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[test,bench]'
 	$(BIN)/python -m mock_vehicle.kernels   # numba's cache, so that no flight waits for the compiler
-	$(BIN)/python -m smpc_offboard.compiled
+	$(BIN)/python -m smpc_offboard.core.compiled
 	touch $(STAMP)
 
 # a venv with `pip install .` alone (no extras, not editable): what a user gets
@@ -23,7 +23,7 @@ $(BASE_STAMP): pyproject.toml $(shell find smpc_offboard mock_vehicle -name '*.p
 	$(BASE)/bin/pip install -q --upgrade pip
 	$(BASE)/bin/pip install -q .
 	cd /tmp && $(abspath $(BASE))/bin/python -m mock_vehicle.kernels
-	cd /tmp && $(abspath $(BASE))/bin/python -m smpc_offboard.compiled
+	cd /tmp && $(abspath $(BASE))/bin/python -m smpc_offboard.core.compiled
 	touch $(BASE_STAMP)
 
 .PHONY: install demo test bench long base-check results

@@ -19,11 +19,11 @@ import time
 from pathlib import Path
 from typing import TextIO
 
-from smpc_offboard.events import Event, ready_line
-from smpc_offboard.link.config import SigningKeyError, load_signing_key
-from smpc_offboard.link.pymav import signing_counts
-from smpc_offboard.scenario import load_scenario
-from smpc_offboard.tomlconf import ConfigError
+from smpc_offboard.contracts.events import Event, ready_line
+from smpc_offboard.contracts.scenario import load_scenario
+from smpc_offboard.contracts.tomlconf import ConfigError
+from smpc_offboard.io.mavlink.codec import signing_counts
+from smpc_offboard.io.mavlink.config import SigningKeyError, load_signing_key
 
 from . import events as mev
 from . import kernels

@@ -19,9 +19,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from smpc_offboard import px4
-from smpc_offboard.events import Event, EventKind
-from smpc_offboard.scenario import Scenario
+from smpc_offboard.contracts.events import Event, EventKind
+from smpc_offboard.contracts.scenario import Scenario
+from smpc_offboard.io.mavlink import px4
 
 from . import events as ev
 from . import frames as fr
@@ -40,7 +40,7 @@ FORCE_MAGIC = 21196
 
 class Mode(Enum):
     """PX4 modes: (main mode, sub mode) as packed in HEARTBEAT.custom_mode (the table is
-    smpc_offboard.px4.MODES; this names its members)."""
+    smpc_offboard.io.mavlink.px4.MODES; this names its members)."""
 
     MANUAL = px4.MODES["MANUAL"]
     ALTCTL = px4.MODES["ALTCTL"]

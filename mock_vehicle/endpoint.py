@@ -21,8 +21,8 @@ os.environ.setdefault("MAVLINK20", "1")
 import numpy as np  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from smpc_offboard.events import Event  # noqa: E402
-from smpc_offboard.link.pymav import is_signed, new_mavlink, parse_datagram, sign  # noqa: E402
+from smpc_offboard.contracts.events import Event  # noqa: E402
+from smpc_offboard.io.mavlink.codec import is_signed, new_mavlink, parse_datagram, sign  # noqa: E402
 
 from . import events as mev  # noqa: E402
 from .autopilot import (  # noqa: E402

@@ -1,9 +1,9 @@
-"""The mock autopilot's events (smpc_offboard.events): what PX4 would say in STATUSTEXT,
+"""The mock autopilot's events (smpc_offboard.contracts.events): what PX4 would say in STATUSTEXT,
 with the fields a test or tool reads. t is the autopilot's own time (s since boot)."""
 
 from __future__ import annotations
 
-from smpc_offboard.events import kind
+from smpc_offboard.contracts.events import kind
 
 MODE = kind("mock.mode", "mode {old} -> {new}{why_text}")
 MODE_REFUSED = kind("mock.mode_refused", "mode {mode} refused ({why})", "warning")

@@ -1,4 +1,4 @@
-"""The mock's own NED/ENU and FRD/FLU conversions (kept apart from smpc_offboard.frames on
+"""The mock's own NED/ENU and FRD/FLU conversions (kept apart from smpc_offboard.core.frames on
 purpose: a shared mistake could not hide). The plant is world ENU / body FLU; MAVLink is
 local NED / body FRD with (w, x, y, z) quaternions."""
 

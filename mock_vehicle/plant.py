@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from smpc_offboard.scenario import VehicleSpec
+from smpc_offboard.contracts.scenario import VehicleSpec
 
 from . import kernels
 from .frames import quat_to_dcm

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from smpc_offboard.scenario import WindSpec
+from smpc_offboard.contracts.scenario import WindSpec
 
 F64 = NDArray[np.float64]
 

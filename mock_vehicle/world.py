@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from smpc_offboard.scenario import DetectorSpec, ObstacleSpec
+from smpc_offboard.contracts.scenario import DetectorSpec, ObstacleSpec
 
 F64 = NDArray[np.float64]
 _ZERO2 = np.zeros(2)

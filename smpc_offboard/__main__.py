@@ -1,5 +1,5 @@
 import sys
 
-from .cli import main
+from smpc_offboard.app.cli import main
 
 sys.exit(main())

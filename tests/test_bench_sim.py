@@ -7,7 +7,7 @@ from collections import defaultdict
 
 import pytest
 
-from smpc_offboard.controller import SmpcController
+from smpc_offboard.core.control.controller import SmpcController
 from tools import bench_sim, sim
 
 
@@ -57,8 +57,8 @@ def test_a_short_run_reports_consistent_figures(capsys: pytest.CaptureFixture[st
 def test_a_replayed_flight_is_the_flight_bit_for_bit() -> None:
     """The replay behind the caps flies the recorded trajectory (replay_speed checks positions;
     here the whole digest), and restores what it patched."""
-    from smpc_offboard.scenario import load_scenario
-    from smpc_offboard.tracker import ObstacleTracker
+    from smpc_offboard.contracts.scenario import load_scenario
+    from smpc_offboard.core.tracking.tracker import ObstacleTracker
     from tools import digests
 
     sc = load_scenario("scenarios/short.toml")

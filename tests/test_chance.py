@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from scipy.stats import binom
 
-from smpc_offboard import chance
+from smpc_offboard.core import chance
 
 
 @pytest.mark.parametrize("delta", [0.05, 0.15, 0.35])
@@ -78,7 +78,7 @@ def test_risk_allocation_inverts_the_collision_probability() -> None:
     back the delta of a wanted probability, and with r_safe = 0 it is the probability itself."""
     from scipy.stats import norm
 
-    from smpc_offboard.chance import row_delta_for_collision_risk
+    from smpc_offboard.core.chance import row_delta_for_collision_risk
 
     for p, sigma, r_safe in ((1e-3, 1.0, 0.5), (0.01, 0.3, 0.5), (0.05, 2.0, 0.2)):
         d = float(row_delta_for_collision_risk(np.array(p), np.array(sigma), r_safe))
@@ -94,7 +94,7 @@ def test_collision_probability_of_a_point_on_a_risk_allocated_boundary() -> None
     margin sigma -> 1 - Phi(1) = 0.158655."""
     from scipy.stats import norm
 
-    from smpc_offboard.chance import collision_probability, row_delta_for_collision_risk
+    from smpc_offboard.core.chance import collision_probability, row_delta_for_collision_risk
 
     assert float(collision_probability(np.array(0.0), np.array(1.0))) == pytest.approx(0.5)
     assert float(collision_probability(np.array(2.0), np.array(2.0))) == pytest.approx(0.158655, abs=1e-6)
@@ -105,7 +105,7 @@ def test_collision_probability_of_a_point_on_a_risk_allocated_boundary() -> None
 
 
 def test_per_row_deltas_tighten_each_obstacle_by_its_own() -> None:
-    from smpc_offboard.chance import half_space_offsets
+    from smpc_offboard.core.chance import half_space_offsets
 
     a = np.tile([1.0, 0.0], (2, 3, 1))
     mu = np.zeros((2, 3, 2))
@@ -118,7 +118,7 @@ def test_per_row_deltas_tighten_each_obstacle_by_its_own() -> None:
 def test_half_space_offsets_take_the_callers_spread() -> None:
     """The controller passes the spread it computed for the allocation: the same offsets,
     and a different spread is the one used (known answer: back-off z * sqrt(spread))."""
-    from smpc_offboard.chance import half_space_offsets, normal_spread
+    from smpc_offboard.core.chance import half_space_offsets, normal_spread
 
     rng = np.random.default_rng(3)
     a = rng.normal(size=(2, 4, 2))

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from smpc_offboard import chance
-from smpc_offboard import chance_kernels as ck
+from smpc_offboard.core import chance
+from smpc_offboard.core import chance_kernels as ck
 
 ROOT = Path(__file__).resolve().parents[1]
 K, N = 5, 30

@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from smpc_offboard import frames
-from smpc_offboard.controller import ControllerConfig, SmpcController
-from smpc_offboard.missions import Mission
-from smpc_offboard.model import GRAVITY_M_S2
-from smpc_offboard.qp import QpBounds, QpSolution, command_rows, tilt_polygon_normals
-from smpc_offboard.scenario import load_scenario
-from smpc_offboard.types import VehicleState
+from smpc_offboard.contracts.scenario import load_scenario
+from smpc_offboard.contracts.types import VehicleState
+from smpc_offboard.core import frames
+from smpc_offboard.core.control.controller import ControllerConfig, SmpcController
+from smpc_offboard.core.missions import Mission
+from smpc_offboard.core.model import GRAVITY_M_S2
+from smpc_offboard.core.qp import QpBounds, QpSolution, command_rows, tilt_polygon_normals
 from tools.sim import SimOptions, fly
 
 ROOT = Path(__file__).resolve().parents[1]

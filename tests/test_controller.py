@@ -5,12 +5,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from smpc_offboard.config import controller_for_scenario as config_for
-from smpc_offboard.controller import ControllerConfig, SmpcController
-from smpc_offboard.frames import euler_zxy_from_quat
-from smpc_offboard.missions import Mission
-from smpc_offboard.model import PredictionModel, QuadParams
-from smpc_offboard.qp import (
+from smpc_offboard.app.config import controller_for_scenario as config_for
+from smpc_offboard.contracts.scenario import MissionSpec, load_scenario
+from smpc_offboard.contracts.types import ObstaclePrediction, VehicleState
+from smpc_offboard.core.control.controller import ControllerConfig, SmpcController
+from smpc_offboard.core.frames import euler_zxy_from_quat
+from smpc_offboard.core.missions import Mission
+from smpc_offboard.core.model import PredictionModel, QuadParams
+from smpc_offboard.core.qp import (
     ClarabelBackend,
     CondensedQp,
     DaqpBackend,
@@ -24,8 +26,6 @@ from smpc_offboard.qp import (
     make_qp,
     resolve_blocks,
 )
-from smpc_offboard.scenario import MissionSpec, load_scenario
-from smpc_offboard.types import ObstaclePrediction, VehicleState
 from tools.eq3loop import run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -299,7 +299,7 @@ def test_detour_ends_without_integrator_overshoot() -> None:
 
 
 def test_controller_config_rejects_bad_values() -> None:
-    from smpc_offboard.tomlconf import ConfigError, load_section
+    from smpc_offboard.contracts.tomlconf import ConfigError, load_section
 
     with pytest.raises(ConfigError) as e:
         load_section(ControllerConfig, {"delta": 0.9, "horizon": 1, "modle": "x"})
@@ -323,7 +323,7 @@ def test_full_model_flies_the_short_scenario() -> None:
 
 
 def test_auto_solver_choice() -> None:
-    from smpc_offboard.controller import resolve_solver
+    from smpc_offboard.core.control.controller import resolve_solver
 
     assert resolve_solver(ControllerConfig()) == "daqp"                        # 7 blocks x 3 = 21 inputs
     assert resolve_solver(ControllerConfig(horizon=50)) == "daqp"              # still 7 blocks
@@ -548,8 +548,8 @@ def test_speed_polygon_bounds_the_horizontal_speed_as_a_norm(solver: str) -> Non
 
 
 def test_speed_polygon_sides_are_checked() -> None:
-    from smpc_offboard.qp.problem import speed_rows
-    from smpc_offboard.tomlconf import ConfigError
+    from smpc_offboard.contracts.tomlconf import ConfigError
+    from smpc_offboard.core.qp.problem import speed_rows
 
     with pytest.raises(ConfigError, match="speed_polygon_sides"):
         QpBounds(speed_polygon_sides=3)
@@ -631,7 +631,7 @@ def test_gap_floor_keeps_a_strip_between_two_obstacles() -> None:
 def test_cross_track_clamp_known_answers() -> None:
     """Each stage's reference is brought to within the limit across its direction of travel
     from the vehicle; along the path, in altitude and at rest it is kept."""
-    from smpc_offboard.missions_kernels import clamp_cross_track as _clamp_cross_track
+    from smpc_offboard.core.missions_kernels import clamp_cross_track as _clamp_cross_track
 
     rel = np.array([[3.0, 9.0, 1.0], [6.0, -0.5, 0.0], [0.0, 9.0, 0.0], [4.0, 3.0, 0.0]])
     vel = np.array([[3.0, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 3.0, 0.0]])

@@ -2,8 +2,8 @@ from pathlib import Path
 
 import pytest
 
-from smpc_offboard.config import help_text, load_config, parse_override
-from smpc_offboard.tomlconf import ConfigError
+from smpc_offboard.app.config import help_text, load_config, parse_override
+from smpc_offboard.contracts.tomlconf import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 

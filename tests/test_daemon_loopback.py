@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 import zenoh
 
-from smpc_offboard import events
-from smpc_offboard.flightlog import read_log
-from smpc_offboard.plots import plot_log
-from smpc_offboard.zenoh_io import make_config
+from smpc_offboard.contracts import events
+from smpc_offboard.io.flightlog import read_log
+from smpc_offboard.io.plots import plot_log
+from smpc_offboard.io.zenoh_feed import make_config
 from tests.flight import Flight
 from tests.mavclient import Client
 from tools.procs import REPO_ROOT

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from smpc_offboard.scenario import load_scenario
+from smpc_offboard.contracts.scenario import load_scenario
 from tools import digests
 from tools.procs import REPO_ROOT
 from tools.sim import SimOptions, fly

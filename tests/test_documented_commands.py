@@ -12,8 +12,8 @@ from typing import Any
 
 import pytest
 
-from smpc_offboard import cli
-from smpc_offboard.config import load_config
+from smpc_offboard.app import cli
+from smpc_offboard.app.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()

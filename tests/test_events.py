@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from smpc_offboard import daemon_events
-from smpc_offboard.events import KINDS, Event, kind, last, parse, parse_line, parse_ready, ready_line
+from smpc_offboard.app import events as daemon_events
+from smpc_offboard.contracts.events import KINDS, Event, kind, last, parse, parse_line, parse_ready, ready_line
 
 SAMPLE = kind("test.sample", "moved {what} by {dist_m:.2f} m", "warning")
 
@@ -85,7 +85,7 @@ def test_event_lines_from_three_threads_stay_whole(monkeypatch: pytest.MonkeyPat
     import sys
     import threading
 
-    from smpc_offboard.daemon import _stdout_line
+    from smpc_offboard.app.daemon import _stdout_line
 
     out = _YieldingOut()
     monkeypatch.setattr(sys, "stdout", out)

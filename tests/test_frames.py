@@ -4,7 +4,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from smpc_offboard import frames
+from smpc_offboard.core import frames
 
 finite = st.floats(-1e3, 1e3, allow_nan=False)
 vec3 = st.tuples(finite, finite, finite)

@@ -10,9 +10,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from smpc_offboard import wire
-from smpc_offboard.tracker import ObstacleTracker, TrackerConfig
-from smpc_offboard.zenoh_io import ObstacleFeed
+from smpc_offboard.contracts import wire
+from smpc_offboard.core.tracking.tracker import ObstacleTracker, TrackerConfig
+from smpc_offboard.io.zenoh_feed import ObstacleFeed
 
 NOW = 1.7e9
 BOX = ((-60.0, -10.0, 0.0), (70.0, 60.0, 30.0))

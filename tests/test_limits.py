@@ -9,14 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from smpc_offboard.config import controller_for_scenario
-from smpc_offboard.controller import SmpcController
-from smpc_offboard.frames import euler_zxy_from_quat
-from smpc_offboard.limits import HardLimits, allowed_velocity, limit_acceleration
-from smpc_offboard.missions import Mission
-from smpc_offboard.model import GRAVITY_M_S2
-from smpc_offboard.scenario import load_scenario
-from smpc_offboard.types import ObstaclePrediction, VehicleState
+from smpc_offboard.app.config import controller_for_scenario
+from smpc_offboard.contracts.scenario import load_scenario
+from smpc_offboard.contracts.types import ObstaclePrediction, VehicleState
+from smpc_offboard.core.control.controller import SmpcController
+from smpc_offboard.core.control.limits import HardLimits, allowed_velocity, limit_acceleration
+from smpc_offboard.core.frames import euler_zxy_from_quat
+from smpc_offboard.core.missions import Mission
+from smpc_offboard.core.model import GRAVITY_M_S2
 
 ROOT = Path(__file__).resolve().parents[1]
 LIM = HardLimits(speed_margin=1.0, box_margin_m=1.0, brake_acc_m_s2=2.0, lookahead_s=0.5)

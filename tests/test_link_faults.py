@@ -152,9 +152,9 @@ def test_ten_thousand_new_ids_mid_flight_do_not_take_the_flight(tmp_path: Path) 
     proof of life, no failsafe, the goal is reached without collision."""
     import zenoh
 
-    from smpc_offboard import wire
-    from smpc_offboard.types import Detection
-    from smpc_offboard.zenoh_io import make_config
+    from smpc_offboard.contracts import wire
+    from smpc_offboard.contracts.types import Detection
+    from smpc_offboard.io.zenoh_feed import make_config
 
     f = Flight(tmp_path)
     with f:

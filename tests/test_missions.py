@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from smpc_offboard.missions import Mission
-from smpc_offboard.scenario import MissionSpec
+from smpc_offboard.contracts.scenario import MissionSpec
+from smpc_offboard.core.missions import Mission
 
 START = np.array([0.0, 0.0, 0.0])
 

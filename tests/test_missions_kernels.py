@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from smpc_offboard import missions_kernels as mk
-from smpc_offboard.missions import Mission
-from smpc_offboard.scenario import load_scenario
+from smpc_offboard.contracts.scenario import load_scenario
+from smpc_offboard.core import missions_kernels as mk
+from smpc_offboard.core.missions import Mission
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -11,7 +11,7 @@ from scipy.integrate import solve_ivp
 from mock_vehicle import kernels
 from mock_vehicle.autopilot import Autopilot
 from mock_vehicle.plant import Airframe, Plant, PlantState
-from smpc_offboard.scenario import load_scenario
+from smpc_offboard.contracts.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SC = load_scenario(ROOT / "scenarios/short.toml")

@@ -9,7 +9,7 @@ import pytest
 from mock_vehicle import frames as fr
 from mock_vehicle.autopilot import Autopilot, Mode
 from mock_vehicle.plant import Airframe, G, Plant, PlantState, eq3_euler_rhs
-from smpc_offboard.scenario import load_scenario
+from smpc_offboard.contracts.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SC = load_scenario(ROOT / "scenarios/short.toml")

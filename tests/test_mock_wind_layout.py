@@ -8,7 +8,7 @@ import pytest
 
 from mock_vehicle.plant import Airframe
 from mock_vehicle.wind import DrydenWind
-from smpc_offboard.scenario import WindSpec, load_scenario
+from smpc_offboard.contracts.scenario import WindSpec, load_scenario
 
 SC = load_scenario(Path(__file__).resolve().parents[1] / "scenarios/short.toml")
 
@@ -47,7 +47,7 @@ def test_the_mock_starts_without_scipy_signal() -> None:
     """scipy.signal (about 1.7 s of the mock's start-up here) is imported only by a flight with
     wind: the mock's entry module loads without it, and a DrydenWind brings it in."""
     code = ("import sys, mock_vehicle.__main__; print('scipy.signal' in sys.modules); "
-            "from mock_vehicle.wind import DrydenWind; from smpc_offboard.scenario import WindSpec; "
+            "from mock_vehicle.wind import DrydenWind; from smpc_offboard.contracts.scenario import WindSpec; "
             "DrydenWind(WindSpec(enabled=True), 0.01, seed=1); print('scipy.signal' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True,
                          cwd=Path(__file__).resolve().parents[1])

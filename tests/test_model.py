@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from smpc_offboard.frames import euler_zxy_from_matrix, euler_zxy_from_quat, quat_zxy, rotation_zxy
-from smpc_offboard.model import PredictionModel, QuadParams, dynamics_eq3, linearize_eq3, zoh
+from smpc_offboard.core.frames import euler_zxy_from_matrix, euler_zxy_from_quat, quat_zxy, rotation_zxy
+from smpc_offboard.core.model import PredictionModel, QuadParams, dynamics_eq3, linearize_eq3, zoh
 
 P = QuadParams()
 

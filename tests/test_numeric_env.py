@@ -1,4 +1,4 @@
-"""smpc_offboard.numeric_env: the tools hold OpenBLAS and numpy to the code the recorded
+"""smpc_offboard.app.numeric_env: the tools hold OpenBLAS and numpy to the code the recorded
 results were made with; the daemon keeps the machine's own; a user's setting wins."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from smpc_offboard import numeric_env
+from smpc_offboard.app import numeric_env
 from tools.procs import REPO_ROOT
 
 VARS = (*numeric_env.THREAD_VARS, "OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES")
@@ -71,7 +71,7 @@ def test_a_tool_process_runs_the_pinned_kernels_and_the_daemon_its_own() -> None
     """Real processes: importing `tools` first pins what OpenBLAS and numpy load (as threadpoolctl
     and numpy report them); the daemon's command line pins only the thread count."""
     tool = _child("import json, tools; from tools.digests import build; print(json.dumps(build()))")
-    daemon = _child("import json, os, smpc_offboard.cli; "
+    daemon = _child("import json, os, smpc_offboard.app.cli; "
                     "print(json.dumps({v: os.environ.get(v, '') for v in ('OPENBLAS_CORETYPE', 'OMP_NUM_THREADS')}))")
     assert daemon == {"OPENBLAS_CORETYPE": "", "OMP_NUM_THREADS": "1"}
     if numeric_env.has_avx2():

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from smpc_offboard.tracker import ObstacleTracker
-from smpc_offboard.zenoh_io import ObstacleFeed, make_config
+from smpc_offboard.core.tracking.tracker import ObstacleTracker
+from smpc_offboard.io.zenoh_feed import ObstacleFeed, make_config
 from tools.procs import free_tcp_port, start_child, wait_until
 
 pytestmark = pytest.mark.loopback

@@ -10,15 +10,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from smpc_offboard import frames, px4
-from smpc_offboard.config import FlightConfig, LoopConfig, controller_for_scenario
-from smpc_offboard.controller import SmpcController
-from smpc_offboard.events import Event
-from smpc_offboard.loop import ControlLoop
-from smpc_offboard.missions import Mission
-from smpc_offboard.policy import Flight, Phase, TickInput, TickOutput, TickPolicy
-from smpc_offboard.scenario import MissionSpec, load_scenario
-from smpc_offboard.types import ObstaclePrediction, VehicleState
+from smpc_offboard.app.config import FlightConfig, LoopConfig, controller_for_scenario
+from smpc_offboard.app.loop import ControlLoop
+from smpc_offboard.app.policy import Flight, Phase, TickInput, TickOutput, TickPolicy
+from smpc_offboard.contracts.events import Event
+from smpc_offboard.contracts.scenario import MissionSpec, load_scenario
+from smpc_offboard.contracts.types import ObstaclePrediction, VehicleState
+from smpc_offboard.core import frames
+from smpc_offboard.core.control.controller import SmpcController
+from smpc_offboard.core.missions import Mission
+from smpc_offboard.io.mavlink import px4
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = load_scenario(ROOT / "scenarios/short.toml")
@@ -258,7 +259,7 @@ def test_repeated_solver_failures_are_said_the_first_time_and_every_fiftieth() -
 def test_timings_percentiles_in_constant_memory_known_answers() -> None:
     """The loop's Timings against numpy's percentiles of the same samples (within its 0.25 %
     bins), with memory that does not grow with the samples."""
-    from smpc_offboard.loop import Timings
+    from smpc_offboard.app.loop import Timings
 
     rng = np.random.default_rng(4)
     x = np.exp(rng.normal(0.5, 0.6, 100_000))          # ms, log-normal like tick times

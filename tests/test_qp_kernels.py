@@ -1,4 +1,4 @@
-"""smpc_offboard.qp.kernels: each kernel gives the bits of the numpy it replaced (the formulas
+"""smpc_offboard.core.qp.kernels: each kernel gives the bits of the numpy it replaced (the formulas
 below are CondensedQp's before the kernels), on seeded operands of the controller's shapes."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from smpc_offboard.qp import kernels
+from smpc_offboard.core.qp import kernels
 
 N, NZ, NU, M, N_MOVES, N_SOFT = 30, 11, 3, 4, 7, 8
 N_V = N_MOVES * NU

@@ -4,8 +4,8 @@ from pathlib import Path
 
 import pytest
 
-from smpc_offboard.scenario import load_scenario, scenario_from_dict
-from smpc_offboard.tomlconf import ConfigError
+from smpc_offboard.contracts.scenario import load_scenario, scenario_from_dict
+from smpc_offboard.contracts.tomlconf import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -10,11 +10,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from smpc_offboard import wire
-from smpc_offboard.sources import ObstacleSources, SourcesConfig, preselect
-from smpc_offboard.tracker import ObstacleTracker, TrackerConfig, predict_estimate, predict_many
-from smpc_offboard.types import Detection, TrackEstimate
-from smpc_offboard.zenoh_io import ObstacleFeed
+from smpc_offboard.contracts import wire
+from smpc_offboard.contracts.types import Detection, TrackEstimate
+from smpc_offboard.core.tracking.sources import ObstacleSources, SourcesConfig, preselect
+from smpc_offboard.core.tracking.tracker import ObstacleTracker, TrackerConfig, predict_estimate, predict_many
+from smpc_offboard.io.zenoh_feed import ObstacleFeed
 
 NOW = 1.7e9
 BOX = ((-60.0, -10.0, 0.0), (70.0, 60.0, 30.0))

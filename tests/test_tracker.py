@@ -7,9 +7,9 @@ import pytest
 from scipy.stats import chi2
 
 from mock_vehicle.world import Detector, ObstacleWorld
-from smpc_offboard.scenario import DetectorSpec, ObstacleSpec
-from smpc_offboard.tracker import ObstacleTracker, TrackerConfig
-from smpc_offboard.types import Detection
+from smpc_offboard.contracts.scenario import DetectorSpec, ObstacleSpec
+from smpc_offboard.contracts.types import Detection
+from smpc_offboard.core.tracking.tracker import ObstacleTracker, TrackerConfig
 
 T0 = 1.7e9  # wall-clock-like stamps
 
@@ -207,7 +207,7 @@ def test_the_read_out_is_kept_between_updates_and_made_again_after_one(model: st
 
 
 def test_the_interval_matrices_are_kept_and_cannot_be_changed() -> None:
-    from smpc_offboard.tracker import _cv_fq, _static4_fq
+    from smpc_offboard.core.tracking.tracker import _cv_fq, _static4_fq
 
     f, q = _cv_fq(0.05, 0.3)
     assert _cv_fq(0.05, 0.3)[0] is f  # kept per (dt, parameter)

@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-from smpc_offboard import tracker_kernels
-from smpc_offboard.tracker import ObstacleTracker, TrackerConfig, predict_many
-from smpc_offboard.types import Detection, TrackEstimate
+from smpc_offboard.contracts.types import Detection, TrackEstimate
+from smpc_offboard.core.tracking import kernels as tracker_kernels
+from smpc_offboard.core.tracking.tracker import ObstacleTracker, TrackerConfig, predict_many
 
 ROOT = Path(__file__).resolve().parents[1]
 F64 = np.ndarray
@@ -212,7 +212,7 @@ def prediction_mismatches() -> dict[str, int]:
 
 
 def test_predictions_are_the_numpy_ones_bit_for_bit() -> None:
-    """Bit for bit where numpy's power is libm's pow, as in the tools (smpc_offboard.numeric_env's
+    """Bit for bit where numpy's power is libm's pow, as in the tools (smpc_offboard.app.numeric_env's
     reproducible pin, which the recorded results were made under): a child process that imports
     `tools` first. (Here, unpinned on an AVX-512 machine, numpy's h**3 is its own SIMD pow, one
     ulp off libm's now and then: prediction_mismatches checks closeness then.)"""

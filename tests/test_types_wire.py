@@ -6,8 +6,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from smpc_offboard import wire
-from smpc_offboard.types import Detection, ObstaclePrediction, Setpoint, VehicleState
+from smpc_offboard.contracts import wire
+from smpc_offboard.contracts.types import Detection, ObstaclePrediction, Setpoint, VehicleState
 
 
 def test_vehicle_state_shapes_checked() -> None:
@@ -149,7 +149,7 @@ def test_other_payload_round_trips() -> None:
 def test_wgs84_detections_round_trip_through_the_anchor() -> None:
     """A detection as lat/lon (frame "wgs84") decodes to the same world ENU position, to the
     millimetre, with the world's anchor; without an anchor it is rejected, counted as "frame"."""
-    from smpc_offboard import geodesy
+    from smpc_offboard.contracts import geodesy
 
     anchor = (47.3975172, 8.5461901, 488.0)
     d = Detection("o1", 1765700000.0, [-20.3, 25.1], 5.0, [[0.04, 0.0], [0.0, 0.04]])

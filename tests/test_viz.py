@@ -16,8 +16,8 @@ from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from mcap.reader import make_reader
 
-from smpc_offboard import viz
-from smpc_offboard.flightlog import FlightLog
+from smpc_offboard.io import viz
+from smpc_offboard.io.flightlog import FlightLog
 from tests.flight import Flight
 from tools.procs import free_tcp_port
 

@@ -1,7 +1,7 @@
 import numpy as np
 
 from mock_vehicle.world import Detector, ObstacleWorld, normal_factor
-from smpc_offboard.scenario import DetectorSpec, ObstacleSpec
+from smpc_offboard.contracts.scenario import DetectorSpec, ObstacleSpec
 
 
 def test_gaussian_redraws_on_schedule_with_the_given_covariance() -> None:

@@ -12,10 +12,10 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from smpc_offboard import wire
-from smpc_offboard.tracker import ObstacleTracker
-from smpc_offboard.types import Detection
-from smpc_offboard.zenoh_io import ObstacleFeed, make_config
+from smpc_offboard.contracts import wire
+from smpc_offboard.contracts.types import Detection
+from smpc_offboard.core.tracking.tracker import ObstacleTracker
+from smpc_offboard.io.zenoh_feed import ObstacleFeed, make_config
 from tools.procs import REPO_ROOT, free_tcp_port, wait_until
 
 pytestmark = pytest.mark.loopback

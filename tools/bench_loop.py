@@ -25,9 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from smpc_offboard.controller import SmpcController
-from smpc_offboard.flightlog import read_log
-from smpc_offboard.missions import Mission
+from smpc_offboard.core.control.controller import SmpcController
+from smpc_offboard.core.missions import Mission
+from smpc_offboard.io.flightlog import read_log
 from tools import demo
 from tools.bench_solver import record
 from tools.procs import free_ports

@@ -13,7 +13,7 @@ import numpy as np
 
 from mock_vehicle import frames as fr
 from mock_vehicle.autopilot import Autopilot
-from smpc_offboard.scenario import load_scenario
+from smpc_offboard.contracts.scenario import load_scenario
 
 
 def build_parser() -> argparse.ArgumentParser:

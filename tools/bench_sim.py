@@ -36,9 +36,9 @@ import numpy as np
 
 from mock_vehicle.autopilot import Autopilot
 from mock_vehicle.world import Detector, ObstacleWorld
-from smpc_offboard.controller import SmpcController
-from smpc_offboard.scenario import load_scenario
-from smpc_offboard.tracker import ObstacleTracker
+from smpc_offboard.contracts.scenario import load_scenario
+from smpc_offboard.core.control.controller import SmpcController
+from smpc_offboard.core.tracking.tracker import ObstacleTracker
 from tools import sim
 
 GOAL_X = 20.0  # issue 12: simulated seconds per wall second, one core, env1, default controller

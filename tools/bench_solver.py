@@ -25,12 +25,12 @@ from typing import Any
 
 import numpy as np
 
-from smpc_offboard.config import controller_for_scenario as config_for
-from smpc_offboard.controller import SmpcController, resolve_solver
-from smpc_offboard.missions import Mission
-from smpc_offboard.qp import ClarabelBackend, SparseQp, resolve_blocks
-from smpc_offboard.scenario import ObstacleSpec, load_scenario
-from smpc_offboard.types import ObstaclePrediction, VehicleState
+from smpc_offboard.app.config import controller_for_scenario as config_for
+from smpc_offboard.contracts.scenario import ObstacleSpec, load_scenario
+from smpc_offboard.contracts.types import ObstaclePrediction, VehicleState
+from smpc_offboard.core.control.controller import SmpcController, resolve_solver
+from smpc_offboard.core.missions import Mission
+from smpc_offboard.core.qp import ClarabelBackend, SparseQp, resolve_blocks
 from tools.eq3loop import run
 
 DEFAULT: dict[str, Any] = {"model": "attitude", "N": 30, "obstacles": 10}

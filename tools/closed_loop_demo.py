@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from smpc_offboard.config import controller_for_scenario
-from smpc_offboard.scenario import Scenario, load_scenario
+from smpc_offboard.app.config import controller_for_scenario
+from smpc_offboard.contracts.scenario import Scenario, load_scenario
 from tools.eq3loop import SimResult, run
 
 

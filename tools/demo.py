@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from smpc_offboard.scenario import load_scenario
+from smpc_offboard.contracts.scenario import load_scenario
 from tools.loopback import LoopbackFlight, LoopbackPorts
 from tools.procs import ChildError
 
@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         "log": str(flight.log), "vehicle_truth": str(flight.vt), "obstacle_truth": str(flight.ot),
     }
     try:
-        from smpc_offboard.plots import plot_log
+        from smpc_offboard.io.plots import plot_log
 
         result["plots"] = [str(p) for p in plot_log(flight.log, a.out / "plots")]
     except (OSError, ValueError) as e:

@@ -12,7 +12,7 @@ linearization). Each flight's digest covers its times, true positions and veloci
 setpoints, the references, the fallbacks and its counters. The stored digests
 (docs/results/digests.json) were made with the numpy and BLAS the file names, OpenBLAS's
 Haswell kernels and numpy's AVX2 code, which the tools hold to on any AVX2 machine
-(smpc_offboard.numeric_env); on another build they may differ without any change of the
+(smpc_offboard.app.numeric_env); on another build they may differ without any change of the
 code. `check` exits 1 if any digest differs.
 """
 
@@ -80,7 +80,7 @@ def fly_case(case: tuple[str, str, int]) -> dict[str, Any]:
 def build() -> dict[str, str]:
     """What the digests depend on besides the code: numpy and its BLAS, the kernels OpenBLAS
     runs (numpy's and scipy's, which numba's products use) and numpy's SIMD code on this CPU
-    (smpc_offboard.numeric_env holds both to what the stored digests were made with)."""
+    (smpc_offboard.app.numeric_env holds both to what the stored digests were made with)."""
     import scipy.linalg  # noqa: F401  (scipy's OpenBLAS loaded, to be named)
     from threadpoolctl import threadpool_info
 

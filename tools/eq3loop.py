@@ -13,13 +13,13 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
-from smpc_offboard import frames
-from smpc_offboard.controller import ControllerConfig, Diagnostics, SmpcController
-from smpc_offboard.frames import euler_zxy_from_matrix, rotation_zxy
-from smpc_offboard.missions import Mission
-from smpc_offboard.model import QuadParams, dynamics_eq3
-from smpc_offboard.scenario import Scenario
-from smpc_offboard.types import ObstaclePrediction, VehicleState
+from smpc_offboard.contracts.scenario import Scenario
+from smpc_offboard.contracts.types import ObstaclePrediction, VehicleState
+from smpc_offboard.core import frames
+from smpc_offboard.core.control.controller import ControllerConfig, Diagnostics, SmpcController
+from smpc_offboard.core.frames import euler_zxy_from_matrix, rotation_zxy
+from smpc_offboard.core.missions import Mission
+from smpc_offboard.core.model import QuadParams, dynamics_eq3
 from tools.scoring import score_tracks
 
 F64 = NDArray[np.float64]

@@ -34,11 +34,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from smpc_offboard.controller import ControllerConfig
-from smpc_offboard.missions import Mission
-from smpc_offboard.scenario import ObstacleSpec, Scenario, load_scenario
-from smpc_offboard.tomlconf import load_section
-from smpc_offboard.tracker import TrackerConfig
+from smpc_offboard.contracts.scenario import ObstacleSpec, Scenario, load_scenario
+from smpc_offboard.contracts.tomlconf import load_section
+from smpc_offboard.core.control.controller import ControllerConfig
+from smpc_offboard.core.missions import Mission
+from smpc_offboard.core.tracking.tracker import TrackerConfig
 from tools import stats
 from tools.procs import REPO_ROOT
 
@@ -247,7 +247,7 @@ EDITS: dict[str, Callable[[Scenario], Scenario]] = {"crossing": crossing}
 
 # --- one flight ------------------------------------------------------------------------------
 def _section(cls: type, pairs: Iterable[tuple[str, Any]], where: str) -> Any:
-    from smpc_offboard.config import _set_dotted
+    from smpc_offboard.app.config import _set_dotted
 
     data: dict[str, Any] = {}
     for k, v in pairs:

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from smpc_offboard.events import Event
-from smpc_offboard.missions import Mission
-from smpc_offboard.scenario import load_scenario
+from smpc_offboard.contracts.events import Event
+from smpc_offboard.contracts.scenario import load_scenario
+from smpc_offboard.core.missions import Mission
 from tools.procs import REPO_ROOT, Child, Children, free_ports, free_tcp_port, spawn_child, start_child
 from tools.scoring import Score, read_vehicle_truth, score
 

@@ -8,7 +8,7 @@
 A thin CLI over mock_vehicle.world: publishes <p>/obstacles/<id>/detection (noise, dropout,
 delay, outages) and <p>/obstacles/<id>/truth (at every redraw and >= 10 Hz, untouched by the
 detector's faults, also written to the CSV truth log). With `--publish tracks` it is the
-obstacle-tracker publisher: the project's tracker (smpc_offboard.tracker, `--tracker-model`)
+obstacle-tracker publisher: the project's tracker (smpc_offboard.core.tracking.tracker, `--tracker-model`)
 filters the detections and each update goes out as a track, <p>/obstacles/<id>/track
 (`smpc.obstacle.track/1`: mean, covariance, model, mode probabilities); `both` sends both
 (the daemon uses the track and counts the detections); `--tracks-only` limits the tracks to
@@ -30,13 +30,13 @@ from pathlib import Path
 import zenoh
 
 from mock_vehicle.world import Detector, ObstacleWorld
-from smpc_offboard import wire
-from smpc_offboard.events import kind, ready_line
-from smpc_offboard.scenario import load_scenario
-from smpc_offboard.tomlconf import ConfigError
-from smpc_offboard.tracker import ObstacleTracker, TrackerConfig
-from smpc_offboard.types import Detection
-from smpc_offboard.zenoh_io import DEFAULT_ENDPOINT, make_config
+from smpc_offboard.contracts import wire
+from smpc_offboard.contracts.events import kind, ready_line
+from smpc_offboard.contracts.scenario import load_scenario
+from smpc_offboard.contracts.tomlconf import ConfigError
+from smpc_offboard.contracts.types import Detection
+from smpc_offboard.core.tracking.tracker import ObstacleTracker, TrackerConfig
+from smpc_offboard.io.zenoh_feed import DEFAULT_ENDPOINT, make_config
 from tools.procs import start_seconds
 
 TRUTH_HEADER = ["t_unix_s", "id", "x_enu_m", "y_enu_m", "radius_m"]

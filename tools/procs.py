@@ -1,7 +1,7 @@
 """Child programs for the demo and the loopback tests: free ports, READY lines, events, clean stops.
 
 Every program prints `READY <program> key=value ...` once it is listening (design.md) and
-its events as `EVENT {json}` lines (smpc_offboard.events), which `Child.events` and
+its events as `EVENT {json}` lines (smpc_offboard.contracts.events), which `Child.events` and
 `Child.wait_event` read.
 `start_child` runs `sys.executable -m MODULE ...` from the repository root, waits for that
 line within a deadline (a timeout raises, it never skips) and `Child.stop` ends it by pid.
@@ -22,7 +22,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from smpc_offboard.events import Event, parse_line, parse_ready
+from smpc_offboard.contracts.events import Event, parse_line, parse_ready
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 

@@ -5,7 +5,7 @@
 The mock vehicle's plant and autopilot (the full nonlinear rigid-body dynamics, rotor lag,
 PX4's modes and proof of life) step at their own rate; `mock_vehicle.world`'s obstacles and
 detector feed the real `ObstacleTracker`; the real `SmpcController` runs at the daemon's
-control rate and its setpoint goes to the autopilot through `smpc_offboard.frames`, as the
+control rate and its setpoint goes to the autopilot through `smpc_offboard.core.frames`, as the
 daemon sends it. The flight procedure is the daemon's: an idle stream, OFFBOARD, arm, a
 thrust ramp, the mission, a hold at the goal. Time is simulated (deterministic for a seed).
 Collisions are counted by `tools.scoring.score_tracks`, the scorer of the loopback demo.
@@ -26,16 +26,16 @@ from numpy.typing import NDArray
 
 from mock_vehicle.autopilot import Autopilot
 from mock_vehicle.world import Detector, ObstacleWorld
-from smpc_offboard import frames
-from smpc_offboard.config import controller_for_scenario
-from smpc_offboard.controller import ControllerConfig, SmpcController
-from smpc_offboard.events import Event
-from smpc_offboard.frames import euler_zxy_from_quat
-from smpc_offboard.missions import Mission
-from smpc_offboard.scenario import Scenario, load_scenario
-from smpc_offboard.tomlconf import ConfigError, load_section
-from smpc_offboard.tracker import ObstacleTracker, TrackerConfig
-from smpc_offboard.types import Detection, ObstaclePrediction, Setpoint, VehicleState
+from smpc_offboard.app.config import controller_for_scenario
+from smpc_offboard.contracts.events import Event
+from smpc_offboard.contracts.scenario import Scenario, load_scenario
+from smpc_offboard.contracts.tomlconf import ConfigError, load_section
+from smpc_offboard.contracts.types import Detection, ObstaclePrediction, Setpoint, VehicleState
+from smpc_offboard.core import frames
+from smpc_offboard.core.control.controller import ControllerConfig, SmpcController
+from smpc_offboard.core.frames import euler_zxy_from_quat
+from smpc_offboard.core.missions import Mission
+from smpc_offboard.core.tracking.tracker import ObstacleTracker, TrackerConfig
 from tools.scoring import Score, score_tracks
 
 F64 = NDArray[np.float64]
@@ -327,7 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def controller_from_overrides(pairs: list[str]) -> ControllerConfig:
-    from smpc_offboard.config import _set_dotted, parse_override
+    from smpc_offboard.app.config import _set_dotted, parse_override
 
     data: dict[str, Any] = {}
     for kv in pairs:

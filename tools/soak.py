@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from smpc_offboard.events import Event
+from smpc_offboard.contracts.events import Event
 from tools.loopback import LoopbackFlight
 from tools.procs import REPO_ROOT
 

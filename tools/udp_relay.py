@@ -29,7 +29,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field
 
-from smpc_offboard.events import kind, ready_line
+from smpc_offboard.contracts.events import kind, ready_line
 from tools.procs import start_seconds
 
 RELAY_EXIT = kind("relay.exit",

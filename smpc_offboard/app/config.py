@@ -1,0 +1,199 @@
+"""The daemon's configuration: one TOML file of frozen dataclasses, unknown keys rejected.
+
+`smpc-offboard run --config FILE` with CLI overrides; `smpc-offboard config`
+prints every key. See `config/example.toml` for an annotated example.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Literal
+
+from smpc_offboard.contracts.geodesy import check_lla
+from smpc_offboard.contracts.scenario import EnvironmentSpec, MissionSpec, Scenario, VehicleSpec, load_scenario
+from smpc_offboard.contracts.tomlconf import ConfigError, describe, load_section, read_toml, spec
+from smpc_offboard.contracts.wire import Plausibility
+from smpc_offboard.core.control.controller import ControllerConfig
+from smpc_offboard.core.model import QuadParams
+from smpc_offboard.core.tracking.sources import SourcesConfig
+from smpc_offboard.core.tracking.tracker import TrackerConfig
+from smpc_offboard.io.mavlink.config import LinkConfig
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    rate_hz: float = spec(50.0, ge=5.0, le=200.0, doc="control tick")
+    stale_state_s: float = spec(0.3, gt=0.0, doc="vehicle state older than this is not used")
+    stale_hover_s: float = spec(0.5, ge=0.0, doc="level hover setpoint this long when state goes stale")
+    publish_hz: float = spec(10.0, gt=0.0, le=200.0, doc="state/plan/tracks on zenoh")
+    log_every: int = spec(1, ge=1, doc="log every Nth tick")
+    stats_every_s: float = spec(60.0, ge=0.0, doc="a loop_stats event (tick times, overruns, RSS) this often; 0: off")
+    tick_priority: bool = spec(True, doc="the feed, the log and the publisher wait while a tick runs (gate.py)")
+    gil_switch_interval_ms: float = spec(
+        1.0, gt=0.0, le=50.0,
+        doc="Python's thread switch interval: how long another thread may hold the interpreter before "
+            "the control loop gets it back (sys.setswitchinterval; CPython's default is 5 ms)")
+
+
+@dataclass(frozen=True)
+class FlightConfig:
+    arm: bool = spec(True, doc="false: as --no-arm, a pilot arms and switches")
+    shadow: bool = spec(False, doc="compute, log and publish; send nothing")
+    idle_thrust: float = spec(0.05, ge=0.0, le=0.3, doc="proof-of-life thrust on the ground")
+    proof_of_life_s: float = spec(1.5, ge=1.0, doc="stream before asking for OFFBOARD")
+    mode_confirm_s: float = spec(2.0, gt=0.0, doc="wait for the HEARTBEAT to show the mode")
+    mode_retries: int = spec(3, ge=1)
+    ramp_s: float = spec(1.0, ge=0.0, doc="thrust ramp from idle to the SMPC after arming")
+    hold_at_goal_s: float = spec(2.0, ge=0.0)
+    land: bool = spec(True, doc="AUTO.LAND after the hold, then wait for disarm")
+    disarm_timeout_s: float = spec(60.0, gt=0.0)
+    local_origin_enu_m: tuple[float, float, float] | None = spec(
+        None, doc="the vehicle's local NED origin in the world (ENU, m); used when no GPS placement "
+                  "(--local-origin)")
+    world_origin_lla: tuple[float, float, float] | None = spec(
+        None, doc="geodetic anchor of the world [lat deg, lon deg, alt m] (default: the scenario's)")
+    placement_wait_s: float = spec(3.0, gt=0.0, doc="wait this long for GPS_GLOBAL_ORIGIN / HOME_POSITION")
+    require_obstacle_feed: bool = spec(True, doc="pre-arm: wait for a first valid detection")
+    obstacle_feed_wait_s: float = spec(15.0, gt=0.0)
+    feed_timeout_s: float = spec(1.0, gt=0.0, doc="obstacle feed silent this long: slow down and stop")
+    feed_stop_s: float = spec(1.5, gt=0.0, doc="time to bring the mission speed to zero")
+    max_state_age_preflight_s: float = spec(0.5, gt=0.0)
+    min_battery_percent: int = spec(20, ge=0, le=100)
+    no_progress_timeout_s: float = spec(
+        30.0, gt=0.0, doc="flying with no progress along the mission this long: Hold, and exit 4")
+
+    def __post_init__(self) -> None:
+        if self.world_origin_lla is not None:
+            try:
+                check_lla(self.world_origin_lla, "flight.world_origin_lla")
+            except ValueError as e:
+                raise ConfigError([("flight.world_origin_lla", str(e))]) from None
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    config_file: str = spec("", doc="zenoh JSON5 config; empty: loopback peer listening on `listen`")
+    listen: str = spec("tcp/127.0.0.1:7447")
+    prefix: str = spec("smpc", nonempty=True)
+    vehicle_id: str = spec("", doc="default: the vehicle's MAVLink system id")
+    enabled: bool = spec(True)
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    path: str = spec("", doc="MCAP flight log; empty: runs/flight-<time>.mcap")
+    level: Literal["debug", "info", "warning", "error"] = spec(
+        "info", doc="what the daemon logs for people on stderr (the EVENT lines on stdout are all there)")
+    scene_hz: float = spec(10.0, ge=0.0, le=100.0, doc="Foxglove scene in the log (0: JSON channels only)")
+
+
+@dataclass(frozen=True)
+class VizConfig:
+    foxglove: str = spec("", doc="HOST:PORT to serve the flight live over Foxglove's WebSocket protocol; empty: off")
+    rate_hz: float = spec(15.0, ge=1.0, le=50.0, doc="live scene rate")
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    scenario: str = spec("", doc="scenario TOML to take the mission and environment box from")
+    mission: MissionSpec | None = spec(None, doc="inline mission (instead of a scenario's)")
+    link: LinkConfig = spec(LinkConfig())
+    loop: LoopConfig = spec(LoopConfig())
+    flight: FlightConfig = spec(FlightConfig())
+    controller: ControllerConfig = spec(ControllerConfig())
+    tracker: TrackerConfig = spec(TrackerConfig())
+    sources: SourcesConfig = spec(SourcesConfig(), doc="tracks and detections of one obstacle (sources.py)")
+    plausibility: Plausibility = spec(Plausibility(), doc="what a detection may claim (wire.Plausibility)")
+    zenoh: ZenohConfig = spec(ZenohConfig())
+    log: LogConfig = spec(LogConfig())
+    viz: VizConfig = spec(VizConfig())
+
+    def __post_init__(self) -> None:
+        if not self.scenario and self.mission is None:
+            raise ConfigError([("scenario", "give a scenario file or a [mission] table")])
+
+
+def _set_dotted(d: dict[str, Any], key: str, value: Any) -> None:
+    parts = key.split(".")
+    cur = d
+    for p in parts[:-1]:
+        cur = cur.setdefault(p, {})
+        if not isinstance(cur, dict):
+            raise ConfigError([(key, "is not a table")])
+    cur[parts[-1]] = value
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """`a.b=VALUE` with VALUE parsed as a TOML value (strings may be bare)."""
+    import tomllib
+
+    key, sep, raw = text.partition("=")
+    if not sep or not key:
+        raise ConfigError([(text, "an override is KEY=VALUE")])
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key.strip(), value
+
+
+def load_config(path: str | Path | None, overrides: list[tuple[str, Any]] = ()) -> DaemonConfig:  # type: ignore[assignment]
+    data: dict[str, Any] = read_toml(path) if path else {}
+    for k, v in overrides:
+        _set_dotted(data, k, v)
+    base = Path(path).parent if path else Path.cwd()
+    if isinstance(data.get("scenario"), str) and data["scenario"] and not Path(data["scenario"]).is_absolute():
+        cand = base / data["scenario"]
+        if not Path(data["scenario"]).exists() and cand.exists():
+            data["scenario"] = str(cand)
+    return load_section(DaemonConfig, data, "", str(path or "<overrides>"))
+
+
+def resolve_mission(cfg: DaemonConfig) -> tuple[MissionSpec, EnvironmentSpec | None]:
+    """The mission (inline, or the scenario's) and the scenario's environment box, if any."""
+    if cfg.mission is not None:
+        env = load_scenario(cfg.scenario).environment if cfg.scenario else None
+        return cfg.mission, env
+    sc = load_scenario(cfg.scenario)
+    return sc.mission, sc.environment
+
+
+def world_anchor(cfg: DaemonConfig) -> tuple[float, float, float] | None:
+    """The geodetic anchor of the world: the config's, else the scenario's, else none."""
+    if cfg.flight.world_origin_lla is not None:
+        return cfg.flight.world_origin_lla
+    if cfg.scenario:
+        return load_scenario(cfg.scenario).scenario.world_origin_lla
+    return None
+
+
+def with_environment(ctl: ControllerConfig, env: EnvironmentSpec | None) -> ControllerConfig:
+    """The controller's soft box and floor from a scenario's environment."""
+    if env is None:
+        return ctl
+    return replace(ctl, bounds_min_enu_m=env.bounds_min_enu_m, bounds_max_enu_m=env.bounds_max_enu_m,
+                   altitude_floor_m=env.altitude_floor_m)
+
+
+def quad_params(v: VehicleSpec, mass_scale: float = 1.0) -> QuadParams:
+    """The vehicle the controller believes, from a scenario's vehicle."""
+    return QuadParams(v.mass_kg * mass_scale, v.inertia_kg_m2, v.arm_length_m, v.rotor_max_thrust_n,
+                      v.drag_coefficient, v.yaw_moment_coefficient_m)
+
+
+def controller_for_scenario(sc: Scenario, base: ControllerConfig | None = None, **overrides: Any) -> ControllerConfig:
+    """In-process flights (simulator, experiments, test benches): the scenario's environment
+    box and its vehicle as the believed one (the daemon reads the vehicle's MPC_THR_HOVER
+    instead), then any overrides."""
+    ctl = replace(with_environment(base or ControllerConfig(), sc.environment), params=quad_params(sc.vehicle))
+    return replace(ctl, **overrides) if overrides else ctl
+
+
+def controller_with_environment(cfg: DaemonConfig, env: EnvironmentSpec | None) -> ControllerConfig:
+    """The daemon's controller: its [controller] table with the scenario's environment."""
+    return with_environment(cfg.controller, env)
+
+
+def help_text() -> str:
+    return "\n".join(describe(DaemonConfig))

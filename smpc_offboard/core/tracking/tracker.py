@@ -1,0 +1,357 @@
+"""ObstacleTracker: a Kalman filter (filterpy) per obstacle; mean and covariance per stage.
+
+Pure: no clock, no lock (the feed owns the lock); time is what the caller passes in.
+What the SMPC needs is where an obstacle will be at each stage: the estimate's own
+uncertainty plus the obstacle's random motion.
+
+Models:
+- `static`: a fixed, slowly drifting mean (random-walk process noise `drift_m2_s`) plus the
+  obstacle's spread S around it, estimated online from the innovations
+  (E[v v'] = P- + R + S, so S = <v v'> - P- - R, clipped PSD). The filter uses R + S as
+  its measurement noise. Predicted position covariance: P + S + drift * dt, flat over the
+  horizon — on the paper's gaussian model it converges to the true covariance untold.
+- `constant_velocity`: state [x, vx, y, vy] with white-noise acceleration (PSD
+  `accel_noise_m_s2`^2); the covariance grows with prediction time.
+- `auto`: filterpy's IMMEstimator mixing the two (the static one as a 4-state filter whose
+  velocity is held at zero), with `imm_switch_probability` per detection; a parked obstacle
+  and a crossing one are each predicted by the model that explains their detections.
+
+Every track is read out as a `TrackEstimate` (types.py, the track payload's content) and
+predicted over the horizon from it by `predict_many` (`predict_estimate` for one), the one
+home of the prediction: the daemon predicts the tracks it receives from a tracker publisher
+the same way.
+
+Tracks start at the first valid detection, keep predicting with growing covariance while
+unobserved (after `unobserved_grace_s`), and are removed after `max_age_s` without
+detections, with a warning.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from filterpy.common import Q_continuous_white_noise
+from filterpy.kalman import IMMEstimator, KalmanFilter
+from numpy.typing import NDArray
+from scipy.linalg import block_diag
+
+from smpc_offboard.contracts.tomlconf import spec
+from smpc_offboard.contracts.types import Detection, ObstaclePrediction, TrackEstimate, frozen_array
+from smpc_offboard.core.tracking import kernels as tracker_kernels
+
+F64 = NDArray[np.float64]
+log = logging.getLogger(__name__)
+
+# state order of the velocity models: [x, vx, y, vy]
+_POS, _VEL = [0, 2], [1, 3]
+_H4 = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    model: Literal["static", "constant_velocity", "auto"] = spec("static")
+    default_measurement_std_m: float = spec(0.2, gt=0.0, doc="when a detection carries no covariance")
+    drift_m2_s: float = spec(0.002, ge=0.0, doc="static: random walk of the mean")
+    unobserved_growth_m2_s: float = spec(0.5, ge=0.0, doc="extra variance per second while unobserved")
+    spread_window: int = spec(1000, ge=10, doc="static: innovations averaged for the spread")
+    initial_spread_m2: float = spec(1.0, ge=0.0, doc="static: spread assumed before enough data")
+    accel_noise_m_s2: float = spec(0.3, ge=0.0, doc="constant_velocity: white-noise acceleration std")
+    initial_speed_std_m_s: float = spec(2.0, gt=0.0)
+    imm_switch_probability: float = spec(
+        0.005, gt=0.0, lt=0.5, doc="auto: probability per detection that the obstacle changes model")
+    unobserved_grace_s: float = spec(
+        1.0, ge=0.0, doc="unobserved this long (a missed detection or two) before the prediction widens")
+    max_age_s: float = spec(30.0, gt=0.0, doc="remove a track unobserved this long (with a warning)")
+    max_lateness_s: float = spec(1.0, ge=0.0, doc="older detections are rejected")
+    max_tracks: int = spec(64, ge=1, le=10000, doc="live tracks at most: a new id beyond it takes the stalest's place")
+
+
+@dataclass
+class Track:
+    obstacle_id: str
+    radius_m: float
+    kf: KalmanFilter          # the filter (auto: the static member, whose spread is estimated)
+    t: float                  # time of the filter state
+    last_seen: float
+    created: float
+    updates: int = 0
+    spread: F64 = field(default_factory=lambda: np.eye(2))
+    vv_sum: F64 = field(default_factory=lambda: np.zeros((2, 2)))
+    corr_sum: F64 = field(default_factory=lambda: np.zeros((2, 2)))
+    n_innov: int = 0
+    last_nis: float = float("nan")
+    imm: Any = None           # auto: the IMMEstimator over (static, constant velocity)
+    estimate: TrackEstimate | None = None  # the read-out of the filter as it is (None: to be made)
+
+
+# The transition and process noise of a detection interval, kept per (dt, parameter): scipy's
+# block_diag and filterpy's Q_continuous_white_noise cost ~0.17 ms a call, per detection and
+# model, and a detector's intervals take a handful of values (16 in a crossing flight). The
+# arrays are read-only, shared by the tracks (filterpy only reads F and Q).
+@functools.lru_cache(maxsize=256)
+def _static4_fq(dt: float, drift_m2_s: float) -> tuple[F64, F64]:
+    """auto's static member in the 4-state layout: position random walk, velocity held at 0."""
+    f1 = np.array([[1.0, 0.0], [0.0, 0.0]])
+    q1 = np.diag([drift_m2_s * dt, 1e-9])
+    return frozen_array(block_diag(f1, f1), (4, 4), "F"), frozen_array(block_diag(q1, q1), (4, 4), "Q")
+
+
+@functools.lru_cache(maxsize=256)
+def _cv_fq(dt: float, accel_noise_m_s2: float) -> tuple[F64, F64]:
+    f1 = np.array([[1.0, dt], [0.0, 1.0]])
+    q = Q_continuous_white_noise(dim=2, dt=dt, spectral_density=accel_noise_m_s2 ** 2, block_size=2)
+    return frozen_array(block_diag(f1, f1), (4, 4), "F"), frozen_array(q, (4, 4), "Q")
+
+
+def _cv_estimate(oid: str, stamp: float, last_seen: float, radius_m: float, x: F64, p: F64, model: str,
+                 extra_pos_cov: F64 | None = None, modes: tuple[tuple[str, float], ...] = ()) -> TrackEstimate:
+    x = np.asarray(x, float).ravel()
+    pc = p[np.ix_(_POS, _POS)] + (0.0 if extra_pos_cov is None else extra_pos_cov)
+    return TrackEstimate(oid, stamp, radius_m, x[_POS], 0.5 * (pc + pc.T), model=model, velocity_enu_m_s=x[_VEL],
+                         velocity_cov_m2_s2=p[np.ix_(_VEL, _VEL)], position_velocity_cov_m2_s=p[np.ix_(_POS, _VEL)],
+                         mode_probabilities=modes, last_seen=last_seen)
+
+
+def predict_estimate(est: TrackEstimate, t: float, stage_offsets_s: F64, cfg: TrackerConfig) -> tuple[F64, F64]:
+    """Mean and covariance of the obstacle at t + each offset, from its estimate at est.stamp.
+
+    No velocity: held, the covariance growing by the drift, C(h) = C + drift h I. With one:
+    carried at constant velocity, C(h) = Cpp + h (Cpv + Cpv') + h^2 Cvv + q h^3/3 I with the
+    white-noise acceleration's q; for `auto` the growth is the models' mixture,
+    (mu_cv q h^3/3 + mu_static drift h) I (moment matching at the stamp). A silent sensor then
+    widens it once the grace has passed: C += g (unseen + tau - grace) I.
+    """
+    m, c = predict_many([est], t, stage_offsets_s, cfg)
+    return m[0], c[0]
+
+
+# an estimate as tracker_kernels.predict_rows reads it: stamp, last seen, position (2), its
+# covariance (4), velocity (2), E[dp dv'] (4), the velocity's covariance (4) (zeros without a
+# velocity), has a velocity, mixed (auto with mode probabilities), mu_cv, mu_st
+_ROW = 22
+
+
+@functools.lru_cache(maxsize=1024)  # estimates are immutable and hashed by identity; a track's lives per update
+def _row(e: TrackEstimate) -> F64:
+    row = np.zeros(_ROW)
+    row[0], row[1], row[20] = e.stamp, e.seen, 1.0
+    row[2:4], row[4:8] = e.position_enu_m, e.position_cov_m2.ravel()
+    if e.velocity_enu_m_s is not None:
+        assert e.position_velocity_cov_m2_s is not None and e.velocity_cov_m2_s2 is not None
+        row[8:10], row[10:14] = e.velocity_enu_m_s, e.position_velocity_cov_m2_s.ravel()
+        row[14:18], row[18] = e.velocity_cov_m2_s2.ravel(), 1.0
+        if e.model == "auto" and e.mode_probabilities:
+            mu = dict(e.mode_probabilities)
+            row[19:22] = 1.0, mu.get("constant_velocity", 1.0), mu.get("static", 0.0)
+    row.setflags(write=False)
+    return row
+
+
+def predict_many(ests: Sequence[TrackEstimate], t: float, stage_offsets_s: F64,
+                 cfg: TrackerConfig) -> tuple[F64, F64]:
+    """predict_estimate for K estimates at once, (K, N, 2) and (K, N, 2, 2): the same
+    operations element by element (it runs every tick for every track), in one compiled call
+    (tracker_kernels.predict_rows) on the estimates' rows (each made once)."""
+    tau = np.asarray(stage_offsets_s, dtype=float)
+    if not ests:
+        return np.empty((0, len(tau), 2)), np.empty((0, len(tau), 2, 2))
+    rows = np.array([_row(e) for e in ests])
+    return tracker_kernels.predict_rows(float(t), tau, rows, cfg.drift_m2_s, cfg.accel_noise_m_s2 ** 2,
+                                        cfg.unobserved_grace_s, cfg.unobserved_growth_m2_s)
+
+
+def predict_estimates(ests: Sequence[TrackEstimate], t: float, stage_offsets_s: F64,
+                      cfg: TrackerConfig, sources: Sequence[str] | None = None) -> list[ObstaclePrediction]:
+    m, c = predict_many(ests, t, stage_offsets_s, cfg)
+    return ObstaclePrediction.many([e.obstacle_id for e in ests], [e.radius_m for e in ests], m, c,
+                                   sources if sources else ["detections"] * len(ests),
+                                   [e.mode_probabilities for e in ests])
+
+
+class ObstacleTracker:
+    def __init__(self, config: TrackerConfig | None = None) -> None:
+        self.cfg = config or TrackerConfig()
+        self.tracks: dict[str, Track] = {}
+        self.rejected_late = 0
+        self.removed_count = 0
+        self.evicted = 0  # tracks dropped for a new id at max_tracks
+        self.removed: deque[str] = deque(maxlen=100)  # the latest removed ids
+
+    # --- filter construction ------------------------------------------------------------
+    def _new_track(self, d: Detection) -> Track:
+        cfg = self.cfg
+        r = self._r(d)
+        if cfg.model == "static":
+            kf = KalmanFilter(dim_x=2, dim_z=2)
+            kf.x = d.position_enu_m.copy().reshape(2, 1)
+            kf.F = np.eye(2)
+            kf.H = np.eye(2)
+            s0 = np.eye(2) * cfg.initial_spread_m2
+            kf.P = r + s0
+            tr = Track(d.obstacle_id, d.radius_m, kf, d.stamp, d.stamp, d.stamp, spread=s0)
+        elif cfg.model == "constant_velocity":
+            tr = Track(d.obstacle_id, d.radius_m, self._cv_filter(d, r), d.stamp, d.stamp, d.stamp,
+                       spread=np.zeros((2, 2)))
+        else:
+            s0 = np.eye(2) * cfg.initial_spread_m2
+            static, cv = self._cv_filter(d, r), self._cv_filter(d, r)
+            static.P = block_diag(np.diag([r[0, 0] + s0[0, 0], 1e-9]), np.diag([r[1, 1] + s0[1, 1], 1e-9]))
+            p_sw = cfg.imm_switch_probability
+            trans = np.array([[1.0 - p_sw, p_sw], [p_sw, 1.0 - p_sw]])
+            imm = IMMEstimator([static, cv], mu=np.array([0.5, 0.5]), M=trans)
+            tr = Track(d.obstacle_id, d.radius_m, static, d.stamp, d.stamp, d.stamp, spread=s0, imm=imm)
+        tr.updates = 1
+        return tr
+
+    def _cv_filter(self, d: Detection, r: F64) -> KalmanFilter:
+        kf = KalmanFilter(dim_x=4, dim_z=2)
+        kf.x = np.array([[d.position_enu_m[0]], [0.0], [d.position_enu_m[1]], [0.0]])
+        kf.H = _H4.copy()
+        v0 = self.cfg.initial_speed_std_m_s ** 2
+        kf.P = np.diag([r[0, 0], v0, r[1, 1], v0])
+        kf.P[0, 2] = kf.P[2, 0] = r[0, 1]
+        return kf
+
+    def _r(self, d: Detection) -> F64:
+        if d.measurement_cov_m2 is not None:
+            return np.asarray(d.measurement_cov_m2, float).copy()
+        return np.eye(2) * self.cfg.default_measurement_std_m ** 2
+
+    # --- updates ------------------------------------------------------------------------
+    def update(self, d: Detection) -> bool:
+        """Fold one detection in. Returns False if rejected (older than max_lateness_s)."""
+        tr = self.tracks.get(d.obstacle_id)
+        if tr is None:
+            if len(self.tracks) >= self.cfg.max_tracks:  # bounded work per tick, whatever arrives
+                stalest = min(self.tracks, key=lambda k: self.tracks[k].last_seen)
+                del self.tracks[stalest]
+                self.evicted += 1
+            self.tracks[d.obstacle_id] = self._new_track(d)
+            return True
+        cfg = self.cfg
+        r = self._r(d)
+        dt = d.stamp - tr.t
+        if dt < -cfg.max_lateness_s:
+            self.rejected_late += 1
+            return False
+        tr.estimate = None  # the filter changes below
+        if cfg.model == "static":
+            self._update_static(tr, d, r, dt)
+            return True
+        kf, imm = tr.kf, tr.imm
+        if dt > 0:
+            if imm is not None:
+                imm.filters[0].F, imm.filters[0].Q = _static4_fq(dt, cfg.drift_m2_s)
+                imm.filters[1].F, imm.filters[1].Q = _cv_fq(dt, cfg.accel_noise_m_s2)
+                imm.predict()
+            else:
+                kf.F, kf.Q = _cv_fq(dt, cfg.accel_noise_m_s2)
+                kf.predict()
+            tr.t = d.stamp
+        elif dt < 0:
+            # late detection: use it at the filter's time, its noise inflated by the motion
+            # over the lag (position uncertainty of a lagged measurement).
+            lag = -dt
+            p = imm.P if imm is not None else kf.P
+            r = r + lag * lag * p[np.ix_(_VEL, _VEL)] + cfg.accel_noise_m_s2 ** 2 * lag ** 3 / 3 * np.eye(2)
+        tr.radius_m = d.radius_m
+        z = d.position_enu_m.reshape(2, 1)
+        if imm is not None:
+            # the static member's spread (its measurement noise is then R + S)
+            nu = (z.ravel() - (kf.H @ kf.x).ravel())
+            w = max(1.0 / (tr.n_innov + 1), 1.0 / cfg.spread_window)
+            tr.n_innov += 1
+            tr.vv_sum, tr.corr_sum, tr.spread = tracker_kernels.spread_update(
+                nu, kf.P[np.ix_(_POS, _POS)], r, tr.vv_sum, tr.corr_sum, w, tr.n_innov >= 10, cfg.initial_spread_m2)
+            imm.filters[0].R = r + tr.spread
+            imm.filters[1].R = r
+            imm.update(z)
+            best = imm.filters[int(np.argmax(imm.mu))]
+            tr.last_nis = float(best.mahalanobis) ** 2
+        else:
+            kf.update(z, R=r)
+            tr.last_nis = float(kf.mahalanobis) ** 2  # normalized innovation squared, y' S^-1 y (filterpy's S, y)
+        tr.last_seen = max(tr.last_seen, d.stamp)
+        tr.updates += 1
+        return True
+
+    def _update_static(self, tr: Track, d: Detection, r: F64, dt: float) -> None:
+        """The static model's update, compiled (tracker_kernels.static_update: filterpy's
+        predict and update with F = H = I, the same bits), its x and P kept in the track's
+        KalmanFilter for the read-outs."""
+        cfg, kf = self.cfg, tr.kf
+        if dt > 0:
+            tr.t = d.stamp
+        tr.radius_m = d.radius_m
+        w = max(1.0 / (tr.n_innov + 1), 1.0 / cfg.spread_window)
+        tr.n_innov += 1
+        x, p, tr.vv_sum, tr.corr_sum, tr.spread, nis = tracker_kernels.static_update(
+            kf.x.ravel(), kf.P, d.position_enu_m, r, cfg.drift_m2_s * dt, dt > 0, tr.vv_sum, tr.corr_sum, w,
+            tr.n_innov >= 10, cfg.initial_spread_m2)
+        kf.x, kf.P = x.reshape(2, 1), p
+        tr.last_nis = math.sqrt(nis) ** 2  # as filterpy's mahalanobis squared, bit for bit
+        tr.last_seen = max(tr.last_seen, d.stamp)
+        tr.updates += 1
+
+    def expire(self, t: float) -> list[str]:
+        """Remove tracks unobserved for max_age_s; returns their ids (each logged)."""
+        gone = [k for k, tr in self.tracks.items() if t - tr.last_seen > self.cfg.max_age_s]
+        for i, k in enumerate(gone):
+            if i < 5:  # rate-limited: a flood of ids expires together
+                log.warning("track %s removed: no detection for %.1f s", k, t - self.tracks[k].last_seen)
+            del self.tracks[k]
+            self.removed.append(k)
+            self.removed_count += 1
+        if len(gone) > 5:
+            log.warning("... and %d more tracks removed (%d in all so far)", len(gone) - 5, self.removed_count)
+        return gone
+
+    # --- read-outs ------------------------------------------------------------------------
+    def estimate(self, tr: Track) -> TrackEstimate:
+        """The track at its filter time, as a TrackEstimate (a copy: safe outside a lock); made
+        once per update (it is read every control tick, the filter changes per detection)."""
+        if tr.estimate is None:
+            tr.estimate = self._read_out(tr)
+        return tr.estimate
+
+    def _read_out(self, tr: Track) -> TrackEstimate:
+        cfg = self.cfg
+        if cfg.model == "static":
+            kf = tr.kf
+            return TrackEstimate(tr.obstacle_id, tr.t, tr.radius_m, kf.x.ravel(), kf.P + tr.spread, model="static",
+                                 last_seen=tr.last_seen)
+        if cfg.model == "constant_velocity":
+            return _cv_estimate(tr.obstacle_id, tr.t, tr.last_seen, tr.radius_m, tr.kf.x, tr.kf.P,
+                                "constant_velocity")
+        imm = tr.imm
+        mu = np.asarray(imm.mu, float)
+        modes = (("static", float(mu[0])), ("constant_velocity", float(mu[1])))
+        return _cv_estimate(tr.obstacle_id, tr.t, tr.last_seen, tr.radius_m, imm.x, imm.P, "auto",
+                            extra_pos_cov=mu[0] * tr.spread, modes=modes)
+
+    def position_speed(self, tr: Track) -> tuple[float, float, float]:
+        """The track's mean position and speed now, cheaply (for ranking, no copy)."""
+        x = (tr.imm.x if tr.imm is not None else tr.kf.x).ravel()
+        if self.cfg.model == "static":
+            return float(x[0]), float(x[1]), 0.0
+        return float(x[0]), float(x[2]), math.hypot(float(x[1]), float(x[3]))
+
+    def estimates(self) -> list[TrackEstimate]:
+        return [self.estimate(tr) for tr in self.tracks.values()]
+
+    def predict(self, t: float, stage_offsets_s: F64) -> list[ObstaclePrediction]:
+        """Mean and covariance of every tracked obstacle at t + each offset."""
+        return predict_estimates(self.estimates(), t, stage_offsets_s, self.cfg)
+
+    def snapshot(self, t: float) -> list[tuple[str, float, F64, F64]]:
+        """(id, radius, mean now, position covariance now) per track, for publishing."""
+        ests = self.estimates()
+        m, c = predict_many(ests, t, np.zeros(1), self.cfg)
+        return [(e.obstacle_id, e.radius_m, m[i, 0], c[i, 0]) for i, e in enumerate(ests)]
