@@ -12,7 +12,8 @@ import pytest
 from smpc_offboard.contracts.scenario import load_scenario
 from smpc_offboard.contracts.types import VehicleState
 from smpc_offboard.core import frames
-from smpc_offboard.core.control.controller import ControllerConfig, SmpcController
+from smpc_offboard.core.control.config import ControllerConfig
+from smpc_offboard.core.control.controller import SmpcController
 from smpc_offboard.core.missions import Mission
 from smpc_offboard.core.model import GRAVITY_M_S2
 from smpc_offboard.core.qp import QpBounds, QpSolution, command_rows, tilt_polygon_normals

@@ -8,7 +8,8 @@ from scipy.spatial.transform import Rotation
 from smpc_offboard.app.config import controller_for_scenario as config_for
 from smpc_offboard.contracts.scenario import MissionSpec, load_scenario
 from smpc_offboard.contracts.types import ObstaclePrediction, VehicleState
-from smpc_offboard.core.control.controller import ControllerConfig, SmpcController
+from smpc_offboard.core.control.config import ControllerConfig
+from smpc_offboard.core.control.controller import SmpcController
 from smpc_offboard.core.frames import euler_zxy_from_quat
 from smpc_offboard.core.missions import Mission
 from smpc_offboard.core.model import PredictionModel, QuadParams
@@ -222,7 +223,7 @@ class FailingBackend:
 
 def test_solver_failure_falls_back_never_nan() -> None:
     mission = Mission(SHORT.mission, SHORT.vehicle.start_enu_m)
-    ctl = SmpcController(config_for(SHORT, max_failures=3), mission, FailingBackend(good=2))
+    ctl = SmpcController(config_for(SHORT, {"max_failures": 3}), mission, FailingBackend(good=2))
     modes = []
     for i in range(30):  # the brake turns the attitude at its rate limit: ~0.5 s to lean back
         st = VehicleState(0.02 * i, [2.0, 0.0, 5.0], [2.0, 0.5, 0.0], [1, 0, 0, 0], armed=True)
@@ -258,7 +259,7 @@ def test_mass_mismatch_no_steady_state_error() -> None:
     err = np.linalg.norm(res.pos[-100:] - np.array([4.0, 0.0, 5.0]), axis=1)
     assert float(np.max(err)) < 0.05, err.max()
     # without the integrator the same mismatch leaves an offset
-    noint = replace(cfg, integral_limit=0.0)
+    noint = replace(cfg, reference=replace(cfg.reference, integral_limit=0.0))
     res0 = run(sc, noint, 30.0, plant_params=heavy)
     assert abs(res0.pos[-1, 2] - 5.0) > 0.1
 
@@ -309,7 +310,7 @@ def test_controller_config_rejects_bad_values() -> None:
 
 def test_full_model_flies_the_short_scenario() -> None:
     """The paper's 12-state model, setpoint led by the attitude loop's lag: goal, no collision."""
-    res = run(SHORT, config_for(SHORT, model="full"), 20.0, seed=2)
+    res = run(SHORT, config_for(SHORT, {"model": "full"}), 20.0, seed=2)
     assert res.goal_reached and res.collisions == 0 and res.fallbacks == 0
     airborne = res.pos[:, 2] > 4.0
     before = airborne & (res.pos[:, 0] < 9.0)
@@ -398,13 +399,13 @@ def test_risk_per_obstacle_spreads_the_budget_over_the_encounter() -> None:
     boundary time; as the plan rides its boundary for longer the encounter's step count grows,
     so the row's back-off grows (its delta shrinks, never above delta); a budget of 1e-3
     backs off more than one of 0.1."""
-    cfg = config_for(SHORT, risk="obstacle", delta=0.5)
+    cfg = config_for(SHORT, {"risk.mode": "obstacle", "risk.delta": 0.5})
     mission = Mission(SHORT.mission, SHORT.vehicle.start_enu_m)
-    mean, r_tot = np.array([6.0, 0.2]), 1.0 + cfg.r_safe_m
+    mean, r_tot = np.array([6.0, 0.2]), 1.0 + cfg.obstacles.r_safe_m
     obs = ObstaclePrediction("o1", 1.0, np.tile(mean, (30, 1)), np.tile(0.25 * np.eye(2), (30, 1, 1)))
     final = {}
     for budget in (0.1, 1e-3):
-        ctl = SmpcController(replace(cfg, risk_per_obstacle=budget), mission)
+        ctl = SmpcController(replace(cfg, risk=replace(cfg.risk, per_obstacle=budget)), mission)
         totals, back_off = [], []
         for i in range(60):
             st = VehicleState(0.02 * i, [0.05 * i, 0.0, 5.0], [2.5, 0.0, 0.0], [1, 0, 0, 0], armed=True)
@@ -412,7 +413,7 @@ def test_risk_per_obstacle_spreads_the_budget_over_the_encounter() -> None:
             assert r.diagnostics.ok and r.rows is not None
             totals.append(ctl.mem.encounters["o1"][1])
             back_off.append(float(r.rows.offsets_m[0, 0] - r.rows.normals[0, 0] @ mean - r_tot))
-        assert totals[0] >= cfg.risk_initial_boundary_s / cfg.mpc_dt_s and np.all(np.diff(totals) >= 0)
+        assert totals[0] >= cfg.risk.initial_boundary_s / cfg.mpc_dt_s and np.all(np.diff(totals) >= 0)
         assert totals[-1] > totals[0]                       # the plan showed a longer encounter than assumed
         assert np.all(np.diff(back_off) >= -1e-9) and back_off[-1] > back_off[0]
         final[budget] = back_off[-1]
@@ -427,14 +428,14 @@ def test_risk_per_flight_spreads_the_budget_over_the_flights_boundary_steps() ->
     obstacle's boundary for longer than assumed the allocation falls, never rises; the
     ledger's expected collision steps grow from zero and stay of the budget's order."""
     budget = 0.01
-    cfg = config_for(SHORT, risk="flight", risk_per_flight=2 * budget, risk_reserve=0.5, delta=0.5,
-                     risk_flight_encounter_s=0.5)   # half of twice the budget: the plan's share
+    cfg = config_for(SHORT, {"risk.mode": "flight", "risk.per_flight": 2 * budget, "risk.reserve": 0.5,
+                             "risk.delta": 0.5, "risk.flight_encounter_s": 0.5})  # the plan's share: half of twice it
     mission = Mission(SHORT.mission, SHORT.vehicle.start_enu_m)
     cov = np.tile(0.25 * np.eye(2), (30, 1, 1))
     on_path = [ObstaclePrediction(f"o{i}", 1.0, np.tile([x, 0.2], (30, 1)), cov) for i, x in ((1, 6.0), (2, 20.0))]
     far = ObstaclePrediction("far", 1.0, np.tile([15.0, 15.0], (30, 1)), cov)
     ctl = SmpcController(cfg, mission)
-    n_enc = cfg.risk_flight_encounter_s / cfg.mpc_dt_s
+    n_enc = cfg.risk.flight_encounter_s / cfg.mpc_dt_s
     alloc, spent = [], []
     for i in range(50):  # the vehicle's states given: it stays out of the obstacles
         st = VehicleState(0.02 * i, [0.05 * i, 0.0, 5.0], [2.5, 0.0, 0.0], [1, 0, 0, 0], armed=True)
@@ -454,7 +455,7 @@ def test_risk_per_flight_spreads_the_budget_over_the_flights_boundary_steps() ->
     assert alloc[-1] <= budget / steps
     assert spent[0] >= 0.0 and np.all(np.diff(spent) >= 0.0) and 0.0 < spent[-1] < budget
     # a bigger budget backs off less
-    loose = SmpcController(replace(cfg, risk_per_flight=1.0), mission)
+    loose = SmpcController(replace(cfg, risk=replace(cfg.risk, per_flight=1.0)), mission)
     st = VehicleState(0.0, [0.0, 0.0, 5.0], [2.5, 0.0, 0.0], [1, 0, 0, 0], armed=True)
     r_tight, r_loose = ctl.step(1.0, st, on_path), loose.step(0.0, st, on_path)
     assert r_tight.rows is not None and r_loose.rows is not None
@@ -465,7 +466,7 @@ def test_risk_per_flight_ledger_stays_bounded_under_a_flood_of_ids() -> None:
     """A flood of new obstacle ids (a hostile feed): the flight's ledger keeps at most a few
     hundred ids, folding the rest into sums, and the allocation only ever falls (every new id
     ahead is one more assumed encounter)."""
-    cfg = config_for(SHORT, risk="flight", delta=0.5)
+    cfg = config_for(SHORT, {"risk.mode": "flight", "risk.delta": 0.5})
     ctl = SmpcController(cfg, Mission(SHORT.mission, SHORT.vehicle.start_enu_m))
     cov = np.tile(0.25 * np.eye(2), (30, 1, 1))
     st = VehicleState(0.0, [0.0, 0.0, 5.0], [2.5, 0.0, 0.0], [1, 0, 0, 0], armed=True)
@@ -488,8 +489,9 @@ def test_converged_linearization_rides_the_nonlinear_distance_constraint(obstacl
     sc = load_scenario(ROOT / "scenarios/env1.toml")
     out = {}
     for lin in ("current", "converged"):
-        cfg = replace(config_for(sc), linearization=lin, risk="stage", covariance_source="fixed",
-                      fixed_covariance_m2=((0.0, 0.0), (0.0, 0.0)))
+        cfg = config_for(sc, {"obstacles.linearization": lin, "risk.mode": "stage",
+                              "obstacles.covariance_source": "fixed",
+                              "obstacles.fixed_covariance_m2": [[0.0, 0.0], [0.0, 0.0]]})
         ctl = SmpcController(cfg, Mission(sc.mission, np.asarray(sc.vehicle.start_enu_m)))
         c = np.array([-38.0, obstacle_y])
         ob = ObstaclePrediction("o", 3.0, np.tile(c, (cfg.horizon, 1)), np.zeros((cfg.horizon, 2, 2)))
@@ -497,7 +499,7 @@ def test_converged_linearization_rides_the_nonlinear_distance_constraint(obstacl
         r = ctl.step(0.0, st, [ob])
         assert r.diagnostics.ok
         p = r.plan.positions_enu_m[1:, :2]
-        out[lin] = (float(np.min(np.hypot(*(p - c).T)) - 3.0 - cfg.r_safe_m), float(p[-1, 0]))
+        out[lin] = (float(np.min(np.hypot(*(p - c).T)) - 3.0 - cfg.obstacles.r_safe_m), float(p[-1, 0]))
     (gap_cur, x_cur), (gap_scp, x_scp) = out["current"], out["converged"]
     assert -0.01 <= gap_scp <= 0.02 and gap_cur > 0.05 and x_scp > x_cur + 0.5, out
 
@@ -563,7 +565,7 @@ def _inside_step(recovery: float) -> SmpcController:
     """env1's controller, the vehicle 6.4 m from a static obstacle's centre (radius 5,
     covariance I: inside its tightened boundary), flying at it at 1 m/s."""
     sc = load_scenario(ROOT / "scenarios/env1.toml")
-    cfg = replace(config_for(sc), risk="stage", delta=0.05, recovery_acc_m_s2=recovery)
+    cfg = config_for(sc, {"risk.mode": "stage", "risk.delta": 0.05, "obstacles.recovery_acc_m_s2": recovery})
     ctl = SmpcController(cfg, Mission(sc.mission, sc.vehicle.start_enu_m))
     st = VehicleState(0.0, [-26.4, 25.0, 10.0], [1.0, 0.0, 0.0], [1, 0, 0, 0], armed=True)
     preds = [ObstaclePrediction("o", 5.0, np.tile([-20.0, 25.0], (30, 1)), np.tile(np.eye(2), (30, 1, 1)))]
@@ -601,7 +603,7 @@ def _gap_rows(gap_width_m: float) -> np.ndarray:
     """Back-offs (n, N) of the flight budget's rows for environment 2's first two obstacles
     (radius 5, covariance I, 8.8 m between their edges), the vehicle at the start."""
     sc = load_scenario(ROOT / "scenarios/env2.toml")
-    cfg = replace(config_for(sc), risk="flight", delta=0.5, risk_gap_width_m=gap_width_m)
+    cfg = config_for(sc, {"risk.mode": "flight", "risk.delta": 0.5, "risk.gap_width_m": gap_width_m})
     ctl = SmpcController(cfg, Mission(sc.mission, sc.vehicle.start_enu_m))
     p0 = np.array([-40.0, 25.0, 10.0])
     st = VehicleState(0.0, p0, [1.0, 0.0, 0.0], [1, 0, 0, 0], armed=True)
@@ -613,7 +615,7 @@ def _gap_rows(gap_width_m: float) -> np.ndarray:
     n = int(qp.obstacle_active.sum())
     a, b = qp.obstacle_a[:n], qp.obstacle_b[:n] + qp.obstacle_a[:n] @ p0[:2]
     mu = np.array([centres[k] for k in qp.obstacle_keys[:n]])
-    return b - np.einsum("knj,kj->kn", a, mu) - (5.0 + cfg.r_safe_m)
+    return b - np.einsum("knj,kj->kn", a, mu) - (5.0 + cfg.obstacles.r_safe_m)
 
 
 def test_gap_floor_keeps_a_strip_between_two_obstacles() -> None:
@@ -644,7 +646,7 @@ def _return_from_offset(cross_track_m: float, seconds: float = 10.0) -> tuple[fl
     """A point mass (the setpoint's tilt gives the acceleration) started 9 m beside env1's path
     at its speed, no obstacle: (max lateral speed, max speed, last time more than 0.5 m off)."""
     sc = load_scenario(ROOT / "scenarios/env1.toml")
-    cfg = replace(config_for(sc), reference_cross_track_max_m=cross_track_m)
+    cfg = config_for(sc, {"reference.cross_track_max_m": cross_track_m})
     ctl = SmpcController(cfg, Mission(sc.mission, np.array([-45.0, 25.0, 10.0])))
     pos, vel = np.array([-45.0, 16.0, 10.0]), np.array([3.0, 0.0, 0.0])
     drag = cfg.params.drag_coefficient / cfg.params.mass_kg

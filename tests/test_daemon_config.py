@@ -2,8 +2,8 @@ from pathlib import Path
 
 import pytest
 
-from smpc_offboard.app.config import help_text, load_config, parse_override
-from smpc_offboard.contracts.tomlconf import ConfigError
+from smpc_offboard.app.config import help_text, load_config
+from smpc_offboard.contracts.tomlconf import ConfigError, parse_override
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -12,7 +12,7 @@ def test_example_config_loads_and_overrides_apply() -> None:
     cfg = load_config(ROOT / "config/example.toml", [parse_override("loop.rate_hz=100"),
                                                      parse_override("link.connection=/dev/ttyACM0")])
     assert cfg.loop.rate_hz == 100.0 and cfg.link.connection == "/dev/ttyACM0"
-    assert cfg.controller.delta == 0.05 and Path(cfg.scenario).exists()
+    assert cfg.controller.risk.delta == 0.05 and Path(cfg.scenario).exists()
 
 
 @pytest.mark.parametrize(("text", "key", "msg"), [
@@ -37,4 +37,4 @@ def test_mission_or_scenario_required_and_help_lists_every_section() -> None:
     text = help_text()
     for section in ("[link]", "[loop]", "[flight]", "[controller]", "[tracker]", "[zenoh]", "[log]"):
         assert section in text
-    assert "controller.delta" in text and "flight.local_origin_enu_m" in text
+    assert "controller.risk.delta" in text and "flight.local_origin_enu_m" in text

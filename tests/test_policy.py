@@ -278,11 +278,10 @@ def test_a_spent_flight_budget_is_said_once() -> None:
     """risk = flight with a budget of 1e-4 expected collision steps, an obstacle 0.5 m from the
     vehicle held beside it (sigma 0.22 m: about 1 % per MPC step): the ledger passes the budget
     within a second, and the policy says so once, with the figures."""
-    from dataclasses import replace
 
     p = TickPolicy(LoopConfig(), FlightConfig(), HOVER, HOVER_N)
     mission = Mission(SHORT.mission, np.array([0.0, 0.0, 5.0]))
-    cfg = replace(controller_for_scenario(SHORT), risk="flight", risk_per_flight=1e-4)
+    cfg = controller_for_scenario(SHORT, {"risk.mode": "flight", "risk.per_flight": 1e-4})
     p.start_flight(Flight(mission, SmpcController(cfg, mission), None))
     near = ObstaclePrediction("n", 2.0, np.tile([0.0, 2.5], (30, 1)), np.tile(0.05 * np.eye(2), (30, 1, 1)))
     said: list[tuple[int, Event]] = []

@@ -51,7 +51,7 @@ def _scenario(n_obs: int, seed: int) -> Any:
 def record(model: str, n: int, n_obs: int, steps: int, seed: int = 0) -> tuple[Any, Any, list[Any]]:
     """States and predictions of a closed-loop run (the sequence every solver replays)."""
     sc = _scenario(n_obs, seed)
-    cfg = config_for(sc, model=model, horizon=n, max_obstacles=max(n_obs, 1))
+    cfg = config_for(sc, {"model": model, "horizon": n, "max_obstacles": max(n_obs, 1)})
     seconds = 7.0 + steps / 50.0
     res = run(sc, cfg, seconds, seed, keep_diag=False)
     start = int(7.0 * 50)  # skip the take-off: the sequence flies among the obstacles

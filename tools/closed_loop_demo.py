@@ -64,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     sc = load_scenario(a.scenario)
-    cfg = controller_for_scenario(sc, model=a.model, delta=a.delta)
+    cfg = controller_for_scenario(sc, {"model": a.model, "risk.delta": a.delta})
     res = run(sc, cfg, a.seconds, a.seed)
     plot(sc, res, Path(a.out))
     summary = {

@@ -16,7 +16,8 @@ from scipy.spatial.transform import Rotation
 from smpc_offboard.contracts.scenario import Scenario
 from smpc_offboard.contracts.types import ObstaclePrediction, VehicleState
 from smpc_offboard.core import frames
-from smpc_offboard.core.control.controller import ControllerConfig, Diagnostics, SmpcController
+from smpc_offboard.core.control.config import ControllerConfig
+from smpc_offboard.core.control.controller import Diagnostics, SmpcController
 from smpc_offboard.core.frames import euler_zxy_from_matrix, rotation_zxy
 from smpc_offboard.core.missions import Mission
 from smpc_offboard.core.model import QuadParams, dynamics_eq3

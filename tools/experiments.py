@@ -36,7 +36,7 @@ import numpy as np
 
 from smpc_offboard.contracts.scenario import ObstacleSpec, Scenario, load_scenario
 from smpc_offboard.contracts.tomlconf import load_section
-from smpc_offboard.core.control.controller import ControllerConfig
+from smpc_offboard.core.control.config import ControllerConfig
 from smpc_offboard.core.missions import Mission
 from smpc_offboard.core.tracking.tracker import TrackerConfig
 from tools import stats
@@ -247,12 +247,21 @@ EDITS: dict[str, Callable[[Scenario], Scenario]] = {"crossing": crossing}
 
 # --- one flight ------------------------------------------------------------------------------
 def _section(cls: type, pairs: Iterable[tuple[str, Any]], where: str) -> Any:
-    from smpc_offboard.app.config import _set_dotted
+    from smpc_offboard.contracts.tomlconf import set_dotted
 
     data: dict[str, Any] = {}
     for k, v in pairs:
-        _set_dotted(data, k, v)
+        set_dotted(data, _GROUPED.get(k, k) if cls is ControllerConfig else k, v)
     return load_section(cls, data, where, "experiment")
+
+
+# the recorded rows' flat controller keys, by their [controller.*] tables since the redesign
+_GROUPED = {"risk": "risk.mode", "delta": "risk.delta", **{f"risk_{k}": f"risk.{k}" for k in (
+    "per_obstacle", "per_flight", "reserve", "corridor_m", "initial_boundary_s", "flight_encounter_s", "gap_width_m")},
+    **{k: f"obstacles.{k}" for k in ("r_safe_m", "covariance_source", "fixed_covariance_m2", "linearization",
+                                     "scp_max_iterations", "scp_tolerance_m", "dead_ahead_min_angle_deg",
+                                     "side_hysteresis_m", "recovery_acc_m_s2")},
+    "reference_lead_s": "reference.lead_s", "reference_cross_track_max_m": "reference.cross_track_max_m"}
 
 
 BASELINE: tuple[tuple[str, Any], ...] = (("risk", "stage"), ("risk_gap_width_m", 0.0),

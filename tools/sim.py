@@ -32,7 +32,8 @@ from smpc_offboard.contracts.scenario import Scenario, load_scenario
 from smpc_offboard.contracts.tomlconf import ConfigError, load_section
 from smpc_offboard.contracts.types import Detection, ObstaclePrediction, Setpoint, VehicleState
 from smpc_offboard.core import frames
-from smpc_offboard.core.control.controller import ControllerConfig, SmpcController
+from smpc_offboard.core.control.config import ControllerConfig
+from smpc_offboard.core.control.controller import SmpcController
 from smpc_offboard.core.frames import euler_zxy_from_quat
 from smpc_offboard.core.missions import Mission
 from smpc_offboard.core.tracking.tracker import ObstacleTracker, TrackerConfig
@@ -170,7 +171,7 @@ def fly(sc: Scenario, ctl_cfg: ControllerConfig | None = None, opts: SimOptions 
         for name in ("MC_ROLL_P", "MC_PITCH_P", "MC_YAW_P"):
             ap.params[name] = float(ap.params[name]) / opts.attitude_loop_slowdown
     # the daemon reads MPC_THR_HOVER before it builds the controller
-    cfg = replace(controller_for_scenario(sc, ctl_cfg), hover_thrust_normalized=float(ap.params["MPC_THR_HOVER"]))
+    cfg = replace(controller_for_scenario(sc, base=ctl_cfg), hover_thrust_normalized=float(ap.params["MPC_THR_HOVER"]))
     world = ObstacleWorld(sc.obstacles, opts.seed, t0=0.0)
     detector = Detector(sc.detector, opts.seed + 7919, t0=0.0)
     tracker = ObstacleTracker(tracker_cfg)
@@ -258,7 +259,7 @@ def fly(sc: Scenario, ctl_cfg: ControllerConfig | None = None, opts: SimOptions 
     score = score_tracks(t_arr, pos, armed, obstacles, goal, sc.mission.goal_tolerance_m,
                          np.linalg.norm(vel, axis=1) if len(vel) else None)
     tilt = cfg.bounds.max_tilt_rad
-    n_tight, n_viol = row_validity(tight_rows, obstacles, cfg.r_safe_m, t_end=ap.t)
+    n_tight, n_viol = row_validity(tight_rows, obstacles, cfg.obstacles.r_safe_m, t_end=ap.t)
     return Flight(t_arr, pos, vel, armed, np.asarray(rec["q"]).reshape(-1, 4), np.asarray(rec["thr"]), rec["fb"],
                   np.asarray(rec["ms"]), np.asarray(rec["ref"]).reshape(-1, 3), obstacles, score, goal_t, wall,
                   ap.t / wall if wall > 0 else float("inf"), tilt, cfg.bounds.max_thrust_normalized,
@@ -321,18 +322,18 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--thrust-to-weight", type=float, help="a heavier airframe (e.g. 1.6)")
     ap.add_argument("--attitude-slowdown", type=float, default=1.0, help="attitude loop this many times slower")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="a controller config key, e.g. delta=0.01 or bounds.max_tilt_deg=30")
+                    help="a controller config key, e.g. risk.delta=0.01 or bounds.max_tilt_rad=0.5")
     ap.add_argument("--json", action="store_true")
     return ap
 
 
 def controller_from_overrides(pairs: list[str]) -> ControllerConfig:
-    from smpc_offboard.app.config import _set_dotted, parse_override
+    from smpc_offboard.contracts.tomlconf import parse_override, set_dotted
 
     data: dict[str, Any] = {}
     for kv in pairs:
         k, v = parse_override(kv)
-        _set_dotted(data, k, v)
+        set_dotted(data, k, v)
     return load_section(ControllerConfig, data, "controller", "--set")
 
 

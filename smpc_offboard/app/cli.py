@@ -84,7 +84,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def run_overrides(a: argparse.Namespace) -> list[tuple[str, Any]]:
     """The config overrides that `run`'s flags stand for (ConfigError on a bad value)."""
-    from smpc_offboard.app.config import parse_override
+    from smpc_offboard.contracts.tomlconf import parse_override
 
     overrides: list[tuple[str, Any]] = []
     for kv in a.set:

@@ -6,15 +6,24 @@ prints every key. See `config/example.toml` for an annotated example.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
 from smpc_offboard.contracts.geodesy import check_lla
 from smpc_offboard.contracts.scenario import EnvironmentSpec, MissionSpec, Scenario, VehicleSpec, load_scenario
-from smpc_offboard.contracts.tomlconf import ConfigError, describe, load_section, read_toml, spec
+from smpc_offboard.contracts.tomlconf import (
+    ConfigError,
+    describe,
+    load_section,
+    read_toml,
+    set_dotted,
+    spec,
+    with_overrides,
+)
 from smpc_offboard.contracts.wire import Plausibility
-from smpc_offboard.core.control.controller import ControllerConfig
+from smpc_offboard.core.control.config import ControllerConfig
 from smpc_offboard.core.model import QuadParams
 from smpc_offboard.core.tracking.sources import SourcesConfig
 from smpc_offboard.core.tracking.tracker import TrackerConfig
@@ -114,34 +123,10 @@ class DaemonConfig:
             raise ConfigError([("scenario", "give a scenario file or a [mission] table")])
 
 
-def _set_dotted(d: dict[str, Any], key: str, value: Any) -> None:
-    parts = key.split(".")
-    cur = d
-    for p in parts[:-1]:
-        cur = cur.setdefault(p, {})
-        if not isinstance(cur, dict):
-            raise ConfigError([(key, "is not a table")])
-    cur[parts[-1]] = value
-
-
-def parse_override(text: str) -> tuple[str, Any]:
-    """`a.b=VALUE` with VALUE parsed as a TOML value (strings may be bare)."""
-    import tomllib
-
-    key, sep, raw = text.partition("=")
-    if not sep or not key:
-        raise ConfigError([(text, "an override is KEY=VALUE")])
-    try:
-        value = tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw
-    return key.strip(), value
-
-
 def load_config(path: str | Path | None, overrides: list[tuple[str, Any]] = ()) -> DaemonConfig:  # type: ignore[assignment]
     data: dict[str, Any] = read_toml(path) if path else {}
     for k, v in overrides:
-        _set_dotted(data, k, v)
+        set_dotted(data, k, v)
     base = Path(path).parent if path else Path.cwd()
     if isinstance(data.get("scenario"), str) and data["scenario"] and not Path(data["scenario"]).is_absolute():
         cand = base / data["scenario"]
@@ -182,12 +167,13 @@ def quad_params(v: VehicleSpec, mass_scale: float = 1.0) -> QuadParams:
                       v.drag_coefficient, v.yaw_moment_coefficient_m)
 
 
-def controller_for_scenario(sc: Scenario, base: ControllerConfig | None = None, **overrides: Any) -> ControllerConfig:
+def controller_for_scenario(sc: Scenario, overrides: Mapping[str, Any] | None = None, *,
+                            base: ControllerConfig | None = None) -> ControllerConfig:
     """In-process flights (simulator, experiments, test benches): the scenario's environment
     box and its vehicle as the believed one (the daemon reads the vehicle's MPC_THR_HOVER
-    instead), then any overrides."""
+    instead), then any overrides by dotted key ({"risk.mode": "stage"}), validated."""
     ctl = replace(with_environment(base or ControllerConfig(), sc.environment), params=quad_params(sc.vehicle))
-    return replace(ctl, **overrides) if overrides else ctl
+    return with_overrides(ctl, overrides, "controller") if overrides else ctl
 
 
 def controller_with_environment(cfg: DaemonConfig, env: EnvironmentSpec | None) -> ControllerConfig:

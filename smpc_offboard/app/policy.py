@@ -166,9 +166,9 @@ class TickPolicy:
                     and fl.mission.at_goal(st.pos_enu_m))
             events += self.solver_events(t, d.ok, d.status, d.fallback)
             ccfg = fl.controller.cfg
-            if ccfg.risk == "flight" and not mem.risk_told and d.risk_spent > ccfg.risk_per_flight:
+            if ccfg.risk.mode == "flight" and not mem.risk_told and d.risk_spent > ccfg.risk.per_flight:
                 mem.risk_told = True
-                events.append(ev.RISK_BUDGET_SPENT(t, spent=d.risk_spent, budget=ccfg.risk_per_flight))
+                events.append(ev.RISK_BUDGET_SPENT(t, spent=d.risk_spent, budget=ccfg.risk.per_flight))
             stuck = phase is Phase.FLYING and not goal and self._stuck(inp.t_mono, d.progress_s)
             if stuck and not mem.stuck_told:
                 mem.stuck_told = True

@@ -244,3 +244,44 @@ def describe(cls: type, prefix: str = "") -> list[str]:
         tname = getattr(tp, "__name__", str(tp)).replace("typing.", "")
         lines.append(f"  {key} ({tname}){default}  {doc}".rstrip())
     return lines
+
+
+def set_dotted(data: dict[str, Any], key: str, value: Any) -> None:
+    """data["a"]["b"] = value for key "a.b", making the tables on the way."""
+    parts = key.split(".")
+    cur = data
+    for p in parts[:-1]:
+        cur = cur.setdefault(p, {})
+        if not isinstance(cur, dict):
+            raise ConfigError([(key, "is not a table")])
+    cur[parts[-1]] = value
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """`a.b=VALUE` with VALUE parsed as a TOML value (strings may be bare)."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key:
+        raise ConfigError([(text, "an override is KEY=VALUE")])
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key.strip(), value
+
+
+def to_data(obj: Any) -> Any:
+    """A config dataclass as the plain mapping load_section takes back (tuples as lists)."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_data(getattr(obj, f.name)) for f in dataclasses.fields(obj) if f.init}
+    if isinstance(obj, tuple | list):
+        return [to_data(v) for v in obj]
+    return obj
+
+
+def with_overrides(obj: T, overrides: typing.Mapping[str, Any], source: str = "override") -> T:
+    """The config `obj` with dotted keys set ({"risk.mode": "stage"}), validated as a file
+    would be (unknown keys, types, ranges named)."""
+    data = to_data(obj)
+    for k, v in overrides.items():
+        set_dotted(data, k, v)
+    return load_section(type(obj), data, "", source)

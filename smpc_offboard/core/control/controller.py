@@ -18,124 +18,28 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from smpc_offboard.contracts.tomlconf import ConfigError, spec
 from smpc_offboard.contracts.types import ObstaclePrediction, Setpoint, VehicleState
 from smpc_offboard.core import chance, frames
 from smpc_offboard.core import chance_kernels as ck
 from smpc_offboard.core import missions_kernels as mk
 from smpc_offboard.core.control import limits
-from smpc_offboard.core.control.limits import HardLimits
+from smpc_offboard.core.control.config import ControllerConfig, resolve_solver
 from smpc_offboard.core.frames import euler_zxy_from_quat, quat_zxy
 from smpc_offboard.core.missions import Mission, Reference
-from smpc_offboard.core.model import GRAVITY_M_S2, PredictionModel, QuadParams
+from smpc_offboard.core.model import GRAVITY_M_S2, PredictionModel
 from smpc_offboard.core.qp import (
     ClarabelBackend,
     DaqpBackend,
     DenseBackend,
     OsqpBackend,
-    QpBounds,
     QpSolution,
-    QpWeights,
     SmpcProblem,
     SparseBackend,
     make_qp,
-    resolve_blocks,
     tilt_polygon_normals,
 )
 
 F64 = NDArray[np.float64]
-
-
-@dataclass(frozen=True)
-class ControllerConfig:
-    model: Literal["attitude", "full"] = spec("attitude", doc="prediction model")
-    params: QuadParams = spec(QuadParams(), doc="the vehicle the controller believes")
-    roll_time_constant_s: float = spec(0.2, gt=0.0, doc="attitude-loop lag (mock roll step: 63 % at 0.22 s)")
-    pitch_time_constant_s: float = spec(0.2, gt=0.0)
-    mpc_dt_s: float = spec(0.1, gt=0.0, le=1.0, doc="MPC step")
-    horizon: int = spec(30, ge=2, le=200, doc="N stages")
-    max_obstacles: int = spec(10, ge=0, le=100, doc="M obstacle slots in the QP")
-    input_blocks: tuple[int, ...] = spec(
-        (1, 1, 2, 3, 5, 8, 10), ge=1,
-        doc="move blocking: stages per held input, near to far, fitted to the horizon; [] = an input per stage")
-    delta: float = spec(0.05, gt=0.0, le=0.5,
-                        doc="allowed violation probability per row (paper: 0.05-0.35); with risk = obstacle "
-                            "or flight, its cap")
-    risk: Literal["stage", "obstacle", "flight"] = spec(
-        "flight", doc="flight (default): risk_per_flight, the expected collision steps of the whole flight, "
-                      "allocated evenly over the boundary steps of the obstacles met and still to pass, "
-                      "re-allocated each step and lowered by what the flight has spent, never so low that it "
-                      "closes a gap between two obstacles (risk_gap_width_m; there the gap sets the risk and the "
-                      "ledger shows it); obstacle: risk_per_obstacle, the probability of a collision step per "
-                      "obstacle passed, allocated over the stages the plan spends on its boundary; stage: delta for "
-                      "every row (the paper's). delta caps each row in the budget modes. See docs/results.md")
-    risk_per_obstacle: float = spec(0.01, gt=0.0, le=1.0, doc="risk = obstacle: the budget of each obstacle passed")
-    risk_per_flight: float = spec(0.01, gt=0.0, le=10.0,
-                                  doc="risk = flight: expected collision steps (10 Hz) of the whole flight")
-    risk_reserve: float = spec(
-        0.5, ge=0.0, lt=1.0,
-        doc="risk = flight: the share of the budget held back from the plan for what its model misses (the "
-            "tracker's covariance is an estimate, the plan lags a tightening): the plan spends at most "
-            "(1 - reserve) x risk_per_flight by its own ledger, so that the budget bounds the collision steps "
-            "rather than equals them")
-    risk_corridor_m: float = spec(
-        3.0, ge=0.0, doc="risk = flight: an obstacle whose edge is this near the rest of the path is one to pass")
-    risk_initial_boundary_s: float = spec(
-        1.0, gt=0.0, doc="risk = obstacle: the time on an obstacle's boundary assumed before the plan shows it")
-    risk_flight_encounter_s: float = spec(
-        3.0, gt=0.0, doc="risk = flight: the time on the boundary of each obstacle to pass assumed before the plan "
-                         "shows it (env1's encounters last 2-4 s)")
-    risk_gap_width_m: float = spec(
-        2.0, ge=0.0,
-        doc="risk = flight: where two obstacles leave a gap, each backs off at most so much that a strip this "
-            "wide stays between them (with r_safe); the share of the flight's budget rises there, and the ledger "
-            "shows it; 0: never")
-    recovery_acc_m_s2: float = spec(
-        0.0, ge=0.0, le=20.0,
-        doc="a row the vehicle is already past (inside an obstacle's tightened boundary) asks the plan to leave "
-            "it at this acceleration along the normal from its velocity now, instead of at once; 0: at once "
-            "(the obstacle's one slack then lets every later stage go as deep as the first must)")
-    r_safe_m: float = spec(0.5, ge=0.0, doc="drone radius added to each obstacle")
-    covariance_source: Literal["predictions", "fixed"] = spec("predictions")
-    fixed_covariance_m2: tuple[tuple[float, float], tuple[float, float]] = spec(
-        ((1.0, 0.0), (0.0, 1.0)), doc="used when covariance_source = fixed (paper's sweeps)")
-    linearization: Literal["plan", "current", "converged"] = spec(
-        "plan", doc="half-space point: previous plan shifted (plan), current position (the paper's), or "
-                    "converged: re-linearized at each new plan within the step until it moves less than "
-                    "scp_tolerance_m (sequential convex programming: the nonlinear distance constraint's "
-                    "local solution)")
-    scp_max_iterations: int = spec(8, ge=1, le=50, doc="linearization = converged: re-solves per step at most")
-    scp_tolerance_m: float = spec(0.05, gt=0.0, doc="linearization = converged: plan movement that ends it")
-    dead_ahead_min_angle_deg: float = spec(35.0, ge=0.0, lt=90.0)
-    side_hysteresis_m: float = spec(1.0, ge=0.0)
-    hover_thrust_normalized: float = spec(0.5, gt=0.05, lt=0.95, doc="normalized hover thrust (MPC_THR_HOVER)")
-    integral_limit: float = spec(3.0, ge=0.0, doc="clamp of each integrator, m s")
-    integral_freeze_distance_m: float = spec(1.5, gt=0.0, doc="freeze integrators beyond this")
-    reference_lead_s: float = spec(1.0, gt=0.0, doc="max reference lead over the vehicle")
-    reference_cross_track_max_m: float = spec(
-        1.0, ge=0.0, doc="each stage's reference at most this far across the path from the vehicle (0: off): "
-                         "a detour's way back is pulled by this, not by the whole detour, which made the plan "
-                         "sprint around the obstacle to get back")
-    yaw_policy: Literal["path", "fixed"] = spec("path")
-    yaw_enu_rad: float = spec(0.0, doc="yaw_policy = fixed")
-    yaw_rate_limit_rad_s: float = spec(1.0, gt=0.0)
-    bounds_min_enu_m: tuple[float, float, float] = spec((-1e4, -1e4, 0.0))
-    bounds_max_enu_m: tuple[float, float, float] = spec((1e4, 1e4, 120.0))
-    altitude_floor_m: float = spec(1.0, ge=0.0)
-    full_setpoint_lead_s: float = spec(0.2, ge=0.0, le=1.0,
-                                       doc="full model: send the attitude planned this far ahead (the autopilot's lag)")
-    solver: Literal["auto", "daqp", "osqp", "clarabel"] = spec(
-        "auto", doc="auto: daqp (condensed) up to 120 decision inputs (blocks x nu), osqp (sparse) beyond")
-    solver_eps: float = spec(1e-3, gt=0.0, le=1e-1)
-    max_failures: int = spec(5, ge=1, doc="consecutive failures before braking hover")
-    weights: QpWeights = spec(QpWeights())
-    bounds: QpBounds = spec(QpBounds())
-    hard_limits: HardLimits = spec(HardLimits(), doc="speed and box limits on the command itself (limits.py)")
-
-    def __post_init__(self) -> None:
-        c = np.asarray(self.fixed_covariance_m2)
-        if not np.allclose(c, c.T) or np.min(np.linalg.eigvalsh(c)) < 0:
-            raise ConfigError([("fixed_covariance_m2", "must be symmetric PSD")])
 
 
 @dataclass(frozen=True)
@@ -194,16 +98,6 @@ class StepResult:
 def _clamp(x: float, lo: float, hi: float) -> float:
     """np.clip for one float (a tenth of its cost); NaN goes to lo, never through."""
     return lo if not x >= lo else (hi if x > hi else x)
-
-
-DENSE_MAX_INPUTS = 120  # condensed QP wins below this many decision inputs (after blocking), sparse above
-
-
-def resolve_solver(cfg: ControllerConfig) -> str:
-    if cfg.solver != "auto":
-        return cfg.solver
-    nu = 3 if cfg.model == "attitude" else 4
-    return "daqp" if len(resolve_blocks(cfg.input_blocks, cfg.horizon)) * nu <= DENSE_MAX_INPUTS else "osqp"
 
 
 def make_backend(cfg: ControllerConfig) -> SparseBackend | DenseBackend:
@@ -271,7 +165,7 @@ class SmpcController:
         self._acc_cap = b.max_thrust_normalized * GRAVITY_M_S2 / config.hover_thrust_normalized  # thrust cap, m/s^2
         self.mem = _Memory()
         self._stage_t: F64 = config.mpc_dt_s * np.arange(config.horizon + 1, dtype=np.float64)
-        chance.tightening_factor(config.delta)  # raises for a delta outside (0, 0.5]: at construction
+        chance.tightening_factor(config.risk.delta)  # raises for a delta outside (0, 0.5]: at construction
         self._stages_ahead = np.arange(1, config.horizon + 1)
         self._near_stages = max(1, int(round(1.0 / config.mpc_dt_s)))
         vb, tilt = config.bounds.max_vel_m_s, config.bounds.max_tilt_rad
@@ -280,7 +174,7 @@ class SmpcController:
         lo = lay.soft_columns(position=config.bounds_min_enu_m, velocity=(-vb[0], -vb[0], -vb[1]), tilt=-tilt)
         self._soft_lo, self._soft_hi = np.tile(lo, (config.horizon, 1)), np.tile(hi, (config.horizon, 1))
         self._soft_pos = lay.soft_column_of(lay.states.pos)  # the position columns of the soft bounds
-        self._min_angle_rad = math.radians(config.dead_ahead_min_angle_deg)
+        self._min_angle_rad = math.radians(config.obstacles.dead_ahead_min_angle_deg)
         self._cos_min_angle, self._sin_min_angle = math.cos(self._min_angle_rad), math.sin(self._min_angle_rad)
         # risk = flight: the path's horizontal points every ~1 m and their progress times
         self._path_xy, self._path_t_list = mission.points[::4, :2].copy(), mission.times[::4].tolist()
@@ -311,7 +205,7 @@ class SmpcController:
         # progress along the mission: advances in time, never far from the vehicle
         tau_proj = self.mission.project(p0, 0.0 if mem.tau is None else mem.tau)
         tau = tau_proj if mem.tau is None else mem.tau + dt_tick * sc
-        mem.tau = tau = _clamp(tau, tau_proj - cfg.reference_lead_s, tau_proj + max(cfg.reference_lead_s * sc, 0.05))
+        mem.tau = tau = _clamp(tau, tau_proj - cfg.reference.lead_s, tau_proj + max(cfg.reference.lead_s * sc, 0.05))
         ref = self.mission.sample(tau + self._stage_t * sc)
         if sc < 1.0:
             ref = Reference(ref.pos_enu_m, ref.vel_enu_m_s * sc, ref.acc_enu_m_s2 * sc * sc)
@@ -325,9 +219,10 @@ class SmpcController:
         # integral action, frozen while held off the reference or on the ground
         err = p0 - ref.pos_enu_m[0]
         airborne = state.armed and state.landed is not True
-        frozen = (not airborne) or mem.held or math.sqrt(float(err @ err)) > cfg.integral_freeze_distance_m
+        frozen = (not airborne) or mem.held or math.sqrt(float(err @ err)) > cfg.reference.integral_freeze_distance_m
         if not frozen:
-            mem.integral = np.minimum(np.maximum(mem.integral + dt_tick * err, -cfg.integral_limit), cfg.integral_limit)
+            lim = cfg.reference.integral_limit
+            mem.integral = np.minimum(np.maximum(mem.integral + dt_tick * err, -lim), lim)
 
         x0 = self.model.state_from(np.zeros(3), np.asarray(state.vel_enu_m_s), phi, theta, psi_dev,
                                    np.asarray(state.rates_flu_rad_s))
@@ -345,8 +240,8 @@ class SmpcController:
 
         # references in the QP frame (centred on the current position)
         rel = ref.pos_enu_m - p0
-        if cfg.reference_cross_track_max_m > 0.0:
-            rel = mk.clamp_cross_track(rel, ref.vel_enu_m_s, cfg.reference_cross_track_max_m)
+        if cfg.reference.cross_track_max_m > 0.0:
+            rel = mk.clamp_cross_track(rel, ref.vel_enu_m_s, cfg.reference.cross_track_max_m)
         att_ref, u_ref = self.model.reference(ref.acc_enu_m_s2, ref.vel_enu_m_s, yaw)
         lay = self.problem.layout
         sts = lay.states
@@ -369,7 +264,7 @@ class SmpcController:
 
         ids, a, b = self._obstacle_rows(t, p0, tau, predictions)
         sol = self.qp.solve()
-        if cfg.linearization == "converged" and ids:
+        if cfg.obstacles.linearization == "converged" and ids:
             ids, a, b, sol = self._converge(t, p0, tau, predictions, ids, a, b, sol)
         if sol.ok and sol.x is not None:
             return self._accept(t, state, p0, yaw, tau, ref.pos_enu_m[0], frozen, ids, a, b, sol)
@@ -382,7 +277,7 @@ class SmpcController:
         until it moves less than scp_tolerance_m (or scp_max_iterations); a failed re-solve
         keeps the last good plan."""
         pos = self.model.states.pos
-        for _ in range(self.cfg.scp_max_iterations):
+        for _ in range(self.cfg.obstacles.scp_max_iterations):
             if not sol.ok or sol.x is None:
                 break
             lin = self.qp.states(sol.x)[1:, pos][:, :2] + p0[:2]
@@ -392,22 +287,22 @@ class SmpcController:
                 break
             moved = float(np.max(np.abs(self.qp.states(sol2.x)[1:, pos][:, :2] + p0[:2] - lin)))
             ids, a, b, sol = ids2, a2, b2, sol2
-            if moved < self.cfg.scp_tolerance_m:
+            if moved < self.cfg.obstacles.scp_tolerance_m:
                 break
         return ids, a, b, sol
 
     # ------------------------------------------------------------------------------------
     def _yaw(self, tau: float, dt_tick: float) -> float:
         cfg, mem = self.cfg, self.mem
-        if cfg.yaw_policy == "fixed":
-            want = cfg.yaw_enu_rad
+        if cfg.reference.yaw_policy == "fixed":
+            want = cfg.reference.yaw_enu_rad
         else:
             d = self.mission.direction_xy(tau)
             want = math.atan2(d[1], d[0])
         if mem.yaw is None:
             mem.yaw = want
         else:
-            step = cfg.yaw_rate_limit_rad_s * dt_tick
+            step = cfg.reference.yaw_rate_limit_rad_s * dt_tick
             mem.yaw = frames.wrap_pi(mem.yaw + _clamp(frames.wrap_pi(want - mem.yaw), -step, step))
         return mem.yaw
 
@@ -415,7 +310,7 @@ class SmpcController:
         """Horizontal linearization point per stage k = 1..N (world)."""
         N = self.cfg.horizon
         plan = self.mem.plan
-        if self.cfg.linearization == "current" or plan is None or t - self.mem.plan_t > 1.0:
+        if self.cfg.obstacles.linearization == "current" or plan is None or t - self.mem.plan_t > 1.0:
             return np.tile(p0[:2], (N, 1))
         # previous plan, shifted by the time since it was made
         shift = max((t - plan.t) / plan.dt_s, 0.0)
@@ -443,8 +338,8 @@ class SmpcController:
         for i, pr in enumerate(predictions):
             h = slice(None) if pr.stages == N else np.minimum(np.arange(N), pr.stages - 1)
             mu[i], sig[i] = pr.means_enu_m[h], pr.covs_enu_m2[h]
-        if cfg.covariance_source == "fixed":
-            sig[:] = np.asarray(cfg.fixed_covariance_m2)
+        if cfg.obstacles.covariance_source == "fixed":
+            sig[:] = np.asarray(cfg.obstacles.fixed_covariance_m2)
         rad = np.array([pr.radius_m for pr in predictions])
         lin = np.ascontiguousarray(lin, dtype=float)
         off, dist, clearance = ck.clearances(lin, mu, rad)                     # (K, N, 2), (K, N), (K,)
@@ -456,28 +351,28 @@ class SmpcController:
         # the passing sides, the unit normals (steered round an obstacle dead ahead: eq. 4's
         # linearization) and a' Sigma a (eq. 6), in one compiled call
         sides, a, spread_raw = ck.normals_and_spread(p0[:2], mu_s, sig_s, off[sel], dist[sel], lin, dx, dy,
-                                                     np.array([-dy, dx]), prev_sides, cfg.side_hysteresis_m,
+                                                     np.array([-dy, dx]), prev_sides, cfg.obstacles.side_hysteresis_m,
                                                      self._min_angle_rad, self._cos_min_angle, self._sin_min_angle)
         # remember the sides of the obstacles considered now, forget the others
         self.mem.sides = dict(zip(ids, sides.tolist(), strict=True))
         spread, sigma, sig_obs = ck.spreads(spread_raw)  # sig_obs: each obstacle's along its normals (median)
         deltas: float | F64
-        if cfg.risk == "flight":
+        if cfg.risk.mode == "flight":
             ahead = self._ahead(tau, mu[:, 0], rad)
             rest = int(np.count_nonzero(ahead)) - int(np.count_nonzero(ahead[sel]))  # to pass, not in the QP
             deltas = self._flight_deltas(ids, ahead[sel], rest, sig_obs)
-            if cfg.risk_gap_width_m > 0.0 and n_pred > 1:
+            if cfg.risk.gap_width_m > 0.0 and n_pred > 1:
                 deltas = self._gap_floor(deltas, sel, mu[:, 0], rad, sig_obs)
         else:
             deltas = self._row_deltas(ids, spread)
         # eq. 5-6: b = a' mu + r_obs + r_safe + Phi^-1(1 - delta) sqrt(a' Sigma a), per obstacle's delta
         z = np.broadcast_to(chance.back_off_factors(deltas), (len(ids), 1)).ravel()  # one per obstacle
-        b, self._risk_base = ck.offsets(a, mu_s, rad_s, cfg.r_safe_m, z, spread_raw)
+        b, self._risk_base = ck.offsets(a, mu_s, rad_s, cfg.obstacles.r_safe_m, z, spread_raw)
         self._risk_sigma = sigma
         k = len(ids)
         now = self.mem.now_pos_vel
         b_rel = ck.relative_offsets(a, b, p0[:2], now[1][:2] if now is not None else p0[:2], self._stage_t[1:],
-                                    cfg.recovery_acc_m_s2 if now is not None else 0.0)
+                                    cfg.obstacles.recovery_acc_m_s2 if now is not None else 0.0)
         a_all[:k], b_all[:k], active[:k] = a, b_rel, True
         self.qp.set_obstacles(a_all, b_all, active, ids)
         return tuple(ids), a_all[:len(ids)], b_all[:len(ids)]
@@ -488,13 +383,14 @@ class SmpcController:
         any collision step is at most their sum), each turned into the row's delta by the
         obstacle's spread along its normals (chance.row_delta_for_collision_risk)."""
         cfg = self.cfg
-        if cfg.risk == "stage":
-            return cfg.delta
-        n0 = cfg.risk_initial_boundary_s / cfg.mpc_dt_s
+        if cfg.risk.mode == "stage":
+            return cfg.risk.delta
+        n0 = cfg.risk.initial_boundary_s / cfg.mpc_dt_s
         n_b = np.array([self.mem.encounters.get(oid, (0.0, n0))[1] for oid in ids])
         sigma = np.sqrt(ck.row_median(spread))
-        d = chance.row_delta_for_collision_risk(cfg.risk_per_obstacle / np.maximum(n_b, 1.0), sigma, cfg.r_safe_m)
-        return np.minimum(d, cfg.delta)[:, None]  # never riskier than the per-stage delta
+        d = chance.row_delta_for_collision_risk(cfg.risk.per_obstacle / np.maximum(n_b, 1.0), sigma,
+                                                cfg.obstacles.r_safe_m)
+        return np.minimum(d, cfg.risk.delta)[:, None]  # never riskier than the per-stage delta
 
     def _ahead(self, tau: float, means_xy: F64, radii: F64) -> NDArray[np.bool_]:
         """risk = flight: the obstacles whose edge is within risk_corridor_m of the rest of
@@ -503,7 +399,7 @@ class SmpcController:
         if len(pts) == 0:
             pts = self._path_xy[-1:]
         d2 = ck.nearest_d2(np.ascontiguousarray(means_xy), pts)
-        return np.asarray(np.sqrt(d2) - radii <= self.cfg.risk_corridor_m + self.cfg.r_safe_m)
+        return np.asarray(np.sqrt(d2) - radii <= self.cfg.risk.corridor_m + self.cfg.obstacles.r_safe_m)
 
     def _flight_deltas(self, ids: list[str], ahead: NDArray[np.bool_], rest: int, sig: F64) -> F64:
         """risk = flight (risk allocation): the flight's budget, less its reserve, spread evenly
@@ -515,7 +411,7 @@ class SmpcController:
         the plan shows encounters longer than assumed or obstacles come into the corridor.
         Each row's delta from the obstacle's spread (chance.row_delta_for_collision_risk)."""
         cfg, mem = self.cfg, self.mem
-        n_enc = cfg.risk_flight_encounter_s / cfg.mpc_dt_s
+        n_enc = cfg.risk.flight_encounter_s / cfg.mpc_dt_s
         met, flown = mem.met_boundary, mem.flown_boundary
         for i, oid in enumerate(ids):
             done, total = mem.encounters.get(oid, (0.0, 0.0))
@@ -527,15 +423,15 @@ class SmpcController:
                 mem.met_folded += met.pop(oid)
                 mem.flown_folded += flown.pop(oid, 0.0)
         steps = mem.met_folded + sum(met.values()) + float(rest) * n_enc
-        budget = (1.0 - cfg.risk_reserve) * cfg.risk_per_flight   # what the plan may spend
+        budget = (1.0 - cfg.risk.reserve) * cfg.risk.per_flight   # what the plan may spend
         even = budget / max(steps, 1.0)
         # the ledger's feedback: a flight that has spent more than its share so far (the plan
         # lags a tightening, an obstacle jumps) spreads what is left over the steps to come;
         # never above the even share, never below a tenth of it
         to_come = max(steps - mem.flown_folded - sum(flown.values()), n_enc)
         mem.step_risk = min(even, max((budget - mem.risk_spent) / to_come, 0.1 * even))
-        d = chance.row_delta_for_collision_risk(np.full(len(ids), mem.step_risk), sig, cfg.r_safe_m)
-        return np.minimum(d, cfg.delta)[:, None]
+        d = chance.row_delta_for_collision_risk(np.full(len(ids), mem.step_risk), sig, cfg.obstacles.r_safe_m)
+        return np.minimum(d, cfg.risk.delta)[:, None]
 
     def _gap_floor(self, deltas: F64, sel: NDArray[np.int64], means_xy: F64, radii: F64, sig: F64) -> F64:
         """risk = flight: each considered obstacle's row delta raised so that its back-off is at
@@ -543,15 +439,15 @@ class SmpcController:
         2 r_safe and risk_gap_width_m): a share too small for a gap would close it, and the plan,
         held only by the QP's slack, is pulled through it (environment 2)."""
         cfg = self.cfg
-        room = ck.gap_room(np.ascontiguousarray(means_xy), radii, sel, cfg.r_safe_m, cfg.risk_gap_width_m)
+        room = ck.gap_room(np.ascontiguousarray(means_xy), radii, sel, cfg.obstacles.r_safe_m, cfg.risk.gap_width_m)
         floor = np.where(room > 0.0, chance.row_delta_for_back_off(room, sig), 0.0)
-        return np.maximum(deltas, np.minimum(floor, cfg.delta)[:, None])
+        return np.maximum(deltas, np.minimum(floor, cfg.risk.delta)[:, None])
 
     def _count_encounters(self, ids: tuple[str, ...], boundary: NDArray[np.bool_], dt_tick: float) -> None:
         """risk = obstacle or flight: the boundary steps of each obstacle's encounter, from this plan."""
         enc = self.mem.encounters
         # the obstacle mode's assumed encounter; the flight mode keeps its assumption apart
-        n0 = self.cfg.risk_initial_boundary_s / self.cfg.mpc_dt_s if self.cfg.risk == "obstacle" else 0.0
+        n0 = self.cfg.risk.initial_boundary_s / self.cfg.mpc_dt_s if self.cfg.risk.mode == "obstacle" else 0.0
         out: dict[str, list[float]] = {}
         now, steps = boundary[:, 0].tolist(), np.count_nonzero(boundary, axis=1).tolist()
         for oid, on, n_steps in zip(ids, now, steps, strict=True):
@@ -654,7 +550,7 @@ class SmpcController:
             _, b_world, tight, inside, boundary, rows_active, held = ck.plan_rows(
                 a, b, np.ascontiguousarray(zs[1:, px:px + 2]), p0[:2], self._near_stages)
             rows = ObstacleRows(ids, a.copy(), b_world, tight, inside)
-            if cfg.risk != "stage":
+            if cfg.risk.mode != "stage":
                 self._count_encounters(ids, boundary, self._dt_rate)
             # the ledger of expected collision steps, in every mode (only the flight budget reads it)
             self._spend(zs[1, px:px + 2] + p0[:2], a[:, 0], self._dt_rate)
