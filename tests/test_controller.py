@@ -411,7 +411,7 @@ def test_risk_per_obstacle_spreads_the_budget_over_the_encounter() -> None:
             st = VehicleState(0.02 * i, [0.05 * i, 0.0, 5.0], [2.5, 0.0, 0.0], [1, 0, 0, 0], armed=True)
             r = ctl.step(0.02 * i, st, [obs])
             assert r.diagnostics.ok and r.rows is not None
-            totals.append(ctl.mem.encounters["o1"][1])
+            totals.append(ctl.ledger.encounters["o1"].total)
             back_off.append(float(r.rows.offsets_m[0, 0] - r.rows.normals[0, 0] @ mean - r_tot))
         assert totals[0] >= cfg.risk.initial_boundary_s / cfg.mpc_dt_s and np.all(np.diff(totals) >= 0)
         assert totals[-1] > totals[0]                       # the plan showed a longer encounter than assumed
@@ -444,11 +444,11 @@ def test_risk_per_flight_spreads_the_budget_over_the_flights_boundary_steps() ->
         alloc.append(r.diagnostics.step_risk)
         spent.append(r.diagnostics.risk_spent)
     assert alloc[0] == pytest.approx(budget / (2 * n_enc), rel=1e-9)
-    assert "far" not in ctl.mem.met_boundary or ctl.mem.met_boundary["far"] == 0.0
+    assert "far" not in ctl.risk.met or ctl.risk.met["far"] == 0.0
     assert np.all(np.diff(alloc) <= 1e-15) and alloc[-1] < 0.6 * alloc[0]  # the encounter outgrew 0.5 s
-    assert ctl.mem.met_boundary["o1"] > 2 * n_enc and ctl.mem.met_boundary["o2"] == n_enc
-    steps = sum(ctl.mem.met_boundary.values())
-    to_come = steps - sum(ctl.mem.flown_boundary.values())
+    assert ctl.risk.met["o1"] > 2 * n_enc and ctl.risk.met["o2"] == n_enc
+    steps = sum(ctl.risk.met.values())
+    to_come = steps - sum(ctl.risk.flown.values())
     # the even share, or less where the ledger shows the flight ahead of it (spent[-2]: the
     # ledger before the last tick's spending, which the last allocation saw)
     assert alloc[-1] == pytest.approx(min(budget / steps, (budget - spent[-2]) / to_come), rel=1e-9)
@@ -476,7 +476,7 @@ def test_risk_per_flight_ledger_stays_bounded_under_a_flood_of_ids() -> None:
         r = ctl.step(0.02 * i, st, preds)
         assert r.diagnostics.ok
         alloc.append(r.diagnostics.step_risk)
-    assert len(ctl.mem.met_boundary) <= 256 + cfg.max_obstacles and ctl.mem.met_folded > 0.0
+    assert len(ctl.risk.met) <= 256 + cfg.max_obstacles and ctl.risk.met_folded > 0.0
     assert np.all(np.diff(alloc) <= 1e-18) and alloc[-1] > 0.0
 
 
@@ -633,7 +633,7 @@ def test_gap_floor_keeps_a_strip_between_two_obstacles() -> None:
 def test_cross_track_clamp_known_answers() -> None:
     """Each stage's reference is brought to within the limit across its direction of travel
     from the vehicle; along the path, in altitude and at rest it is kept."""
-    from smpc_offboard.core.missions_kernels import clamp_cross_track as _clamp_cross_track
+    from smpc_offboard.core.missions import clamp_cross_track as _clamp_cross_track
 
     rel = np.array([[3.0, 9.0, 1.0], [6.0, -0.5, 0.0], [0.0, 9.0, 0.0], [4.0, 3.0, 0.0]])
     vel = np.array([[3.0, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 3.0, 0.0]])

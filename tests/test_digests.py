@@ -2,6 +2,7 @@
 `check` fails on a stored digest that differs."""
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -17,7 +18,7 @@ SHORT = load_scenario(REPO_ROOT / "scenarios/short.toml")
 def test_a_digest_is_the_flights_bits() -> None:
     a, b = (digests.digest(fly(SHORT, opts=SimOptions(seed=1, seconds=4.0))) for _ in range(2))
     c = digests.digest(fly(SHORT, opts=SimOptions(seed=2, seconds=4.0)))
-    assert a == b and len(a) == 16 and int(a, 16) >= 0
+    assert a == b and re.fullmatch("[0-9a-f]{16}", a)
     assert c != a
 
 

@@ -79,21 +79,19 @@ def test_closed_form_attitude_flip_is_scipys_composition(q: tuple) -> None:
     assert frames.q_enu_flu_to_ned_frd(q)[0] >= 0.0
 
 
-def test_the_compiled_flip_is_the_numpy_one_bit_for_bit() -> None:
-    """frames._flip_attitude (compiled) against its numpy form before the kernel."""
-    import math
+def test_the_closed_form_flip_is_the_rotation_product() -> None:
+    """frames._flip_attitude's closed form against the product R(NED<-ENU) R(q) R(FLU<-FRD)
+    of scipy's rotations, on 20,000 seeded attitudes (the same rotation, w >= 0)."""
+    from scipy.spatial.transform import Rotation
 
-
-
-    def numpy_form(q: np.ndarray) -> np.ndarray:
-        w, x, y, z = (float(v) for v in q)
-        r = np.array([-w - z, -x - y, y - x, z - w]) * (1.0 / math.sqrt(2.0))
-        r /= math.sqrt(float(r @ r))
-        return r if r[0] >= 0 else -r
-
+    enu_to_ned = Rotation.from_matrix([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    flu_to_frd = Rotation.from_matrix(np.diag([1.0, -1.0, -1.0]))
     rng = np.random.default_rng(20261219)
     for q in rng.normal(size=(20000, 4)):
-        assert frames._flip_attitude(q).tobytes() == numpy_form(q).tobytes()
+        want = (enu_to_ned * Rotation.from_quat([q[1], q[2], q[3], q[0]]) * flu_to_frd).as_quat()
+        want = np.array([want[3], want[0], want[1], want[2]])
+        want = want if want[0] >= 0 else -want
+        np.testing.assert_allclose(frames._flip_attitude(q), want, atol=1e-12)
     for bad in (np.zeros(4), np.full(4, np.nan), np.zeros(3)):
         with pytest.raises(ValueError, match="not a quaternion"):
             frames._flip_attitude(bad)

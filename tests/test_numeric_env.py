@@ -1,5 +1,5 @@
-"""smpc_offboard.app.numeric_env: the tools hold OpenBLAS and numpy to the code the recorded
-results were made with; the daemon keeps the machine's own; a user's setting wins."""
+"""smpc_offboard.app.numeric_env: one BLAS thread everywhere; OpenBLAS and numpy held to their
+AVX2 code only when a tool is asked for exact replays (SMPC_REPRODUCIBLE=1); a user's setting wins."""
 
 from __future__ import annotations
 
@@ -60,22 +60,22 @@ def test_without_avx2_or_for_the_daemon_only_the_thread_count(tmp_path: Path, cl
     assert "OPENBLAS_CORETYPE" not in os.environ and os.environ["OMP_NUM_THREADS"] == "1"
 
 
-def _child(code: str) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if k not in VARS}
+def _child(code: str, **extra: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k not in VARS and k != numeric_env.REPRODUCIBLE_VAR}
+    env.update(extra)
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, env=env, capture_output=True, text=True,
                          timeout=120, check=True)
     return dict(json.loads(out.stdout.strip().splitlines()[-1]))
 
 
-def test_a_tool_process_runs_the_pinned_kernels_and_the_daemon_its_own() -> None:
-    """Real processes: importing `tools` first pins what OpenBLAS and numpy load (as threadpoolctl
-    and numpy report them); the daemon's command line pins only the thread count."""
-    tool = _child("import json, tools; from tools.digests import build; print(json.dumps(build()))")
-    daemon = _child("import json, os, smpc_offboard.app.cli; "
-                    "print(json.dumps({v: os.environ.get(v, '') for v in ('OPENBLAS_CORETYPE', 'OMP_NUM_THREADS')}))")
-    assert daemon == {"OPENBLAS_CORETYPE": "", "OMP_NUM_THREADS": "1"}
-    if numeric_env.has_avx2():
-        assert tool["blas_cores"] == "Haswell"
-        assert "X86_V4" not in tool["numpy_simd"].split() and "AVX512" not in tool["numpy_simd"]
-    else:  # the machine's own kernels, named
-        assert tool["blas_cores"] and tool["blas_cores"] != "None"
+SHOW = "import json, os, {mod}; print(json.dumps({{v: os.environ.get(v, '') for v in ('OPENBLAS_CORETYPE', " \
+       "'OMP_NUM_THREADS')}}))"
+
+
+def test_tools_and_the_daemon_keep_the_machines_kernels_unless_asked() -> None:
+    """Real processes: importing `tools` or the daemon's command line pins only the thread
+    count; a tool asked for exact replays pins the kernels too (on an AVX2 machine)."""
+    for mod in ("tools", "smpc_offboard.app.cli"):
+        assert _child(SHOW.format(mod=mod)) == {"OPENBLAS_CORETYPE": "", "OMP_NUM_THREADS": "1"}
+    pinned = _child(SHOW.format(mod="tools"), SMPC_REPRODUCIBLE="1")
+    assert pinned == {"OPENBLAS_CORETYPE": "Haswell" if numeric_env.has_avx2() else "", "OMP_NUM_THREADS": "1"}

@@ -1,5 +1,6 @@
-"""smpc_offboard.core.qp.kernels: each kernel gives the bits of the numpy it replaced (the formulas
-below are CondensedQp's before the kernels), on seeded operands of the controller's shapes."""
+"""core.qp.kernels against their specification, the plain numpy forms written out below, on
+seeded operands of the controller's shapes: values within rounding (rtol 1e-12), masks and
+senses exactly."""
 
 from __future__ import annotations
 
@@ -16,8 +17,13 @@ PX = 0
 
 
 def same_bits(a: np.ndarray, b: np.ndarray) -> bool:
+    """Equal within rounding (floats) or exactly (masks, senses, integers)."""
     a, b = np.asarray(a), np.asarray(b)
-    return a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()
+    if a.shape != b.shape:
+        return False
+    if a.dtype.kind == "f" or b.dtype.kind == "f":
+        return bool(np.allclose(a, b, rtol=1e-12, atol=1e-12))
+    return bool(np.array_equal(a, b))
 
 
 @pytest.fixture

@@ -1,17 +1,15 @@
-"""The numeric settings a process takes before it imports numpy (they are read when numpy and
-its OpenBLAS load).
+"""The numeric settings a process takes before it imports numpy (read when numpy and its
+OpenBLAS load).
 
-- One BLAS thread: the QPs' matrices are small; one thread is faster at the tail and far more
-  deterministic for a control loop than threads contending for two cores (tools.bench_solver).
-- reproducible (the tools: simulator, experiments, digests): the same bits on any x86-64
-  machine with AVX2. Two libraries pick their code by the CPU they run on, and on an AVX-512
-  CPU both round differently: OpenBLAS's SkylakeX kernels sum in another order than its
-  Haswell ones, and numpy's AVX-512 exp and log are not libm's. Either moves a flight's last
-  bits, and soon more. So OpenBLAS is held to its Haswell kernels and numpy to its AVX2 code
-  (its AVX-512 groups, by their names in numpy 1.26 to 2.4, switched off). The recorded
-  results (docs/results, their digests in docs/results/digests.json) were made that way: on
-  2026-12-19 an AVX-512 machine flew 11 of the 12 digested settings differently without it,
-  and all 12 as recorded with it. A CPU without AVX2 keeps its own code.
+- One BLAS thread, always: the QPs' matrices are small; one thread is faster at the tail and
+  far more deterministic for a control loop than threads contending for two cores.
+- reproducible, an opt-in (`SMPC_REPRODUCIBLE=1` in the environment of a tool): the same bits
+  on any x86-64 machine with AVX2, for whoever wants exact replays of a flight across machines
+  (tools.digests, a refactoring aid). Two libraries pick their code by the CPU they run on, and
+  on an AVX-512 CPU both round differently: OpenBLAS's SkylakeX kernels sum in another order
+  than its Haswell ones, and numpy's AVX-512 exp and log are not libm's. The opt-in holds
+  OpenBLAS to its Haswell kernels and numpy to its AVX2 code. Nothing else depends on it: the
+  results are judged by their intervals over seeds, not by their bits.
 
 A value already in the environment is kept (the user's choice wins). No numpy here.
 """
@@ -40,6 +38,13 @@ def has_avx2(cpuinfo: str = "/proc/cpuinfo") -> bool:
     except OSError:
         return False
     return False
+
+
+REPRODUCIBLE_VAR = "SMPC_REPRODUCIBLE"
+
+
+def reproducible_requested() -> bool:
+    return os.environ.get(REPRODUCIBLE_VAR, "") not in ("", "0")
 
 
 def pin_numerics(reproducible: bool = False, cpuinfo: str = "/proc/cpuinfo") -> None:

@@ -52,7 +52,7 @@ class VehicleState:
         _set(self, "pos_enu_m", frozen_array(self.pos_enu_m, (3,), "pos_enu_m"))
         _set(self, "vel_enu_m_s", frozen_array(self.vel_enu_m_s, (3,), "vel_enu_m_s"))
         q = frozen_array(self.q_enu_flu, (4,), "q_enu_flu")
-        n = math.sqrt(float(q.dot(q)))  # np.linalg.norm's sqrt(x.dot(x)) for a vector, without its overhead
+        n = math.sqrt(float(q @ q))
         if not 0.9 < n < 1.1:
             raise ValueError(f"q_enu_flu: not a unit quaternion (norm {n:.3f})")
         q = q / n  # a new array, finite: frozen here

@@ -1,158 +1,154 @@
-"""Linearized chance constraints for cylindrical obstacles (paper eq. 4-6), plain functions.
+"""Linearized chance constraints for cylindrical obstacles (paper eq. 4-6), in plain numpy.
 
 For obstacle mean mu_k and covariance Sigma_k at stage k, linearized at a point pbar_k,
-a = (pbar_k - mu_k) / |pbar_k - mu_k| and the deterministic constraint on the drone's
-horizontal position x_k is
+a_k = (pbar_k - mu_k) / |pbar_k - mu_k| and the deterministic constraint on the drone's
+horizontal position x_k is (eq. 6)
 
-    a^T (x_k - mu_k) >= r_obs + r_safe + erfinv(1 - 2 delta) sqrt(2 a^T Sigma_k a)
+    a_k' x_k >= a_k' mu_k + r_obs + r_safe + Phi^-1(1 - delta) sqrt(a_k' Sigma_k a_k)
 
 so that the obstacle's true position falls on the drone's side of the tangent half-space
-with probability 1 - delta.
+with probability 1 - delta. These functions are the specification of the obstacle rows;
+`core.control.rows_kernel` computes the same in one compiled call and is tested against them.
+
+Shapes: K obstacles, N stages; lin (N, 2) linearization points, mu (K, N, 2), sig (K, N, 2, 2).
 """
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numpy.typing import NDArray
-from scipy.special import erfinv, ndtr, ndtri
-
-from smpc_offboard.core import chance_kernels as ck
+from scipy.special import ndtr, ndtri
 
 F64 = NDArray[np.float64]
+SIGMA_FLOOR_M = 1e-6   # a spread below this is taken as this (a point obstacle still has a side)
 
 
-def tightening_factor(delta: float) -> float:
-    """erfinv(1 - 2 delta): the back-off per sqrt(2 a^T Sigma a). delta in (0, 0.5]."""
-    if not 0.0 < delta <= 0.5:
-        raise ValueError(f"delta must be in (0, 0.5], got {delta}")
-    return float(erfinv(1.0 - 2.0 * delta))
-
-
-def normals(lin_points: F64, means: F64) -> F64:
-    """Unit normals a_k = (pbar_k - mu_k)/|.| for arrays (..., 2); a safe default when equal."""
-    d = lin_points - means
-    return unit_normals(d, np.hypot(d[..., 0], d[..., 1]))
-
-
-def unit_normals(offsets: F64, lengths: F64) -> F64:
-    """`normals` from offsets pbar - mu (..., 2) and their lengths (...), when the caller has
-    them already (the controller ranks obstacles by them)."""
-    lead = np.shape(lengths)
-    out = ck.unit_normals(np.asarray(offsets, float).reshape(1, -1, 2), np.asarray(lengths, float).reshape(1, -1))
-    return out.reshape(*lead, 2)
-
-
-def normal_spread(a: F64, covs: F64) -> F64:
-    """a^T Sigma a: the obstacle's variance along each normal, (...)."""
-    lead = np.shape(a)[:-1]
-    out = ck.normal_spread(np.asarray(a, float).reshape(1, -1, 2), np.asarray(covs, float).reshape(1, -1, 2, 2))
-    return out.reshape(lead)
-
-
-def half_space_offsets(a: F64, means: F64, covs: F64, radius_m: float | F64,
-                       r_safe_m: float, delta: float | F64, spread: F64 | None = None) -> F64:
-    """b_k such that the constraint reads a_k^T x_k >= b_k (world frame).
-
-    a, means: (..., 2); covs: (..., 2, 2); radius_m and delta (a scalar, or per row as
-    (K, 1) for one per obstacle) broadcast over the leading axes. spread: normal_spread(a,
-    covs) when the caller has it already (the controller's risk allocation needs it too).
-    """
-    if spread is None:
-        spread = normal_spread(a, covs)
-    k = back_off_factors(delta)
-    lead = np.shape(a)[:-1]
-    # element by element: each (obstacle, stage) as an obstacle of one stage
-    b, _ = ck.offsets(np.asarray(a, float).reshape(-1, 1, 2), np.asarray(means, float).reshape(-1, 1, 2),
-                      np.broadcast_to(np.asarray(radius_m, float), lead).ravel(), float(r_safe_m),
-                      np.broadcast_to(np.asarray(k, float), lead).ravel(), np.asarray(spread, float).reshape(-1, 1))
-    return b.reshape(lead)
-
-
-def back_off_factors(delta: float | F64) -> float | F64:
-    """Phi^-1(1 - delta), the back-off per sqrt(a' Sigma a): for one delta as
-    tightening_factor(delta) sqrt(2), for an array of them (one per obstacle) element-wise."""
+def back_off_factor(delta: float | F64) -> float | F64:
+    """Phi^-1(1 - delta), the back-off per sqrt(a' Sigma a) (eq. 6). A scalar delta must lie in
+    (0, 0.5] (a config error otherwise); an array (one per obstacle) is clipped there."""
     if np.ndim(delta) == 0:
-        return tightening_factor(float(delta)) * math.sqrt(2.0)
-    return back_off_factor(np.asarray(delta, dtype=float))
+        d = float(delta)  # type: ignore[arg-type]
+        if not 0.0 < d <= 0.5:
+            raise ValueError(f"delta must be in (0, 0.5], got {d}")
+        return float(-ndtri(d))
+    return np.asarray(-ndtri(np.clip(delta, 1e-12, 0.5)))
 
 
-def back_off_factor(delta: F64) -> F64:
-    """Phi^-1(1 - delta) = sqrt(2) erfinv(1 - 2 delta), delta in (0, 0.5] (clipped there)."""
-    return np.sqrt(2.0) * erfinv(1.0 - 2.0 * np.minimum(np.maximum(delta, 1e-12), 0.5))
+def clearances(lin: F64, mu: F64, radii: F64) -> tuple[F64, F64, F64]:
+    """Offsets lin - mu (K, N, 2), their lengths (K, N), and each obstacle's least clearance
+    over the stages, min_k |lin_k - mu_k| - r (K,): the controller ranks obstacles by it."""
+    off = lin[None] - mu
+    dist = np.hypot(off[..., 0], off[..., 1])
+    return off, dist, dist.min(axis=1) - radii
 
 
-def row_delta_for_collision_risk(p_collision: F64, sigma_m: F64, r_safe_m: float) -> F64:
-    """Risk allocation: the per-row delta at which a plan on the boundary collides (the true
-    obstacle within r_obs, not r_obs + r_safe) with probability p_collision per stage:
-        P(collision) = 1 - Phi(Phi^-1(1 - delta) + r_safe / sigma)
-    so delta = 1 - Phi(Phi^-1(1 - p) - r_safe / sigma), clipped to (0, 0.5]."""
-    p = np.minimum(np.maximum(np.asarray(p_collision, dtype=float), 1e-12), 0.5)
-    s = np.maximum(np.asarray(sigma_m, dtype=float), 1e-6)
-    # scipy.special's ufuncs (scipy.stats.norm costs ~0.5 ms a call in the control step):
-    # Phi^-1(1 - p) = -ndtri(p), 1 - Phi(x) = ndtr(-x)
-    return np.minimum(np.maximum(ndtr(-(-ndtri(p) - r_safe_m / s)), 1e-9), 0.5)
+def unit_normals(off: F64, dist: F64) -> F64:
+    """a = off / |off| (eq. 4's linearization), (0, 1) where the point is on the mean."""
+    out = np.empty_like(off)
+    degenerate = dist <= 1e-9
+    safe = np.where(degenerate, 1.0, dist)
+    out[...] = off / safe[..., None]
+    out[degenerate] = (0.0, 1.0)
+    return out
 
 
-def row_delta_for_back_off(back_off_m: F64, sigma_m: F64) -> F64:
-    """The per-row delta whose back-off Phi^-1(1 - delta) sigma is back_off_m: 1 - Phi(b / sigma)."""
-    return np.asarray(ndtr(-np.asarray(back_off_m, dtype=float) / np.maximum(np.asarray(sigma_m, dtype=float), 1e-6)))
+def choose_sides(rel_xy: F64, left_xy: F64, previous: F64, hysteresis_m: float) -> F64:
+    """Which side (+1 left, -1 right of travel) to pass each obstacle, from the vehicle's
+    position relative to its mean (K, 2); the previous choice (0: none yet) is kept unless the
+    vehicle is hysteresis_m on the other side."""
+    lateral = rel_xy @ left_xy
+    fresh = np.where(lateral >= 0.0, 1.0, -1.0)
+    flipped = lateral * previous < -hysteresis_m
+    return np.where(previous == 0.0, fresh, np.where(flipped, -previous, previous))
+
+
+def steer_dead_ahead(a: F64, lin: F64, mu: F64, direction_xy: F64, sides: F64, min_angle_rad: float) -> F64:
+    """Normals of an obstacle ahead turned so that the vehicle goes round it on its side.
+
+    An obstacle straight ahead gives a normal against the direction of travel, a wall the
+    vehicle would brake at. Where the obstacle lies ahead of a stage's linearization point,
+    a normal within min_angle_rad of the backward direction (on the chosen side) is replaced
+    by the one at min_angle_rad toward that side."""
+    d = np.asarray(direction_xy, float)
+    back, left = -d, np.array([-d[1], d[0]])
+    ahead = (lin[None] - mu) @ d < 0.0                                   # (K, N)
+    angle = np.arctan2(sides[:, None] * (a @ left), a @ back)            # from straight back, toward the side
+    turn = ahead & (angle < min_angle_rad)
+    if not turn.any():
+        return a
+    target = np.cos(min_angle_rad) * back[None] + np.sin(min_angle_rad) * sides[:, None] * left[None]  # (K, 2)
+    return np.where(turn[..., None], target[:, None, :], a)
+
+
+def normal_spread(a: F64, cov: F64) -> F64:
+    """a' Sigma a: the obstacle's variance along each normal (eq. 6)."""
+    return np.einsum("...i,...ij,...j->...", a, cov, a)
+
+
+def half_space_offsets(a: F64, mu: F64, radii: F64, r_safe_m: float, z: F64, spread: F64) -> tuple[F64, F64]:
+    """Eq. 6 per obstacle and stage: b = a' mu + r_obs + r_safe + z sqrt(a' Sigma a), with the
+    back-off factor z = Phi^-1(1 - delta) per obstacle (K,); and a' mu + r_obs, the boundary
+    of a collision (the ledger's)."""
+    am = np.einsum("knj,knj->kn", a, mu)
+    base = am + radii[:, None]
+    return base + r_safe_m + z[:, None] * np.sqrt(np.maximum(spread, 0.0)), base
+
+
+def relative_offsets(a: F64, b: F64, p0_xy: F64, vel_xy: F64, stage_t: F64, recovery_acc_m_s2: float) -> F64:
+    """b - a' p0: the rows in the QP's frame, centred on the vehicle (> 0: the vehicle is past
+    the row now). With recovery_acc_m_s2 > 0 a row the vehicle is past is relaxed to the ramp
+    a' v t + a_rec t^2 / 2 along which it can climb back out."""
+    rel = b - a @ p0_xy
+    if recovery_acc_m_s2 > 0.0 and (rel > 0.0).any():
+        ramp = (a @ vel_xy) * stage_t[None] + 0.5 * recovery_acc_m_s2 * stage_t[None] ** 2
+        rel = np.where(rel > 0.0, np.minimum(rel, ramp), rel)
+    return rel
 
 
 def collision_probability(margin_m: F64, sigma_m: F64) -> F64:
     """The probability that the obstacle's true centre is within r_obs of a point whose
-    distance along the normal beyond r_obs is margin_m, the obstacle's spread along it
-    sigma_m (the linearized model of eq. 4): Phi(-margin / sigma)."""
-    return np.asarray(ndtr(-np.asarray(margin_m, dtype=float) / np.maximum(np.asarray(sigma_m, dtype=float), 1e-6)))
+    distance along the normal beyond r_obs is margin_m, its spread along the normal sigma_m
+    (the linearized model of eq. 4): Phi(-margin / sigma)."""
+    return np.asarray(ndtr(-np.asarray(margin_m, float) / np.maximum(sigma_m, SIGMA_FLOOR_M)))
 
 
-def steer_dead_ahead(a: F64, lin_points: F64, means: F64, direction_xy: F64, side: float,
-                     min_angle_rad: float) -> F64:
-    """Turn normals of an obstacle ahead so the vehicle goes round it on `side`.
-
-    An obstacle straight ahead gives a normal against the direction of travel, a wall the
-    vehicle would brake at. For stages where the obstacle lies ahead of the linearization
-    point, the normal is rotated toward the chosen side (+1 left, -1 right of travel) until
-    it makes at least min_angle_rad with the backward direction.
-    """
-    return steer_dead_ahead_many(a[None], lin_points, means[None], direction_xy, np.array([side]),
-                                 min_angle_rad)[0]
+def row_delta_for_collision_risk(p_collision: F64, sigma_m: F64, r_safe_m: float) -> F64:
+    """Risk allocation: the row delta at which a plan on the boundary collides (the true
+    obstacle within r_obs, not r_obs + r_safe) with probability p_collision per step:
+        P(collision) = 1 - Phi(Phi^-1(1 - delta) + r_safe / sigma)
+    so delta = 1 - Phi(Phi^-1(1 - p) - r_safe / sigma), clipped to (0, 0.5]."""
+    p = np.clip(p_collision, 1e-12, 0.5)
+    s = np.maximum(sigma_m, SIGMA_FLOOR_M)
+    return np.clip(ndtr(-(-ndtri(p) - r_safe_m / s)), 1e-9, 0.5)
 
 
-def steer_dead_ahead_many(a: F64, lin_points: F64, means: F64, direction_xy: F64, sides: F64,
-                          min_angle_rad: float) -> F64:
-    """`steer_dead_ahead` for K obstacles at once: a, means (K, N, 2), sides (K,). (The angle
-    of each normal from the backward direction, positive toward the chosen side, against
-    min_angle_rad: chance_kernels.steer_dead_ahead.)"""
-    dx, dy = unit_direction(direction_xy)
-    return ck.steer_dead_ahead(np.ascontiguousarray(a, float), np.ascontiguousarray(lin_points, float),
-                               np.ascontiguousarray(means, float), dx, dy, np.asarray(sides, float), min_angle_rad,
-                               math.cos(min_angle_rad), math.sin(min_angle_rad))
+def row_delta_for_back_off(back_off_m: F64, sigma_m: F64) -> F64:
+    """The row delta whose back-off Phi^-1(1 - delta) sigma is back_off_m: 1 - Phi(b / sigma)."""
+    return np.asarray(ndtr(-np.asarray(back_off_m, float) / np.maximum(sigma_m, SIGMA_FLOOR_M)))
 
 
-def unit_direction(direction_xy: F64) -> tuple[float, float]:
-    """The direction of travel as a unit vector (its length floored at 1e-12), in Python's
-    arithmetic (math.hypot is not libm's hypot: the rows' bits depend on it)."""
-    norm = max(math.hypot(direction_xy[0], direction_xy[1]), 1e-12)
-    return float(direction_xy[0]) / norm, float(direction_xy[1]) / norm
+def nearest_distance(points: F64, others: F64) -> F64:
+    """Per point (K, 2), the least distance to the others (M, 2)."""
+    d = points[:, None, :] - others[None, :, :]
+    return np.sqrt(np.min(np.einsum("kmi,kmi->km", d, d), axis=1))
 
 
-def choose_side(rel_xy: F64, direction_xy: F64, previous: float | None, hysteresis_m: float) -> float:
-    """Which side (+1 left, -1 right) to pass an obstacle, given the vehicle's position
-    relative to the obstacle; keeps the previous choice unless clearly on the other side."""
-    prev = np.array([0.0 if previous is None else previous])
-    return float(choose_sides(np.asarray(rel_xy, float)[None], direction_xy, prev, hysteresis_m)[0])
+def gap_room(means_xy: F64, radii: F64, sel: NDArray[np.int64], r_safe_m: float, gap_width_m: float) -> F64:
+    """Per considered obstacle sel[i], half of what the gap to its nearest neighbour (edge to
+    edge) leaves beyond 2 r_safe and gap_width_m: the back-off it may take without closing
+    the gap. Negative where the gap is too narrow already."""
+    d = means_xy[sel, None, :] - means_xy[None, :, :]
+    dist = np.hypot(d[..., 0], d[..., 1])
+    dist[np.arange(len(sel)), sel] = np.inf
+    j = np.argmin(dist, axis=1)
+    gap = dist[np.arange(len(sel)), j] - radii[sel] - radii[j]
+    return 0.5 * (gap - 2.0 * r_safe_m - gap_width_m)
 
 
-def choose_sides(rel_xy: F64, direction_xy: F64, previous: F64, hysteresis_m: float) -> F64:
-    """`choose_side` for K obstacles: rel_xy (K, 2), previous (K,) with 0 for no choice yet."""
-    dx, dy = unit_direction(direction_xy)
-    return ck.choose_sides(np.ascontiguousarray(rel_xy, float), np.array([-dy, dx]), np.asarray(previous, float),
-                           float(hysteresis_m))
-
-
-def violation_rate(x: F64, a: F64, samples: F64, radius_total_m: float) -> float:
-    """Fraction of sampled obstacle positions for which x is on the wrong side of the
-    half-space a^T (x - p) >= radius_total (the event the chance constraint bounds)."""
-    return float(np.mean((x - samples) @ a < radius_total_m))
+def plan_on_rows(a: F64, b_rel: F64, plan_xy: F64, near_stages: int) -> tuple[F64, NDArray[np.bool_], bool]:
+    """Where a plan (its horizontal positions at stages 1..N in the QP's frame, (N, 2)) lies on
+    its rows: the residuals a' x - b (K, N); the boundary steps (residual < 1 mm: on the row or
+    past it); whether any of the first near_stages is within 5 cm of its row (the vehicle is
+    held off the reference by an obstacle: the integrators freeze)."""
+    resid = np.einsum("knj,nj->kn", a, plan_xy) - b_rel
+    return resid, resid < 1e-3, bool((resid[:, :near_stages] < 0.05).any())

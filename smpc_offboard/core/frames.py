@@ -12,7 +12,6 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
@@ -64,34 +63,19 @@ def wxyz_from_rotation(rot: Rotation) -> F64:
 
 def _flip_attitude(q: ArrayLike) -> F64:
     """a * q * b with a = R(NED<-ENU) = (0, 1, 1, 0)/sqrt(2) and b = R(FLU<-FRD) = (0, 1, 0, 0):
-    both maps are their own inverses, so the same product turns ENU/FLU into NED/FRD and
-    back. Closed form, compiled (it runs twice a tick); w >= 0."""
+    both maps are their own inverses, so the same product turns ENU/FLU into NED/FRD and back.
+    Closed form: a * q = (-(x + y), w + z, w - z, y - x) / sqrt(2), then (.) * b = (-m_x, m_w,
+    m_z, -m_y). Normalized, w >= 0."""
     v = np.asarray(q, dtype=float).ravel()
     if v.shape != (4,):
         raise ValueError(f"not a quaternion: {q!r}")
-    r = _flip_kernel(float(v[0]), float(v[1]), float(v[2]), float(v[3]))
-    if not r[0] == r[0]:  # NaN: a zero (or non-finite) quaternion
+    w, x, y, z = v
+    r = np.array([-w - z, -x - y, y - x, z - w])
+    n = math.sqrt(float(r @ r))
+    if not (n > 0.0 and math.isfinite(n)):  # a zero or non-finite quaternion
         raise ValueError(f"not a quaternion: {q!r}")
-    return r
-
-
-_INV_SQRT2 = 1.0 / math.sqrt(2.0)
-
-
-@njit(cache=True)
-def _flip_kernel(w: float, x: float, y: float, z: float) -> F64:
-    # a * q = (-(x + y), w + z, w - z, y - x) / sqrt(2); (.) * b = (-m_x, m_w, m_z, -m_y)
-    r = np.array([-w - z, -x - y, y - x, z - w]) * _INV_SQRT2
-    n = math.sqrt(np.dot(r, r))  # numpy's r @ r: BLAS's ddot
-    if not n > 0.0:
-        return np.full(4, np.nan)
     r /= n
     return r if r[0] >= 0 else -r
-
-
-def warm_up() -> None:
-    """Compile (or load from numba's cache) the flip (smpc_offboard.core.compiled calls this)."""
-    _flip_kernel(1.0, 0.0, 0.0, 0.0)
 
 
 def q_enu_flu_to_ned_frd(q_enu_flu: ArrayLike) -> F64:

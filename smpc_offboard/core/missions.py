@@ -16,7 +16,6 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from smpc_offboard.contracts.scenario import MissionSpec
-from smpc_offboard.core import missions_kernels as mk
 
 F64 = NDArray[np.float64]
 _SAMPLE_M = 0.25
@@ -100,30 +99,52 @@ class Mission:
                 nxt = d[i] / n[i]
             dirs[i] = nxt
         self._dirs = dirs
-        # per segment, for sampling without np.interp's per-axis passes
-        self._seg_dt = np.maximum(np.diff(self.times), 1e-12)
-        self._seg_d = np.diff(all_pts, axis=0)
-        self._seg_vel = self._seg_d / self._seg_dt[:, None]
-        self._seg_dd = np.einsum("ij,ij->i", self._seg_d, self._seg_d)
+        # per segment, for sampling and projecting
+        self.seg_dt = np.maximum(np.diff(self.times), 1e-12)
+        self.seg_d = np.diff(all_pts, axis=0)
+        self.seg_vel = self.seg_d / self.seg_dt[:, None]
+        self.seg_dd = np.einsum("ij,ij->i", self.seg_d, self.seg_d)
         self._times_list = self.times.tolist()  # bisect on scalars: a tick-rate lookup
 
     def sample(self, tau: F64) -> Reference:
-        """Positions, velocities and accelerations at progress times tau (K,) (compiled:
-        missions_kernels.sample)."""
-        pos, vel, acc = mk.sample(np.ascontiguousarray(tau, dtype=float), self.times, self.duration_s, self.points,
-                                  self._seg_dt, self._seg_d, self._seg_vel)
-        return Reference(pos, vel, acc)
+        """Positions, velocities and accelerations at progress times tau (K,), clipped to the
+        mission: linear along each segment, velocity 0 at the end, the acceleration the
+        velocity's forward difference (0 where the clock is held), held at the last stage and
+        bounded at 3 m/s^2."""
+        t = np.clip(np.asarray(tau, dtype=float), 0.0, self.duration_s)
+        i = np.minimum(np.searchsorted(self.times, t, side="right") - 1, len(self.times) - 2)
+        frac = (t - self.times[i]) / self.seg_dt[i]
+        pos = self.points[i] + frac[:, None] * self.seg_d[i]
+        vel = np.where((t >= self.duration_s - 1e-9)[:, None], 0.0, self.seg_vel[i])
+        acc = np.zeros_like(vel)
+        if len(t) > 1:
+            dtau = np.diff(t)
+            held = dtau <= 1e-9
+            acc[:-1] = np.diff(vel, axis=0) / np.where(held, 1.0, dtau)[:, None]
+            acc[:-1][held] = 0.0
+            acc[-1] = acc[-2]
+        return Reference(pos, vel, np.clip(acc, -3.0, 3.0))
 
     def project(self, pos_enu_m: ArrayLike, tau_hint: float, window_s: tuple[float, float] = (
             -3.0, 6.0)) -> float:
-        """Progress time of the path point nearest the position, near tau_hint."""
+        """Progress time of the path point nearest the position, among the segments within
+        window_s of tau_hint (the first of equals)."""
         p = np.asarray(pos_enu_m, dtype=float)
-        lo = bisect.bisect_left(self._times_list, tau_hint + window_s[0])
-        hi = max(lo + 2, bisect.bisect_left(self._times_list, tau_hint + window_s[1]) + 1)
-        hi = min(hi, len(self.times))
+        lo, hi = self.projection_window(tau_hint, window_s)
         if hi - 1 <= lo:
             return min(max(float(tau_hint), 0.0), self.duration_s)
-        return float(mk.project(p, self.points, self._seg_d, self._seg_dd, self.times, lo, hi))
+        start, d = self.points[lo:hi - 1], self.seg_d[lo:hi - 1]
+        f = np.clip(np.einsum("ij,ij->i", p - start, d) / np.maximum(self.seg_dd[lo:hi - 1], 1e-12), 0.0, 1.0)
+        off = start + f[:, None] * d - p
+        best = int(np.argmin(np.einsum("ij,ij->i", off, off)))
+        t0, t1 = self.times[lo + best], self.times[lo + best + 1]
+        return float(t0 + f[best] * (t1 - t0))
+
+    def projection_window(self, tau_hint: float, window_s: tuple[float, float] = (-3.0, 6.0)) -> tuple[int, int]:
+        """The points [lo, hi) whose segments `project` searches: those within window_s of tau_hint."""
+        lo = bisect.bisect_left(self._times_list, tau_hint + window_s[0])
+        hi = min(max(lo + 2, bisect.bisect_left(self._times_list, tau_hint + window_s[1]) + 1), len(self.times))
+        return lo, hi
 
     def direction_xy(self, tau: float) -> F64:
         """Unit horizontal direction of travel at tau (vertical legs look ahead to the next)."""
@@ -132,3 +153,19 @@ class Mission:
 
     def at_goal(self, pos_enu_m: ArrayLike) -> bool:
         return bool(np.linalg.norm(np.asarray(pos_enu_m) - self.goal_enu_m) <= self.spec.goal_tolerance_m)
+
+
+def clamp_cross_track(rel_m: F64, vel_m_s: F64, limit_m: float) -> F64:
+    """Stage references relative to the vehicle (K, 3) with their horizontal component across
+    the reference's direction of travel (vel's) shortened to limit_m: a detour's way back is
+    pulled by at most this, not by the whole detour. Stages at rest are kept."""
+    speed = np.hypot(vel_m_s[:, 0], vel_m_s[:, 1])
+    moving = speed > 1e-6
+    u = vel_m_s[:, :2] / np.where(moving, speed, 1.0)[:, None]
+    along = np.einsum("ij,ij->i", rel_m[:, :2], u)
+    cross = rel_m[:, :2] - along[:, None] * u
+    n = np.hypot(cross[:, 0], cross[:, 1])
+    f = np.where(moving & (n > limit_m), 1.0 - limit_m / np.where(n > 0.0, n, 1.0), 0.0)
+    out = np.array(rel_m, dtype=float)
+    out[:, :2] -= cross * f[:, None]
+    return out

@@ -10,7 +10,7 @@ so that the velocity stays within
 a command that would carry the velocity past that within the control step gets the
 acceleration (v_allowed - v) / lookahead instead, which brakes a vehicle already past its
 limits and holds one at them; it never sprints. A flight inside its limits is untouched.
-The tilt and thrust caps are the controller's `_shape`, applied after this. Pure: arrays in, arrays out.
+The tilt and thrust caps are the command shaper's (shaping.py), applied after this. Pure: arrays in, arrays out.
 """
 
 from __future__ import annotations
@@ -40,20 +40,17 @@ class HardLimits:
 
 def allowed_velocity(pos: F64, v_max: F64, lo: F64, hi: F64, lim: HardLimits) -> tuple[F64, F64]:
     """Per axis, (lowest, highest) velocity allowed at pos: the speed limit, tightened toward
-    each face of the box to the speed that can stop in the distance left."""
-    v_lo, v_hi = _allowed(list(pos), list(v_max), list(lo), list(hi), lim)
+    each face of the box to the speed that can stop in the distance left, sqrt(2 a_brake d)."""
+    v_lo, v_hi = _allowed(pos.tolist(), v_max.tolist(), lo.tolist(), hi.tolist(), lim)
     return np.array(v_lo), np.array(v_hi)
 
 
 def _allowed(pos: list[float], v_max: list[float], lo: list[float], hi: list[float],
              lim: HardLimits) -> tuple[list[float], list[float]]:
-    """allowed_velocity on lists, in scalar math (it runs every control tick, where numpy's
-    per-call cost is most of it); the same operations in the same order, so the same bits."""
+    # per axis in Python floats: three numbers, every control tick (numpy's per-call cost is most of it)
     m, b2 = lim.box_margin_m, 2.0 * lim.brake_acc_m_s2
-    v_lo, v_hi = [], []
-    for p, v, l, h in zip(pos, v_max, lo, hi, strict=True):
-        v_hi.append(min(v, math.sqrt(b2 * max(h + m - p, 0.0))))
-        v_lo.append(-min(v, math.sqrt(b2 * max(p - (l - m), 0.0))))
+    v_lo = [-min(v, math.sqrt(b2 * max(p - (l - m), 0.0))) for p, v, l in zip(pos, v_max, lo, strict=True)]
+    v_hi = [min(v, math.sqrt(b2 * max(h + m - p, 0.0))) for p, v, h in zip(pos, v_max, hi, strict=True)]
     return v_lo, v_hi
 
 
@@ -66,31 +63,28 @@ def limit_acceleration(acc: F64, pos: F64, vel: F64, v_max: F64, lo: F64, hi: F6
     norm_hit = False
     if lim.horizontal_speed == "norm":
         acc, norm_hit = _limit_horizontal_norm(acc, vel, float(v_max[0]), t, dt_s)
-    vl, vh = _allowed(pos.tolist(), v_max.tolist(), lo.tolist(), hi.tolist(), lim)
-    v_next = vel + acc * dt_s
-    # the check in scalar math (a flight inside its limits goes no further); the clip in arrays
-    if not any(x > h or x < l for x, l, h in zip(v_next.tolist(), vl, vh, strict=True)):
+    v_lo, v_hi = _allowed(pos.tolist(), v_max.tolist(), lo.tolist(), hi.tolist(), lim)
+    out, box, hit = acc.tolist(), False, False
+    for i, (a, v, l, h, vm) in enumerate(zip(out, vel.tolist(), v_lo, v_hi, v_max.tolist(), strict=True)):
+        v_next = v + a * dt_s
+        if v_next > h:
+            out[i], hit, box = min(a, (h - v) / t), True, box or h < vm
+        elif v_next < l:
+            out[i], hit, box = max(a, (l - v) / t), True, box or l > -vm
+    if not hit:
         return acc, "speed" if norm_hit else ""
-    v_lo, v_hi = np.array(vl), np.array(vh)
-    over_hi, over_lo = v_next > v_hi, v_next < v_lo
-    out = acc.copy()
-    out[over_hi] = np.minimum(acc[over_hi], (v_hi[over_hi] - vel[over_hi]) / t)
-    out[over_lo] = np.maximum(acc[over_lo], (v_lo[over_lo] - vel[over_lo]) / t)
-    box = (over_hi & (v_hi < v_max)) | (over_lo & (v_lo > -v_max))
-    return out, "box" if box.any() else "speed"
+    return np.array(out), "box" if box else "speed"
 
 
 def _limit_horizontal_norm(acc: F64, vel: F64, v_max: float, t: float, dt_s: float) -> tuple[F64, bool]:
     """The acceleration with its horizontal component along the velocity clipped to
     (v_max - |v_xy|) / t where it would carry |v_xy| past v_max within dt_s; the component
     across the velocity (a turn) is kept. Whether it clipped."""
-    # np.hypot of floats (libm's hypot; math.hypot rounds differently in the last bit)
-    v0, v1, a0, a1 = float(vel[0]), float(vel[1]), float(acc[0]), float(acc[1])
-    if float(np.hypot(v0 + a0 * dt_s, v1 + a1 * dt_s)) <= v_max:
-        return acc, False
     v_next = vel[:2] + acc[:2] * dt_s
-    speed = float(np.hypot(vel[0], vel[1]))
-    u = vel[:2] / speed if speed > 1e-9 else v_next / float(np.hypot(v_next[0], v_next[1]))
+    if math.hypot(v_next[0], v_next[1]) <= v_max:
+        return acc, False
+    speed = math.hypot(vel[0], vel[1])
+    u = vel[:2] / speed if speed > 1e-9 else v_next / math.hypot(v_next[0], v_next[1])
     along = float(acc[:2] @ u)
     allowed = min(along, (v_max - speed) / t)
     if allowed == along:

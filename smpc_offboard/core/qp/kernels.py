@@ -1,15 +1,12 @@
-"""The condensed QP's per-step arithmetic around the solver, compiled (numba).
+"""The condensed QP's assembly around DAQP, compiled (numba).
 
 CondensedQp.solve assembles DAQP's rows from the predicted states: the free response, the
 linear cost, every candidate row's bounds and value, the rows kept, then, after each solve,
 the rows violated, and at the end the rows that bind and the sparse form's vector. In numpy
-that is some fifty small array calls a step, most of whose time is numpy's per-call cost.
-
-Each kernel does the same IEEE operations in the same order as the numpy it replaced (no
-fast-math: no reassociation, no fused multiply-add; the matrix-vector products go to BLAS's
-gemv, as numpy's do, and give its bits: `tools.blas_bits`), so recorded flights replay bit
-for bit (`python -m tools.digests check`). DAQP is called from Python between them.
-Compiled on first use and cached beside this file; `warm_up` does it ahead of time.
+that is some fifty small array calls a step, most of whose time is numpy's per-call cost, so
+the assembly is compiled; tests/test_qp_kernels.py holds each kernel to the plain numpy form
+it computes. DAQP is called from Python between them. Compiled on first use and cached beside
+this file; `warm_up` does it ahead of time.
 
 Row order of the candidate rows (CondensedQp._row_layout): obstacle rows (m obstacles x N
 stages), soft lower (N x n_soft), soft upper, command rows, speed rows.
@@ -94,7 +91,7 @@ def first_guess(f: np.ndarray, bl: np.ndarray, bu: np.ndarray, nu: int, n_v: int
     if has_w_prev:
         u_pl = t_blk @ w_prev[:n_v]
         shifted = np.concatenate((u_pl[nu:], u_pl[-nu:]))
-        w_guess[:n_v] = np.minimum(np.maximum(t_avg @ shifted, bl[:n_v]), bu[:n_v])   # numpy's NaN and zero rules
+        w_guess[:n_v] = np.minimum(np.maximum(t_avg @ shifted, bl[:n_v]), bu[:n_v])
         for i in range(n_v):
             if w_guess[i] >= bu[i] - 1e-9:
                 guess[i] = DAQP_UPPER

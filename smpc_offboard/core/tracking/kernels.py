@@ -1,22 +1,15 @@
-"""The static tracker's per-detection arithmetic, compiled (numba).
+"""The tracker's hot arithmetic, compiled (numba): two coarse kernels.
 
-The default tracker model (`static`) runs a 2-state Kalman filter per obstacle with H = F = I,
-and estimates the obstacle's spread from the innovations (tracker.py). filterpy did that
-with some forty small numpy calls per detection, whose per-call cost was most of the
-simulator's tracker time (a detector at 20 Hz over seven obstacles is 140 updates per
-simulated second). `static_update` is the same arithmetic in one call.
-
-The bits are filterpy's: the same IEEE operations in the same order (no fast-math), with the
-identity products (F x, F P F', H x, P H', H P H', K H) left out, which is exact for finite
-values; the 2x2 products go to BLAS's gemm and gemv, as numpy's do, with the same operand
-layouts; numpy's inv is LAPACK's gesv against the identity, and its eigh syevd with the lower
-triangle, as numba's solve and eigh are. tests/test_tracker_kernels.py holds the kernel to
-filterpy's KalmanFilter bit for bit, and `python -m tools.digests check` holds the flights.
+- `static_update`: the default-model filter's whole update for one detection (a 2-state
+  Kalman filter with F = H = I: the random-walk prediction, the spread's running estimate, the
+  update in Joseph form), one call instead of filterpy's forty small numpy calls. Its
+  specification is filterpy's KalmanFilter: tests/test_tracker_kernels.py holds the kernel to
+  it after every one of thousands of seeded detections, with a tolerance.
+- `predict_rows`: every track's mean and covariance over the horizon (tracker.predict_many's
+  formulas), run every control tick; tested against the plain numpy form.
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 from numba import njit
@@ -29,21 +22,20 @@ def static_update(x: np.ndarray, p: np.ndarray, z: np.ndarray, r: np.ndarray, q_
     """One detection z folded into the static filter (x (2,), P (2,2)): the random-walk
     prediction P + q I when `predict` (the detection is newer), the spread's running sums
     (weight w) and the spread S = <v v'> - <P- + R> clipped PSD once `estimate_spread`
-    (initial_spread_m2 I before), then filterpy's update with measurement noise R + S
-    (Joseph form). Returns x, P, the two sums, S and y' S^-1 y (filterpy's mahalanobis is
-    its square root)."""
+    (initial_spread_m2 I before), then the Kalman update with measurement noise R + S in
+    Joseph form. Returns x, P, the two sums, S and the normalized innovation squared y' S^-1 y."""
     if predict:
-        p = p + np.array([[q_var, 0.0], [0.0, q_var]])  # filterpy's F P F' + Q with F = I
+        p = p + np.array([[q_var, 0.0], [0.0, q_var]])  # F P F' + Q with F = I
     nu = z - x
     vv_sum, corr_sum, spread = spread_update(nu, p, r, vv_sum, corr_sum, w, estimate_spread, initial_spread_m2)
     r_total = r + spread
     s_inn = p + r_total                                  # H P H' + R
-    si = np.ascontiguousarray(np.linalg.solve(s_inn, np.eye(2)))  # numpy's inv: gesv against I, C order
+    si = np.linalg.inv(s_inn)
     k = p @ si                                           # P H' S^-1
-    x_new = x + k @ nu                                   # gemv: filterpy's y is a column
+    x_new = x + k @ nu
     i_kh = np.eye(2) - k
-    p_new = (i_kh @ p) @ i_kh.T + (k @ r_total) @ k.T    # Joseph form
-    return x_new, p_new, vv_sum, corr_sum, spread, _nis(nu, si)
+    p_new = i_kh @ p @ i_kh.T + k @ r_total @ k.T        # Joseph form: stays symmetric PSD
+    return x_new, p_new, vv_sum, corr_sum, spread, float(nu @ si @ nu)
 
 
 @njit(cache=True)
@@ -54,23 +46,14 @@ def spread_update(nu: np.ndarray, p_prior: np.ndarray, r: np.ndarray, vv_sum: np
     P- + R + S, so S = <v v'> - <P- + R> over a window (running sums of weight w), symmetrized
     and clipped PSD; initial_spread_m2 I until `estimate_spread`. Returns the sums and S.
     The static model's (static_update) and the auto model's static member's (tracker.py)."""
-    vv_sum = (1 - w) * vv_sum + w * (nu.reshape(2, 1) * nu.reshape(1, 2))  # np.outer's product
+    vv_sum = (1 - w) * vv_sum + w * np.outer(nu, nu)
     corr_sum = (1 - w) * corr_sum + w * (p_prior + r)
     if estimate_spread:
         s = vv_sum - corr_sum
         s = 0.5 * (s + s.T)
-        ev, evec_f = np.linalg.eigh(s)
-        evec = np.ascontiguousarray(evec_f)  # numpy's layout, so that the product below is its gemm
+        ev, evec = np.linalg.eigh(s)
         return vv_sum, corr_sum, (evec * np.maximum(ev, 0.0)) @ evec.T
     return vv_sum, corr_sum, np.eye(2) * initial_spread_m2
-
-
-@njit(cache=True)
-def _nis(nu: np.ndarray, si: np.ndarray) -> float:
-    """y' S^-1 y as numpy forms filterpy's dot(dot(y.T, SI), y): a row times a matrix (gemv on
-    the transpose), then a row times a column (ddot)."""
-    row = np.dot(nu, si)
-    return float(np.dot(row, nu))
 
 
 @njit(cache=True)
@@ -79,8 +62,7 @@ def predict_rows(t: float, tau: np.ndarray, rows: np.ndarray, drift_m2_s: float,
     """tracker.predict_many's arithmetic for K estimates, one row each (tracker._row: stamp,
     last seen, position, its covariance, velocity, E[dp dv'], the velocity's covariance, has a
     velocity, mixed, the auto model's mu_cv and mu_st): means (K, N, 2) and covariances
-    (K, N, 2, 2) at t + tau. Element by element, in the order of the numpy it replaced (h^3 as
-    pow, as numpy's power)."""
+    (K, N, 2, 2) at t + tau (tracker.predict_estimate states the formulas)."""
     k_n, n = rows.shape[0], tau.shape[0]
     m = np.empty((k_n, n, 2))
     c = np.empty((k_n, n, 2, 2))
@@ -94,14 +76,14 @@ def predict_rows(t: float, tau: np.ndarray, rows: np.ndarray, drift_m2_s: float,
         for k in range(n):
             h = np.maximum((t - stamp) + tau[k], 0.0)
             if has_velocity:
-                g = q * math.pow(h, 3.0) / 3
+                g = q * h ** 3 / 3.0
                 if mixed:
                     g = mu_cv * g + mu_st * drift_m2_s * h
                 hh = h * h
                 for a in range(2):
                     m[i, k, a] = pos[a] + h * vel[a]
                     for b in range(2):
-                        c[i, k, a, b] = ((pc[a, b] + h * (ppv[a, b] + ppv[b, a])) + hh * vc[a, b]) + g * eye[a, b]
+                        c[i, k, a, b] = pc[a, b] + h * (ppv[a, b] + ppv[b, a]) + hh * vc[a, b] + g * eye[a, b]
             else:
                 g = drift_m2_s * h
                 for a in range(2):
@@ -113,11 +95,8 @@ def predict_rows(t: float, tau: np.ndarray, rows: np.ndarray, drift_m2_s: float,
                 for a in range(2):
                     for b in range(2):
                         c[i, k, a, b] = c[i, k, a, b] + g * eye[a, b]
-            c01, c10 = c[i, k, 0, 1], c[i, k, 1, 0]
-            c[i, k, 0, 0] = 0.5 * (c[i, k, 0, 0] + c[i, k, 0, 0])
-            c[i, k, 1, 1] = 0.5 * (c[i, k, 1, 1] + c[i, k, 1, 1])
-            c[i, k, 0, 1] = 0.5 * (c01 + c10)
-            c[i, k, 1, 0] = 0.5 * (c10 + c01)
+            sym = 0.5 * (c[i, k, 0, 1] + c[i, k, 1, 0])   # symmetric: the sum of pc's and ppv's halves
+            c[i, k, 0, 1] = c[i, k, 1, 0] = sym
     return m, c
 
 

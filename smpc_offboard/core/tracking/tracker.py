@@ -284,8 +284,8 @@ class ObstacleTracker:
 
     def _update_static(self, tr: Track, d: Detection, r: F64, dt: float) -> None:
         """The static model's update, compiled (tracker_kernels.static_update: filterpy's
-        predict and update with F = H = I, the same bits), its x and P kept in the track's
-        KalmanFilter for the read-outs."""
+        predict and update with F = H = I), its x and P kept in the track's KalmanFilter for
+        the read-outs."""
         cfg, kf = self.cfg, tr.kf
         if dt > 0:
             tr.t = d.stamp
@@ -296,7 +296,7 @@ class ObstacleTracker:
             kf.x.ravel(), kf.P, d.position_enu_m, r, cfg.drift_m2_s * dt, dt > 0, tr.vv_sum, tr.corr_sum, w,
             tr.n_innov >= 10, cfg.initial_spread_m2)
         kf.x, kf.P = x.reshape(2, 1), p
-        tr.last_nis = math.sqrt(nis) ** 2  # as filterpy's mahalanobis squared, bit for bit
+        tr.last_nis = nis
         tr.last_seen = max(tr.last_seen, d.stamp)
         tr.updates += 1
 

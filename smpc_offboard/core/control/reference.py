@@ -1,0 +1,97 @@
+"""The mission's reference over the horizon (the paper's varying set point) and integral action.
+
+`MissionReference.step` advances the progress along the mission (in time, never further than
+`lead_s` from the vehicle's projection on the path, so it does not run away while the vehicle
+detours), samples the stages, holds the yaw at the direction of travel (rate limited) and
+clamps each stage's cross-track pull. `IntegralAction` is eq. (8)'s integrators, frozen while
+the vehicle is held off the reference (by an obstacle, or far from it) or on the ground.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from smpc_offboard.core import frames
+from smpc_offboard.core.control import reference_kernel
+from smpc_offboard.core.control.config import ReferenceConfig
+from smpc_offboard.core.missions import Mission
+
+F64 = NDArray[np.float64]
+
+
+def clamp(x: float, lo: float, hi: float) -> float:
+    """One float into [lo, hi]; NaN goes to lo, never through."""
+    return lo if not x >= lo else (hi if x > hi else x)
+
+
+@dataclass(frozen=True)
+class StageReference:
+    """The reference of one step over stages 0..N."""
+
+    progress_s: float
+    yaw_enu_rad: float
+    pos_enu_m: F64        # (N+1, 3) world
+    pos_rel_m: F64        # (N+1, 3) relative to the vehicle, cross-track clamped: what the QP tracks
+    vel_enu_m_s: F64      # (N+1, 3)
+    acc_enu_m_s2: F64     # (N+1, 3)
+    direction_xy: F64     # (2,) unit, the mission's direction of travel at the progress
+
+
+class MissionReference:
+    """Progress and yaw along a mission; state: the progress and the yaw held."""
+
+    def __init__(self, cfg: ReferenceConfig, mission: Mission, stage_t_s: F64) -> None:
+        self.cfg, self.mission, self.stage_t_s = cfg, mission, stage_t_s
+        self.progress_s: float | None = None
+        self.yaw_enu_rad: float | None = None
+
+    def reset(self) -> None:
+        self.progress_s = self.yaw_enu_rad = None
+
+    def step(self, p0: F64, dt_tick: float, speed_scale: float) -> StageReference:
+        """speed_scale in [0, 1] slows the mission's clock (0: stop where the reference is).
+        Mission.project, the advance, Mission.sample and clamp_cross_track in one compiled
+        call (reference_kernel)."""
+        cfg, m = self.cfg, self.mission
+        hint = 0.0 if self.progress_s is None else self.progress_s
+        lo, hi = m.projection_window(hint)
+        tau, pos, vel, acc, rel = reference_kernel.stage_reference(
+            p0, hint, self.progress_s is not None, lo, hi, dt_tick, speed_scale, cfg.lead_s, m.times, m.points,
+            m.seg_dt, m.seg_d, m.seg_vel, m.seg_dd, self.stage_t_s, cfg.cross_track_max_m)
+        self.progress_s = tau
+        direction = m.direction_xy(tau)
+        return StageReference(tau, self._yaw(direction, dt_tick), pos, rel, vel, acc, direction)
+
+    def _yaw(self, direction_xy: F64, dt_tick: float) -> float:
+        cfg = self.cfg
+        want = cfg.yaw_enu_rad if cfg.yaw_policy == "fixed" else math.atan2(direction_xy[1], direction_xy[0])
+        if self.yaw_enu_rad is None:
+            self.yaw_enu_rad = want
+        else:
+            step = cfg.yaw_rate_limit_rad_s * dt_tick
+            self.yaw_enu_rad = frames.wrap_pi(self.yaw_enu_rad + clamp(frames.wrap_pi(want - self.yaw_enu_rad),
+                                                                         -step, step))
+        return self.yaw_enu_rad
+
+
+class IntegralAction:
+    """Eq. (8): i_{k+1} = i_k + dt (p_k - r_k), clamped; frozen while held off the reference."""
+
+    def __init__(self, cfg: ReferenceConfig) -> None:
+        self.cfg = cfg
+        self.integral: F64 = np.zeros(3)
+
+    def reset(self) -> None:
+        self.integral = np.zeros(3)
+
+    def update(self, err_m: F64, dt_s: float, airborne: bool, held: bool) -> bool:
+        """Integrate the error now (the vehicle less the stage-0 reference) unless frozen; whether frozen."""
+        cfg = self.cfg
+        frozen = (not airborne) or held or math.sqrt(float(err_m @ err_m)) > cfg.integral_freeze_distance_m
+        if not frozen:
+            self.integral = np.clip(self.integral + dt_s * err_m, -cfg.integral_limit, cfg.integral_limit)
+        return frozen
