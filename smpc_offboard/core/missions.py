@@ -61,37 +61,22 @@ class Reference:
     acc_enu_m_s2: F64
 
 
-class Mission:
-    """A timed reference path. Pure: time is what the caller passes in."""
+class TimedPath:
+    """A polyline with a time stamp per point: sampled at progress times, projected onto.
+    Pure: time is what the caller passes in."""
 
-    def __init__(self, spec: MissionSpec, start_enu_m: ArrayLike) -> None:
-        self.spec = spec
-        start = np.asarray(start_enu_m, dtype=float)
-        path = _path_points(spec)
-        first = path[0]
-        climb_to = np.array([start[0], start[1], first[2]])
-        pre = [start, climb_to]
-        if np.linalg.norm(first[:2] - start[:2]) > 1e-6:
-            pre.append(first)
-        pre_arr = np.asarray(pre)
-        # time stamps: take-off legs at take-off speed, the path at cruise speed
-        pts_pre = _resample(pre_arr, _SAMPLE_M)
-        pts_path = _resample(path, _SAMPLE_M)
-        all_pts = np.concatenate([pts_pre, pts_path[1:]]) if len(pts_pre) > 1 else pts_path
-        n_pre = len(pts_pre) if len(pts_pre) > 1 else 1
-        seg = np.linalg.norm(np.diff(all_pts, axis=0), axis=1)
-        speeds = np.where(np.arange(len(seg)) < n_pre - 1, spec.takeoff_speed_m_s, spec.speed_m_s)
-        self.points = all_pts
-        self.times = np.concatenate([[0.0], np.cumsum(seg / speeds)])
-        self.takeoff_end_s = float(self.times[n_pre - 1])
+    def __init__(self, points: F64, times: F64) -> None:
+        self.points = np.asarray(points, dtype=float)
+        self.times = np.asarray(times, dtype=float)
+        if len(self.points) < 2 or len(self.times) != len(self.points):
+            raise ValueError("a timed path needs two or more points, one time each")
         self.duration_s = float(self.times[-1])
-        self.goal_enu_m = all_pts[-1].copy()
         # horizontal direction of travel per segment, vertical legs taking the next one's
-        d = np.diff(all_pts[:, :2], axis=0)
+        d = np.diff(self.points[:, :2], axis=0)
         n = np.linalg.norm(d, axis=1)
         dirs = np.zeros_like(d)
         nxt = np.array([1.0, 0.0])
-        goal_dir = all_pts[-1, :2] - all_pts[0, :2]
+        goal_dir = self.points[-1, :2] - self.points[0, :2]
         if np.linalg.norm(goal_dir) > 1e-6:
             nxt = goal_dir / np.linalg.norm(goal_dir)
         for i in range(len(d) - 1, -1, -1):
@@ -101,10 +86,19 @@ class Mission:
         self._dirs = dirs
         # per segment, for sampling and projecting
         self.seg_dt = np.maximum(np.diff(self.times), 1e-12)
-        self.seg_d = np.diff(all_pts, axis=0)
+        self.seg_d = np.diff(self.points, axis=0)
         self.seg_vel = self.seg_d / self.seg_dt[:, None]
         self.seg_dd = np.einsum("ij,ij->i", self.seg_d, self.seg_d)
         self._times_list = self.times.tolist()  # bisect on scalars: a tick-rate lookup
+
+    @classmethod
+    def at_speed(cls, points: F64, speed_m_s: float, step_m: float = _SAMPLE_M) -> TimedPath:
+        """The polyline resampled every step_m (its corners kept), flown at speed_m_s."""
+        pts = _resample(np.asarray(points, dtype=float), step_m)
+        if len(pts) < 2:
+            pts = np.vstack([pts[:1], pts[:1] + [1e-6, 0.0, 0.0]])
+        seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        return cls(pts, np.concatenate([[0.0], np.cumsum(seg / speed_m_s)]))
 
     def sample(self, tau: F64) -> Reference:
         """Positions, velocities and accelerations at progress times tau (K,), clipped to the
@@ -151,8 +145,43 @@ class Mission:
         i = min(max(bisect.bisect_right(self._times_list, tau) - 1, 0), len(self._dirs) - 1)
         return self._dirs[i].copy()
 
+
+class Mission(TimedPath):
+    """A mission as a timed path in world ENU: take-off straight up from the start to the path's
+    first height, a transfer to the path's start if needed, the path at cruise speed."""
+
+    def __init__(self, spec: MissionSpec, start_enu_m: ArrayLike) -> None:
+        self.spec = spec
+        start = np.asarray(start_enu_m, dtype=float)
+        path = _path_points(spec)
+        first = path[0]
+        pre = [start, np.array([start[0], start[1], first[2]])]
+        if np.linalg.norm(first[:2] - start[:2]) > 1e-6:
+            pre.append(first)
+        # time stamps: take-off legs at take-off speed, the path at cruise speed
+        pts_pre = _resample(np.asarray(pre), _SAMPLE_M)
+        pts_path = _resample(path, _SAMPLE_M)
+        all_pts = np.concatenate([pts_pre, pts_path[1:]]) if len(pts_pre) > 1 else pts_path
+        n_pre = len(pts_pre) if len(pts_pre) > 1 else 1
+        seg = np.linalg.norm(np.diff(all_pts, axis=0), axis=1)
+        speeds = np.where(np.arange(len(seg)) < n_pre - 1, spec.takeoff_speed_m_s, spec.speed_m_s)
+        super().__init__(all_pts, np.concatenate([[0.0], np.cumsum(seg / speeds)]))
+        self.takeoff_end_s = float(self.times[n_pre - 1])
+        self.goal_enu_m = all_pts[-1].copy()
+        # the mission's own corners (its waypoints after the take-off), with their times
+        corner = np.isin(np.arange(len(all_pts)), n_pre - 1 + _corner_indices(pts_path, path))
+        self.waypoint_times_s = self.times[corner]
+        self.waypoints_enu_m = all_pts[corner]
+
     def at_goal(self, pos_enu_m: ArrayLike) -> bool:
         return bool(np.linalg.norm(np.asarray(pos_enu_m) - self.goal_enu_m) <= self.spec.goal_tolerance_m)
+
+
+def _corner_indices(resampled: F64, path: F64) -> NDArray[np.int64]:
+    """Where the path's own points lie in its resampled polyline (a line's two, a polygon's
+    vertices; a sampled curve's every point)."""
+    idx = [int(np.argmin(np.einsum("ij,ij->i", resampled - p, resampled - p))) for p in path]
+    return np.unique(np.asarray(idx, dtype=np.int64))
 
 
 def clamp_cross_track(rel_m: F64, vel_m_s: F64, limit_m: float) -> F64:

@@ -15,6 +15,7 @@ from typing import Literal
 import numpy as np
 
 from smpc_offboard.contracts.tomlconf import ConfigError, spec
+from smpc_offboard.core.control.guide import GuideConfig
 from smpc_offboard.core.control.limits import HardLimits
 from smpc_offboard.core.model import QuadParams
 from smpc_offboard.core.qp import QpBounds, QpWeights, resolve_blocks
@@ -111,6 +112,7 @@ class ControllerConfig:
     solver_eps: float = spec(1e-3, gt=0.0, le=1e-1)
     max_failures: int = spec(5, ge=1, doc="consecutive failures before braking hover")
     reference: ReferenceConfig = spec(ReferenceConfig())
+    guide: GuideConfig = spec(GuideConfig(), doc="the guide path around the predicted obstacles (guide.py)")
     obstacles: ObstacleConfig = spec(ObstacleConfig())
     risk: RiskConfig = spec(RiskConfig())
     weights: QpWeights = spec(QpWeights())

@@ -26,9 +26,10 @@ from numpy.typing import NDArray
 
 from smpc_offboard.contracts.types import ObstaclePrediction, VehicleState
 from smpc_offboard.core import chance, frames
-from smpc_offboard.core.control import rows_kernel
+from smpc_offboard.core.control import guide, rows_kernel
 from smpc_offboard.core.control.config import ControllerConfig, resolve_solver
 from smpc_offboard.core.control.fallback import fallback_command, hover_plan
+from smpc_offboard.core.control.guide import GuidePath, GuideRequest
 from smpc_offboard.core.control.reference import IntegralAction, MissionReference, StageReference, clamp
 from smpc_offboard.core.control.results import Diagnostics, ObstacleRows, Plan, StepResult
 from smpc_offboard.core.control.risk import RiskLedger, make_allocator
@@ -112,6 +113,25 @@ class SmpcController:
         self.ledger = RiskLedger(initial_boundary_steps=n0)
         self.risk = make_allocator(cfg.risk, cfg.obstacles.r_safe_m, cfg.mpc_dt_s, self.mission, self.ledger)
         self.shaper = CommandShaper(cfg)
+
+    def guide_request(self, t: float, state: VehicleState,
+                      predictions: Sequence[ObstaclePrediction]) -> GuideRequest | None:
+        """What the guide planner needs now (guide.plan, run outside the tick), or None while it
+        has nothing to plan: guides off, or before the take-off is over."""
+        g, progress = self.cfg.guide, self.reference.progress_s
+        if not g.enabled or progress is None or progress < self.mission.takeoff_end_s - 1e-6:
+            return None
+        gap = self.cfg.risk.gap_width_m if self.cfg.risk.mode == "flight" else 0.0
+        obstacles = guide.inflated_obstacles(g, predictions, self.cfg.obstacles.r_safe_m, self.cfg.mpc_dt_s, gap)
+        return GuideRequest(t, np.array(state.pos_enu_m, dtype=float), progress, obstacles)
+
+    def plan_guide(self, request: GuideRequest, previous: GuidePath | None = None) -> GuidePath:
+        """guide.plan for this controller's mission (pure; the caller decides on which thread)."""
+        return guide.plan(self.cfg.guide, self.mission, request, previous)
+
+    def follow_guide(self, path: GuidePath | None) -> None:
+        """The reference follows this guide from the next step (None: the mission's own path)."""
+        self.reference.follow(path)
 
     def reset(self) -> None:
         """A controller that flies like a new one: every part's state and the QP's warm start."""
@@ -279,6 +299,7 @@ class SmpcController:
                            reference_enu_m=ref.pos_enu_m[0].copy(),
                            obstacle_ids=() if rows is None else rows.geo.ids, hard_limit=hard_limit,
                            risk_spent=self.ledger.spent, step_risk=self.risk.step_risk,
+                           guide=self.reference.guide_state,
                            obstacle_rows_active=int(figures["obstacle_rows_active"]),
                            obstacle_slack_max=figures["obstacle_slack_max"],
                            soft_slack_max=figures["soft_slack_max"])

@@ -3,8 +3,11 @@
 `MissionReference.step` advances the progress along the mission (in time, never further than
 `lead_s` from the vehicle's projection on the path, so it does not run away while the vehicle
 detours), samples the stages, holds the yaw at the direction of travel (rate limited) and
-clamps each stage's cross-track pull. `IntegralAction` is eq. (8)'s integrators, frozen while
-the vehicle is held off the reference (by an obstacle, or far from it) or on the ground.
+clamps each stage's cross-track pull. With a guide path (guide.py) to follow, the stages are
+sampled along the guide instead, with a progress of its own; the mission's progress goes on
+as before and is what the step reports (the goal and the no-progress hold read it).
+`IntegralAction` is eq. (8)'s integrators, frozen while the vehicle is held off the
+reference (by an obstacle, or far from it) or on the ground.
 """
 
 from __future__ import annotations
@@ -18,7 +21,8 @@ from numpy.typing import NDArray
 from smpc_offboard.core import frames
 from smpc_offboard.core.control import reference_kernel
 from smpc_offboard.core.control.config import ReferenceConfig
-from smpc_offboard.core.missions import Mission
+from smpc_offboard.core.control.guide import GuidePath
+from smpc_offboard.core.missions import Mission, TimedPath
 
 F64 = NDArray[np.float64]
 
@@ -42,29 +46,65 @@ class StageReference:
 
 
 class MissionReference:
-    """Progress and yaw along a mission; state: the progress and the yaw held."""
+    """Progress and yaw along a mission, or a guide path; state: the progresses, the guide
+    followed and the yaw held."""
 
     def __init__(self, cfg: ReferenceConfig, mission: Mission, stage_t_s: F64) -> None:
         self.cfg, self.mission, self.stage_t_s = cfg, mission, stage_t_s
         self.progress_s: float | None = None
         self.yaw_enu_rad: float | None = None
+        self.guide: GuidePath | None = None
+        self.guide_progress_s: float | None = None
+        self.last_ref_enu_m: F64 | None = None   # the last step's stage-0 reference: where a new guide takes over
 
     def reset(self) -> None:
-        self.progress_s = self.yaw_enu_rad = None
+        self.progress_s = self.yaw_enu_rad = self.guide_progress_s = self.last_ref_enu_m = None
+        self.guide = None
+
+    def follow(self, guide: GuidePath | None) -> None:
+        """Follow this guide from the next step (None, or one on the mission's own path: the mission)."""
+        if guide is None or not (guide.detour or guide.blocked):
+            self.guide = self.guide_progress_s = None
+            return
+        # the new guide takes over where the reference is, keeping its lead over the vehicle
+        r0 = self.last_ref_enu_m
+        self.guide = guide
+        self.guide_progress_s = None if r0 is None else guide.path.project(r0, 0.0, (-1.0, 10.0))
+
+    @property
+    def guide_state(self) -> str:
+        g = self.guide
+        if g is None:
+            return ""
+        return f"blocked: {g.blocked}" if g.blocked else f"covered: {g.covered}" if g.covered else "detour"
 
     def step(self, p0: F64, dt_tick: float, speed_scale: float) -> StageReference:
-        """speed_scale in [0, 1] slows the mission's clock (0: stop where the reference is).
-        Mission.project, the advance, Mission.sample and clamp_cross_track in one compiled
-        call (reference_kernel)."""
-        cfg, m = self.cfg, self.mission
-        hint = 0.0 if self.progress_s is None else self.progress_s
-        lo, hi = m.projection_window(hint)
-        tau, pos, vel, acc, rel = reference_kernel.stage_reference(
-            p0, hint, self.progress_s is not None, lo, hi, dt_tick, speed_scale, cfg.lead_s, m.times, m.points,
-            m.seg_dt, m.seg_d, m.seg_vel, m.seg_dd, self.stage_t_s, cfg.cross_track_max_m)
+        """speed_scale in [0, 1] slows the mission's clock (0: stop where the reference is)."""
+        m = self.mission
+        tau, pos, vel, acc, rel = self._along(m, self.progress_s, p0, dt_tick, speed_scale)
         self.progress_s = tau
-        direction = m.direction_xy(tau)
+        g = self.guide
+        if g is not None and tau >= g.end_progress_s - 1e-6 and not g.blocked:
+            self.follow(None)   # past the guide's end on the mission: the mission again
+            g = None
+        if g is None:
+            self.last_ref_enu_m = pos[0]
+            return StageReference(tau, self._yaw(m.direction_xy(tau), dt_tick), pos, rel, vel, acc,
+                                  m.direction_xy(tau))
+        tau_g, pos, vel, acc, rel = self._along(g.path, self.guide_progress_s, p0, dt_tick, speed_scale)
+        self.guide_progress_s, self.last_ref_enu_m = tau_g, pos[0]
+        direction = g.path.direction_xy(tau_g)
         return StageReference(tau, self._yaw(direction, dt_tick), pos, rel, vel, acc, direction)
+
+    def _along(self, path: TimedPath, progress: float | None, p0: F64, dt_tick: float,
+               speed_scale: float) -> tuple[float, F64, F64, F64, F64]:
+        """Path.project, the advance, Path.sample and clamp_cross_track in one compiled call
+        (reference_kernel)."""
+        hint = 0.0 if progress is None else progress
+        lo, hi = path.projection_window(hint)
+        return reference_kernel.stage_reference(  # type: ignore[no-any-return]
+            p0, hint, progress is not None, lo, hi, dt_tick, speed_scale, self.cfg.lead_s, path.times, path.points,
+            path.seg_dt, path.seg_d, path.seg_vel, path.seg_dd, self.stage_t_s, self.cfg.cross_track_max_m)
 
     def _yaw(self, direction_xy: F64, dt_tick: float) -> float:
         cfg = self.cfg

@@ -1,0 +1,288 @@
+"""A guide path through what the vehicle knows: the mission's route around the predicted obstacles.
+
+The MPC sees 3 s ahead and linearizes its rows at the last plan: a waypoint inside an obstacle
+pulls it in, a corner beside one turns it late, and two obstacles close together push it from
+one side to the other (a cusp in the path). The guide looks further: a few times a second,
+outside the control tick, it plans the shortest route from the vehicle through the mission's
+own waypoints (the next ones, up to `lookahead_m` along the mission) around every obstacle,
+each inflated to the distance the chance constraints will keep (r_obs + r_safe +
+Phi^-1(1 - delta) sigma + a clearance, and for a moving one the way it goes in
+`motion_lookahead_s`). Each leg is a shortest path in the visibility graph of the inflated
+disks (their circumscribed polygons' vertices; scipy's Dijkstra). A waypoint inside an
+obstacle is moved to the nearest free point (the mission's waypoints still say where the
+vehicle goes); a route with no way through is `blocked`; a goal inside an obstacle is
+`covered`. The reference then follows the guide at the mission's speed (reference.py); the MPC
+keeps its rows and its risk budget as before. Pure: what it plans from is passed in.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from smpc_offboard.contracts.tomlconf import spec
+from smpc_offboard.contracts.types import ObstaclePrediction
+from smpc_offboard.core import chance
+from smpc_offboard.core.missions import Mission, TimedPath
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class GuideConfig:
+    enabled: bool = spec(True, doc="false: the reference is the mission's own path (the MPC alone goes round)")
+    period_s: float = spec(0.5, gt=0.0, le=10.0, doc="replan this often (outside the control tick)")
+    delta: float = spec(0.002, gt=0.0, le=0.5, doc="each obstacle inflated by Phi^-1(1 - delta) sigma beyond "
+                                                    "r_obs + r_safe: what the chance constraints keep")
+    clearance_m: float = spec(0.5, ge=0.0, doc="and by this, so that the reference lies outside the rows")
+    motion_lookahead_s: float = spec(1.5, ge=0.0, doc="a moving obstacle also by its speed times this")
+    lookahead_m: float = spec(60.0, gt=5.0, doc="plan this far along the mission")
+    polygon_sides: int = spec(12, ge=6, le=32, doc="sides of the polygon that stands for an inflated obstacle")
+
+
+@dataclass(frozen=True)
+class GuideObstacle:
+    obstacle_id: str
+    center_xy: F64
+    radius_m: float   # inflated
+
+
+@dataclass(frozen=True)
+class GuideRequest:
+    """What the planner plans from: a snapshot at time t."""
+
+    t: float
+    pos_enu_m: F64
+    progress_s: float
+    obstacles: tuple[GuideObstacle, ...]
+
+
+@dataclass(frozen=True)
+class GuidePath:
+    t: float                  # the request's time
+    path: TimedPath           # world ENU, from the request's position, at the mission's speed
+    end_progress_s: float     # the mission's progress at the guide's end
+    detour: bool              # it leaves the mission's own path
+    blocked: str = ""         # why there is no way through ("" when there is)
+    covered: str = ""         # the obstacle over the goal ("" when the goal is clear)
+    moved: tuple[str, ...] = ()   # the waypoints moved out of an obstacle
+
+
+def inflated_obstacles(cfg: GuideConfig, predictions: Sequence[ObstaclePrediction], r_safe_m: float,
+                       stage_dt_s: float, gap_width_m: float = 0.0) -> tuple[GuideObstacle, ...]:
+    """Each predicted obstacle as a disk: its mean now, grown beyond r_obs by r_safe + z sigma_max
+    + the clearance + (moving) its speed times motion_lookahead_s; but where two obstacles
+    leave a gap, by at most half of what leaves a strip of gap_width_m between them (never
+    less than r_safe): the risk allocation's gap floor (risk.py), so that the guide does not
+    close a gap the MPC may take."""
+    if not predictions:
+        return ()
+    z = float(chance.back_off_factor(cfg.delta))
+    means = np.array([p.means_enu_m[0] for p in predictions], dtype=float)
+    radii = np.array([p.radius_m for p in predictions], dtype=float)
+    grow = np.empty(len(predictions))
+    for i, p in enumerate(predictions):
+        sigma = math.sqrt(max(float(np.linalg.eigvalsh(p.covs_enu_m2[0])[-1]), 0.0))
+        k = min(len(p.means_enu_m) - 1, 10)   # about a second of the prediction: its speed
+        speed = float(np.hypot(*(p.means_enu_m[k] - means[i]))) / max(k * stage_dt_s, 1e-9) if k else 0.0
+        grow[i] = r_safe_m + z * sigma + cfg.clearance_m + speed * cfg.motion_lookahead_s
+    if gap_width_m > 0.0 and len(predictions) > 1:
+        d = np.hypot(*(means[:, None, :] - means[None, :, :]).transpose(2, 0, 1))
+        gaps = d - radii[:, None] - radii[None, :]
+        np.fill_diagonal(gaps, np.inf)
+        grow = np.maximum(np.minimum(grow, 0.5 * (gaps.min(axis=1) - gap_width_m)), r_safe_m)
+    return tuple(GuideObstacle(p.obstacle_id, means[i], float(radii[i] + grow[i])) for i, p in enumerate(predictions))
+
+
+def _blocked(p: F64, q: F64, centers: F64, radii: F64) -> NDArray[np.bool_]:
+    """Per segment p_i -> q_i (E, 2), whether it passes within a disk (E, K)."""
+    d = q - p
+    dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-18)
+    rel = centers[None, :, :] - p[:, None, :]
+    t = np.clip(np.einsum("ekj,ej->ek", rel, d) / dd[:, None], 0.0, 1.0)
+    off = rel - t[..., None] * d[:, None, :]
+    return np.einsum("ekj,ekj->ek", off, off) < (radii * (1.0 - 1e-9))[None, :] ** 2
+
+
+def _inside(p: F64, centers: F64, radii: F64) -> NDArray[np.bool_]:
+    return np.asarray(np.hypot(*(centers - p).T) < radii)
+
+
+def free_point(p: F64, obstacles: Sequence[GuideObstacle], toward: Sequence[F64] = ()) -> tuple[F64, str]:
+    """p, or the nearest point outside every disk (and the id of the disk it was in); of points
+    nearly as near, the one that leaves the least way to the `toward` points (the route's
+    neighbours: a waypoint at a disk's centre goes out on the route's side)."""
+    if not obstacles:
+        return p, ""
+    centers = np.array([o.center_xy for o in obstacles])
+    radii = np.array([o.radius_m for o in obstacles])
+    inside = _inside(p, centers, radii)
+    if not inside.any():
+        return p, ""
+    first = obstacles[int(np.flatnonzero(inside)[0])].obstacle_id
+    # candidates: out of each disk radially, and round each disk's rim; the nearest free one
+    ang = np.linspace(0.0, 2.0 * np.pi, 72, endpoint=False)
+    rims = (centers[:, None, :] + (radii[:, None, None] * 1.001) * np.stack([np.cos(ang), np.sin(ang)], -1)[None])
+    cand = np.vstack([rims.reshape(-1, 2), centers + (radii * 1.001)[:, None] * _unit(p - centers)])
+    cand = cand[~np.array([_inside(c, centers, radii).any() for c in cand])]
+    if not len(cand):
+        return p, first
+    cost = 10.0 * np.hypot(*(cand - p).T)
+    for q in toward:
+        cost += np.hypot(*(cand - np.asarray(q)[:2]).T)
+    return cand[int(np.argmin(cost))], first
+
+
+def _unit(v: F64) -> F64:
+    n = np.hypot(v[:, 0], v[:, 1])
+    out = np.tile([1.0, 0.0], (len(v), 1))
+    ok = n > 1e-9
+    out[ok] = v[ok] / n[ok, None]
+    return out
+
+
+def shortest_leg(a: F64, b: F64, obstacles: Sequence[GuideObstacle], sides: int) -> F64 | None:
+    """The shortest path a -> b (2-D) around the disks, as its corners (M, 2) from a to b;
+    None when there is none. Disks that hold a are ignored for the edges that leave a."""
+    near = [o for o in obstacles if _segment_distance(o.center_xy, a, b) < o.radius_m + 0.5 * float(np.hypot(*(b - a)))]
+    if not near:
+        return np.vstack([a, b])
+    centers = np.array([o.center_xy for o in near])
+    radii = np.array([o.radius_m for o in near])
+    own = _inside(a, centers, radii)   # the start may lie in a disk (the vehicle nearer than the inflation)
+    if not (_blocked(a[None], b[None], centers, radii)[0] & ~own).any():
+        return np.vstack([a, b])
+    ang = (np.arange(sides) + 0.5) * (2.0 * np.pi / sides)
+    ring = np.stack([np.cos(ang), np.sin(ang)], -1) / math.cos(math.pi / sides) * 1.001  # circumscribed, a hair out
+    verts = (centers[:, None, :] + radii[:, None, None] * ring[None]).reshape(-1, 2)
+    verts = verts[~np.array([_inside(v, centers, radii).any() for v in verts], dtype=bool)] if len(verts) else verts
+    nodes = np.vstack([a, b, verts])
+    n = len(nodes)
+    i, j = np.triu_indices(n, 1)
+    hit = _blocked(nodes[i], nodes[j], centers, radii)
+    if own.any():
+        from_a = i == 0
+        hit[from_a] &= ~own[None, :]
+    ok = ~hit.any(axis=1)
+    w = np.hypot(*(nodes[j[ok]] - nodes[i[ok]]).T) + 1e-12
+    graph = csr_matrix((np.concatenate([w, w]), (np.concatenate([i[ok], j[ok]]), np.concatenate([j[ok], i[ok]]))),
+                       shape=(n, n))
+    dist, pred = dijkstra(graph, indices=0, return_predecessors=True)
+    if not np.isfinite(dist[1]):
+        return None
+    out, k = [1], 1
+    while k != 0:
+        k = int(pred[k])
+        out.append(k)
+    return nodes[out[::-1]]
+
+
+def _segment_distance(c: F64, a: F64, b: F64) -> float:
+    d = b - a
+    t = float(np.clip((c - a) @ d / max(float(d @ d), 1e-18), 0.0, 1.0))
+    return float(np.hypot(*(c - (a + t * d))))
+
+
+def _route(mission: Mission, after_s: float, end_s: float) -> F64:
+    """The mission's waypoints (3-D) after after_s and before end_s, then its point at end_s."""
+    later = (mission.waypoint_times_s > after_s + 1e-6) & (mission.waypoint_times_s < end_s - 1e-6)
+    end = mission.sample(np.array([end_s])).pos_enu_m[0]
+    return np.vstack([mission.waypoints_enu_m[later].reshape(-1, 3), end])
+
+
+@dataclass(frozen=True)
+class _Route:
+    points: F64                 # (M, 3) from the start through the waypoints
+    blocked: str = ""
+    covered: str = ""
+    moved: tuple[str, ...] = ()
+    detour: bool = False
+
+    @property
+    def length_m(self) -> float:
+        return float(np.sum(np.hypot(*np.diff(self.points[:, :2], axis=0).T)))
+
+
+def _route_from(cfg: GuideConfig, start: F64, route: F64, obstacles: Sequence[GuideObstacle],
+                ends_at_goal: bool) -> _Route:
+    """The shortest way from start through each waypoint of the route (moved out of obstacles)."""
+    corners, z_at, moved = [start[:2]], [float(start[2])], []
+    covered, detour, a = "", False, start[:2]
+    for k, wp in enumerate(route):
+        b, hit = free_point(wp[:2], obstacles, (a, route[min(k + 1, len(route) - 1)]))
+        if hit:
+            detour = True
+            if k == len(route) - 1 and ends_at_goal:
+                covered = hit
+            else:
+                moved.append(f"waypoint {k + 1} out of {hit}")
+        leg = shortest_leg(a, b, obstacles, cfg.polygon_sides)
+        if leg is None:
+            return _Route(np.vstack([start, start]), blocked=f"no way through to waypoint {k + 1}", covered=covered,
+                          moved=tuple(moved), detour=True)
+        detour = detour or len(leg) > 2
+        lengths = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(leg, axis=0).T))])
+        frac = lengths / max(lengths[-1], 1e-9)
+        z_at += list(z_at[-1] + frac[1:] * (float(wp[2]) - z_at[-1]))
+        corners += list(leg[1:])
+        a = b
+    return _Route(np.column_stack([np.array(corners), np.array(z_at)]), covered=covered, moved=tuple(moved),
+                  detour=detour)
+
+
+def _still_free(path: TimedPath, pos_xy: F64, keep_m: float, obstacles: Sequence[GuideObstacle],
+                slack_m: float) -> F64 | None:
+    """Up to keep_m of a previous guide from its point nearest the vehicle, if no (new) disk,
+    less slack_m, crosses it; else None. (Its far end was the lookahead's cut, not a corner to
+    keep.)"""
+    pts = path.points[:, :2]
+    i = int(np.argmin(np.hypot(*(pts - pos_xy).T)))
+    along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts[i:], axis=0).T))])
+    rest = path.points[i:i + int(np.searchsorted(along, keep_m, side="right"))]
+    if len(rest) < 2:
+        return None
+    if obstacles:
+        centers = np.array([o.center_xy for o in obstacles])
+        radii = np.array([o.radius_m for o in obstacles]) - slack_m
+        own = _inside(pos_xy, centers, radii)
+        if (_blocked(rest[:-1, :2], rest[1:, :2], centers, radii) & ~own).any():
+            return None
+    return rest
+
+
+def plan(cfg: GuideConfig, mission: Mission, req: GuideRequest, previous: GuidePath | None = None,
+         keep_ratio: float = 1.1) -> GuidePath:
+    """The guide from the request's position through the mission's next waypoints, up to
+    lookahead_m along the mission. A previous guide whose rest is still free is kept (extended
+    to the new end) unless the new shortest way is more than keep_ratio shorter: a jittering
+    estimate must not flip the route from one side of an obstacle to the other."""
+    speed = mission.spec.speed_m_s
+    start = np.asarray(req.pos_enu_m, dtype=float)
+    # the lookahead's cut is no waypoint: where it falls in a pocket the obstacles close, a nearer cut
+    for frac in (1.0, 0.75, 0.5, 0.25):
+        end_s = min(req.progress_s + frac * cfg.lookahead_m / speed, mission.duration_s)
+        at_goal = end_s >= mission.duration_s - 1e-6
+        new = _route_from(cfg, start, _route(mission, req.progress_s, end_s), req.obstacles, at_goal)
+        if not new.blocked or at_goal:
+            break
+    if previous is not None and not previous.blocked and not new.blocked:
+        # the clearance is a buffer: an old route that a jitter brings within it is still good
+        rest = _still_free(previous.path, start[:2], 0.5 * cfg.lookahead_m, req.obstacles, cfg.clearance_m)
+        if rest is not None:
+            cut_s = mission.project(rest[-1], req.progress_s + 0.5 * cfg.lookahead_m / speed, (-30.0, 30.0))
+            tail = _route_from(cfg, rest[-1], _route(mission, cut_s, end_s), req.obstacles, at_goal)
+            kept = np.vstack([start, rest[1:], tail.points[1:]])
+            kept_len = float(np.sum(np.hypot(*np.diff(kept[:, :2], axis=0).T)))
+            if not tail.blocked and kept_len <= keep_ratio * new.length_m:
+                new = _Route(kept, covered=tail.covered, moved=tail.moved, detour=True)
+    if new.blocked:
+        hold = TimedPath.at_speed(np.vstack([start, start + [1e-3, 0.0, 0.0]]), speed)
+        return GuidePath(req.t, hold, req.progress_s, True, blocked=new.blocked, covered=new.covered, moved=new.moved)
+    return GuidePath(req.t, TimedPath.at_speed(new.points, speed), end_s, new.detour, covered=new.covered,
+                     moved=new.moved)

@@ -1,0 +1,129 @@
+"""The guide path (core.control.guide): known geometry, waypoints inside obstacles, blocked
+routes, the route kept against jitter, and the reference that follows it."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from smpc_offboard.contracts.scenario import MissionSpec
+from smpc_offboard.contracts.types import ObstaclePrediction
+from smpc_offboard.core.control.config import ReferenceConfig
+from smpc_offboard.core.control.guide import (
+    GuideConfig,
+    GuideObstacle,
+    GuideRequest,
+    free_point,
+    inflated_obstacles,
+    plan,
+    shortest_leg,
+)
+from smpc_offboard.core.control.reference import MissionReference
+from smpc_offboard.core.missions import Mission
+
+LINE = MissionSpec(kind="line", waypoints_enu_m=((0.0, 0.0, 10.0), (40.0, 0.0, 10.0)), speed_m_s=3.0)
+CORNER = MissionSpec(kind="waypoints", waypoints_enu_m=((0.0, 0.0, 10.0), (20.0, 0.0, 10.0), (20.0, 20.0, 10.0)),
+                     speed_m_s=3.0)
+
+
+def _disk(oid: str, x: float, y: float, r: float) -> GuideObstacle:
+    return GuideObstacle(oid, np.array([x, y]), r)
+
+
+def _length(pts: np.ndarray) -> float:
+    return float(np.sum(np.hypot(*np.diff(pts[:, :2], axis=0).T)))
+
+
+def test_the_shortest_leg_round_a_disk_is_tangent_arc_tangent() -> None:
+    """From (-10, 0) to (10, 0) round a disk of radius 5 at the origin: two tangents of
+    sqrt(100 - 25) and the arc between, 2 sqrt(75) + 5 (pi - 2 acos(5/10)) = 27.79 m; the
+    polygon (12 sides, circumscribed) is a little longer, never shorter."""
+    leg = shortest_leg(np.array([-10.0, 0.0]), np.array([10.0, 0.0]), [_disk("o", 0.0, 0.0, 5.0)], 12)
+    assert leg is not None
+    exact = 2 * math.sqrt(75.0) + 5.0 * (math.pi - 2 * math.acos(0.5))
+    assert exact <= _length(leg) <= exact * 1.02
+    assert np.all(np.hypot(*leg.T) >= 5.0 - 1e-9)                       # never inside
+    free = shortest_leg(np.array([-10.0, 7.0]), np.array([10.0, 7.0]), [_disk("o", 0.0, 0.0, 5.0)], 12)
+    assert free is not None and len(free) == 2                         # clear: straight
+
+
+def test_a_waypoint_inside_an_obstacle_is_moved_to_the_nearest_free_point() -> None:
+    p, hit = free_point(np.array([20.0, 1.0]), [_disk("o1", 20.0, 0.0, 4.0)])
+    assert hit == "o1" and np.hypot(*(p - [20.0, 0.0])) == pytest.approx(4.004, abs=0.01)
+    assert p[1] > 3.9                                                  # out the near side, radially
+    same, none = free_point(np.array([0.0, 9.0]), [_disk("o1", 20.0, 0.0, 4.0)])
+    assert none == "" and np.array_equal(same, [0.0, 9.0])
+
+
+def test_the_guide_goes_round_a_corner_inside_an_obstacle() -> None:
+    mission = Mission(CORNER, (0.0, 0.0, 10.0))
+    req = GuideRequest(0.0, np.array([0.0, 0.0, 10.0]), mission.takeoff_end_s, (_disk("c", 20.0, 0.0, 4.0),))
+    g = plan(GuideConfig(), mission, req)
+    assert g.detour and not g.blocked and not g.covered and g.moved == ("waypoint 1 out of c",)
+    pts = g.path.points
+    assert np.all(np.hypot(pts[:, 0] - 20.0, pts[:, 1]) >= 4.0 - 1e-6)
+    np.testing.assert_allclose(pts[-1], [20.0, 20.0, 10.0], atol=1e-9)  # the goal, clear, reached
+    # a cut corner: shorter than the mission's 40 m, and longer than the straight 28.3 m
+    assert 28.3 < _length(pts) < 40.0
+
+
+def test_a_covered_goal_and_a_closed_route_are_said() -> None:
+    mission = Mission(LINE, (0.0, 0.0, 10.0))
+    covered = plan(GuideConfig(), mission, GuideRequest(0.0, np.array([0.0, 0.0, 10.0]), 0.0,
+                                                        (_disk("g", 40.0, 0.0, 3.0),)))
+    assert covered.covered == "g" and not covered.blocked
+    assert np.hypot(*(covered.path.points[-1, :2] - [40.0, 0.0])) == pytest.approx(3.003, abs=0.01)
+    ring = tuple(_disk(f"r{i}", 8.0 * math.cos(a), 8.0 * math.sin(a), 3.5) for i, a in
+                 enumerate(np.linspace(0, 2 * math.pi, 8, endpoint=False)))   # the vehicle walled in
+    closed = plan(GuideConfig(), mission, GuideRequest(0.0, np.array([0.0, 0.0, 10.0]), 0.0, ring))
+    assert closed.blocked.startswith("no way through") and closed.path.duration_s < 0.01
+
+
+def test_inflation_keeps_the_chance_constraints_and_the_gap() -> None:
+    """r + r_safe + Phi^-1(1 - delta) sigma + clearance for one alone; two whose edges are 6 m
+    apart keep a 2 m strip (each grown by (6 - 2) / 2 = 2 m), never less than r_safe."""
+    cov = np.tile(np.eye(2), (30, 1, 1))
+    alone = inflated_obstacles(GuideConfig(delta=0.0227501319, clearance_m=0.5),
+                               [ObstaclePrediction("a", 2.0, np.tile([0.0, 0.0], (30, 1)), cov)], 0.5, 0.1, 2.0)
+    assert alone[0].radius_m == pytest.approx(2.0 + 0.5 + 2.0 + 0.5, abs=1e-6)
+    pair = inflated_obstacles(GuideConfig(), [ObstaclePrediction("a", 2.0, np.tile([0.0, 0.0], (30, 1)), cov),
+                                              ObstaclePrediction("b", 2.0, np.tile([10.0, 0.0], (30, 1)), cov)],
+                              0.5, 0.1, 2.0)
+    assert [o.radius_m for o in pair] == pytest.approx([4.0, 4.0])
+    moving = ObstaclePrediction("m", 1.0, np.array([[0.1 * k, 0.0] for k in range(30)]), 0.0 * cov)
+    assert inflated_obstacles(GuideConfig(clearance_m=0.0), [moving], 0.5, 0.1)[0].radius_m == pytest.approx(
+        1.0 + 0.5 + 1.0 * 1.5)   # 1 m/s for 1.5 s
+
+
+def test_a_jittering_obstacle_does_not_flip_the_route() -> None:
+    """An obstacle on the line: the first guide passes it on one side; the same obstacle moved
+    10 cm to that side makes the other side 1 % shorter: the route is kept."""
+    mission = Mission(LINE, (0.0, 0.0, 10.0))
+    first = plan(GuideConfig(), mission, GuideRequest(0.0, np.array([0.0, 0.0, 10.0]), 0.0,
+                                                      (_disk("o", 20.0, 0.0, 5.0),)))
+    side = math.copysign(1.0, float(first.path.points[len(first.path.points) // 2, 1]))
+    jitter = (_disk("o", 20.0, 0.1 * side, 5.0),)
+    fresh = plan(GuideConfig(), mission, GuideRequest(0.5, np.array([1.5, 0.0, 10.0]), 0.5, jitter))
+    kept = plan(GuideConfig(), mission, GuideRequest(0.5, np.array([1.5, 0.0, 10.0]), 0.5, jitter), previous=first)
+    assert np.sign(fresh.path.points[len(fresh.path.points) // 2, 1]) == -side        # alone it would flip
+    assert np.sign(kept.path.points[len(kept.path.points) // 2, 1]) == side           # kept
+
+
+def test_the_reference_follows_the_guide_and_keeps_its_lead() -> None:
+    mission = Mission(LINE, (0.0, 0.0, 10.0))
+    ref = MissionReference(ReferenceConfig(), mission, 0.1 * np.arange(31))
+    p = np.array([0.0, 0.0, 10.0])
+    for _ in range(60):
+        r = ref.step(p, 0.02, 1.0)
+        p = p + np.array([0.06, 0.0, 0.0])
+    g = plan(GuideConfig(), mission, GuideRequest(1.2, p, r.progress_s, (_disk("o", 20.0, 0.0, 5.0),)))
+    lead_before = float(r.pos_enu_m[0, 0] - p[0])
+    ref.follow(g)
+    r2 = ref.step(p, 0.02, 1.0)
+    assert ref.guide is g and r2.pos_enu_m[0, 0] - p[0] == pytest.approx(lead_before + 0.06, abs=0.2)
+    assert np.all(np.hypot(r2.pos_enu_m[:, 0] - 20.0, r2.pos_enu_m[:, 1]) >= 5.0 - 1e-6)
+    assert r2.progress_s == pytest.approx(r.progress_s + 0.02, abs=0.05)     # the mission's progress goes on
+    ref.follow(plan(GuideConfig(), mission, GuideRequest(1.3, p, r2.progress_s, ())))
+    assert ref.guide is None                                                   # clear again: the mission
