@@ -6,12 +6,15 @@
   nothing;
 - `clopper_pearson`: the exact interval of a proportion (collision-free flights, goals);
 - `clustered_ratio_ci`: a frequency pooled over many correlated trials (stages within a
-  flight), bootstrapped by resampling whole clusters (flights).
+  flight), bootstrapped by resampling whole clusters (flights);
+- `ledger`: a controller's own expected count per flight against the counted one, with the
+  interval of the counted mean.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from scipy.stats import beta, chi2
@@ -73,3 +76,20 @@ def counts_ci(counts: Sequence[int], level: float = 0.95) -> tuple[float, float]
     if np.mean(c == 0) >= 0.5:
         return poisson_rate_ci(int(c.sum()), len(c), level)
     return bootstrap_mean_ci(c.astype(float).tolist(), level)
+
+
+def ledger(expected: Sequence[float], counted: Sequence[int], level: float = 0.95) -> dict[str, Any]:
+    """The ledger's honesty: the mean expected count per flight (what the controller says it
+    spent) against the counted mean with its interval (counts_ci). `ratio` is counted over
+    expected (> 1: more than it said; None when it expected nothing); `verdict` says where
+    the expectation lies against the counted interval: `inside`, `under` (the count is
+    higher than the ledger said: it under-reports) or `over`."""
+    e = np.asarray(expected, dtype=float)
+    c = np.asarray(counted, dtype=int)
+    if len(e) != len(c) or len(c) == 0:
+        raise ValueError("ledger: one expected and one counted value per flight, at least one flight")
+    lo, hi = counts_ci(c.tolist(), level)
+    exp_mean, cnt_mean = float(e.mean()), float(c.mean())
+    verdict = "inside" if lo <= exp_mean <= hi else "under" if exp_mean < lo else "over"
+    return {"flights": len(c), "expected_mean": exp_mean, "counted_mean": cnt_mean, "counted_ci95": (lo, hi),
+            "ratio": cnt_mean / exp_mean if exp_mean > 0 else None, "verdict": verdict}
