@@ -1,14 +1,23 @@
-"""The experiment runner: JSONL resume, local workers, and a real Dask LocalCluster giving the
-local run's results for the same seeds."""
+"""The experiment runner: settings keyed by a hash of their whole configuration (a changed
+setting is flown again under its old label), JSONL resume with torn-line tolerance, local
+workers, a real Dask LocalCluster giving the local run's results for the same seeds, and
+CI's smoke of the random worlds with its report by cause, cusps and ledger."""
 
 from __future__ import annotations
 
 import json
+import re
+from dataclasses import replace
 from pathlib import Path
 
+import pytest
+
+from smpc_offboard.contracts.tomlconf import ConfigError
+from smpc_offboard.core.control.config import ControllerConfig
+from tools import experiment_table as T
 from tools import experiments as ex
 
-SMOKE = ex.experiments()["smoke"]
+SMOKE = ex.experiment("smoke")
 
 
 def _results(path: Path) -> dict[tuple[str, int], dict[str, object]]:
@@ -21,23 +30,80 @@ def _results(path: Path) -> dict[tuple[str, int], dict[str, object]]:
     return out
 
 
+def test_a_key_is_a_hash_of_the_whole_configuration() -> None:
+    default = SMOKE.settings[0]
+    assert re.fullmatch(r"[0-9a-f]{16}", default.key) and default.variant == "default"
+    again = ex.experiment("smoke").settings[0]
+    assert again.key == default.key and again is not default
+    assert replace(default, label=(("variant", "renamed"),)).key == default.key       # a label is not a key
+    changed = {"controller": replace(default.controller, mpc_dt_s=0.05),
+               "tracker": replace(default.tracker, drift_m2_s=0.003),
+               "sim": replace(default.sim, control_hz=40.0),
+               "scenario": replace(default.scenario, obstacles=default.scenario.obstacles[:0])}
+    keys = {replace(default, **{k: v}).key for k, v in changed.items()}       # type: ignore[arg-type]
+    assert len(keys) == 4 and default.key not in keys
+    assert replace(default, sim=replace(default.sim, seed=9)).key == default.key   # the seed is the flight's
+    rec = default.resolved()
+    assert rec["schema"] == ex.SCHEMA and rec["controller"]["risk"]["mode"] == ControllerConfig().risk.mode
+    assert rec["scenario"]["scenario"]["name"] == "short" and "seed" not in rec["sim"]
+
+
+def test_a_bad_override_names_its_key() -> None:
+    sc = SMOKE.settings[0].scenario
+    with pytest.raises(ConfigError, match="risk.mdoe"):
+        ex.resolve((), "x", sc, T.v("typo", {"controller.risk.mdoe": "stage"}), ex.SimOptions())
+    with pytest.raises(ConfigError, match="planner.x"):
+        ex.resolve((), "x", sc, T.v("bad section", {"planner.x": 1}), ex.SimOptions())
+
+
+def test_variants_that_resolve_alike_are_one_setting() -> None:
+    same = T.v("explicit", {"controller.risk.mode": ControllerConfig().risk.mode})
+    plan = T.Plan("two names, one configuration", (T.SHORT,), (T.DEFAULT, same, T.v("stage", T.stage(0.1))), seeds=1)
+    exp = ex.build("merged", plan)
+    assert [s.variant for s in exp.settings] == ["default = explicit", "stage"]
+    assert len(ex.select(exp, ["variant=explicit"]).settings) == 1
+
+
 def test_sweep_appends_as_it_goes_and_resumes(tmp_path: Path) -> None:
     path = tmp_path / "smoke.jsonl"
     rows = ex.run(SMOKE, 1, path, workers=1, progress=False)
     assert len(rows) == 2 and len(path.read_text().splitlines()) == 2
+    assert {r["commit"] for r in rows} != {None} and [r["variant"] for r in rows] == ["default", "stage 0.15"]
+    assert rows[1]["overrides"] == {"controller.risk.mode": "stage", "controller.risk.delta": 0.15}
+    configs = [json.loads(line) for line in ex.configs_path(path).read_text().splitlines()]
+    assert [c["key"] for c in configs] == [s.key for s in SMOKE.settings]
+    assert configs[1]["controller"]["risk"]["delta"] == 0.15
     again = ex.run(SMOKE, 1, path, workers=1, progress=False)   # nothing left to do
     assert len(path.read_text().splitlines()) == 2 and again == rows
     with path.open("a") as fh:
         fh.write('{"torn": ')                                     # an interrupted write
     more = ex.run(SMOKE, 2, path, workers=2, progress=False)     # grown by a seed, two processes
     assert len(more) == 4 and len(_results(path)) == 4
-    summary = ex.summarize(SMOKE, more)
-    assert [r["delta"] for r in summary] == [0.05, 0.15] and all(r["seeds"] == 2 for r in summary)
+    summary = ex.report.summarize(SMOKE, more)
+    assert [r["variant"] for r in summary] == ["default", "stage 0.15"] and all(r["seeds"] == 2 for r in summary)
     for r in summary:
-        assert set(r) >= {"collisions_mean", "collisions_ci95", "collision_free_rate", "goal_rate",
-                          "min_clearance_m", "time_to_goal_s", "max_speed_m_s", "sim_speed_x"}
         assert r["goal_rate"] == 1.0 and r["collisions_ci95"][0] <= r["collisions_mean"] <= r["collisions_ci95"][1]
-    assert "| delta | seeds |" in ex.markdown(SMOKE, summary)
+    assert "ledger" in summary[0] and "ledger" not in summary[1]      # the default's risk is the flight's
+    text = ex.report.markdown(SMOKE, summary)
+    assert "| variant | delta | seeds |" in text
+    assert "\n| default | 2 | " in text.split("The ledger")[1]     # the ledger of the default only
+
+
+def test_a_changed_setting_is_flown_again_under_its_old_label(tmp_path: Path) -> None:
+    path = tmp_path / "smoke.jsonl"
+    first = ex.run(SMOKE, 1, path, workers=1, progress=False)
+    plan = T.PLANS["smoke"]
+    edited = replace(plan, variants=(T.v("default", {"controller.risk.per_flight": 0.02}), *plan.variants[1:]))
+    exp = ex.build("smoke", edited)
+    assert [s.variant for s in exp.settings] == [s.variant for s in SMOKE.settings]      # the same labels
+    assert exp.settings[0].key != SMOKE.settings[0].key and exp.settings[1].key == SMOKE.settings[1].key
+    rows = ex.run(exp, 1, path, workers=1, progress=False)
+    lines = path.read_text().splitlines()
+    assert len(lines) == 3                                        # only the changed setting flew again
+    assert json.loads(lines[-1])["key"] == exp.settings[0].key and rows[1] == first[1]
+    assert [r["key"] for r in rows] == [s.key for s in exp.settings]
+    kept, stale = ex.recorded(exp, path)
+    assert stale == 1 and {r["key"] for r in kept} == {s.key for s in exp.settings}
 
 
 def test_a_dask_local_cluster_gives_the_local_results(tmp_path: Path) -> None:
@@ -54,11 +120,64 @@ def test_a_dask_local_cluster_gives_the_local_results(tmp_path: Path) -> None:
 
 def test_every_experiment_is_defined_with_distinct_settings() -> None:
     exps = ex.experiments()
-    assert {"environments", "covariance-sweep", "tolerance-sweep", "chance-validity", "linearization",
-            "tracker-covariance", "crossing", "model"} <= set(exps)
+    assert {"environments", "covariance-sweep", "tolerance-sweep", "tolerance-sweep-fixed", "chance-validity",
+            "linearization", "tracker-covariance", "crossing", "model", "risk-budget", "risk-headline",
+            "random-worlds", "smoke-worlds"} <= set(exps)
     for e in exps.values():
         keys = [s.key for s in e.settings]
-        assert len(set(keys)) == len(keys), e.name
-    crossing = ex.crossing(ex.load_scenario(ex.REPO_ROOT / "scenarios/env1.toml"))
+        labels = [s.label for s in e.settings]
+        assert len(set(keys)) == len(keys) and len(set(labels)) == len(labels), e.name
+        assert all(s.variant == "default" or s.overrides or " = " in s.variant for s in e.settings), e.name
+    rw = exps["random-worlds"]
+    assert {dict(s.label)["world"] for s in rw.settings} == set(range(1, 201)) and rw.seeds == 3
+    small = ex.experiment("random-worlds", 4)
+    assert {dict(s.label)["world"] for s in small.settings} == {1, 2, 3, 4}
+    assert small.settings[0].sim.seconds == ex.worlds.time_limit_s(small.settings[0].scenario)
+    crossing = exps["crossing"].settings[0].scenario
     assert all(o.motion == "constant_velocity" and 0.5 <= max(map(abs, o.velocity_enu_m_s)) <= 1.0
                for o in crossing.obstacles)
+
+
+def test_the_random_worlds_smoke_and_its_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """CI's smoke sweep of the generated worlds: three short worlds, one seed, and the report
+    by cause, the missed goals, the cusps and the ledger from what they recorded."""
+    exp = ex.experiment("smoke-worlds")
+    path = tmp_path / "smoke-worlds.jsonl"
+    flights = ex.run(exp, 1, path, workers=2, progress=False)
+    assert len(flights) == 3 and {f["world"] for f in flights} == {f"tools.worlds seed {i}" for i in (1, 2, 3)}
+    for f in flights:
+        steps = sum(c["steps"] for c in f["causes"])
+        assert steps >= f["collisions"] and (steps > 0) == (f["collisions"] > 0)
+        assert f["depth_max_m"] == pytest.approx(max(0.0, -f["min_clearance_m"]), abs=2e-3)
+        assert f["cusps"]["excess"] == f["cusps"]["reversals"] - f["cusps"]["passed"]
+        assert f["end"]["reason"] == ("goal" if f["goal_reached"] else "time limit") and f["goal_clear_at_end"]
+    (row,) = ex.report.summarize(exp, flights)
+    assert row["seeds"] == 3 and row["settings"] == 3
+    by_motion = {c["kind"]: c for c in row["by_motion"]}
+    assert set(by_motion) == set(ex.report.MOTIONS)
+    assert sum(c["steps"] for c in by_motion.values()) == sum(c["steps"] for f in flights for c in f["causes"])
+    assert sum(c["steps"] for c in row["by_place"]) == sum(c["steps"] for c in by_motion.values())
+    assert sum(row["cusps"]["excess_hist"].values()) == 3
+    assert row["ledger"]["flights"] == 3 and row["ledger"]["verdict"] in ("inside", "under", "over")
+    assert len(row["missed_goals"]) == sum(not f["goal_reached"] for f in flights)
+    text = ex.report.markdown(exp, [row])
+    for heading in ("by the obstacle's motion", "by the place on the mission", "Goals missed", "cusps", "ledger"):
+        assert heading in text
+    png = tmp_path / "smoke-worlds.png"
+    capsys.readouterr()
+    assert ex.main(["smoke-worlds", "--out", str(tmp_path), "--markdown", "--plot", str(png)]) == 0
+    assert png.stat().st_size > 10_000 and capsys.readouterr().out.strip() == text    # from the JSONL, as it was
+
+
+def test_results_doc_refreshes_keeps_and_names(tmp_path: Path) -> None:
+    from tools import results_doc
+
+    (tmp_path / "results").mkdir()
+    doc = tmp_path / "results.md"
+    doc.write_text("intro\n<!-- table:a -->\nold a\n<!-- end -->\nwords\n<!-- table:b -->\nold b\n<!-- end -->\n")
+    (tmp_path / "results" / "a.md").write_text("| new a |\n")
+    (tmp_path / "results" / "c.md").write_text("| new c |\n")
+    done, kept, homeless = results_doc.refresh(doc)
+    assert (done, kept, homeless) == (["a"], ["b"], ["c"])
+    assert doc.read_text() == ("intro\n<!-- table:a -->\n| new a |\n<!-- end -->\nwords\n<!-- table:b -->\nold b\n"
+                               "<!-- end -->\n")

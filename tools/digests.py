@@ -4,8 +4,8 @@
     python -m tools.digests save              # after a change that is meant to move the bits
 
 A change meant to be bit for bit (a faster kernel, a rearranged sum) must leave every flight
-of docs/results/*.jsonl as it was. Flying them all again takes hours; these 12 settings take
-about a minute and cover every experiment's code paths (the per-flight, per-obstacle and
+of the retired results (docs/results/history/*.jsonl) as it was. Flying them all again takes
+hours; these 12 settings take about a minute and cover every experiment's code paths (the per-flight, per-obstacle and
 per-stage risk, crossing obstacles with the IMM tracker, the true covariance and detections
 as the predictions, the full model, the deterministic baseline, the current-point
 linearization). Each flight's digest covers its times, true positions and velocities, the
@@ -37,7 +37,8 @@ if TYPE_CHECKING:
 
 STORE = REPO_ROOT / "docs" / "results" / "digests.json"
 
-# (experiment, setting key, seed): one flight each
+# (experiment, setting label, seed): one flight each, as the retired results of
+# docs/results/history/ were flown (their label keys, the defaults of their day)
 CASES: tuple[tuple[str, str, int], ...] = (
     ("risk-headline", '{"cross_track": 1.0, "gap": 2.0, "risk": "flight", "value": 0.01}', 1),
     ("risk-headline", '{"cross_track": 1.0, "env": "env2", "gap": 2.0, "risk": "flight", "value": 0.01}', 3),
@@ -51,6 +52,38 @@ CASES: tuple[tuple[str, str, int], ...] = (
     ("model", '{"model": "full"}', 10),
     ("environments", '{"controller": "deterministic-scp", "env": "env1"}', 11),
     ("linearization", '{"delta": 0.15, "linearization": "current"}', 12),
+)
+
+# What each case is against today's defaults: the retired rows' baseline (the per-stage risk,
+# no gap floor, the hard speed per axis, no cross-track clamp) and the row's own values
+_BASE = {"controller.risk.mode": "stage", "controller.risk.gap_width_m": 0.0,
+         "controller.hard_limits.horizontal_speed": "axis", "controller.reference.cross_track_max_m": 0.0}
+_CLAMP = {"controller.reference.cross_track_max_m": 1.0, "controller.hard_limits.horizontal_speed": "norm"}
+_BUDGET = {"controller.risk.mode": "flight", "controller.risk.per_flight": 0.01, "controller.risk.delta": 0.5,
+           "controller.risk.gap_width_m": 2.0}
+
+
+def _fixed(c: float) -> dict[str, Any]:
+    return {"controller.obstacles.covariance_source": "fixed",
+            "controller.obstacles.fixed_covariance_m2": ((c, 0.0), (0.0, c))}
+
+
+_ENV1, _ENV2 = "scenarios/env1.toml", "scenarios/env2.toml"
+CONFIGS: tuple[tuple[str, str, dict[str, Any]], ...] = (   # (scenario, edit, overrides), in CASES' order
+    (_ENV1, "", {**_CLAMP, **_BUDGET}),
+    (_ENV2, "", {**_CLAMP, **_BUDGET}),
+    (_ENV1, "", {**_BASE, "controller.risk.delta": 0.05}),
+    (_ENV1, "", {**_BASE, "controller.risk.mode": "obstacle", "controller.risk.per_obstacle": 0.01,
+                 "controller.risk.delta": 0.5, "controller.obstacles.recovery_acc_m_s2": 2.0}),
+    (_ENV1, "crossing", {**_CLAMP, "controller.risk.mode": "flight", "controller.risk.gap_width_m": 2.0,
+                         "tracker.model": "auto"}),
+    (_ENV1, "crossing", {**_BASE, "tracker.model": "constant_velocity"}),
+    (_ENV1, "", {**_BASE, "controller.risk.delta": 0.15, **_fixed(2.0)}),
+    (_ENV1, "", {**_BASE, "controller.risk.delta": 0.15, "sim.predictions": "truth"}),
+    (_ENV1, "", {**_BASE, "controller.risk.delta": 0.05, "sim.predictions": "detections"}),
+    (_ENV1, "", {**_BASE, "controller.model": "full"}),
+    (_ENV1, "", {**_BASE, **_fixed(0.0), "controller.obstacles.linearization": "converged"}),
+    (_ENV1, "", {**_BASE, "controller.risk.delta": 0.15, "controller.obstacles.linearization": "current"}),
 )
 
 
@@ -67,12 +100,16 @@ def digest(fl: Flight) -> str:
 
 def fly_case(case: tuple[str, str, int]) -> dict[str, Any]:
     """One case's flight and digest."""
-    from tools.experiments import experiments, fly_setting
+    from smpc_offboard.contracts.scenario import load_scenario
+    from tools.experiment_table import Variant
+    from tools.experiments import fly_setting, resolve
+    from tools.sim import SimOptions
+    from tools.worlds import EDITS
 
     name, key, seed = case
-    setting = next((s for s in experiments()[name].settings if s.key == key), None)
-    if setting is None:
-        raise KeyError(f"{name}: no setting {key}")
+    path, edit, overrides = CONFIGS[CASES.index(case)]
+    sc = load_scenario(REPO_ROOT / path)
+    setting = resolve((), path, EDITS[edit](sc) if edit else sc, Variant(key, tuple(overrides.items())), SimOptions())
     fl = fly_setting(setting, seed)
     return {"experiment": name, "key": key, "seed": seed, "digest": digest(fl), "sim_speed_x": round(fl.sim_speed_x, 2)}
 
