@@ -47,9 +47,10 @@ long: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m tools.bench_solver
 
-# the tables and charts of docs/results.md, from the recorded sweeps (docs/results/*.jsonl)
-EXPERIMENTS := environments covariance-sweep tolerance-sweep chance-validity linearization tracker-covariance \
-	crossing risk-budget risk-time risk-headline model
+# the tables and charts of docs/results.md, from the recorded sweeps (docs/results/*.jsonl;
+# the retired ones are in docs/results/history/, which tools.experiments does not read)
+EXPERIMENTS := environments covariance-sweep tolerance-sweep tolerance-sweep-fixed chance-validity linearization \
+	tracker-covariance crossing risk-budget risk-headline model random-worlds
 results: $(STAMP)
 	@for e in $(EXPERIMENTS); do \
 		if [ -f docs/results/$$e.jsonl ]; then \
@@ -57,8 +58,4 @@ results: $(STAMP)
 				> docs/results/$$e.md && echo "docs/results/$$e.md, .png"; \
 		fi; \
 	done
-	@if [ -f docs/results/tolerance-sweep-fixed.jsonl ]; then \
-		$(BIN)/python -m tools.experiments tolerance-sweep --fixed --out docs/results --markdown \
-			--plot docs/results/tolerance-sweep-fixed.png > docs/results/tolerance-sweep-fixed.md; fi
 	$(BIN)/python -m tools.results_doc docs/results.md
-
