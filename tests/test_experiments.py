@@ -121,7 +121,7 @@ def test_a_dask_local_cluster_gives_the_local_results(tmp_path: Path) -> None:
 def test_every_experiment_is_defined_with_distinct_settings() -> None:
     exps = ex.experiments()
     assert {"environments", "covariance-sweep", "tolerance-sweep", "tolerance-sweep-fixed", "chance-validity",
-            "linearization", "tracker-covariance", "crossing", "model", "risk-budget", "risk-headline",
+            "linearization", "tracker-covariance", "crossing", "model", "risk-time", "risk-headline",
             "random-worlds", "smoke-worlds"} <= set(exps)
     for e in exps.values():
         keys = [s.key for s in e.settings]

@@ -127,7 +127,7 @@ PLANS: dict[str, Plan] = {
         (DEFAULT, v("tracker auto", {"tracker.model": "auto"}),
          v("tracker constant_velocity", {"tracker.model": "constant_velocity"}),
          v("obstacle 0.01, tracker auto", {"controller.risk.mode": "obstacle", "tracker.model": "auto"})), seeds=300),
-    "risk-budget": Plan(
+    "risk-time": Plan(
         "uniform per-stage deltas against budgets per obstacle and per flight, environment 1 (the risk-time chart)",
         (ENV1,),
         tuple(v(f"stage {d:g}", stage(d), risk="stage", value=d) for d in (0.15, 0.05, 0.01, 0.003, 0.001, 0.0003))
