@@ -127,3 +127,21 @@ def test_the_reference_follows_the_guide_and_keeps_its_lead() -> None:
     assert r2.progress_s == pytest.approx(r.progress_s + 0.02, abs=0.05)     # the mission's progress goes on
     ref.follow(plan(GuideConfig(), mission, GuideRequest(1.3, p, r2.progress_s, ())))
     assert ref.guide is None                                                   # clear again: the mission
+
+
+def test_a_corner_whose_free_point_is_a_dead_end_is_passed_by() -> None:
+    """The corner (10, 0) lies in an obstacle whose only near free point is behind it (another
+    obstacle beside): going there, the route would have to turn back; it passes by instead,
+    on to the goal."""
+    spec = MissionSpec(kind="waypoints", waypoints_enu_m=((0.0, 0.0, 10.0), (10.0, 0.0, 10.0), (10.0, 20.0, 10.0)),
+                       speed_m_s=3.0)
+    mission = Mission(spec, (0.0, 0.0, 10.0))
+    walls = (_disk("a", 10.0, 2.0, 4.0), _disk("b", 14.0, 8.0, 4.0))
+    g = plan(GuideConfig(), mission, GuideRequest(0.0, np.array([0.0, 0.0, 10.0]), 0.0, walls))
+    pts = g.path.points[:, :2]
+    seg = np.diff(pts, axis=0)
+    seg = seg[np.hypot(*seg.T) > 1e-6]
+    cos = np.einsum("ij,ij->i", seg[:-1], seg[1:]) / (np.hypot(*seg[:-1].T) * np.hypot(*seg[1:].T))
+    assert cos.min() > np.cos(np.radians(135.0))                     # never turns back
+    assert g.moved == ("waypoint 1 inside a: passed by",)
+    np.testing.assert_allclose(pts[-1], [10.0, 20.0], atol=1e-9)

@@ -8,10 +8,11 @@ own waypoints (the next ones, up to `lookahead_m` along the mission) around ever
 each inflated to the distance the chance constraints will keep (r_obs + r_safe +
 Phi^-1(1 - delta) sigma + a clearance, and for a moving one the way it goes in
 `motion_lookahead_s`). Each leg is a shortest path in the visibility graph of the inflated
-disks (their circumscribed polygons' vertices; scipy's Dijkstra). A waypoint inside an
-obstacle is moved to the nearest free point (the mission's waypoints still say where the
-vehicle goes); a route with no way through is `blocked`; a goal inside an obstacle is
-`covered`. The reference then follows the guide at the mission's speed (reference.py); the MPC
+disks (their circumscribed polygons' vertices; scipy's Dijkstra). A corner inside an
+obstacle is moved to the nearest free point on the route's side (the mission's waypoints
+still say where the vehicle goes), or passed by where the route would have to turn back
+from it; a route with no way through is `blocked`; a goal inside an obstacle is `covered`
+and waited for at the nearest free point. The reference then follows the guide at the mission's speed (reference.py); the MPC
 keeps its rows and its risk budget as before. Pure: what it plans from is passed in.
 """
 
@@ -211,16 +212,24 @@ class _Route:
 
 def _route_from(cfg: GuideConfig, start: F64, route: F64, obstacles: Sequence[GuideObstacle],
                 ends_at_goal: bool) -> _Route:
-    """The shortest way from start through each waypoint of the route (moved out of obstacles)."""
+    """The shortest way from start through each waypoint of the route; one inside an obstacle
+    is moved to the nearest free point, or passed by where the route would turn back there;
+    the last, if inside, moved (a covered goal is waited for there)."""
     corners, z_at, moved = [start[:2]], [float(start[2])], []
     covered, detour, a = "", False, start[:2]
     for k, wp in enumerate(route):
+        last = k == len(route) - 1
         b, hit = free_point(wp[:2], obstacles, (a, route[min(k + 1, len(route) - 1)]))
         if hit:
             detour = True
-            if k == len(route) - 1 and ends_at_goal:
+            if not last and _doubles_back(a, b, free_point(route[k + 1][:2], obstacles)[0], obstacles, cfg):
+                # a corner inside an obstacle whose nearest free point the route would have to come
+                # back from: passed by, on the way round that obstacle to the next
+                moved.append(f"waypoint {k + 1} inside {hit}: passed by")
+                continue
+            if last and ends_at_goal:
                 covered = hit
-            else:
+            elif not last:
                 moved.append(f"waypoint {k + 1} out of {hit}")
         leg = shortest_leg(a, b, obstacles, cfg.polygon_sides)
         if leg is None:
@@ -234,6 +243,17 @@ def _route_from(cfg: GuideConfig, start: F64, route: F64, obstacles: Sequence[Gu
         a = b
     return _Route(np.column_stack([np.array(corners), np.array(z_at)]), covered=covered, moved=tuple(moved),
                   detour=detour)
+
+
+def _doubles_back(a: F64, b: F64, c: F64, obstacles: Sequence[GuideObstacle], cfg: GuideConfig) -> bool:
+    """Whether the way a -> b -> c turns back at b (by more than 135 degrees): b then is a dead
+    end the reference could not follow (a path that retraces itself projects ambiguously)."""
+    into, out = shortest_leg(a, b, obstacles, cfg.polygon_sides), shortest_leg(b, c, obstacles, cfg.polygon_sides)
+    if into is None or out is None:
+        return False
+    u, v = into[-1] - into[-2], out[1] - out[0]
+    nu, nv = float(np.hypot(*u)), float(np.hypot(*v))
+    return nu > 1e-9 and nv > 1e-9 and float(u @ v) / (nu * nv) < math.cos(math.radians(135.0))
 
 
 def _still_free(path: TimedPath, pos_xy: F64, keep_m: float, obstacles: Sequence[GuideObstacle],
