@@ -211,3 +211,37 @@ class TrackEstimate:
             c[:2, 2:] = self.position_velocity_cov_m2_s
             c[2:, :2] = self.position_velocity_cov_m2_s.T
         return c
+
+
+VEHICLE_PHASES = ("flying", "holding", "landing", "failsafe")
+
+
+@dataclass(frozen=True, eq=False)
+class VehiclePlan:
+    """Another vehicle's plan (schema smpc.vehicle.plan/2), world ENU: where it means to be at
+    each stage of its horizon, how sure it is of that (the covariance of its own tracking error
+    at that stage, its placement's included), its size, what it is doing and its priority."""
+
+    vehicle_id: str
+    stamp: float                 # the sender's wall clock when it solved the plan
+    times_s: FloatArray          # (N+1,) stage times after the stamp, from 0, increasing
+    positions_enu_m: FloatArray  # (N+1, 3)
+    covs_enu_m2: FloatArray      # (N+1, 2, 2) horizontal, symmetric positive semi-definite
+    radius_m: float
+    phase: str = "flying"
+    priority: int = 0
+
+    def __post_init__(self) -> None:
+        t = frozen_array(self.times_s, (-1,), "times")
+        if len(t) < 2 or t[0] != 0.0 or not np.all(np.diff(t) > 0.0):
+            raise ValueError("times: two or more, from 0, increasing")
+        _set(self, "times_s", t)
+        _set(self, "positions_enu_m", frozen_array(self.positions_enu_m, (len(t), 3), "positions"))
+        c = frozen_array(self.covs_enu_m2, (len(t), 2, 2), "covariances")
+        if not np.allclose(c, np.swapaxes(c, 1, 2), atol=1e-9) or np.min(np.linalg.eigvalsh(c)) < -1e-9:
+            raise ValueError("covariances: not symmetric positive semi-definite")
+        _set(self, "covs_enu_m2", c)
+        if not (self.vehicle_id and math.isfinite(self.stamp) and math.isfinite(self.radius_m) and self.radius_m > 0):
+            raise ValueError("vehicle_id, a finite stamp and a positive radius are required")
+        if self.phase not in VEHICLE_PHASES:
+            raise ValueError(f"phase: one of {VEHICLE_PHASES}, got {self.phase!r}")

@@ -51,6 +51,9 @@ class ObstacleConfig:
     dead_ahead_min_angle_deg: float = spec(
         35.0, ge=0.0, lt=90.0, doc="an obstacle ahead: its normals turned at least this far from straight back")
     side_hysteresis_m: float = spec(1.0, ge=0.0, doc="the side to pass on changes only this far on the other side")
+    vehicles_keep_right: bool = spec(
+        True, doc="another vehicle (a neighbour's plan) is first passed keeping right (it on the left), then with "
+                  "the hysteresis of any obstacle: head-on pairs pass left to left, a swap becomes a roundabout")
     recovery_acc_m_s2: float = spec(
         0.0, ge=0.0, le=20.0,
         doc="a row the vehicle is already past asks the plan to leave it at this acceleration along the normal "

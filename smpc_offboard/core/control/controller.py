@@ -122,7 +122,9 @@ class SmpcController:
         if not g.enabled or progress is None or progress < self.mission.takeoff_end_s - 1e-6:
             return None
         gap = self.cfg.risk.gap_width_m if self.cfg.risk.mode == "flight" else 0.0
-        obstacles = guide.inflated_obstacles(g, predictions, self.cfg.obstacles.r_safe_m, self.cfg.mpc_dt_s, gap)
+        # other vehicles move on plans of their own: the MPC's rows keep clear of them, the guide does not route
+        fixed = [p for p in predictions if p.source != "vehicle"]
+        obstacles = guide.inflated_obstacles(g, fixed, self.cfg.obstacles.r_safe_m, self.cfg.mpc_dt_s, gap)
         return GuideRequest(t, np.array(state.pos_enu_m, dtype=float), progress, obstacles)
 
     def plan_guide(self, request: GuideRequest, previous: GuidePath | None = None) -> GuidePath:

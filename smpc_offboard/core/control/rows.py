@@ -87,7 +87,11 @@ class ObstacleRows:
         if cfg.covariance_source == "fixed":
             sig_all[:] = np.asarray(cfg.fixed_covariance_m2)
         d = np.asarray(direction_xy, float) / max(float(np.hypot(*direction_xy)), 1e-12)
-        previous = np.array([self.sides.get(pr.obstacle_id, 0.0) for pr in predictions])
+        # a vehicle not yet passed is kept on the left (each keeps right, as on a road): two that
+        # meet head on pass left to left, and a swap of many turns into a roundabout, not a deadlock
+        first_side = -1.0 if cfg.vehicles_keep_right else 0.0
+        previous = np.array([self.sides.get(pr.obstacle_id, first_side if pr.source == "vehicle" else 0.0)
+                             for pr in predictions])
         # chance.clearances, the ranking, choose_sides, unit_normals, steer_dead_ahead and
         # normal_spread, fused (rows_kernel)
         sel, sides, a, spread, sigma_obs = rows_kernel.geometry(
