@@ -22,13 +22,13 @@ from typing import TextIO
 from smpc_offboard.contracts.events import Event, ready_line
 from smpc_offboard.contracts.scenario import load_scenario
 from smpc_offboard.contracts.tomlconf import ConfigError
-from smpc_offboard.io.mavlink.codec import signing_counts
-from smpc_offboard.io.mavlink.config import SigningKeyError, load_signing_key
 
 from . import events as mev
 from . import kernels
-from .autopilot import Autopilot, Mode
+from .autopilot import Autopilot
 from .endpoint import Endpoint, UdpLink
+from .mavlink_io import SigningKeyError, load_signing_key, signing_counts
+from .px4_tables import Mode
 
 TRUTH_HEADER = ["t_unix_s", "x_enu_m", "y_enu_m", "z_enu_m", "vx_enu_m_s", "vy_enu_m_s", "vz_enu_m_s",
                 "qw", "qx", "qy", "qz", "p_rad_s", "q_rad_s", "r_rad_s", "f1_n", "f2_n", "f3_n", "f4_n",

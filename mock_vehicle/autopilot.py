@@ -13,7 +13,6 @@ import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from enum import Enum
 from typing import Any
 
 import numpy as np
@@ -21,61 +20,21 @@ from numpy.typing import NDArray
 
 from smpc_offboard.contracts.events import Event, EventKind
 from smpc_offboard.contracts.scenario import Scenario
-from smpc_offboard.io.mavlink import px4
 
 from . import events as ev
 from . import frames as fr
 from . import kernels
 from .plant import Airframe, G, Plant, PlantState
+from .px4_tables import FORCE_ARM_MAGIC, MODE_FLAG_CUSTOM_MODE_ENABLED, Cmd, LandedState, Mode, Result
 from .wind import DrydenWind
 
 F64 = NDArray[np.float64]
-
-# MAVLink values used here (common dialect); kept as plain ints so the core needs no pymavlink.
-RESULT_ACCEPTED, RESULT_TEMP_REJECTED, RESULT_DENIED, RESULT_UNSUPPORTED, RESULT_FAILED = 0, 1, 2, 3, 4
-CMD_NAV_RTL, CMD_NAV_LAND, CMD_NAV_TAKEOFF, CMD_DO_SET_MODE, CMD_ARM = 20, 21, 22, 176, 400
-CMD_NAV_LOITER_UNLIM = 17
-FORCE_MAGIC = 21196
-
-
-class Mode(Enum):
-    """PX4 modes: (main mode, sub mode) as packed in HEARTBEAT.custom_mode (the table is
-    smpc_offboard.io.mavlink.px4.MODES; this names its members)."""
-
-    MANUAL = px4.MODES["MANUAL"]
-    ALTCTL = px4.MODES["ALTCTL"]
-    POSCTL = px4.MODES["POSCTL"]
-    AUTO_TAKEOFF = px4.MODES["AUTO.TAKEOFF"]
-    AUTO_LOITER = px4.MODES["AUTO.LOITER"]
-    AUTO_MISSION = px4.MODES["AUTO.MISSION"]
-    AUTO_RTL = px4.MODES["AUTO.RTL"]
-    AUTO_LAND = px4.MODES["AUTO.LAND"]
-    ACRO = px4.MODES["ACRO"]
-    OFFBOARD = px4.MODES["OFFBOARD"]
-    STABILIZED = px4.MODES["STABILIZED"]
-
-    @property
-    def custom_mode(self) -> int:
-        return px4.custom_mode_word(self.px4_name)
-
-    @staticmethod
-    def from_numbers(main: int, sub: int) -> Mode | None:
-        """The mode of MAV_CMD_DO_SET_MODE's (main, sub); outside AUTO the sub mode is ignored."""
-        return next((m for m in Mode if m.value == (main, sub if main == 4 else 0)), None)
-
-    @property
-    def px4_name(self) -> str:
-        return self.name.replace("AUTO_", "AUTO.")
-
 
 # Modes the mock flies itself (no RC here, so the manual ones act as position hold).
 SUPPORTED = {Mode.POSCTL, Mode.ALTCTL, Mode.AUTO_LOITER, Mode.AUTO_LAND, Mode.AUTO_TAKEOFF,
              Mode.AUTO_RTL, Mode.OFFBOARD}
 OBL_ACTIONS = {0: Mode.POSCTL, 1: Mode.ALTCTL, 2: Mode.POSCTL, 3: Mode.AUTO_RTL, 4: Mode.AUTO_LAND,
                5: Mode.AUTO_LOITER}
-
-INT_PARAMS = {"COM_OBL_RC_ACT", "COM_RCL_EXCEPT", "COM_RC_IN_MODE", "MAV_SYS_ID", "MAV_TYPE",
-              "SYS_AUTOSTART"}
 
 
 class ParamTable(dict[str, float]):
@@ -109,16 +68,6 @@ def default_params(af: Airframe, sysid: int) -> dict[str, float]:
     }
 
 
-def param_to_wire(name: str, value: float) -> tuple[float, int]:
-    """(float field, MAV_PARAM_TYPE) as PX4 sends this parameter."""
-    return px4.param_to_wire(value, name in INT_PARAMS)
-
-
-def param_from_wire(name: str, value: float, ptype: int) -> float:
-    """A PARAM_SET's value: an integer parameter's bits, whatever type the sender claimed."""
-    return px4.param_from_wire(value, px4.PARAM_TYPE_INT32 if name in INT_PARAMS else ptype)
-
-
 @dataclass
 class OffboardSetpoint:
     t: float
@@ -138,7 +87,7 @@ class Telemetry:
     rates_frd_rad_s: F64
     armed: bool
     mode: Mode
-    landed_state: int  # MAV_LANDED_STATE: 1 on ground, 2 in air, 3 takeoff, 4 landing
+    landed_state: LandedState
     thrust_sp: float
     q_sp_ned_frd: F64
 
@@ -179,7 +128,7 @@ class Autopilot:
         self.armed = False
         self.mode = Mode.POSCTL
         self.landed = True
-        self.landed_state = 1
+        self.landed_state = LandedState.ON_GROUND
         self.legacy_offboard_reject = legacy_offboard_reject
         self.origin_enu_m = st.pos_enu_m.copy() if origin_at_start else np.zeros(3)
         # the world on the Earth: the scenario's anchor, or (without one) where PX4 SIH boots
@@ -278,7 +227,7 @@ class Autopilot:
             rates = fr.flu_frd(np.asarray(rates_frd, float))
         # PX4 2026 (PR 27627): a setpoint that ignores thrust is not proof of life.
         if (q is not None or rates is not None) and not ign_thr:
-            if self.armed and self.mode.px4_name == "OFFBOARD" and np.isfinite(self._last_pol):
+            if self.armed and self.mode is Mode.OFFBOARD and np.isfinite(self._last_pol):
                 c.max_setpoint_gap_s = max(c.max_setpoint_gap_s, self.t - self._last_pol)
             if self.t - self._last_pol > 0.5:
                 self._stream_start = self.t
@@ -295,74 +244,74 @@ class Autopilot:
             c.setpoints_ignored_not_offboard += 1
         return True
 
-    def command(self, command_id: int, params: tuple[float, ...]) -> int:
+    def command(self, command_id: int, params: tuple[float, ...]) -> Result:
         """A COMMAND_LONG / COMMAND_INT; returns the MAV_RESULT."""
         self.counters.commands += 1
         # MAVLink clients (MAVSDK) send NaN for unused parameters: treat as unset (0)
         p = [float(v) if np.isfinite(v) else 0.0 for v in params] + [0.0] * (7 - len(params))
         raw7 = float(params[6]) if len(params) > 6 else float("nan")
-        if command_id == CMD_ARM:
-            return self._arm(p[0] >= 0.5, int(round(p[1])) == FORCE_MAGIC)
-        if command_id == CMD_DO_SET_MODE:
-            if not int(p[0]) & 1:  # MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-                return RESULT_UNSUPPORTED
+        if command_id == Cmd.COMPONENT_ARM_DISARM:
+            return self._arm(p[0] >= 0.5, int(round(p[1])) == FORCE_ARM_MAGIC)
+        if command_id == Cmd.DO_SET_MODE:
+            if not int(p[0]) & MODE_FLAG_CUSTOM_MODE_ENABLED:
+                return Result.UNSUPPORTED
             # PX4 casts param2 (main mode) and param3 (sub mode) to uint8.
             main, sub = int(p[1]) & 0xFF, int(p[2]) & 0xFF
             mode = Mode.from_numbers(main, sub)
             if mode is None or mode not in SUPPORTED:
-                return RESULT_DENIED if mode is not None else RESULT_ACCEPTED
+                return Result.DENIED if mode is not None else Result.ACCEPTED
             if mode.px4_name in self.refused_modes:
                 self.emit(ev.MODE_REFUSED, mode=mode.px4_name, why="fault injection")
-                return RESULT_DENIED
+                return Result.DENIED
             # PX4 main enters OFFBOARD with or without a stream and gates arming instead;
             # older PX4 refused the switch itself without about 1 s of stream
             if mode is Mode.OFFBOARD and self.legacy_offboard_reject and not self.offboard_signal_ok():
                 self.emit(ev.MODE_REFUSED, mode=mode.px4_name, why="no setpoint stream (proof of life)")
-                return RESULT_TEMP_REJECTED
+                return Result.TEMPORARILY_REJECTED
             if mode is Mode.AUTO_TAKEOFF and not self.armed:
-                return RESULT_DENIED
+                return Result.DENIED
             self.set_mode(mode, "commanded")
-            return RESULT_ACCEPTED
-        if command_id == CMD_NAV_LAND:
+            return Result.ACCEPTED
+        if command_id == Cmd.NAV_LAND:
             self.set_mode(Mode.AUTO_LAND, "NAV_LAND")
-            return RESULT_ACCEPTED
-        if command_id == CMD_NAV_TAKEOFF:
+            return Result.ACCEPTED
+        if command_id == Cmd.NAV_TAKEOFF:
             if not self.armed:
-                return RESULT_DENIED
+                return Result.DENIED
             self.set_mode(Mode.AUTO_TAKEOFF, "NAV_TAKEOFF")
             if np.isfinite(raw7) and raw7 > 0:
                 self._takeoff_alt = raw7 - self.origin_enu_m[2]
-            return RESULT_ACCEPTED
-        if command_id == CMD_NAV_RTL:
+            return Result.ACCEPTED
+        if command_id == Cmd.NAV_RETURN_TO_LAUNCH:
             self.set_mode(Mode.AUTO_RTL, "NAV_RETURN_TO_LAUNCH")
-            return RESULT_ACCEPTED
-        if command_id == CMD_NAV_LOITER_UNLIM:
+            return Result.ACCEPTED
+        if command_id == Cmd.NAV_LOITER_UNLIM:
             self.set_mode(Mode.AUTO_LOITER, "NAV_LOITER_UNLIM")
-            return RESULT_ACCEPTED
-        return RESULT_UNSUPPORTED
+            return Result.ACCEPTED
+        return Result.UNSUPPORTED
 
-    def _arm(self, arm: bool, force: bool) -> int:
+    def _arm(self, arm: bool, force: bool) -> Result:
         if arm:
             if self.armed:
-                return RESULT_ACCEPTED
+                return Result.ACCEPTED
             live = self.offboard_signal_ok() if self.legacy_offboard_reject else self.offboard_stream_live()
             if self.mode is Mode.OFFBOARD and not live:
                 self.emit(ev.ARMING_REFUSED, why="no offboard setpoint stream")
-                return RESULT_TEMP_REJECTED
+                return Result.TEMPORARILY_REJECTED
             if not self.landed and not force:
-                return RESULT_DENIED
+                return Result.DENIED
             self.armed = True
             self._rate_int[:] = 0.0
             self._landed_since = self.t
             self.emit(ev.ARMED)
-            return RESULT_ACCEPTED
+            return Result.ACCEPTED
         if not self.armed:
-            return RESULT_ACCEPTED
+            return Result.ACCEPTED
         if not self.landed and not force:
             self.emit(ev.DISARM_REFUSED, why="in flight")
-            return RESULT_TEMP_REJECTED
+            return Result.TEMPORARILY_REJECTED
         self._disarm("commanded" + (" (forced)" if force else ""))
-        return RESULT_ACCEPTED
+        return Result.ACCEPTED
 
     def _disarm(self, why: str) -> None:
         self.armed = False
@@ -514,13 +463,13 @@ class Autopilot:
                 self.landed = False
                 self.emit(ev.IN_AIR)
         if self.landed:
-            self.landed_state = 1
+            self.landed_state = LandedState.ON_GROUND
         elif self.mode is Mode.AUTO_LAND:
-            self.landed_state = 4
+            self.landed_state = LandedState.LANDING
         elif self.mode is Mode.AUTO_TAKEOFF:
-            self.landed_state = 3
+            self.landed_state = LandedState.TAKEOFF
         else:
-            self.landed_state = 2
+            self.landed_state = LandedState.IN_AIR
 
     # --- outputs ------------------------------------------------------------------------
     @property

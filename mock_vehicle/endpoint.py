@@ -22,20 +22,12 @@ import numpy as np  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from smpc_offboard.contracts.events import Event  # noqa: E402
-from smpc_offboard.io.mavlink.codec import is_signed, new_mavlink, parse_datagram, sign  # noqa: E402
 
 from . import events as mev  # noqa: E402
-from .autopilot import (  # noqa: E402
-    RESULT_ACCEPTED,
-    RESULT_DENIED,
-    RESULT_FAILED,
-    RESULT_UNSUPPORTED,
-    Autopilot,
-    Mode,
-    param_from_wire,
-    param_to_wire,
-)
+from .autopilot import Autopilot  # noqa: E402
 from .frames import euler_ned_frd, quat_to_dcm  # noqa: E402
+from .mavlink_io import is_signed, new_mavlink, parse_datagram, setup_signing  # noqa: E402
+from .px4_tables import Cmd, Mode, Result, param_from_wire, param_to_wire  # noqa: E402
 
 log = logging.getLogger("mock_vehicle.endpoint")
 
@@ -97,7 +89,7 @@ class UdpLink:
         self.rates_hz: dict[int, float] = {}
         self.next_send: dict[int, float] = {}
         if signing_key is not None:  # unsigned or wrongly signed frames then fail to decode: counted
-            sign(self.mav, signing_key)
+            setup_signing(self.mav, signing_key)
 
     def open(self) -> None:
         # no SO_REUSEADDR: another process could bind the same port and take the datagrams
@@ -233,7 +225,7 @@ class Endpoint:
                 result = self._command(ln, cmd, params)
             except Exception as e:  # PX4 answers every command: FAILED, never silence
                 log.warning("command %d failed: %s", cmd, e)
-                result = RESULT_FAILED
+                result = Result.FAILED
             ln.mav.command_ack_send(cmd, result, 0, 0, m.get_srcSystem(), m.get_srcComponent())
             if self.on_command:
                 self.on_command(cmd, result)
@@ -268,8 +260,8 @@ class Endpoint:
         value, ptype = param_to_wire(name, self.ap.params[name])
         ln.mav.param_value_send(name.encode(), value, ptype, count, index)
 
-    def _command(self, ln: UdpLink, cmd: int, p: tuple[float, ...]) -> int:
-        if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+    def _command(self, ln: UdpLink, cmd: int, p: tuple[float, ...]) -> Result:
+        if cmd == Cmd.SET_MESSAGE_INTERVAL:
             mid, interval_us = int(p[0]), p[1]
             if interval_us < 0:
                 ln.rates_hz.pop(mid, None)
@@ -281,21 +273,20 @@ class Endpoint:
                     ln.rates_hz.pop(mid, None)
             else:
                 if mid not in MSG_IDS.values() or mid == MSG_IDS["AUTOPILOT_VERSION"]:
-                    return RESULT_DENIED
+                    return Result.DENIED
                 ln.rates_hz[mid] = min(1e6 / interval_us, 1000.0)
             ln.next_send[mid] = self.ap.t
-            return RESULT_ACCEPTED
-        if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            return Result.ACCEPTED
+        if cmd == Cmd.REQUEST_MESSAGE:
             mid = int(p[0])
             if mid not in MSG_IDS.values():
-                return RESULT_DENIED
+                return Result.DENIED
             self._send_message(ln, mid)
-            return RESULT_ACCEPTED
-        if cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            return Result.ACCEPTED
+        if cmd == Cmd.REQUEST_AUTOPILOT_CAPABILITIES:
             self._send_message(ln, MSG_IDS["AUTOPILOT_VERSION"])
-            return RESULT_ACCEPTED
-        result = self.ap.command(cmd, p)
-        return result if result is not None else RESULT_UNSUPPORTED
+            return Result.ACCEPTED
+        return self.ap.command(cmd, p)
 
     # --- outgoing -----------------------------------------------------------------------
     def tick(self) -> None:
@@ -393,7 +384,7 @@ class Endpoint:
         if ap.mode in (Mode.OFFBOARD, Mode.AUTO_LOITER, Mode.AUTO_LAND, Mode.AUTO_TAKEOFF, Mode.AUTO_RTL,
                        Mode.POSCTL):
             mode |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
-        if ap.mode.value[0] == 4:
+        if ap.mode.is_auto:
             mode |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED
         return int(mode)
 
