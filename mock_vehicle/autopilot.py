@@ -160,7 +160,6 @@ class Autopilot:
         self._mixer_for: Airframe | None = None
         self._e_inv = np.zeros((4, 4))
         self._m_max = np.zeros(3)
-        self._inverse_curve = np.zeros(4)
 
     # --- events -------------------------------------------------------------------------
     def emit(self, kind: EventKind, **fields: Any) -> None:
@@ -379,11 +378,9 @@ class Autopilot:
             gain = float(np.sqrt(2.0)) if af.layout == "x" else 1.0
             self._m_max = np.array([fmax * arm * gain, fmax * arm * gain, 4 * fmax * af.yaw_moment_coefficient_m])
             self._e_inv = np.ascontiguousarray(np.linalg.pinv(af.effectiveness()), dtype=np.float64)
-            k = af.thrust_model_factor
-            self._inverse_curve = np.array([(1 - k) ** 2, 4 * k, 2 * k, -(1 - k)], dtype=np.float64)
             self._mixer_for = af
         return kernels.mix(float(thrust), torque, self._m_max, self._e_inv, float(af.rotor_min_thrust_n),
-                           float(fmax), float(fmax), float(af.thrust_model_factor), self._inverse_curve)
+                           float(fmax), float(af.thrust_model_factor))
 
     # --- the step -----------------------------------------------------------------------
     def step(self, dt: float | None = None) -> None:

@@ -10,8 +10,7 @@ from numpy.typing import NDArray
 from . import kernels
 
 F64 = NDArray[np.float64]
-_T = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # ENU <-> NED
-_B = np.diag([1.0, -1.0, -1.0])                                     # FLU <-> FRD
+Rows = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
 
 
 def enu_ned(v: F64) -> F64:
@@ -24,17 +23,10 @@ def flu_frd(v: F64) -> F64:
     return np.array([v[0], -v[1], -v[2]])
 
 
-Rows = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
-
-
-def _dcm_rows(q: F64) -> Rows:
-    """quat_to_dcm as rows of floats (kernels.dcm_rows)."""
-    w, x, y, z = (float(v) for v in q)
-    return kernels.dcm_rows(w, x, y, z)
-
-
 def quat_to_dcm(q: F64) -> F64:
-    return np.array(_dcm_rows(q))
+    """The rotation matrix of a unit quaternion (w, x, y, z) (kernels.dcm_rows)."""
+    w, x, y, z = (float(v) for v in q)
+    return np.array(kernels.dcm_rows(w, x, y, z))
 
 
 def dcm_to_quat(r: F64 | Rows) -> F64:
@@ -45,10 +37,11 @@ def dcm_to_quat(r: F64 | Rows) -> F64:
 
 
 def _flip_frames(q: F64) -> F64:
-    """dcm_to_quat(_T @ quat_to_dcm(q) @ _B), the products with the two signed permutations
-    written out (kernels.flip_frames): rows x and y swapped, row z negated (_T); columns y and z
-    negated (_B)."""
-    return np.array(kernels.flip_frames(*(float(v) for v in q)))
+    """An attitude from ENU/FLU to NED/FRD, or back: the quaternion of T R(q) B, with T the
+    ENU <-> NED swap (x and y exchanged, z negated) and B the FLU <-> FRD one (y and z
+    negated) (kernels.flip_frames)."""
+    w, x, y, z = (float(v) for v in q)
+    return np.array(kernels.flip_frames(w, x, y, z))
 
 
 def q_enu_flu_to_ned_frd(q: F64) -> F64:

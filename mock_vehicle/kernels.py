@@ -1,11 +1,12 @@
 """The mock's per-step arithmetic, compiled (numba): the rigid body's RK4 and PX4's inner
-loops (attitude P, rate PID, mixer). They run at the autopilot's rate, 250 Hz, where the
-interpreter's cost per float operation is most of the simulator's vehicle side.
+loops (attitude P, rate PID, mixer), and the quaternion <-> matrix conversions the frame
+flips use. They run at the autopilot's rate, 250 Hz, where the interpreter's cost per float
+operation would be most of the simulator's vehicle side.
 
-Each kernel does the same IEEE operations in the same order as the scalar Python it
-replaced (no fast-math, so no reassociation or fused multiply-add), so that recorded flights
-replay bit for bit. The constants (gains, limits, the airframe's) are computed by the caller
-in Python and passed in as floats: the kernels only do the per-step sums and products.
+Each kernel is the plain arithmetic of its formula; its specification is the numpy form in
+tests/test_mock_kernels.py, which it matches to a relative 1e-12 (not bit for bit: the
+order of a sum is the compiler's business). The constants (gains, limits, the airframe's)
+are computed by the caller and passed in; the kernels do the per-step sums and products.
 Compiled on first use and cached beside this file.
 """
 
@@ -83,13 +84,23 @@ def rk4_step(x0: np.ndarray, fc: np.ndarray, body: np.ndarray, wind: np.ndarray,
 
 
 @njit(cache=True)
-def thrust_curve(cmd: np.ndarray, k: float, one_minus_k: float, fmax: float) -> np.ndarray:
-    """Rotor thrusts (N) from normalized commands (PX4's THR_MDL_FAC model)."""
+def thrust_curve(cmd: np.ndarray, k: float, fmax: float) -> np.ndarray:
+    """Rotor thrusts (N) from normalized commands c in [0, 1], PX4's THR_MDL_FAC model:
+    f / fmax = k c^2 + (1 - k) c."""
     out = np.empty(cmd.shape[0])
     for i in range(cmd.shape[0]):
         c = min(max(cmd[i], 0.0), 1.0)
-        out[i] = fmax * (k * c * c + one_minus_k * c)
+        out[i] = fmax * (k * c * c + (1.0 - k) * c)
     return out
+
+
+@njit(cache=True)
+def thrust_curve_inverse(x: float, k: float) -> float:
+    """The normalized command c whose thrust is the fraction x of fmax: the positive root of
+    k c^2 + (1 - k) c = x (linear when k is 0)."""
+    if k < 1e-9:
+        return x
+    return (math.sqrt((1.0 - k) * (1.0 - k) + 4.0 * k * x) - (1.0 - k)) / (2.0 * k)
 
 
 @njit(cache=True)
@@ -155,43 +166,41 @@ def rate_pid(rates: np.ndarray, rate_sp: np.ndarray, dt: float, integrate: bool,
 
 
 @njit(cache=True)
-def mix(thrust: float, torque: np.ndarray, m_max: np.ndarray, e_inv: np.ndarray, lo: float, hi: float,
-        fmax: float, k: float, curve: np.ndarray) -> np.ndarray:
-    """Normalized collective + torques -> rotor commands; roll/pitch before yaw.
+def mix(thrust: float, torque: np.ndarray, m_max: np.ndarray, e_inv: np.ndarray, f_min: float, f_max: float,
+        k: float) -> np.ndarray:
+    """PX4's mixer: normalized collective and torques -> rotor commands, roll and pitch kept
+    ahead of yaw.
 
-    e_inv (4, 4): the allocation's inverse; its products summed as ((0 + 2) + (1 + 3)), the
-    BLAS kernel's order that the recorded flights were made with. curve = [(1 - k)^2, 4k,
-    2k, -(1 - k)]: the inverse of the thrust curve, used when k > 0."""
-    v0, v1, v2, v3 = 4.0 * fmax * thrust, torque[0] * m_max[0], torque[1] * m_max[1], 0.0
+    e_inv (4, 4) inverts the allocation [total thrust; Mx; My; Mz] = E f; m_max: the
+    torques (N m) a normalized torque of 1 means; f_min, f_max: a rotor's thrust limits (N);
+    k: THR_MDL_FAC (the commands invert the thrust curve)."""
+    t_n, mx, my = 4.0 * f_max * thrust, torque[0] * m_max[0], torque[1] * m_max[1]
     f_rp = np.empty(4)
     for i in range(4):
-        f_rp[i] = (e_inv[i, 0] * v0 + e_inv[i, 2] * v2) + (e_inv[i, 1] * v1 + e_inv[i, 3] * v3)
-    # desaturate roll/pitch by shifting the collective within limits
-    over, under = np.max(f_rp) - hi, lo - np.min(f_rp)
-    if over > 0 and under <= 0:
-        shift = min(over, -under + 0.0) if under < 0 else over
-        for i in range(4):
-            f_rp[i] = f_rp[i] - shift
-    elif under > 0 and over <= 0:
+        f_rp[i] = e_inv[i, 0] * t_n + e_inv[i, 1] * mx + e_inv[i, 2] * my
+    # desaturate roll and pitch by moving the collective, as far as the other end allows
+    over, under = np.max(f_rp) - f_max, f_min - np.min(f_rp)
+    shift = 0.0
+    if over > 0.0 and under <= 0.0:
+        shift = -min(over, -under)
+    elif under > 0.0 and over <= 0.0:
         shift = min(under, -over)
-        for i in range(4):
-            f_rp[i] = f_rp[i] + shift
-    y3 = torque[2] * m_max[2]
     f_yaw = np.empty(4)
+    mz = torque[2] * m_max[2]
     for i in range(4):
-        f_yaw[i] = (e_inv[i, 0] * 0.0 + e_inv[i, 2] * 0.0) + (e_inv[i, 1] * 0.0 + e_inv[i, 3] * y3)
-    # scale yaw so no rotor saturates further
+        f_rp[i] += shift
+        f_yaw[i] = e_inv[i, 3] * mz
+    # then yaw, scaled down so that it saturates no rotor further
     s = 1.0
     for i in range(4):
         if f_yaw[i] > 1e-12:
-            s = min(s, max(hi - f_rp[i], 0.0) / f_yaw[i])
+            s = min(s, max(f_max - f_rp[i], 0.0) / f_yaw[i])
         elif f_yaw[i] < -1e-12:
-            s = min(s, max(f_rp[i] - lo, 0.0) / -f_yaw[i])
-    # the rotor commands for the wanted thrusts (the mixer's assumption of the curve)
+            s = min(s, max(f_rp[i] - f_min, 0.0) / -f_yaw[i])
     out = np.empty(4)
     for i in range(4):
-        x = min(max(min(max(f_rp[i] + s * f_yaw[i], lo), hi) / fmax, 0.0), 1.0)
-        out[i] = x if k < 1e-9 else (curve[3] + math.sqrt(curve[0] + curve[1] * x)) / curve[2]
+        f = min(max(f_rp[i] + s * f_yaw[i], f_min), f_max)
+        out[i] = thrust_curve_inverse(f / f_max, k)
     return out
 
 
@@ -242,12 +251,13 @@ def warm_up() -> None:
     x[6] = 1.0
     body = np.ones(18)
     zeros3 = np.zeros(3)
-    rk4_step(x, thrust_curve(np.zeros(4), 0.0, 1.0, 1.0), body, zeros3, 0.004)
+    rk4_step(x, thrust_curve(np.zeros(4), 0.0, 1.0), body, zeros3, 0.004)
     rigid_body_rhs(x, np.zeros(4), body, zeros3, np.empty(17))
     quat_mul(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
     rates = attitude_rates(x[6:10], x[6:10], 0.4, np.ones(3), np.ones(3))
     torque = rate_pid(zeros3, rates, 0.004, True, np.ones((3, 3)), np.zeros(3), np.zeros(3))
-    mix(0.5, torque, np.ones(3), np.eye(4), 0.0, 1.0, 1.0, 0.0, np.ones(4))
+    mix(0.5, torque, np.ones(3), np.eye(4), 0.0, 1.0, 0.5)
+    thrust_curve_inverse(0.5, 0.5)
     flip_frames(1.0, 0.0, 0.0, 0.0)
     dcm_to_quat(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 

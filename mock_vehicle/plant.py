@@ -64,11 +64,8 @@ class Airframe:
 
     def hover_command(self) -> float:
         """The normalized command at which four rotors carry the weight."""
-        need = self.mass_kg * G / (4 * self.rotor_max_thrust_n)
-        k = self.thrust_model_factor
-        if k < 1e-9:
-            return need
-        return float((-(1 - k) + np.sqrt((1 - k) ** 2 + 4 * k * need)) / (2 * k))
+        return float(kernels.thrust_curve_inverse(self.mass_kg * G / (4 * self.rotor_max_thrust_n),
+                                                  float(self.thrust_model_factor)))
 
 
 @dataclass
@@ -102,8 +99,7 @@ class Plant:
         self._body = np.array([airframe.mass_kg, *np.asarray(airframe.inertia_kg_m2, float),
                                airframe.drag_coefficient / airframe.mass_kg, airframe.motor_time_constant_s,
                                *self._E[1:].ravel()], dtype=np.float64)
-        k = float(airframe.thrust_model_factor)
-        self._thrust_args = (k, 1.0 - k, float(airframe.rotor_max_thrust_n))  # kernels.thrust_curve's
+        self._thrust_args = (float(airframe.thrust_model_factor), float(airframe.rotor_max_thrust_n))
 
     def derivatives(self, x: F64, f_cmd: F64) -> F64:
         """dx/dt of the 17-state vector [p, v, q, w, F] (the rigid body and the motors)."""

@@ -10,6 +10,7 @@ from mock_vehicle import frames as fr
 from mock_vehicle.autopilot import Autopilot, Mode
 from mock_vehicle.plant import Airframe, G, Plant, PlantState, eq3_euler_rhs
 from smpc_offboard.contracts.scenario import load_scenario
+from tests.test_mock_kernels import B_FLU_FRD, T_ENU_NED, spec_attitude_rates, spec_dcm, spec_flip
 
 ROOT = Path(__file__).resolve().parents[1]
 SC = load_scenario(ROOT / "scenarios/short.toml")
@@ -218,77 +219,35 @@ def test_land_and_auto_disarm() -> None:
     assert any(e.kind == "mock.disarmed" and "auto-disarm" in e["why"] for e in ap.counters.events)
 
 
-def _attitude_control_reference(q: np.ndarray, q_sp: np.ndarray, params: dict[str, float]) -> np.ndarray:
-    """PX4's AttitudeControl in numpy, the reference of the mock's scalar version."""
-    from mock_vehicle import frames as fr
-
-    r, rd = fr.quat_to_dcm(q), fr.quat_to_dcm(q_sp)
-    ez, ezd = r[:, 2], rd[:, 2]
-    axis = fr.cross3(ez, ezd)
-    cosang = float(np.clip(ez @ ezd, -1, 1))
-    qred_w = np.sqrt(max((1 + cosang) / 2, 0.0))
-    q_red = np.array([qred_w, *(axis / (2 * qred_w))]) if qred_w > 1e-6 else np.array([0.0, 1.0, 0.0, 0.0])
-    q_red /= np.linalg.norm(q_red)
-    qd_red = fr.quat_mul(q_red, q)
-    q_mix = fr.quat_mul(fr.quat_conj(qd_red), q_sp)
-    q_mix = -q_mix if q_mix[0] < 0 else q_mix
-    w = params["MC_YAW_WEIGHT"]
-    q_mix_w = np.array([np.cos(w * np.arccos(np.clip(q_mix[0], -1, 1))), 0, 0,
-                        np.sin(w * np.arcsin(np.clip(q_mix[3], -1, 1)))])
-    qe = fr.quat_mul(fr.quat_conj(q), fr.quat_mul(qd_red, q_mix_w))
-    qe = -qe if qe[0] < 0 else qe
-    gains = np.array([params["MC_ROLL_P"], params["MC_PITCH_P"], params["MC_YAW_P"]])
-    lim = np.deg2rad([params["MC_ROLLRATE_MAX"], params["MC_PITCHRATE_MAX"], params["MC_YAWRATE_MAX"]])
-    return np.clip(2.0 * qe[1:] * gains, -lim, lim)
-
-
-def test_scalar_attitude_control_is_the_reference() -> None:
+def test_the_autopilot_wires_its_parameters_into_attitude_control() -> None:
+    """ap.attitude_control is the specification's AttitudeControl with PX4's MC_* parameters."""
     ap = _airborne(1.0)
+    pr = ap.params
+    gains = np.array([pr["MC_ROLL_P"], pr["MC_PITCH_P"], pr["MC_YAW_P"]])
+    limits = np.deg2rad([pr["MC_ROLLRATE_MAX"], pr["MC_PITCHRATE_MAX"], pr["MC_YAWRATE_MAX"]])
     rng = np.random.default_rng(21)
     for _ in range(300):
         q, q_sp = rng.normal(size=4), rng.normal(size=4)
         q, q_sp = q / np.linalg.norm(q), q_sp / np.linalg.norm(q_sp)
         ap.plant.state.q_enu_flu = q
-        np.testing.assert_allclose(ap.attitude_control(q_sp), _attitude_control_reference(q, q_sp, ap.params),
-                                   atol=1e-12)
+        np.testing.assert_allclose(ap.attitude_control(q_sp),
+                                   spec_attitude_rates(q, q_sp, pr["MC_YAW_WEIGHT"], gains, limits), atol=1e-12)
 
 
-def test_scalar_plant_derivatives_are_the_vector_equations() -> None:
-    """The plant's scalar right-hand side is the rigid body of design.md written in numpy."""
-    from mock_vehicle import frames as fr
-
-    ap = _airborne(1.0)
-    pl, af = ap.plant, ap.plant.af
-    rng = np.random.default_rng(22)
-    pl.wind_enu_m_s = np.array([1.0, -0.5, 0.2])
-    for _ in range(50):
-        x = rng.normal(size=17)
-        f_cmd = rng.uniform(0, af.rotor_max_thrust_n, 4)
-        v, q, w, f = x[3:6], x[6:10], x[10:13], x[13:17]
-        r = fr.quat_to_dcm(q / np.linalg.norm(q))
-        acc = r[:, 2] * f.sum() / af.mass_kg - np.array([0, 0, 9.80665]) \
-            - af.drag_coefficient / af.mass_kg * (v - pl.wind_enu_m_s)
-        inertia = np.asarray(af.inertia_kg_m2)
-        dw = (af.effectiveness()[1:] @ f - np.cross(w, inertia * w)) / inertia
-        dq = 0.5 * fr.quat_mul(q, np.array([0.0, *w]))
-        ref = np.concatenate([v, acc, dq, dw, (f_cmd - f) / af.motor_time_constant_s])
-        np.testing.assert_allclose(pl.derivatives(x, f_cmd), ref, rtol=1e-12, atol=1e-9)
-
-
-def test_the_written_out_frame_flip_is_the_matrix_product() -> None:
-    # the mock turns ENU/FLU attitudes into NED/FRD as T R B (T, B the signed permutations);
-    # the scalar form must give the product's quaternion exactly, level and tilted
+def test_the_frame_flips_are_the_matrix_product() -> None:
+    # ENU/FLU attitudes to NED/FRD as T R B (T, B the signed permutations), and back
     rng = np.random.default_rng(4)
     for i in range(3000):
         q = rng.normal(size=4)
         if i % 2:
             q = np.array([np.cos(q[0]), 0.0, 0.0, np.sin(q[0])])  # yaw only
         q /= np.linalg.norm(q)
-        r = fr._T @ fr.quat_to_dcm(q) @ fr._B
-        want = fr.dcm_to_quat(r)
-        np.testing.assert_array_equal(fr.q_enu_flu_to_ned_frd(q), want)
-        np.testing.assert_allclose(fr.quat_to_dcm(want), r, atol=1e-12)
-        np.testing.assert_allclose(fr.q_ned_frd_to_enu_flu(want), q if q[0] >= 0 else -q, atol=1e-12)
+        got, want = fr.q_enu_flu_to_ned_frd(q), spec_flip(q)
+        assert got[0] >= 0.0
+        np.testing.assert_allclose(got * np.sign(got @ want), want, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(fr.quat_to_dcm(got), T_ENU_NED @ spec_dcm(q) @ B_FLU_FRD, atol=1e-12)
+        back = fr.q_ned_frd_to_enu_flu(got)
+        np.testing.assert_allclose(back * np.sign(back @ q), q, atol=1e-12)
 
 
 def test_an_absurd_attitude_target_is_rejected_and_counted() -> None:
