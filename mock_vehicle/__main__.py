@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import TextIO
 
 from smpc_offboard.contracts.events import Event, ready_line
-from smpc_offboard.contracts.scenario import load_scenario
+from smpc_offboard.contracts.scenario import Scenario, load_scenario
 from smpc_offboard.contracts.tomlconf import ConfigError
 
 from . import events as mev
@@ -87,95 +87,83 @@ class TruthLog:
         self.fh.close()
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    # people read stderr; stdout carries the READY and EVENT lines for programs (design.md)
-    logging.basicConfig(stream=sys.stderr, level=logging.INFO,
-                        format="%(asctime)s mock-vehicle %(levelname)s %(message)s")
-    log = logging.getLogger("mock_vehicle")
+class UsageError(Exception):
+    """A flag the mock cannot use: printed as `mock-vehicle: ...`, exit status 2."""
 
-    def emit(e: Event) -> None:
-        log.log(e.level, "t=%.3f %s", e.t, e.text)
-        print(e.line(), flush=True)
 
-    try:
-        sc = load_scenario(args.scenario)
-    except ConfigError as e:
-        print(f"mock-vehicle: {e}", file=sys.stderr)
-        return 2
+def _autopilot(args: argparse.Namespace, sc: Scenario, sysid: int) -> Autopilot:
     if args.rate < 250.0:
-        print("mock-vehicle: --rate must be >= 250 Hz", file=sys.stderr)
-        return 2
-    i = args.instance
-    sysid = args.sysid if args.sysid is not None else 1 + i
+        raise UsageError("--rate must be >= 250 Hz")
     ap = Autopilot(sc, seed=args.seed, sysid=sysid, rate_hz=args.rate, wind=args.wind,
                    sensor_noise=args.sensor_noise, origin_at_start=args.origin_at_start,
                    legacy_offboard_reject=args.legacy_offboard_reject)
     known = {m.px4_name for m in Mode}
     for name in args.refuse_mode:
         if name not in known:
-            print(f"mock-vehicle: --refuse-mode {name!r}: one of {', '.join(sorted(known))}", file=sys.stderr)
-            return 2
+            raise UsageError(f"--refuse-mode {name!r}: one of {', '.join(sorted(known))}")
     ap.refused_modes = set(args.refuse_mode)
     for kv in args.param:
         name, _, value = kv.partition("=")
         if name not in ap.params:
-            print(f"mock-vehicle: unknown parameter {name!r}", file=sys.stderr)
-            return 2
+            raise UsageError(f"unknown parameter {name!r}")
         ap.params[name] = float(value)
+    return ap
+
+
+def _links(args: argparse.Namespace, sysid: int) -> list[UdpLink]:
+    """The offboard and ground-station links, at PX4 SITL's ports for the instance unless told."""
     key = None
     if args.signing_key:
         try:
             key = load_signing_key(args.signing_key)
         except SigningKeyError as e:
-            print(f"mock-vehicle: --signing-key {e}", file=sys.stderr)
-            return 2
-    links = [
-        UdpLink("offboard", args.offboard_local_port if args.offboard_local_port is not None else 14580 + i,
-                (args.remote_host, args.offboard_remote_port or 14540 + i), sysid, bind_host=args.bind,
-                signing_key=key),
-        UdpLink("gcs", args.gcs_local_port if args.gcs_local_port is not None else 18570 + i,
-                (args.remote_host, args.gcs_remote_port or 14550 + i), sysid, bind_host=args.bind, signing_key=key),
-    ]
-    ap.listeners.append(emit)
-    kernels.warm_up()  # before READY: the first real-time step must not wait for the compiler
-    ep = Endpoint(ap, links)
+            raise UsageError(f"--signing-key {e}") from None
+    i = args.instance
+    off_local = args.offboard_local_port if args.offboard_local_port is not None else 14580 + i
+    gcs_local = args.gcs_local_port if args.gcs_local_port is not None else 18570 + i
+    return [UdpLink("offboard", off_local, (args.remote_host, args.offboard_remote_port or 14540 + i), sysid,
+                    bind_host=args.bind, signing_key=key),
+            UdpLink("gcs", gcs_local, (args.remote_host, args.gcs_remote_port or 14550 + i), sysid,
+                    bind_host=args.bind, signing_key=key)]
+
+
+def _telemetry_gaps(args: argparse.Namespace) -> list[tuple[float, float]]:
+    gaps = []
     for gap in args.telemetry_gap:
         try:
             s0, d0 = (float(v) for v in gap.split(":"))
         except ValueError:
-            print(f"mock-vehicle: --telemetry-gap wants START:SECONDS, got {gap!r}", file=sys.stderr)
-            return 2
-        ep.telemetry_gaps.append((s0, d0))
-    try:
-        ep.open()
-    except OSError as e:
-        print(f"mock-vehicle: cannot bind: {e}", file=sys.stderr)
-        return 1
-    truth = TruthLog(args.truth_log) if args.truth_log else None
-    running = True
+            raise UsageError(f"--telemetry-gap wants START:SECONDS, got {gap!r}") from None
+        gaps.append((s0, d0))
+    return gaps
 
-    def stop(signum: int, _frame: object) -> None:
-        nonlocal running
-        running = False
 
-    signal.signal(signal.SIGINT, stop)
-    signal.signal(signal.SIGTERM, stop)
+class StopSignal:
+    """SIGINT and SIGTERM ask the loop to stop (installed before READY: a signal that follows
+    READY at once must still end the process cleanly)."""
+
+    def __init__(self) -> None:
+        self.asked = False
+        signal.signal(signal.SIGINT, self._ask)
+        signal.signal(signal.SIGTERM, self._ask)
+
+    def _ask(self, _signum: int, _frame: object) -> None:
+        self.asked = True
+
+
+def _run(ap: Autopilot, ep: Endpoint, args: argparse.Namespace, truth: TruthLog | None, stop: StopSignal) -> int:
+    """Step the vehicle in real time until a stop signal or --duration; the number of times
+    it fell so far behind that it skipped ahead."""
     sel = selectors.DefaultSelector()
-    for ln in links:
+    for ln in ep.links:
         sel.register(ln.fileno(), selectors.EVENT_READ)
-    off, gcs = links
-    print(ready_line("mock-vehicle", sysid=sysid, offboard_local=off.local_port,
-                     offboard_remote=f"{off.default_remote[0]}:{off.default_remote[1]}", gcs_local=gcs.local_port,
-                     gcs_remote=f"{gcs.default_remote[0]}:{gcs.default_remote[1]}", rate_hz=f"{args.rate:g}",
-                     scenario=sc.name, signing="on" if key is not None else "off"), flush=True)
     dt = ap.dt
     t0 = time.monotonic()
     wall0 = time.time()
     steps = 0
     truth_every = max(1, int(round(args.rate / args.truth_rate)))
     lag_events = 0
-    while running:
+    while not stop.asked:
         now = time.monotonic()
         due = int((now - t0) / dt) + 1 - steps
         if due > 0:
@@ -193,10 +181,51 @@ def main(argv: list[str] | None = None) -> int:
             if args.duration and steps * dt >= args.duration:
                 break
             continue
-        timeout = t0 + (steps) * dt - now
+        timeout = t0 + steps * dt - now
         if timeout > 0:
             sel.select(timeout)
         ep.poll()
+    return lag_events
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    # people read stderr; stdout carries the READY and EVENT lines for programs (design.md)
+    logging.basicConfig(stream=sys.stderr, level=logging.INFO,
+                        format="%(asctime)s mock-vehicle %(levelname)s %(message)s")
+    log = logging.getLogger("mock_vehicle")
+
+    def emit(e: Event) -> None:
+        log.log(e.level, "t=%.3f %s", e.t, e.text)
+        print(e.line(), flush=True)
+
+    sysid = args.sysid if args.sysid is not None else 1 + args.instance
+    try:
+        sc = load_scenario(args.scenario)
+        ap = _autopilot(args, sc, sysid)
+        links = _links(args, sysid)
+        gaps = _telemetry_gaps(args)
+    except (ConfigError, UsageError) as e:
+        print(f"mock-vehicle: {e}", file=sys.stderr)
+        return 2
+    ap.listeners.append(emit)
+    kernels.warm_up()  # before READY: the first real-time step must not wait for the compiler
+    ep = Endpoint(ap, links)
+    ep.telemetry_gaps.extend(gaps)
+    try:
+        ep.open()
+    except OSError as e:
+        print(f"mock-vehicle: cannot bind: {e}", file=sys.stderr)
+        return 1
+    truth = TruthLog(args.truth_log) if args.truth_log else None
+    stop = StopSignal()
+    off, gcs = links
+    signing = off.mav.signing.secret_key is not None
+    print(ready_line("mock-vehicle", sysid=sysid, offboard_local=off.local_port,
+                     offboard_remote=f"{off.default_remote[0]}:{off.default_remote[1]}", gcs_local=gcs.local_port,
+                     gcs_remote=f"{gcs.default_remote[0]}:{gcs.default_remote[1]}", rate_hz=f"{args.rate:g}",
+                     scenario=sc.name, signing="on" if signing else "off"), flush=True)
+    lag_events = _run(ap, ep, args, truth, stop)
     ep.close()
     if truth:
         truth.close()
@@ -206,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
                   ignored=dict(ep.ignored), by_type={k: dict(s["by_type"]) for k, s in st.items()},
                   failsafes=ap.counters.failsafes, armed=ap.armed, mode=ap.mode.px4_name,
                   max_setpoint_gap_s=round(ap.counters.max_setpoint_gap_s, 4),
-                  signing={ln.name: signing_counts(ln.mav) for ln in links} if key is not None else None))
+                  signing={ln.name: signing_counts(ln.mav) for ln in links} if signing else None))
     return 0
 
 

@@ -3,8 +3,8 @@
 Steps with an explicit dt (its own clock is the sum of dts). It takes what the wire would
 carry — `on_attitude_target(q_ned_frd, thrust_normalized, type_mask, rates_frd)` and
 `command(command_id, params)` — and exposes the true state and the telemetry it would send.
-Attitude control as PX4's: quaternion error (with yaw weight) to body-rate setpoint (P),
-body-rate PID to normalized torques, a mixer that keeps thrust and roll/pitch ahead of yaw.
+Here: the modes, arming, the offboard gate and failsafe, the land detector; the controllers
+under them are control.FlightControl's.
 """
 
 from __future__ import annotations
@@ -23,8 +23,10 @@ from smpc_offboard.contracts.scenario import Scenario
 
 from . import events as ev
 from . import frames as fr
-from . import kernels
-from .plant import Airframe, G, Plant, PlantState
+from .control import FlightControl
+from .land_detector import LandDetector
+from .params import default_params
+from .plant import Airframe, Plant, PlantState
 from .px4_tables import FORCE_ARM_MAGIC, MODE_FLAG_CUSTOM_MODE_ENABLED, Cmd, LandedState, Mode, Result
 from .wind import DrydenWind
 
@@ -35,37 +37,6 @@ SUPPORTED = {Mode.POSCTL, Mode.ALTCTL, Mode.AUTO_LOITER, Mode.AUTO_LAND, Mode.AU
              Mode.AUTO_RTL, Mode.OFFBOARD}
 OBL_ACTIONS = {0: Mode.POSCTL, 1: Mode.ALTCTL, 2: Mode.POSCTL, 3: Mode.AUTO_RTL, 4: Mode.AUTO_LAND,
                5: Mode.AUTO_LOITER}
-
-
-class ParamTable(dict[str, float]):
-    """PX4's parameters by name; `version` counts the writes, so that values derived from
-    them (the inner loops' gain vectors) are rebuilt only after a PARAM_SET or an edit."""
-
-    version = 0
-
-    def __setitem__(self, name: str, value: float) -> None:
-        super().__setitem__(name, value)
-        self.version += 1
-
-    def update(self, *args: Any, **kwargs: Any) -> None:
-        super().update(*args, **kwargs)
-        self.version += 1
-
-
-def default_params(af: Airframe, sysid: int) -> dict[str, float]:
-    return {
-        "MPC_THR_HOVER": af.hover_command(), "COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": 0,
-        "COM_DISARM_LAND": 2.0, "COM_RCL_EXCEPT": 4, "COM_RC_IN_MODE": 1, "MIS_TAKEOFF_ALT": 2.5,
-        "MPC_LAND_SPEED": 0.7, "MPC_XY_VEL_MAX": 5.0, "MPC_Z_VEL_MAX_UP": 2.0,
-        "MC_ROLL_P": 6.5, "MC_PITCH_P": 6.5, "MC_YAW_P": 2.8, "MC_YAW_WEIGHT": 0.4,
-        "MC_ROLLRATE_P": 0.15, "MC_ROLLRATE_I": 0.2, "MC_ROLLRATE_D": 0.003,
-        "MC_PITCHRATE_P": 0.15, "MC_PITCHRATE_I": 0.2, "MC_PITCHRATE_D": 0.003,
-        "MC_YAWRATE_P": 0.2, "MC_YAWRATE_I": 0.1, "MC_YAWRATE_D": 0.0,
-        "MC_ROLLRATE_MAX": 220.0, "MC_PITCHRATE_MAX": 220.0, "MC_YAWRATE_MAX": 200.0,
-        "THR_MDL_FAC": 0.0, "SIH_MASS": af.mass_kg, "SIH_T_MAX": af.rotor_max_thrust_n,
-        "SIH_L_ROLL": float(np.max(np.abs(af.rotor_pos_flu_m))), "MAV_SYS_ID": sysid, "MAV_TYPE": 2,
-        "SYS_AUTOSTART": 10040,
-    }
 
 
 @dataclass
@@ -122,13 +93,11 @@ class Autopilot:
         self.dt = 1.0 / rate_hz
         self.t = 0.0
         self.sysid = sysid
-        self.params = ParamTable(default_params(self.af, sysid))
-        self._gains_at = -1  # params.version of _gains
-        self._gains: tuple[F64, F64, F64] = (np.zeros(3), np.zeros(3), np.zeros((3, 3)))
+        self.params = default_params(self.af, sysid)
+        self.control = FlightControl(self.af, self.params)
         self.armed = False
         self.mode = Mode.POSCTL
-        self.landed = True
-        self.landed_state = LandedState.ON_GROUND
+        self.land = LandDetector()
         self.legacy_offboard_reject = legacy_offboard_reject
         self.origin_enu_m = st.pos_enu_m.copy() if origin_at_start else np.zeros(3)
         # the world on the Earth: the scenario's anchor, or (without one) where PX4 SIH boots
@@ -143,23 +112,15 @@ class Autopilot:
         self.counters = Counters()
         self.listeners: list[Callable[[Event], None]] = []  # told of every event as it happens
         self._sp: OffboardSetpoint | None = None
-        self._pol: deque[float] = deque(maxlen=400)  # proof-of-life stamps
         self._stream_start = -np.inf
         self._last_pol = -np.inf
-        self._rate_int = np.zeros(3)
-        self._prev_rates = np.zeros(3)  # the body rates at the last step (D term)
         self._hold_pos: F64 = st.pos_enu_m.copy()
         self._hold_yaw = yaw
-        self._landed_since = 0.0
         self._thrust_sp = 0.0
         self._q_sp = st.q_enu_flu.copy()
-        self._rotor_cmd = np.zeros(4)
         self._takeoff_alt = 0.0
         self._home = st.pos_enu_m.copy()
         self.refused_modes: set[str] = set()  # fault injection (mock-vehicle --refuse-mode)
-        self._mixer_for: Airframe | None = None
-        self._e_inv = np.zeros((4, 4))
-        self._m_max = np.zeros(3)
 
     # --- events -------------------------------------------------------------------------
     def emit(self, kind: EventKind, **fields: Any) -> None:
@@ -297,16 +258,16 @@ class Autopilot:
             if self.mode is Mode.OFFBOARD and not live:
                 self.emit(ev.ARMING_REFUSED, why="no offboard setpoint stream")
                 return Result.TEMPORARILY_REJECTED
-            if not self.landed and not force:
+            if not self.land.landed and not force:
                 return Result.DENIED
             self.armed = True
-            self._rate_int[:] = 0.0
-            self._landed_since = self.t
+            self.control.reset_integrators()
+            self.land.restart(self.t)
             self.emit(ev.ARMED)
             return Result.ACCEPTED
         if not self.armed:
             return Result.ACCEPTED
-        if not self.landed and not force:
+        if not self.land.landed and not force:
             self.emit(ev.DISARM_REFUSED, why="in flight")
             return Result.TEMPORARILY_REJECTED
         self._disarm("commanded" + (" (forced)" if force else ""))
@@ -318,155 +279,87 @@ class Autopilot:
         if self.mode in (Mode.AUTO_LAND, Mode.AUTO_RTL, Mode.AUTO_TAKEOFF):
             self.set_mode(Mode.AUTO_LOITER, "landed")
 
-    # --- control ------------------------------------------------------------------------
-    def _position_control(self, target_enu: F64, vel_ff: F64, yaw: float) -> tuple[F64, float]:
-        st = self.plant.state
-        err = target_enu - st.pos_enu_m
-        vmax = float(self.params["MPC_XY_VEL_MAX"])
-        v_sp = np.clip(0.95 * err, -vmax, vmax) + vel_ff
-        v_sp[2] = np.clip(v_sp[2], -1.5, float(self.params["MPC_Z_VEL_MAX_UP"]))
-        acc = 1.8 * (v_sp - st.vel_enu_m_s)
-        acc[:2] = np.clip(acc[:2], -4.0, 4.0)
-        acc[2] = np.clip(acc[2], -3.0, 4.0)
-        f = acc + np.array([0.0, 0.0, G])
-        zb = f / np.linalg.norm(f)
-        # limit tilt to 35 deg
-        tilt = np.arccos(np.clip(zb[2], -1, 1))
-        if tilt > np.deg2rad(35):
-            h = zb[:2] / max(np.linalg.norm(zb[:2]), 1e-9)
-            zb = np.array([*(np.sin(np.deg2rad(35)) * h), np.cos(np.deg2rad(35))])
-        xc = np.array([np.cos(yaw), np.sin(yaw), 0.0])
-        yb = fr.cross3(zb, xc)
-        yb /= np.linalg.norm(yb)
-        xb = fr.cross3(yb, zb)
-        q = fr.dcm_to_quat(np.column_stack([xb, yb, zb]))
-        thrust = self.hover_thrust_normalized * float(f @ zb) / G
-        return q, float(np.clip(thrust, 0.0, 1.0))
-
-    def _inner_gains(self) -> tuple[F64, F64, F64]:
-        """The attitude P gains, the rate limits (rad/s) and the rate PID gains (rows roll,
-        pitch, yaw of P, I, D), from the parameters as they are now."""
-        pr = self.params
-        if self._gains_at != pr.version:
-            axes = ("ROLL", "PITCH", "YAW")
-            self._gains = (np.array([float(pr[f"MC_{a}_P"]) for a in axes]),
-                           np.array([math.radians(float(pr[f"MC_{a}RATE_MAX"])) for a in axes]),
-                           np.array([[float(pr[f"MC_{a}RATE_{term}"]) for term in "PID"] for a in axes]))
-            self._gains_at = pr.version
-        return self._gains
-
-    def attitude_control(self, q_sp: F64) -> F64:
-        """PX4's AttitudeControl: tilt first, yaw weighted; returns the body-rate setpoint
-        (kernels.attitude_rates)."""
-        p_gains, limits, _ = self._inner_gains()
-        return kernels.attitude_rates(self.plant.state.q_enu_flu, np.asarray(q_sp, float),
-                                      float(self.params["MC_YAW_WEIGHT"]), p_gains, limits)
-
-    def _rate_control(self, rate_sp: F64, dt: float, thrust: float) -> F64:
-        """Body-rate PID (PX4 gains, normalized torque out; kernels.rate_pid)."""
-        integrate = not self.landed and thrust > 0.1  # PX4 freezes the integrator on the ground
-        return kernels.rate_pid(self.plant.state.rates_flu_rad_s, np.asarray(rate_sp, float), float(dt),
-                                integrate, self._inner_gains()[2], self._rate_int, self._prev_rates)
-
-    def _mix(self, thrust: float, torque: F64) -> F64:
-        """Normalized collective + torques -> rotor commands; roll/pitch before yaw
-        (kernels.mix; the airframe's allocation inverted once)."""
-        af = self.af
-        fmax = af.rotor_max_thrust_n
-        if self._mixer_for is not af:
-            arm = float(np.max(np.abs(af.rotor_pos_flu_m)))
-            gain = float(np.sqrt(2.0)) if af.layout == "x" else 1.0
-            self._m_max = np.array([fmax * arm * gain, fmax * arm * gain, 4 * fmax * af.yaw_moment_coefficient_m])
-            self._e_inv = np.ascontiguousarray(np.linalg.pinv(af.effectiveness()), dtype=np.float64)
-            self._mixer_for = af
-        return kernels.mix(float(thrust), torque, self._m_max, self._e_inv, float(af.rotor_min_thrust_n),
-                           float(fmax), float(af.thrust_model_factor))
-
     # --- the step -----------------------------------------------------------------------
     def step(self, dt: float | None = None) -> None:
         dt = self.dt if dt is None else dt
-        st = self.plant.state
-        # offboard loss failsafe, checked every autopilot period; disarmed on the ground PX4
-        # stays in OFFBOARD without a stream (it gates arming instead)
-        if self.mode is Mode.OFFBOARD and self.armed and self.t - self._last_pol > float(self.params["COM_OF_LOSS_T"]):
-            act = int(self.params["COM_OBL_RC_ACT"])
-            self.counters.failsafes += 1
-            self.emit(ev.FAILSAFE, what="offboard lost", gap_s=self.t - self._last_pol, action=act)
-            if act in (6, 7):
-                self.set_mode(Mode.AUTO_LOITER, "offboard lost")
-                if self.armed:
-                    self._disarm("offboard lost: terminate" if act == 6 else "offboard lost")
-            else:
-                self.set_mode(OBL_ACTIONS.get(act, Mode.POSCTL), "offboard lost")
-        yaw = self._hold_yaw
-        rates_sp: F64 | None = None
+        self._offboard_loss_check()
         if not self.armed:
             rotor = np.zeros(4)
             self._thrust_sp = 0.0
-            self._rate_int[:] = 0.0
+            self.control.reset_integrators()
         else:
+            st = self.plant.state
             if self.mode is Mode.OFFBOARD and self._sp is not None:
-                sp = self._sp
-                thrust = sp.thrust if sp.thrust is not None else 0.0
-                if sp.q_enu_flu is not None:
-                    q_sp = sp.q_enu_flu
-                    rates_sp = self.attitude_control(q_sp)
-                elif sp.rates_flu is not None:
-                    q_sp = st.q_enu_flu
-                    rates_sp = sp.rates_flu
-                else:
-                    q_sp = st.q_enu_flu
-                    rates_sp = np.zeros(3)
+                q_sp, thrust, rates_sp = self._offboard_targets(self._sp)
             else:
-                target = self._hold_pos.copy()
-                vff = np.zeros(3)
-                if self.mode is Mode.AUTO_LAND:
-                    target[2] = st.pos_enu_m[2]
-                    vff[2] = -float(self.params["MPC_LAND_SPEED"])
-                elif self.mode is Mode.AUTO_TAKEOFF:
-                    target[2] = self._takeoff_alt
-                    if abs(st.pos_enu_m[2] - self._takeoff_alt) < 0.3:
-                        self.set_mode(Mode.AUTO_LOITER, "takeoff complete")
-                elif self.mode is Mode.AUTO_RTL:
-                    target = np.array([self._home[0], self._home[1], max(st.pos_enu_m[2], self._home[2] + 5)])
-                    if np.linalg.norm(st.pos_enu_m[:2] - self._home[:2]) < 1.0:
-                        self.set_mode(Mode.AUTO_LAND, "RTL: above home")
-                q_sp, thrust = self._position_control(target, vff, yaw)
-                rates_sp = self.attitude_control(q_sp)
+                yaw = self._hold_yaw  # the heading held before this step's mode change, if any
+                q_sp, thrust = self.control.position_hold(st.pos_enu_m, st.vel_enu_m_s, *self._hold_target(), yaw)
+                rates_sp = self.control.attitude_rates(st.q_enu_flu, q_sp)
             self._q_sp, self._thrust_sp = q_sp, thrust
-            torque = self._rate_control(rates_sp, dt, thrust)
-            rotor = self._mix(thrust, torque)
-        self._rotor_cmd = rotor
+            integrate = not self.land.landed and thrust > 0.1  # PX4 freezes the integrators on the ground
+            torque = self.control.rate_torques(st.rates_flu_rad_s, rates_sp, dt, integrate)
+            rotor = self.control.mix(thrust, torque)
         if self.wind is not None:
             self.plant.wind_enu_m_s = self.wind.step()
         self.plant.step(dt, rotor)
         self.t += dt
-        self._land_detector(dt)
+        self._land_detector()
 
-    def _land_detector(self, dt: float) -> None:
-        st = self.plant.state
-        low_thrust = self._thrust_sp < 0.9 * self.hover_thrust_normalized or not self.armed
-        grounded = self.plant.on_ground and low_thrust
-        if grounded:
-            if not self.landed and self.t - self._landed_since >= 0.3:
-                self.landed = True
-                self.emit(ev.LANDED)
-            if self.landed and self.armed and self.t - self._landed_since >= float(self.params["COM_DISARM_LAND"]):
-                if self.params["COM_DISARM_LAND"] > 0 and self.mode is not Mode.OFFBOARD:
-                    self._disarm("auto-disarm after landing")
+    def _offboard_loss_check(self) -> None:
+        """PX4's offboard-loss failsafe, checked every autopilot period. Disarmed on the ground
+        PX4 stays in OFFBOARD without a stream (it gates arming instead)."""
+        if not (self.mode is Mode.OFFBOARD and self.armed
+                and self.t - self._last_pol > float(self.params["COM_OF_LOSS_T"])):
+            return
+        act = int(self.params["COM_OBL_RC_ACT"])
+        self.counters.failsafes += 1
+        self.emit(ev.FAILSAFE, what="offboard lost", gap_s=self.t - self._last_pol, action=act)
+        if act in (6, 7):
+            self.set_mode(Mode.AUTO_LOITER, "offboard lost")
+            if self.armed:
+                self._disarm("offboard lost: terminate" if act == 6 else "offboard lost")
         else:
-            self._landed_since = self.t
-            if self.landed and st.pos_enu_m[2] > 0.05:
-                self.landed = False
-                self.emit(ev.IN_AIR)
-        if self.landed:
-            self.landed_state = LandedState.ON_GROUND
-        elif self.mode is Mode.AUTO_LAND:
-            self.landed_state = LandedState.LANDING
+            self.set_mode(OBL_ACTIONS.get(act, Mode.POSCTL), "offboard lost")
+
+    def _offboard_targets(self, sp: OffboardSetpoint) -> tuple[F64, float, F64]:
+        """(attitude setpoint, thrust, body-rate setpoint) of the offboard setpoint: an
+        attitude goes through the attitude loop, body rates straight to the rate loop."""
+        q = self.plant.state.q_enu_flu
+        thrust = sp.thrust if sp.thrust is not None else 0.0
+        if sp.q_enu_flu is not None:
+            return sp.q_enu_flu, thrust, self.control.attitude_rates(q, sp.q_enu_flu)
+        if sp.rates_flu is not None:
+            return q, thrust, sp.rates_flu
+        return q, thrust, np.zeros(3)
+
+    def _hold_target(self) -> tuple[F64, F64]:
+        """(position target, velocity feed-forward) of the mode the autopilot flies itself;
+        the AUTO modes move on when their target is reached."""
+        pos = self.plant.state.pos_enu_m
+        target, vel_ff = self._hold_pos.copy(), np.zeros(3)
+        if self.mode is Mode.AUTO_LAND:
+            target[2] = pos[2]
+            vel_ff[2] = -float(self.params["MPC_LAND_SPEED"])
         elif self.mode is Mode.AUTO_TAKEOFF:
-            self.landed_state = LandedState.TAKEOFF
-        else:
-            self.landed_state = LandedState.IN_AIR
+            target[2] = self._takeoff_alt
+            if abs(pos[2] - self._takeoff_alt) < 0.3:
+                self.set_mode(Mode.AUTO_LOITER, "takeoff complete")
+        elif self.mode is Mode.AUTO_RTL:
+            target = np.array([self._home[0], self._home[1], max(pos[2], self._home[2] + 5)])
+            if np.linalg.norm(pos[:2] - self._home[:2]) < 1.0:
+                self.set_mode(Mode.AUTO_LAND, "RTL: above home")
+        return target, vel_ff
+
+    def _land_detector(self) -> None:
+        low_thrust = self._thrust_sp < 0.9 * self.hover_thrust_normalized or not self.armed
+        change = self.land.update(self.t, self.plant.on_ground, low_thrust, float(self.plant.state.pos_enu_m[2]),
+                                  self.mode)
+        if change is not None:
+            self.emit(ev.LANDED if change else ev.IN_AIR)
+        disarm_after_s = float(self.params["COM_DISARM_LAND"])
+        if (self.land.landed and self.armed and self.plant.on_ground and low_thrust and disarm_after_s > 0
+                and self.land.on_ground_for(self.t) >= disarm_after_s and self.mode is not Mode.OFFBOARD):
+            self._disarm("auto-disarm after landing")
 
     # --- outputs ------------------------------------------------------------------------
     @property
@@ -483,7 +376,7 @@ class Autopilot:
             dq = np.array([1.0, *self.rng.normal(0, 0.001, 3)])
             q = fr.quat_mul(q, dq / np.linalg.norm(dq))
         return Telemetry(self.t, fr.enu_ned(pos), fr.enu_ned(vel), fr.q_enu_flu_to_ned_frd(q), fr.flu_frd(w),
-                         self.armed, self.mode, self.landed_state, self._thrust_sp,
+                         self.armed, self.mode, self.land.state, self._thrust_sp,
                          fr.q_enu_flu_to_ned_frd(self._q_sp))
 
     def lla_of(self, pos_enu_m: F64) -> tuple[float, float, float]:

@@ -259,6 +259,7 @@ def warm_up() -> None:
     mix(0.5, torque, np.ones(3), np.eye(4), 0.0, 1.0, 0.5)
     thrust_curve_inverse(0.5, 0.5)
     flip_frames(1.0, 0.0, 0.0, 0.0)
+    dcm_rows(1.0, 0.0, 0.0, 0.0)
     dcm_to_quat(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 
 

@@ -236,17 +236,17 @@ def test_the_mixer_matches_the_specification(curve: float, layout: str) -> None:
     sc = replace(SC, vehicle=replace(SC.vehicle, thrust_model_factor=curve, rotor_layout=layout,
                                      rotor_min_thrust_n=0.2))
     ap = Autopilot(sc, seed=0)
-    ap._mix(0.5, np.zeros(3))  # builds the allocation's inverse and the torque scales
-    af, rng = ap.af, np.random.default_rng(24)
+    m_max, e_inv, af = ap.control.m_max, ap.control.e_inv, ap.af
+    lo, hi = af.rotor_min_thrust_n, af.rotor_max_thrust_n
+    rng = np.random.default_rng(24)
     branches = set()
     for _ in range(2000):
         thrust = float(rng.uniform(0.0, 1.0))
         torque = rng.normal(0.0, rng.choice([0.1, 0.3, 1.0]), 3)
-        got = kernels.mix(thrust, torque, ap._m_max, ap._e_inv, af.rotor_min_thrust_n, af.rotor_max_thrust_n, curve)
-        _close(got, spec_mix(thrust, torque, ap._m_max, ap._e_inv, af.rotor_min_thrust_n, af.rotor_max_thrust_n,
-                             curve))
-        f_rp = ap._e_inv @ [4 * af.rotor_max_thrust_n * thrust, torque[0] * ap._m_max[0], torque[1] * ap._m_max[1], 0]
-        branches.add((f_rp.max() > af.rotor_max_thrust_n, f_rp.min() < af.rotor_min_thrust_n))
+        _close(kernels.mix(thrust, torque, m_max, e_inv, lo, hi, curve),
+               spec_mix(thrust, torque, m_max, e_inv, lo, hi, curve))
+        f_rp = e_inv @ [4 * hi * thrust, torque[0] * m_max[0], torque[1] * m_max[1], 0]
+        branches.add((f_rp.max() > hi, f_rp.min() < lo))
     assert branches == {(False, False), (True, False), (False, True), (True, True)}  # every desaturation case
 
 
@@ -297,20 +297,20 @@ def test_mixer_round_trip_and_saturation(curve: float) -> None:
         return kernels.thrust_curve(cmd, af.thrust_model_factor, af.rotor_max_thrust_n)
 
     thrust = 0.55
-    cmd = ap._mix(thrust, np.zeros(3))
+    cmd = ap.control.mix(thrust, np.zeros(3))
     assert np.ptp(cmd) < 1e-12
     assert (cmd[0] == pytest.approx(thrust)) == (curve == 0.0)  # the curve's inverse is used
     np.testing.assert_allclose(thrusts(cmd), thrust * af.rotor_max_thrust_n, rtol=RTOL)
     # a roll torque, unsaturated: the rotors' moments are that torque times the axis' maximum
-    wrench = af.effectiveness() @ thrusts(ap._mix(thrust, np.array([0.05, 0.0, 0.0])))
-    np.testing.assert_allclose(wrench, [4 * af.rotor_max_thrust_n * thrust, 0.05 * ap._m_max[0], 0.0, 0.0],
+    wrench = af.effectiveness() @ thrusts(ap.control.mix(thrust, np.array([0.05, 0.0, 0.0])))
+    np.testing.assert_allclose(wrench, [4 * af.rotor_max_thrust_n * thrust, 0.05 * ap.control.m_max[0], 0.0, 0.0],
                                atol=1e-9)
     # everything at once: every rotor inside its limits, roll kept ahead of yaw
-    cmd = ap._mix(0.95, np.array([0.8, 0.0, 1.0]))
+    cmd = ap.control.mix(0.95, np.array([0.8, 0.0, 1.0]))
     assert np.all((cmd >= 0.0) & (cmd <= 1.0 + 1e-12))  # the curve's inverse at 1 may round to 1 + 1 ulp
     wrench = af.effectiveness() @ thrusts(cmd)
-    assert wrench[1] == pytest.approx(0.8 * ap._m_max[0], rel=1e-9)
-    assert abs(wrench[3]) < 1.0 * ap._m_max[2]
+    assert wrench[1] == pytest.approx(0.8 * ap.control.m_max[0], rel=1e-9)
+    assert abs(wrench[3]) < 1.0 * ap.control.m_max[2]
 
 
 def test_rk4_step_against_an_adaptive_integrator() -> None:
@@ -347,20 +347,19 @@ def test_warm_up_compiles_every_kernel() -> None:
 def test_a_parameter_write_reaches_the_inner_loops() -> None:
     """The gain vectors are rebuilt after PARAM_SET (ParamTable.version), not kept stale."""
     ap = Autopilot(SC, seed=0)
+    ctl, level = ap.control, ap.plant.state.q_enu_flu
     q_sp = _about(0, 0.1)
-    before = ap.attitude_control(q_sp)
+    before = ctl.attitude_rates(level, q_sp)
     v0 = ap.params.version
     ap.params["MC_ROLL_P"] = 2.0 * float(ap.params["MC_ROLL_P"])
     assert ap.params.version == v0 + 1
-    np.testing.assert_allclose(ap.attitude_control(q_sp), 2.0 * before, rtol=RTOL)
+    np.testing.assert_allclose(ctl.attitude_rates(level, q_sp), 2.0 * before, rtol=RTOL)
     ap.params.update({"MC_ROLLRATE_MAX": 1.0})  # the rate limit, in deg/s
-    np.testing.assert_allclose(ap.attitude_control(q_sp)[0], math.radians(1.0), rtol=RTOL)
-    w_sp = np.array([0.2, 0.0, 0.0])
-    ap.landed = False  # in the air: the integrator runs
-    t0 = ap._rate_control(w_sp, 0.004, 0.5)[0]
+    np.testing.assert_allclose(ctl.attitude_rates(level, q_sp)[0], math.radians(1.0), rtol=RTOL)
+    w, w_sp = np.zeros(3), np.array([0.2, 0.0, 0.0])
+    t0 = ctl.rate_torques(w, w_sp, 0.004, True)[0]
     ap.params["MC_ROLLRATE_P"] = 0.0
     ap.params["MC_ROLLRATE_D"] = 0.0
-    ap._prev_rates[:] = 0.0
-    t1 = ap._rate_control(w_sp, 0.004, 0.5)[0]
+    t1 = ctl.rate_torques(w, w_sp, 0.004, True)[0]
     i_gain = float(ap.params["MC_ROLLRATE_I"])
-    assert t0 > 0.0 and t1 == ap._rate_int[0] == pytest.approx(2 * i_gain * 0.2 * 0.004, rel=RTOL)  # I alone
+    assert t0 > 0.0 and t1 == ctl.rate_int[0] == pytest.approx(2 * i_gain * 0.2 * 0.004, rel=RTOL)  # I alone

@@ -84,7 +84,7 @@ def _airborne(alt: float = 20.0, **kw: object) -> Autopilot:
     ap = Autopilot(sc, **kw)  # type: ignore[arg-type]
     ap.plant.state.rotor_thrust_n[:] = ap.af.mass_kg * G / 4
     ap.plant.on_ground = False
-    ap.landed = False
+    ap.land.landed = False
     ap.armed = True
     q = fr.q_enu_flu_to_ned_frd(np.array([1.0, 0, 0, 0]))
     for _ in range(300):
@@ -214,13 +214,13 @@ def test_land_and_auto_disarm() -> None:
     assert ap.command(21, ()) == 0 and ap.mode is Mode.AUTO_LAND
     for _ in range(250 * 12):
         ap.step()
-    assert ap.landed and not ap.armed
+    assert ap.land.landed and not ap.armed
     assert ap.true_state.pos_enu_m[2] == 0.0
     assert any(e.kind == "mock.disarmed" and "auto-disarm" in e["why"] for e in ap.counters.events)
 
 
 def test_the_autopilot_wires_its_parameters_into_attitude_control() -> None:
-    """ap.attitude_control is the specification's AttitudeControl with PX4's MC_* parameters."""
+    """The autopilot's attitude loop is the specification's AttitudeControl with PX4's MC_* parameters."""
     ap = _airborne(1.0)
     pr = ap.params
     gains = np.array([pr["MC_ROLL_P"], pr["MC_PITCH_P"], pr["MC_YAW_P"]])
@@ -230,7 +230,7 @@ def test_the_autopilot_wires_its_parameters_into_attitude_control() -> None:
         q, q_sp = rng.normal(size=4), rng.normal(size=4)
         q, q_sp = q / np.linalg.norm(q), q_sp / np.linalg.norm(q_sp)
         ap.plant.state.q_enu_flu = q
-        np.testing.assert_allclose(ap.attitude_control(q_sp),
+        np.testing.assert_allclose(ap.control.attitude_rates(ap.plant.state.q_enu_flu, q_sp),
                                    spec_attitude_rates(q, q_sp, pr["MC_YAW_WEIGHT"], gains, limits), atol=1e-12)
 
 

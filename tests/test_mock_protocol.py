@@ -176,10 +176,12 @@ def test_locks_onto_its_peer_and_survives_garbage(mock: tuple[Child, Client, int
     (ex,) = child.events("mock.exit")
     link = ex["links"]["offboard"]
     assert link["bad_data"] > 1000 and link["other_peer"] >= 1 and link["other_system"] == 200
+    assert ex["sim_t"] > 1.0 and ex["failsafes"] == 0
 
 
 def test_sigterm_exits_cleanly(mock: tuple[Child, Client, int]) -> None:
+    # at once after READY: the handlers are in place before it is printed
     child, _, _ = mock
     assert child.stop() == 0
     (ex,) = child.events("mock.exit")
-    assert ex["sim_t"] > 0.0 and ex["failsafes"] == 0
+    assert ex["failsafes"] == 0 and not ex["armed"] and ex["mode"] == "POSCTL"
