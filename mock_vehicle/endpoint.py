@@ -15,6 +15,7 @@ import socket
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from enum import IntEnum
 from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -31,17 +32,38 @@ from .px4_tables import Cmd, Mode, Result, param_from_wire, param_to_wire  # noq
 
 log = logging.getLogger("mock_vehicle.endpoint")
 
-MSG_IDS = {
-    "HEARTBEAT": 0, "SYS_STATUS": 1, "ATTITUDE": 30, "ATTITUDE_QUATERNION": 31, "LOCAL_POSITION_NED": 32,
-    "ODOMETRY": 331, "ATTITUDE_TARGET": 83, "EXTENDED_SYS_STATE": 245, "ESTIMATOR_STATUS": 230,
-    "HOME_POSITION": 242, "BATTERY_STATUS": 147, "HIGHRES_IMU": 105, "AUTOPILOT_VERSION": 148,
-    "GPS_GLOBAL_ORIGIN": 49, "GLOBAL_POSITION_INT": 33,
+class Msg(IntEnum):
+    """The messages the mock sends, by MAVLink's ids."""
+
+    HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
+    SYS_STATUS = mavlink.MAVLINK_MSG_ID_SYS_STATUS
+    ATTITUDE = mavlink.MAVLINK_MSG_ID_ATTITUDE
+    ATTITUDE_QUATERNION = mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+    LOCAL_POSITION_NED = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+    GLOBAL_POSITION_INT = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+    GPS_GLOBAL_ORIGIN = mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
+    ATTITUDE_TARGET = mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET
+    HIGHRES_IMU = mavlink.MAVLINK_MSG_ID_HIGHRES_IMU
+    BATTERY_STATUS = mavlink.MAVLINK_MSG_ID_BATTERY_STATUS
+    AUTOPILOT_VERSION = mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+    ESTIMATOR_STATUS = mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS
+    HOME_POSITION = mavlink.MAVLINK_MSG_ID_HOME_POSITION
+    EXTENDED_SYS_STATE = mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
+    ODOMETRY = mavlink.MAVLINK_MSG_ID_ODOMETRY
+
+
+ONBOARD_RATES_HZ: dict[int, float] = {  # PX4's onboard-mode defaults (px4-offboard-facts.md)
+    Msg.HEARTBEAT: 1.0, Msg.ATTITUDE: 100.0, Msg.ATTITUDE_QUATERNION: 50.0, Msg.HIGHRES_IMU: 50.0,
+    Msg.LOCAL_POSITION_NED: 30.0, Msg.ODOMETRY: 30.0, Msg.ATTITUDE_TARGET: 10.0, Msg.EXTENDED_SYS_STATE: 5.0,
+    Msg.SYS_STATUS: 5.0, Msg.ESTIMATOR_STATUS: 1.0, Msg.HOME_POSITION: 0.5, Msg.BATTERY_STATUS: 0.5,
+    Msg.GLOBAL_POSITION_INT: 5.0,
 }
-ONBOARD_RATES_HZ = {  # PX4's onboard-mode defaults (px4-offboard-facts.md)
-    0: 1.0, 30: 100.0, 31: 50.0, 105: 50.0, 32: 30.0, 331: 30.0, 83: 10.0, 245: 5.0, 1: 5.0, 230: 1.0,
-    242: 0.5, 147: 0.5, 33: 5.0,
+GCS_RATES_HZ: dict[int, float] = {
+    Msg.HEARTBEAT: 1.0, Msg.ATTITUDE: 20.0, Msg.ATTITUDE_QUATERNION: 10.0, Msg.LOCAL_POSITION_NED: 10.0,
+    Msg.EXTENDED_SYS_STATE: 2.0, Msg.SYS_STATUS: 2.0, Msg.HOME_POSITION: 0.5, Msg.BATTERY_STATUS: 0.5,
+    Msg.GLOBAL_POSITION_INT: 5.0,
 }
-GCS_RATES_HZ = {0: 1.0, 30: 20.0, 31: 10.0, 32: 10.0, 245: 2.0, 1: 2.0, 242: 0.5, 147: 0.5, 33: 5.0}
+KNOWN_MSGS = frozenset(Msg)
 CAPABILITIES = (
     mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
     | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
@@ -272,19 +294,19 @@ class Endpoint:
                 else:
                     ln.rates_hz.pop(mid, None)
             else:
-                if mid not in MSG_IDS.values() or mid == MSG_IDS["AUTOPILOT_VERSION"]:
+                if mid not in KNOWN_MSGS or mid == Msg.AUTOPILOT_VERSION:
                     return Result.DENIED
                 ln.rates_hz[mid] = min(1e6 / interval_us, 1000.0)
             ln.next_send[mid] = self.ap.t
             return Result.ACCEPTED
         if cmd == Cmd.REQUEST_MESSAGE:
             mid = int(p[0])
-            if mid not in MSG_IDS.values():
+            if mid not in KNOWN_MSGS:
                 return Result.DENIED
             self._send_message(ln, mid)
             return Result.ACCEPTED
         if cmd == Cmd.REQUEST_AUTOPILOT_CAPABILITIES:
-            self._send_message(ln, MSG_IDS["AUTOPILOT_VERSION"])
+            self._send_message(ln, Msg.AUTOPILOT_VERSION)
             return Result.ACCEPTED
         return self.ap.command(cmd, p)
 
@@ -313,49 +335,49 @@ class Endpoint:
         tb = int(tel.t * 1000) & 0xFFFFFFFF
         tu = int(tel.t * 1e6)
         mav = ln.mav
-        if mid == 0:
+        if mid == Msg.HEARTBEAT:
             mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, self.base_mode(),
                                ap.mode.custom_mode, self.system_status())
-        elif mid == 30:
+        elif mid == Msg.ATTITUDE:
             roll, pitch, yaw = euler_ned_frd(tel.q_ned_frd)
             mav.attitude_send(tb, roll, pitch, yaw, *tel.rates_frd_rad_s)
-        elif mid == 31:
+        elif mid == Msg.ATTITUDE_QUATERNION:
             mav.attitude_quaternion_send(tb, *tel.q_ned_frd, *tel.rates_frd_rad_s)
-        elif mid == 32:
+        elif mid == Msg.LOCAL_POSITION_NED:
             mav.local_position_ned_send(tb, *tel.pos_ned_m, *tel.vel_ned_m_s)
-        elif mid == 331:
+        elif mid == Msg.ODOMETRY:
             # PX4 sends ODOMETRY velocity in the body (child) frame
             v_body = quat_to_dcm(tel.q_ned_frd).T @ tel.vel_ned_m_s
             nan21 = [float("nan")] * 21
             mav.odometry_send(tu, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD, *tel.pos_ned_m,
                               list(tel.q_ned_frd), *v_body, *tel.rates_frd_rad_s, nan21, nan21, 0,
                               mavlink.MAV_ESTIMATOR_TYPE_VIO, 100)
-        elif mid == 83:
+        elif mid == Msg.ATTITUDE_TARGET:
             mav.attitude_target_send(tb, 0, list(tel.q_sp_ned_frd), 0.0, 0.0, 0.0, float(tel.thrust_sp))
-        elif mid == 245:
+        elif mid == Msg.EXTENDED_SYS_STATE:
             mav.extended_sys_state_send(mavlink.MAV_VTOL_STATE_UNDEFINED, tel.landed_state)
-        elif mid == 1:
+        elif mid == Msg.SYS_STATUS:
             sensors = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
                        | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
                        | mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_AHRS
                        | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY)
             mav.sys_status_send(sensors, sensors, sensors, 200, 16200, 1000, 90, 0, 0, 0, 0, 0, 0)
-        elif mid == 230:
+        elif mid == Msg.ESTIMATOR_STATUS:
             flags = (mavlink.ESTIMATOR_ATTITUDE | mavlink.ESTIMATOR_VELOCITY_HORIZ
                      | mavlink.ESTIMATOR_VELOCITY_VERT | mavlink.ESTIMATOR_POS_HORIZ_REL
                      | mavlink.ESTIMATOR_POS_HORIZ_ABS | mavlink.ESTIMATOR_POS_VERT_ABS)
             mav.estimator_status_send(tu, flags, 0.1, 0.1, 0.1, 0.1, 0.0, 0.0, 0.5, 0.8)
-        elif mid == 242:
+        elif mid == Msg.HOME_POSITION:
             home = ap.home_enu_m
             rel = home - ap.origin_enu_m
             h_ned = np.array([rel[1], rel[0], -rel[2]])
             lat, lon, alt = ap.lla_of(home)
             mav.home_position_send(_e7(lat), _e7(lon), int(round(alt * 1e3)), *h_ned, [1.0, 0.0, 0.0, 0.0],
                                    0.0, 0.0, 0.0, tu)
-        elif mid == 49:  # the EKF origin: the geodetic position of the local frame's origin
+        elif mid == Msg.GPS_GLOBAL_ORIGIN:  # the EKF origin: the geodetic position of the local frame's origin
             lat, lon, alt = ap.lla_of(ap.origin_enu_m)
             mav.gps_global_origin_send(_e7(lat), _e7(lon), int(round(alt * 1e3)), tu)
-        elif mid == 33:
+        elif mid == Msg.GLOBAL_POSITION_INT:
             true = ap.true_state
             lat, lon, alt = ap.lla_of(true.pos_enu_m)
             _, _, home_alt = ap.lla_of(ap.home_enu_m)
@@ -364,15 +386,15 @@ class Endpoint:
             mav.global_position_int_send(tb, _e7(lat), _e7(lon), int(round(alt * 1e3)),
                                          int(round((alt - home_alt) * 1e3)), *(int(round(c * 100)) for c in v),
                                          int(round(np.degrees(yaw) % 360.0 * 100)) % 36000)
-        elif mid == 147:
+        elif mid == Msg.BATTERY_STATUS:
             mav.battery_status_send(0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 2500,
                                     [4050, 4050, 4050, 4050] + [65535] * 6, 1000, -1, -1, 90)
-        elif mid == 105:
+        elif mid == Msg.HIGHRES_IMU:
             acc = ap.plant.specific_force_flu()
             acc_frd = np.array([acc[0], -acc[1], -acc[2]])
             mav.highres_imu_send(tu, *acc_frd, *tel.rates_frd_rad_s, 0.2, 0.0, 0.4, 1013.0, 0.0, 488.0, 25.0,
                                  0b111111111111)
-        elif mid == 148:
+        elif mid == Msg.AUTOPILOT_VERSION:
             mav.autopilot_version_send(CAPABILITIES, PX4_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x26AC,
                                        0x0011, 1000 + ap.sysid)
 

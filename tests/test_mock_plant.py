@@ -266,3 +266,28 @@ def test_an_absurd_attitude_target_is_rejected_and_counted() -> None:
     assert ap.on_attitude_target(np.array([1.02, 0.0, 0.0, 0.0]), 1.0 + 5e-7, 7)
     assert ap._sp is not None and ap._sp.thrust == 1.0
     np.testing.assert_allclose(np.linalg.norm(ap._sp.q_enu_flu), 1.0, rtol=1e-12)
+
+
+def test_the_land_detector_times_and_states() -> None:
+    from mock_vehicle.land_detector import LandDetector
+    from mock_vehicle.px4_tables import LandedState
+
+    det, dt = LandDetector(), 0.004
+    assert det.landed and det.state is LandedState.ON_GROUND
+    # lifting off: in the air once 5 cm up, TAKEOFF while AUTO.TAKEOFF flies
+    assert det.update(0.0, False, False, 0.04, Mode.AUTO_TAKEOFF) is None and det.landed
+    assert det.update(dt, False, False, 0.06, Mode.AUTO_TAKEOFF) is False and det.state is LandedState.TAKEOFF
+    assert det.update(2 * dt, False, False, 3.0, Mode.OFFBOARD) is None and det.state is LandedState.IN_AIR
+    assert det.update(3 * dt, False, False, 1.0, Mode.AUTO_LAND) is None and det.state is LandedState.LANDING
+    # touching down: landed after 0.3 s on the ground at low thrust, not before
+    t0 = 4 * dt
+    det.update(t0, False, False, 0.0, Mode.AUTO_LAND)
+    t = t0
+    while det.update(t + dt, True, True, 0.0, Mode.AUTO_LAND) is None:
+        t += dt
+        assert det.state is LandedState.LANDING and t - t0 < 0.3 + 2 * dt
+    assert det.landed and det.state is LandedState.ON_GROUND and t + dt - t0 == pytest.approx(0.3, abs=dt)
+    assert det.on_ground_for(t0 + 1.0) == pytest.approx(1.0)
+    # on the ground with high thrust (spinning up): not "grounded", the timer restarts
+    det.update(t0 + 1.0, True, False, 0.0, Mode.POSCTL)
+    assert det.landed and det.on_ground_for(t0 + 1.0) == 0.0
