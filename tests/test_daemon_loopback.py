@@ -228,14 +228,21 @@ def test_shadow_sends_nothing(tmp_path: Path) -> None:
 
 
 def test_no_arm_waits_for_the_pilot_then_flies(tmp_path: Path) -> None:
-    """(9) --no-arm: nothing happens until the pilot arms and switches; then the daemon flies."""
+    """(9) --no-arm: nothing happens until the pilot arms and switches; then the daemon flies.
+    Nothing is looked for over 3 s of the vehicle's truth from the moment the daemon says it
+    waits for the pilot (its wait_pilot phase), so that a daemon that armed, commanded or
+    climbed there fails; the pilot's arming in OFFBOARD then shows the daemon was streaming
+    (PX4 refuses it without a live setpoint stream)."""
     with Flight(tmp_path, daemon_args=["--no-arm"]) as f:
         pilot = Client(f.gcs_remote)
         try:
-            time.sleep(3.0)
-            tr = f.truth()
-            assert tr["armed"].max() == 0 and tr["z_enu_m"].max() == 0.0
+            waiting = f.daemon.wait_event("phase", 30.0, lambda e: e["new"] == "wait_pilot")  # type: ignore[union-attr]
+            tr = _wait_truth(f, lambda tr: tr["t_unix_s"][-1] > waiting.t + 3.0, 20.0)
+            window = tr["t_unix_s"] >= waiting.t
+            assert window.sum() > 100  # 3 s of the 50 Hz truth
+            assert tr["armed"][window].max() == 0 and tr["z_enu_m"][window].max() == 0.0
             assert "COMMAND" not in f.mock.output()  # type: ignore[union-attr]
+            assert f.daemon.events("preflight_passed") == [] and f.daemon.events("armed") == []  # type: ignore[union-attr]
             pilot.heartbeat()
             assert pilot.command(176, 1, 6, 0) == 0 and pilot.wait_mode(6, timeout=3.0)
             assert pilot.command(400, 1) == 0

@@ -26,14 +26,17 @@ from numpy.typing import NDArray
 
 from mock_vehicle.autopilot import Autopilot
 from mock_vehicle.world import Detector, ObstacleWorld
-from smpc_offboard.app.config import controller_for_scenario
+from smpc_offboard.app.config import FlightConfig, LoopConfig, controller_for_scenario
+from smpc_offboard.app.policy import Flight as PolicyFlight
+from smpc_offboard.app.policy import TickInput, TickOutput, TickPolicy
+from smpc_offboard.app.procedure import Phase, Procedure, ProcedureInput, Reply, mavlink_command, phase_event
 from smpc_offboard.contracts.events import Event
 from smpc_offboard.contracts.scenario import Scenario, load_scenario
-from smpc_offboard.contracts.tomlconf import ConfigError, load_section
+from smpc_offboard.contracts.tomlconf import ConfigError, load_section, with_overrides
 from smpc_offboard.contracts.types import Detection, ObstaclePrediction, Setpoint, VehicleState
 from smpc_offboard.core import frames
 from smpc_offboard.core.control.config import ControllerConfig
-from smpc_offboard.core.control.controller import SmpcController
+from smpc_offboard.core.control.controller import SmpcController, StepResult
 from smpc_offboard.core.frames import euler_zxy_from_quat
 from smpc_offboard.core.missions import Mission
 from smpc_offboard.core.tracking.tracker import ObstacleTracker, TrackerConfig
@@ -46,12 +49,17 @@ F64 = NDArray[np.float64]
 class SimOptions:
     seed: int = 0
     seconds: float = 90.0               # simulated time limit
-    control_hz: float = 50.0            # the daemon's tick
+    control_hz: float = 50.0            # the daemon's tick (loop.rate_hz)
     autopilot_hz: float = 250.0         # the mock's rate
-    idle_s: float = 0.2                 # proof-of-life stream before OFFBOARD and arming
-    idle_thrust: float = 0.05
-    ramp_s: float = 1.0                 # thrust ramp after arming (the daemon's flight.ramp_s)
-    hold_at_goal_s: float = 1.0
+    # the daemon's procedure and loop: FlightConfig() without the landing (the flight ends in
+    # Hold after flight.hold_at_goal_s: a landing is the autopilot's, and costs simulated time)
+    flight: FlightConfig | None = None
+    loop: LoopConfig | None = None
+    # the FlightConfig's keys by their old names here (None: the FlightConfig's own):
+    idle_s: float | None = None         # flight.proof_of_life_s (>= 1 s, as the daemon)
+    idle_thrust: float | None = None    # flight.idle_thrust
+    ramp_s: float | None = None         # flight.ramp_s
+    hold_at_goal_s: float | None = None  # flight.hold_at_goal_s
     wind: bool = False
     sensor_noise: bool = False
     thrust_to_weight: float | None = None   # a heavier airframe: rotor thrust scaled to this ratio
@@ -60,6 +68,23 @@ class SimOptions:
     # daemon's), the truth's generative model (each obstacle's mean and covariance, or its
     # position and velocity), or the last detection taken as the mean with its noise
     predictions: Literal["tracker", "truth", "detections"] = "tracker"
+
+
+SIM_FLIGHT = replace(FlightConfig(), land=False)
+
+
+def flight_config(opts: SimOptions) -> FlightConfig:
+    """The procedure's config for a simulated flight (ConfigError names a bad key)."""
+    old = {"proof_of_life_s": opts.idle_s, "idle_thrust": opts.idle_thrust, "ramp_s": opts.ramp_s,
+           "hold_at_goal_s": opts.hold_at_goal_s}
+    given = {k: v for k, v in old.items() if v is not None}
+    base = opts.flight or SIM_FLIGHT
+    return with_overrides(base, given, "SimOptions") if given else base
+
+
+def loop_config(opts: SimOptions) -> LoopConfig:
+    base = opts.loop or LoopConfig()
+    return base if base.rate_hz == opts.control_hz else with_overrides(base, {"rate_hz": opts.control_hz}, "SimOptions")
 
 
 @dataclass
@@ -88,6 +113,10 @@ class Flight:
     rows_violated: int = 0         # ... of them, the true obstacle beyond the un-tightened boundary
     hard_limited: int = 0          # ticks whose command the hard speed/box limits clipped
     risk_spent: float = 0.0        # risk = flight: the controller's expected collision steps at the end
+    exit_code: int | None = None   # the daemon's exit code for this flight (None: the simulated time ran out)
+    exit_reason: str = ""
+    phase_end: str = ""            # the procedure's phase at the end
+    daemon_events: list[Event] = field(default_factory=list)  # the procedure's and the tick policy's
 
     def command_stats(self) -> dict[str, float]:
         """The smoothness figures of issue 10 over the flying ticks: the turn of the tilt
@@ -124,6 +153,7 @@ class Flight:
                 "sim_speed_x": round(self.sim_speed_x, 2), "boundary_ticks": self.boundary_ticks,
                 "rows_tight": self.rows_tight, "rows_violated": self.rows_violated,
                 "hard_limited": self.hard_limited, "risk_spent": round(self.risk_spent, 5),
+                "exit_code": self.exit_code, "exit_reason": self.exit_reason, "phase_end": self.phase_end,
                 **self.command_stats()}
 
     def height_lost_m(self) -> float:
@@ -158,12 +188,120 @@ def _state(ap: Autopilot) -> VehicleState:
 
 
 def _send(ap: Autopilot, sp: Setpoint) -> None:
-    ap.on_attitude_target(frames.q_enu_flu_to_ned_frd(sp.q_enu_flu), sp.thrust_normalized, 7)
+    """SET_ATTITUDE_TARGET as the control loop sends it (loop.py): FRD rates with type_mask 0
+    when the setpoint has them, else 7 (body rates ignored)."""
+    rates = None if sp.rates_flu_rad_s is None else frames.flu_to_frd(sp.rates_flu_rad_s)
+    ap.on_attitude_target(frames.q_enu_flu_to_ned_frd(sp.q_enu_flu), sp.thrust_normalized,
+                          7 if rates is None else 0, rates)
+
+
+class DaemonSide:
+    """The daemon's procedure (app.procedure) and tick policy (app.policy) on the mock's
+    autopilot: inputs as the daemon's link and loop gather them, commands and setpoints
+    carried out as they carry them out; time is the simulated time (t_mono = t_wall)."""
+
+    def __init__(self, sc: Scenario, ctl_cfg: ControllerConfig, fcfg: FlightConfig, lcfg: LoopConfig) -> None:
+        self.sc, self.ctl_cfg = sc, ctl_cfg
+        self.policy = TickPolicy(lcfg, fcfg, ctl_cfg.hover_thrust_normalized, ctl_cfg.params.hover_thrust_n)
+        self.procedure = Procedure(fcfg)
+        self.phase = Phase.CONNECTING
+        self.events: list[Event] = []
+        self.goal = self.no_progress = False
+        self.left_offboard: str | None = None
+        self.t_start: float | None = None   # the flight's start: arming
+        self.goal_t: float | None = None    # the first tick at the goal, from arming
+        self.last_step_ms = math.nan
+
+    def set_phase(self, t: float, p: Phase, why: str = "") -> None:
+        e = phase_event(t, self.phase, p, why)
+        if e is not None:
+            self.events.append(e)
+        self.phase = p
+
+    def step_procedure(self, ap: Autopilot, t: float, st: VehicleState, has_feed: bool, tracks: int) -> bool:
+        """One step of the procedure, its commands carried out on the autopilot (and the
+        procedure stepped again with the reply, as the daemon's runner does); True when over."""
+        reply: Reply | None = None
+        while True:
+            # the HEARTBEAT's mode and armed flag now (a command of this step acts at once on the mock);
+            # no ESTIMATOR_STATUS and SYS_STATUS in the simulator
+            inp = ProcedureInput(t, t, st, 0.0, ap.mode.px4_name, ap.armed, ap.landed_state, None, None, has_feed,
+                                 tracks, reply, self.goal, self.no_progress, self.left_offboard)
+            out = self.procedure.step(inp)
+            self.events.extend(out.events)
+            if out.start_flight is not None:
+                self.start_flight(t, out.start_flight.state, out.start_flight.ramp_start_mono)
+            for p, why in out.moves:
+                self.set_phase(t, p, why)
+            if out.ending is not None:
+                return True
+            if out.command is None:
+                return False
+            cmd, params = mavlink_command(out.command)
+            reply = Reply(ap.command(cmd, params))
+
+    def start_flight(self, t: float, st: VehicleState, ramp_start: float | None) -> None:
+        mission = Mission(self.sc.mission, st.pos_enu_m)
+        self.policy.start_flight(PolicyFlight(mission, SmpcController(self.ctl_cfg, mission), ramp_start, t))
+        self.goal = self.no_progress = False
+        self.left_offboard = None
+        self.t_start = t
+
+    def tick(self, t: float, st: VehicleState, ap: Autopilot, preds: list[ObstaclePrediction],
+             feed_age_s: float | None) -> TickOutput:
+        """The control loop's tick (loop.py's tick_once): the policy, its phase and flags."""
+        t0 = time.perf_counter()
+        out = self.policy.tick(TickInput(t, t, self.phase, st, 0.0, ap.mode.px4_name, ap.landed_state, preds,
+                                         feed_age_s, False, self.last_step_ms))
+        if out.result is not None:
+            self.last_step_ms = (time.perf_counter() - t0) * 1e3
+        self.events.extend(out.events)
+        if out.phase is not None:
+            self.set_phase(t, out.phase, out.reason)
+            if out.phase is Phase.PASSIVE and self.left_offboard is None:
+                self.left_offboard = out.reason
+        if out.goal_reached and not self.goal:
+            self.goal = True
+            assert self.t_start is not None
+            self.goal_t = t - self.t_start
+        self.no_progress |= out.no_progress
+        return out
+
+
+class _Record:
+    """The flight's ticks (those the controller ran in), the plan rows on a boundary, counters."""
+
+    def __init__(self) -> None:
+        self.rows: dict[str, list[Any]] = {k: [] for k in ("t", "pos", "vel", "armed", "q", "thr", "fb", "ms", "ref")}
+        self.tight: list[tuple[float, str, float, float, float]] = []  # (stage time, id, a_x, a_y, b)
+        self.boundary_ticks = self.hard_limited = 0
+        self.risk_spent = 0.0
+
+    def add(self, t: float, ap: Autopilot, sp: Setpoint, res: StepResult, ms: float, mpc_dt_s: float) -> None:
+        r, d, rec = res.rows, res.diagnostics, self.rows
+        if r is not None and (r.tight.any() or r.inside.any()):
+            self.boundary_ticks += 1
+            for i, k in zip(*np.nonzero(r.tight), strict=True):
+                self.tight.append((t + (k + 1) * mpc_dt_s, r.ids[i], float(r.normals[i, k, 0]),
+                                   float(r.normals[i, k, 1]), float(r.offsets_m[i, k])))
+        true = ap.true_state
+        rec["t"].append(t)
+        rec["pos"].append(true.pos_enu_m.copy())
+        rec["vel"].append(true.vel_enu_m_s.copy())
+        rec["armed"].append(ap.armed)
+        rec["q"].append(sp.q_enu_flu.copy())
+        rec["thr"].append(sp.thrust_normalized)
+        rec["fb"].append(d.fallback)
+        self.hard_limited += bool(d.hard_limit)
+        self.risk_spent = d.risk_spent
+        rec["ms"].append(ms)
+        rec["ref"].append(d.reference_enu_m)
 
 
 def fly(sc: Scenario, ctl_cfg: ControllerConfig | None = None, opts: SimOptions | None = None,
         tracker_cfg: TrackerConfig | None = None) -> Flight:
-    """One simulated flight of the scenario, deterministic for opts.seed."""
+    """One simulated flight of the scenario, flown by the daemon's procedure and tick policy,
+    deterministic for opts.seed."""
     opts = opts or SimOptions()
     true_sc = airframe_for(sc, opts)
     ap = Autopilot(true_sc, seed=opts.seed, rate_hz=opts.autopilot_hz, wind=opts.wind, sensor_noise=opts.sensor_noise)
@@ -175,21 +313,13 @@ def fly(sc: Scenario, ctl_cfg: ControllerConfig | None = None, opts: SimOptions 
     world = ObstacleWorld(sc.obstacles, opts.seed, t0=0.0)
     detector = Detector(sc.detector, opts.seed + 7919, t0=0.0)
     tracker = ObstacleTracker(tracker_cfg)
+    side = DaemonSide(sc, cfg, flight_config(opts), loop_config(opts))
     n_sub = max(1, int(round(opts.autopilot_hz / opts.control_hz)))
-    yaw0 = sc.vehicle.start_yaw_enu_rad
-    level = Setpoint(np.array([math.cos(yaw0 / 2), 0.0, 0.0, math.sin(yaw0 / 2)]), 0.0, opts.idle_thrust)
-
-    rec: dict[str, list[Any]] = {k: [] for k in ("t", "pos", "vel", "armed", "q", "thr", "fb", "ms", "ref")}
     otruth: dict[str, list[tuple[float, float, float]]] = {o.id: [] for o in sc.obstacles}
-    radii = {o.id: o.radius_m for o in sc.obstacles}
-    ctl: SmpcController | None = None
-    mission: Mission | None = None
-    t_arm = None
-    goal_t: float | None = None
     last_det: dict[str, Detection] = {}
-    boundary_ticks = hard_limited = 0
-    risk_spent = 0.0
-    tight_rows: list[tuple[float, str, float, float, float]] = []  # (stage time, id, a_x, a_y, b)
+    last_accept: float | None = None   # the feed's last accepted detection (its silence slows the mission)
+    has_feed = bool(sc.obstacles)      # a world without obstacles flies as the daemon with --no-zenoh
+    rec = _Record()
     wall0 = time.perf_counter()
     while ap.t < opts.seconds:
         t = ap.t
@@ -198,72 +328,56 @@ def fly(sc: Scenario, ctl_cfg: ControllerConfig | None = None, opts: SimOptions 
             detector.measure(t, world)
         for sd in detector.release(t):
             det = Detection(sd.obstacle_id, sd.stamp, sd.position_enu_m, sd.radius_m, sd.covariance_m2)
-            tracker.update(det)
+            if tracker.update(det):
+                last_accept = t
             last_det[sd.obstacle_id] = det
         for oid, pos, _r, _v in world.truth():
             otruth[oid].append((t, float(pos[0]), float(pos[1])))
         st = _state(ap)
-        if t_arm is None:
-            _send(ap, level)
-            if t >= opts.idle_s:
-                ap.command(176, (1, 6, 0))      # DO_SET_MODE OFFBOARD
-                if ap.command(400, (1,)) == 0:  # arm
-                    t_arm = t
-                    mission = Mission(sc.mission, st.pos_enu_m)
-                    ctl = SmpcController(cfg, mission)
-        else:
-            assert ctl is not None and mission is not None
-            preds = _predictions(opts.predictions, t, ctl.stage_offsets_s, tracker, world, last_det)
-            t0 = time.perf_counter()
-            res = ctl.step(t, st, preds)
-            if res.rows is not None and (res.rows.tight.any() or res.rows.inside.any()):
-                boundary_ticks += 1
-                r = res.rows
-                for i, k in zip(*np.nonzero(r.tight), strict=True):
-                    tight_rows.append((t + (k + 1) * cfg.mpc_dt_s, r.ids[i], float(r.normals[i, k, 0]),
-                                       float(r.normals[i, k, 1]), float(r.offsets_m[i, k])))
-            ms = (time.perf_counter() - t0) * 1e3
-            sp = res.setpoint
-            f = min(1.0, (t - t_arm) / opts.ramp_s) if opts.ramp_s > 0 else 1.0
-            if f < 1.0:
-                ramped = opts.idle_thrust + f * (sp.thrust_normalized - opts.idle_thrust)
-                sp = Setpoint(sp.q_enu_flu, sp.thrust_n, ramped)
-            _send(ap, sp)
-            d = res.diagnostics
-            true = ap.true_state
-            rec["t"].append(t)
-            rec["pos"].append(true.pos_enu_m.copy())
-            rec["vel"].append(true.vel_enu_m_s.copy())
-            rec["armed"].append(ap.armed)
-            rec["q"].append(sp.q_enu_flu.copy())
-            rec["thr"].append(sp.thrust_normalized)
-            rec["fb"].append(d.fallback)
-            hard_limited += bool(d.hard_limit)
-            risk_spent = d.risk_spent
-            rec["ms"].append(ms)
-            rec["ref"].append(d.reference_enu_m)
-            if goal_t is None and d.progress_s >= mission.duration_s - 1e-6 and mission.at_goal(st.pos_enu_m):
-                goal_t = t - t_arm
-            if goal_t is not None and t - t_arm >= goal_t + opts.hold_at_goal_s:
-                break
+        # the feed's tracks, for the pre-arm wait: the obstacles detected so far (the tracker's own
+        # count would do, but tools.bench_sim replays flights with the tracker's updates skipped)
+        if side.step_procedure(ap, t, st, has_feed, len(last_det)):
+            break
+        fl = side.policy.flight
+        preds: list[ObstaclePrediction] = []
+        if fl is not None and side.phase.controlling:
+            preds = _predictions(opts.predictions, t, fl.controller.stage_offsets_s, tracker, world, last_det)
+        feed_age = t - last_accept if preds and last_accept is not None else None
+        out = side.tick(t, st, ap, preds, feed_age)
+        if out.setpoint is not None:
+            _send(ap, out.setpoint)
+            if out.result is not None:
+                rec.add(t, ap, out.setpoint, out.result, side.last_step_ms, cfg.mpc_dt_s)
         for _ in range(n_sub):
             ap.step()
-    wall = time.perf_counter() - wall0
+    return _flight(sc, cfg, ap, side, rec, otruth, time.perf_counter() - wall0)
+
+
+def _flight(sc: Scenario, cfg: ControllerConfig, ap: Autopilot, side: DaemonSide, rec: _Record,
+            otruth: dict[str, list[tuple[float, float, float]]], wall: float) -> Flight:
+    """The recorded flight, scored."""
+    radii = {o.id: o.radius_m for o in sc.obstacles}
     obstacles = {oid: (np.array([r[0] for r in rows]), np.array([r[1:] for r in rows]), radii[oid])
                  for oid, rows in otruth.items() if rows}
-    t_arr = np.asarray(rec["t"])
-    pos = np.asarray(rec["pos"]).reshape(-1, 3)
-    vel = np.asarray(rec["vel"]).reshape(-1, 3)
-    armed = np.asarray(rec["armed"], dtype=bool)
-    goal = np.asarray(mission.goal_enu_m if mission is not None else sc.mission.waypoints_enu_m[-1])
+    r = rec.rows
+    t_arr = np.asarray(r["t"])
+    pos = np.asarray(r["pos"]).reshape(-1, 3)
+    vel = np.asarray(r["vel"]).reshape(-1, 3)
+    armed = np.asarray(r["armed"], dtype=bool)
+    fl = side.policy.flight
+    goal = np.asarray(fl.mission.goal_enu_m if fl is not None else sc.mission.waypoints_enu_m[-1])
     score = score_tracks(t_arr, pos, armed, obstacles, goal, sc.mission.goal_tolerance_m,
                          np.linalg.norm(vel, axis=1) if len(vel) else None)
-    tilt = cfg.bounds.max_tilt_rad
-    n_tight, n_viol = row_validity(tight_rows, obstacles, cfg.obstacles.r_safe_m, t_end=ap.t)
-    return Flight(t_arr, pos, vel, armed, np.asarray(rec["q"]).reshape(-1, 4), np.asarray(rec["thr"]), rec["fb"],
-                  np.asarray(rec["ms"]), np.asarray(rec["ref"]).reshape(-1, 3), obstacles, score, goal_t, wall,
-                  ap.t / wall if wall > 0 else float("inf"), tilt, cfg.bounds.max_thrust_normalized,
-                  list(ap.counters.events), boundary_ticks, n_tight, n_viol, hard_limited, risk_spent)
+    n_tight, n_viol = row_validity(rec.tight, obstacles, cfg.obstacles.r_safe_m, t_end=ap.t)
+    end = side.procedure.ending
+    return Flight(t_arr, pos, vel, armed, np.asarray(r["q"]).reshape(-1, 4), np.asarray(r["thr"]), r["fb"],
+                  np.asarray(r["ms"]), np.asarray(r["ref"]).reshape(-1, 3), obstacles, score, side.goal_t, wall,
+                  ap.t / wall if wall > 0 else float("inf"), cfg.bounds.max_tilt_rad, cfg.bounds.max_thrust_normalized,
+                  events=list(ap.counters.events), boundary_ticks=rec.boundary_ticks, rows_tight=n_tight,
+                  rows_violated=n_viol, hard_limited=rec.hard_limited, risk_spent=rec.risk_spent,
+                  exit_code=end.code if end is not None else None,
+                  exit_reason=end.reason if end is not None else f"the simulated time ran out at {ap.t:.1f} s",
+                  phase_end=side.phase.value, daemon_events=side.events)
 
 
 def row_validity(rows: list[tuple[float, str, float, float, float]],

@@ -11,45 +11,18 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import Enum
 
 import numpy as np
 
 from smpc_offboard.app import events as ev
 from smpc_offboard.app.config import FlightConfig, LoopConfig
+from smpc_offboard.app.procedure import Phase
 from smpc_offboard.contracts.events import Event
 from smpc_offboard.contracts.types import ObstaclePrediction, Setpoint, VehicleState
 from smpc_offboard.core import frames
 from smpc_offboard.core.control.controller import SmpcController, StepResult
 from smpc_offboard.core.missions import Mission
 from smpc_offboard.io.mavlink import px4
-
-
-class Phase(Enum):
-    """The flight procedure's phases (daemon.py moves through them; the policy acts on them)."""
-
-    CONNECTING = "connecting"      # link, placement, parameters: nothing sent
-    STREAM_IDLE = "stream_idle"    # proof of life: level at idle thrust, then OFFBOARD and arming
-    FLYING = "flying"              # the SMPC in control
-    HOLDING = "holding"            # at the goal: the SMPC holds it
-    LANDING = "landing"            # AUTO.LAND confirmed: nothing sent
-    WAIT_PILOT = "wait_pilot"      # --no-arm: streaming until a pilot arms and switches
-    SHADOW = "shadow"              # computing, logging, publishing; nothing sent
-    EXITING = "exiting"            # level hover while Hold or AUTO.LAND is asked for
-    PASSIVE = "passive"            # nothing sent
-
-    @property
-    def commanding(self) -> bool:
-        """Setpoints are streamed in this phase."""
-        return self in _COMMANDING
-
-    @property
-    def controlling(self) -> bool:
-        """The SMPC runs in this phase."""
-        return self in (Phase.FLYING, Phase.HOLDING, Phase.SHADOW)
-
-
-_COMMANDING = frozenset({Phase.STREAM_IDLE, Phase.FLYING, Phase.HOLDING, Phase.WAIT_PILOT, Phase.EXITING})
 
 
 @dataclass(frozen=True)
