@@ -5,10 +5,14 @@
 The mock vehicle's plant and autopilot (the full nonlinear rigid-body dynamics, rotor lag,
 PX4's modes and proof of life) step at their own rate; `mock_vehicle.world`'s obstacles and
 detector feed the real `ObstacleTracker`; the real `SmpcController` runs at the daemon's
-control rate and its setpoint goes to the autopilot through `smpc_offboard.core.frames`, as the
-daemon sends it. The flight procedure is the daemon's: an idle stream, OFFBOARD, arm, a
-thrust ramp, the mission, a hold at the goal. Time is simulated (deterministic for a seed).
-Collisions are counted by `tools.scoring.score_tracks`, the scorer of the loopback demo.
+control rate inside the daemon's own tick policy (`smpc_offboard.app.policy`), and its setpoint
+goes to the autopilot through `smpc_offboard.core.frames`, as the daemon's loop sends it. The
+flight procedure is the daemon's own (`smpc_offboard.app.procedure`, stepped at the daemon's
+20 Hz): the pre-arm checks, the idle stream, OFFBOARD and arming confirmed, the thrust ramp,
+the mission with the feed-silence slowdown and the no-progress hold (exit 4), the hold at the
+goal, then Hold (the landing only with `--set flight.land=true`); each flight says its exit
+code and reason. Time is simulated (deterministic for a seed). Collisions are counted by
+`tools.scoring.score_tracks`, the scorer of the loopback demo.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from smpc_offboard.app.config import FlightConfig, LoopConfig, controller_for_sc
 from smpc_offboard.app.policy import Flight as PolicyFlight
 from smpc_offboard.app.policy import TickInput, TickOutput, TickPolicy
 from smpc_offboard.app.procedure import Phase, Procedure, ProcedureInput, Reply, mavlink_command, phase_event
+from smpc_offboard.app.runner import ProcedureRunner
 from smpc_offboard.contracts.events import Event
 from smpc_offboard.contracts.scenario import Scenario, load_scenario
 from smpc_offboard.contracts.tomlconf import ConfigError, load_section, with_overrides
@@ -52,7 +57,8 @@ class SimOptions:
     control_hz: float = 50.0            # the daemon's tick (loop.rate_hz)
     autopilot_hz: float = 250.0         # the mock's rate
     # the daemon's procedure and loop: FlightConfig() without the landing (the flight ends in
-    # Hold after flight.hold_at_goal_s: a landing is the autopilot's, and costs simulated time)
+    # Hold after flight.hold_at_goal_s: a landing is the autopilot's, and costs simulated time);
+    # flight.arm and flight.shadow are not the simulator's (it has no pilot): it flies "auto"
     flight: FlightConfig | None = None
     loop: LoopConfig | None = None
     # the FlightConfig's keys by their old names here (None: the FlightConfig's own):
@@ -89,7 +95,8 @@ def loop_config(opts: SimOptions) -> LoopConfig:
 
 @dataclass
 class Flight:
-    """What a simulated flight recorded, per control tick (phase 'flying' and after)."""
+    """What a simulated flight recorded, per control tick the controller ran in (phases flying
+    and holding), and how the daemon's procedure ended it."""
 
     t: F64
     pos_enu_m: F64
@@ -211,6 +218,17 @@ class DaemonSide:
         self.t_start: float | None = None   # the flight's start: arming
         self.goal_t: float | None = None    # the first tick at the goal, from arming
         self.last_step_ms = math.nan
+        self.next_step_t = 0.0              # the procedure's 20 Hz, as the daemon's runner steps it ...
+        self.woken = False                  # ... and at once when a tick latched a flag
+
+    def due(self, t: float) -> bool:
+        """Whether the procedure steps at this tick (the runner's period, or woken by a flag)."""
+        if not (self.woken or t >= self.next_step_t - 1e-9):
+            return False
+        self.woken = False
+        while self.next_step_t <= t + 1e-9:
+            self.next_step_t += 1.0 / ProcedureRunner.RATE_HZ
+        return True
 
     def set_phase(self, t: float, p: Phase, why: str = "") -> None:
         e = phase_event(t, self.phase, p, why)
@@ -259,12 +277,13 @@ class DaemonSide:
         if out.phase is not None:
             self.set_phase(t, out.phase, out.reason)
             if out.phase is Phase.PASSIVE and self.left_offboard is None:
-                self.left_offboard = out.reason
+                self.left_offboard, self.woken = out.reason, True
         if out.goal_reached and not self.goal:
-            self.goal = True
+            self.goal = self.woken = True
             assert self.t_start is not None
             self.goal_t = t - self.t_start
-        self.no_progress |= out.no_progress
+        if out.no_progress and not self.no_progress:
+            self.no_progress = self.woken = True
         return out
 
 
@@ -336,7 +355,7 @@ def fly(sc: Scenario, ctl_cfg: ControllerConfig | None = None, opts: SimOptions 
         st = _state(ap)
         # the feed's tracks, for the pre-arm wait: the obstacles detected so far (the tracker's own
         # count would do, but tools.bench_sim replays flights with the tracker's updates skipped)
-        if side.step_procedure(ap, t, st, has_feed, len(last_det)):
+        if side.due(t) and side.step_procedure(ap, t, st, has_feed, len(last_det)):
             break
         fl = side.policy.flight
         preds: list[ObstaclePrediction] = []
@@ -436,7 +455,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--thrust-to-weight", type=float, help="a heavier airframe (e.g. 1.6)")
     ap.add_argument("--attitude-slowdown", type=float, default=1.0, help="attitude loop this many times slower")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="a controller config key, e.g. risk.delta=0.01 or bounds.max_tilt_rad=0.5")
+                    help="a controller config key, e.g. risk.delta=0.01 or bounds.max_tilt_rad=0.5, or a "
+                         "flight.* key of the daemon's procedure, e.g. flight.no_progress_timeout_s=10")
     ap.add_argument("--json", action="store_true")
     return ap
 
@@ -451,17 +471,28 @@ def controller_from_overrides(pairs: list[str]) -> ControllerConfig:
     return load_section(ControllerConfig, data, "controller", "--set")
 
 
+def split_overrides(pairs: list[str]) -> tuple[list[str], FlightConfig]:
+    """(the controller's KEY=VALUE pairs, the flight config with the flight.* ones set)."""
+    from smpc_offboard.contracts.tomlconf import parse_override
+
+    flight = {k.removeprefix("flight."): v for k, v in map(parse_override, pairs) if k.startswith("flight.")}
+    rest = [kv for kv in pairs if not kv.strip().startswith("flight.")]
+    return rest, with_overrides(SIM_FLIGHT, flight, "--set flight") if flight else SIM_FLIGHT
+
+
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     try:
         sc = load_scenario(a.scenario)
-        base = controller_from_overrides(a.set)
+        ctl_pairs, flight = split_overrides(a.set)
+        base = controller_from_overrides(ctl_pairs)
     except ConfigError as e:
         print(f"tools.sim: {e}", file=sys.stderr)
         return 2
     for seed in range(a.seed, a.seed + a.seeds):
         opts = SimOptions(seed=seed, seconds=a.seconds, control_hz=a.rate, wind=a.wind, sensor_noise=a.sensor_noise,
-                          thrust_to_weight=a.thrust_to_weight, attitude_loop_slowdown=a.attitude_slowdown)
+                          thrust_to_weight=a.thrust_to_weight, attitude_loop_slowdown=a.attitude_slowdown,
+                          flight=flight)
         fl = fly(sc, base, opts)
         out = {"scenario": sc.name, "seed": seed, **fl.summary()}
         if a.json:

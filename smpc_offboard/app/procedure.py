@@ -162,7 +162,12 @@ class _Out:
     ending: Ending | None = None
 
     def frozen(self) -> ProcedureOutput:
+        if not (self.events or self.start_flight or self.moves or self.command or self.ending):
+            return _NOTHING  # most steps: one object less for the collector
         return ProcedureOutput(tuple(self.events), self.start_flight, tuple(self.moves), self.command, self.ending)
+
+
+_NOTHING = ProcedureOutput()
 
 
 @dataclass
