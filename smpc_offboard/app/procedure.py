@@ -188,8 +188,8 @@ _Stage = Literal["preflight", "feed_wait", "idle", "exchange", "flying", "holdin
 
 
 class Procedure:
-    """The flight procedure as a state machine; step() it (20 Hz in the daemon, every tick in
-    the simulator) and carry out what it says."""
+    """The flight procedure as a state machine; step() it (at 20 Hz, and at once when a tick
+    latched a flag or a command was answered) and carry out what it says."""
 
     def __init__(self, flight: FlightConfig, kind: Kind = "auto") -> None:
         self.cfg, self.kind = flight, kind
