@@ -150,7 +150,11 @@ def test_the_random_worlds_smoke_and_its_report(tmp_path: Path, capsys: pytest.C
         assert steps >= f["collisions"] and (steps > 0) == (f["collisions"] > 0)
         assert f["depth_max_m"] == pytest.approx(max(0.0, -f["min_clearance_m"]), abs=2e-3)
         assert f["cusps"]["excess"] == f["cusps"]["reversals"] - f["cusps"]["passed"]
-        assert f["end"]["reason"] == ("goal" if f["goal_reached"] else "time limit") and f["goal_clear_at_end"]
+        if f["goal_reached"]:   # the daemon's procedure ends a flight at its goal: mission complete, exit 0
+            assert f["end"]["reason"] == "mission complete" and f["end"]["exit_code"] == 0
+        else:                   # else the simulator's time limit, or the procedure's hold with its reason
+            assert f["end"]["reason"] == "time limit" or f["end"]["exit_code"] == 4
+        assert f["goal_clear_at_end"]
     (row,) = ex.report.summarize(exp, flights)
     assert row["seeds"] == 3 and row["settings"] == 3
     by_motion = {c["kind"]: c for c in row["by_motion"]}

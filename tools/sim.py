@@ -243,7 +243,7 @@ class DaemonSide:
         while True:
             # the HEARTBEAT's mode and armed flag now (a command of this step acts at once on the mock);
             # no ESTIMATOR_STATUS and SYS_STATUS in the simulator
-            inp = ProcedureInput(t, t, st, 0.0, ap.mode.px4_name, ap.armed, ap.landed_state, None, None, has_feed,
+            inp = ProcedureInput(t, t, st, 0.0, ap.mode.px4_name, ap.armed, int(ap.land.state), None, None, has_feed,
                                  tracks, reply, self.goal, self.no_progress, self.left_offboard)
             out = self.procedure.step(inp)
             self.events.extend(out.events)
@@ -269,7 +269,7 @@ class DaemonSide:
              feed_age_s: float | None) -> TickOutput:
         """The control loop's tick (loop.py's tick_once): the policy, its phase and flags."""
         t0 = time.perf_counter()
-        out = self.policy.tick(TickInput(t, t, self.phase, st, 0.0, ap.mode.px4_name, ap.landed_state, preds,
+        out = self.policy.tick(TickInput(t, t, self.phase, st, 0.0, ap.mode.px4_name, int(ap.land.state), preds,
                                          feed_age_s, False, self.last_step_ms))
         if out.result is not None:
             self.last_step_ms = (time.perf_counter() - t0) * 1e3
