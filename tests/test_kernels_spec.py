@@ -108,9 +108,11 @@ def test_the_stage_reference_is_the_missions(mission: Mission) -> None:
         np.testing.assert_allclose(rel, want_rel, rtol=RTOL, atol=1e-10)
 
 
-def test_nothing_compiles_after_the_warm_up() -> None:
+@pytest.mark.parametrize("tracker_model", ["static", "auto", "constant_velocity"])
+def test_nothing_compiles_after_the_warm_up(tracker_model: str) -> None:
     """A flight through obstacles, after warm_up, adds no signature to any kernel: no control
-    tick waits for numba's compiler (a new argument type, say a non-contiguous view, would)."""
+    tick (nor detection: each tracker model's update is a kernel) waits for numba's compiler
+    (a new argument type, say a non-contiguous view or a writable detection, would)."""
     from numba.core.registry import CPUDispatcher
 
     from smpc_offboard.core import compiled
@@ -118,6 +120,7 @@ def test_nothing_compiles_after_the_warm_up() -> None:
     from smpc_offboard.core.control import rows_kernel as rw
     from smpc_offboard.core.qp import kernels as qk
     from smpc_offboard.core.tracking import kernels as tk
+    from smpc_offboard.core.tracking.tracker import TrackerConfig
     from tools.sim import SimOptions, fly
 
     compiled.warm_up()
@@ -126,7 +129,7 @@ def test_nothing_compiles_after_the_warm_up() -> None:
     assert len(dispatchers) >= 12
     before = {k: len(v.signatures) for k, v in dispatchers.items()}
     sc = load_scenario(ROOT / "scenarios/short.toml")
-    fl = fly(sc, None, SimOptions(seed=2, seconds=12.0))
+    fl = fly(sc, None, SimOptions(seed=2, seconds=12.0), TrackerConfig(model=tracker_model))  # type: ignore[arg-type]
     assert fl.score.goal_reached or len(fl.t) > 400
     after = {k: len(v.signatures) for k, v in dispatchers.items()}
     assert after == before, {k: (before[k], after[k]) for k in before if after[k] != before[k]}

@@ -71,8 +71,8 @@ def test_static_model_nis_and_nees_in_chi_square_bounds() -> None:
         tr, _ = _run(PAPER, 30.0, 500 + seed, TrackerConfig(drift_m2_s=0.0), on_update=collect)
         nis.extend(samples[::20])  # thinned: NIS of a static mean is nearly independent
         t = tr.tracks["o1"]
-        e = t.kf.x.ravel() - np.array(PAPER.center_enu_m)
-        nees.append(float(e @ np.linalg.solve(t.kf.P, e)))
+        e = t.x - np.array(PAPER.center_enu_m)
+        nees.append(float(e @ np.linalg.solve(t.p, e)))
     _assert_chi2_mean(nis, dof=2)
     _assert_chi2_mean(nees, dof=2)
 
@@ -90,15 +90,15 @@ def test_constant_velocity_nees_nis_and_growing_covariance() -> None:
         t = tr.tracks["c1"]
         ob = w.obs[0]
         truth = np.array([ob.pos[0], ob.vel[0], ob.pos[1], ob.vel[1]])
-        e = t.kf.x.ravel() - truth
-        nees.append(float(e @ np.linalg.solve(t.kf.P, e)))
+        e = t.x - truth
+        nees.append(float(e @ np.linalg.solve(t.p, e)))
         nis.extend(last[50::25])
     _assert_chi2_mean(nees, dof=4)
     _assert_chi2_mean(nis, dof=2)
     p = tr.predict(T0 + 20.0, np.arange(1, 31) * 0.1)[0]
     tr_cov = np.trace(p.covs_enu_m2, axis1=1, axis2=2)
     assert np.all(np.diff(tr_cov) > 0) and tr_cov[-1] > 3 * tr_cov[0]
-    np.testing.assert_allclose(p.means_enu_m[-1] - p.means_enu_m[0], 2.9 * t.kf.x.ravel()[[1, 3]], rtol=1e-9)
+    np.testing.assert_allclose(p.means_enu_m[-1] - p.means_enu_m[0], 2.9 * t.x[[1, 3]], rtol=1e-9)
 
 
 def _det(oid: str, t: float, x: float, y: float, r: float = 1.0) -> Detection:
@@ -130,7 +130,7 @@ def test_late_out_of_order_and_fused_detections() -> None:
     # two detections with the same stamp are fused (sequential updates)
     tr.update(_det("b", 1.0, 0.0, 0.0))
     tr.update(_det("b", 1.0, 0.2, 0.0))
-    assert 0.0 < tr.tracks["b"].kf.x[0, 0] < 0.2
+    assert 0.0 < tr.tracks["b"].x[0] < 0.2
     ids = {p.obstacle_id for p in tr.predict(T0 + 1.0, np.array([0.1, 0.2]))}
     assert ids == {"a", "b"}
 
@@ -204,18 +204,3 @@ def test_the_read_out_is_kept_between_updates_and_made_again_after_one(model: st
     np.testing.assert_array_equal(after.position_enu_m, fresh.position_enu_m)
     np.testing.assert_array_equal(after.position_cov_m2, fresh.position_cov_m2)
     assert not np.array_equal(after.position_enu_m, first.position_enu_m)
-
-
-def test_the_interval_matrices_are_kept_and_cannot_be_changed() -> None:
-    from smpc_offboard.core.tracking.tracker import _cv_fq, _static4_fq
-
-    f, q = _cv_fq(0.05, 0.3)
-    assert _cv_fq(0.05, 0.3)[0] is f  # kept per (dt, parameter)
-    np.testing.assert_array_equal(f, [[1, 0.05, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0.05], [0, 0, 0, 1]])
-    # white-noise acceleration, PSD 0.09: [[dt^3/3, dt^2/2], [dt^2/2, dt]] per axis
-    np.testing.assert_allclose(q[:2, :2], 0.09 * np.array([[0.05 ** 3 / 3, 0.05 ** 2 / 2], [0.05 ** 2 / 2, 0.05]]))
-    fs, qs = _static4_fq(0.05, 0.002)
-    np.testing.assert_allclose(np.diag(qs), [0.002 * 0.05, 1e-9, 0.002 * 0.05, 1e-9])
-    for a in (f, q, fs, qs):
-        with pytest.raises(ValueError):
-            a[0, 0] = 2.0  # shared by every track: read-only

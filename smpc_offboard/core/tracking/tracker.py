@@ -1,4 +1,4 @@
-"""ObstacleTracker: a Kalman filter (filterpy) per obstacle; mean and covariance per stage.
+"""ObstacleTracker: a Kalman filter per obstacle; mean and covariance per stage.
 
 Pure: no clock, no lock (the feed owns the lock); time is what the caller passes in.
 What the SMPC needs is where an obstacle will be at each stage: the estimate's own
@@ -12,9 +12,15 @@ Models:
   horizon — on the paper's gaussian model it converges to the true covariance untold.
 - `constant_velocity`: state [x, vx, y, vy] with white-noise acceleration (PSD
   `accel_noise_m_s2`^2); the covariance grows with prediction time.
-- `auto`: filterpy's IMMEstimator mixing the two (the static one as a 4-state filter whose
-  velocity is held at zero), with `imm_switch_probability` per detection; a parked obstacle
-  and a crossing one are each predicted by the model that explains their detections.
+- `auto`: an interacting multiple model (IMM) mixing the two (the static one as a 4-state
+  filter whose velocity is held at zero), with `imm_switch_probability` per detection; a
+  parked obstacle and a crossing one are each predicted by the model that explains their
+  detections.
+
+Each model's update for one detection is one compiled call (core/tracking/kernels.py:
+static_update, cv_update, imm_update) on the track's plain arrays; their specification is
+filterpy's KalmanFilter and IMMEstimator configured as the docstrings say, which
+tests/test_tracker_kernels.py holds them to after every one of thousands of detections.
 
 Every track is read out as a `TrackEstimate` (types.py, the track payload's content) and
 predicted over the horizon from it by `predict_many` (`predict_estimate` for one), the one
@@ -34,24 +40,20 @@ import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
-from filterpy.common import Q_continuous_white_noise
-from filterpy.kalman import IMMEstimator, KalmanFilter
 from numpy.typing import NDArray
-from scipy.linalg import block_diag
 
 from smpc_offboard.contracts.tomlconf import spec
-from smpc_offboard.contracts.types import Detection, ObstaclePrediction, TrackEstimate, frozen_array
+from smpc_offboard.contracts.types import Detection, ObstaclePrediction, TrackEstimate
 from smpc_offboard.core.tracking import kernels as tracker_kernels
 
 F64 = NDArray[np.float64]
 log = logging.getLogger(__name__)
 
-# state order of the velocity models: [x, vx, y, vy]
-_POS, _VEL = [0, 2], [1, 3]
-_H4 = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
+# state order of the velocity models: [x, vx, y, vy]; positions and velocities by stride (views)
+_POS, _VEL = slice(0, None, 2), slice(1, None, 2)
 
 
 @dataclass(frozen=True)
@@ -77,7 +79,8 @@ class TrackerConfig:
 class Track:
     obstacle_id: str
     radius_m: float
-    kf: KalmanFilter          # the filter (auto: the static member, whose spread is estimated)
+    x: F64                    # the state: static [x, y]; the velocity models [x, vx, y, vy] (auto: the mixture)
+    p: F64                    # its covariance
     t: float                  # time of the filter state
     last_seen: float
     created: float
@@ -86,36 +89,20 @@ class Track:
     vv_sum: F64 = field(default_factory=lambda: np.zeros((2, 2)))
     corr_sum: F64 = field(default_factory=lambda: np.zeros((2, 2)))
     n_innov: int = 0
-    last_nis: float = float("nan")
-    imm: Any = None           # auto: the IMMEstimator over (static, constant velocity)
+    last_nis: float = float("nan")  # normalized innovation squared y' S^-1 y (auto: the likelier member's)
+    # auto: the members (static, constant velocity): states (2, 4), covariances (2, 4, 4), probabilities
+    members_x: F64 | None = None
+    members_p: F64 | None = None
+    mu: F64 | None = None
     estimate: TrackEstimate | None = None  # the read-out of the filter as it is (None: to be made)
-
-
-# The transition and process noise of a detection interval, kept per (dt, parameter): scipy's
-# block_diag and filterpy's Q_continuous_white_noise cost ~0.17 ms a call, per detection and
-# model, and a detector's intervals take a handful of values (16 in a crossing flight). The
-# arrays are read-only, shared by the tracks (filterpy only reads F and Q).
-@functools.lru_cache(maxsize=256)
-def _static4_fq(dt: float, drift_m2_s: float) -> tuple[F64, F64]:
-    """auto's static member in the 4-state layout: position random walk, velocity held at 0."""
-    f1 = np.array([[1.0, 0.0], [0.0, 0.0]])
-    q1 = np.diag([drift_m2_s * dt, 1e-9])
-    return frozen_array(block_diag(f1, f1), (4, 4), "F"), frozen_array(block_diag(q1, q1), (4, 4), "Q")
-
-
-@functools.lru_cache(maxsize=256)
-def _cv_fq(dt: float, accel_noise_m_s2: float) -> tuple[F64, F64]:
-    f1 = np.array([[1.0, dt], [0.0, 1.0]])
-    q = Q_continuous_white_noise(dim=2, dt=dt, spectral_density=accel_noise_m_s2 ** 2, block_size=2)
-    return frozen_array(block_diag(f1, f1), (4, 4), "F"), frozen_array(q, (4, 4), "Q")
 
 
 def _cv_estimate(oid: str, stamp: float, last_seen: float, radius_m: float, x: F64, p: F64, model: str,
                  extra_pos_cov: F64 | None = None, modes: tuple[tuple[str, float], ...] = ()) -> TrackEstimate:
     x = np.asarray(x, float).ravel()
-    pc = p[np.ix_(_POS, _POS)] + (0.0 if extra_pos_cov is None else extra_pos_cov)
+    pc = p[_POS, _POS] + (0.0 if extra_pos_cov is None else extra_pos_cov)
     return TrackEstimate(oid, stamp, radius_m, x[_POS], 0.5 * (pc + pc.T), model=model, velocity_enu_m_s=x[_VEL],
-                         velocity_cov_m2_s2=p[np.ix_(_VEL, _VEL)], position_velocity_cov_m2_s=p[np.ix_(_POS, _VEL)],
+                         velocity_cov_m2_s2=p[_VEL, _VEL], position_velocity_cov_m2_s=p[_POS, _VEL],
                          mode_probabilities=modes, last_seen=last_seen)
 
 
@@ -183,41 +170,39 @@ class ObstacleTracker:
         self.removed_count = 0
         self.evicted = 0  # tracks dropped for a new id at max_tracks
         self.removed: deque[str] = deque(maxlen=100)  # the latest removed ids
+        p_sw = self.cfg.imm_switch_probability  # auto: the members' switching matrix M
+        self._switching = np.array([[1.0 - p_sw, p_sw], [p_sw, 1.0 - p_sw]])
 
     # --- filter construction ------------------------------------------------------------
     def _new_track(self, d: Detection) -> Track:
         cfg = self.cfg
         r = self._r(d)
         if cfg.model == "static":
-            kf = KalmanFilter(dim_x=2, dim_z=2)
-            kf.x = d.position_enu_m.copy().reshape(2, 1)
-            kf.F = np.eye(2)
-            kf.H = np.eye(2)
             s0 = np.eye(2) * cfg.initial_spread_m2
-            kf.P = r + s0
-            tr = Track(d.obstacle_id, d.radius_m, kf, d.stamp, d.stamp, d.stamp, spread=s0)
+            tr = Track(d.obstacle_id, d.radius_m, d.position_enu_m.copy(), r + s0, d.stamp, d.stamp, d.stamp, spread=s0)
         elif cfg.model == "constant_velocity":
-            tr = Track(d.obstacle_id, d.radius_m, self._cv_filter(d, r), d.stamp, d.stamp, d.stamp,
+            tr = Track(d.obstacle_id, d.radius_m, self._cv_x0(d), self._cv_p0(r), d.stamp, d.stamp, d.stamp,
                        spread=np.zeros((2, 2)))
         else:
             s0 = np.eye(2) * cfg.initial_spread_m2
-            static, cv = self._cv_filter(d, r), self._cv_filter(d, r)
-            static.P = block_diag(np.diag([r[0, 0] + s0[0, 0], 1e-9]), np.diag([r[1, 1] + s0[1, 1], 1e-9]))
-            p_sw = cfg.imm_switch_probability
-            trans = np.array([[1.0 - p_sw, p_sw], [p_sw, 1.0 - p_sw]])
-            imm = IMMEstimator([static, cv], mu=np.array([0.5, 0.5]), M=trans)
-            tr = Track(d.obstacle_id, d.radius_m, static, d.stamp, d.stamp, d.stamp, spread=s0, imm=imm)
+            p_static = np.diag([r[0, 0] + s0[0, 0], 1e-9, r[1, 1] + s0[1, 1], 1e-9])
+            xs, ps = np.array([self._cv_x0(d), self._cv_x0(d)]), np.array([p_static, self._cv_p0(r)])
+            mu = np.array([0.5, 0.5])
+            x, p = tracker_kernels.mixture(xs, ps, mu)
+            tr = Track(d.obstacle_id, d.radius_m, x, p, d.stamp, d.stamp, d.stamp, spread=s0, members_x=xs,
+                       members_p=ps, mu=mu)
         tr.updates = 1
         return tr
 
-    def _cv_filter(self, d: Detection, r: F64) -> KalmanFilter:
-        kf = KalmanFilter(dim_x=4, dim_z=2)
-        kf.x = np.array([[d.position_enu_m[0]], [0.0], [d.position_enu_m[1]], [0.0]])
-        kf.H = _H4.copy()
+    @staticmethod
+    def _cv_x0(d: Detection) -> F64:
+        return np.array([d.position_enu_m[0], 0.0, d.position_enu_m[1], 0.0])
+
+    def _cv_p0(self, r: F64) -> F64:
         v0 = self.cfg.initial_speed_std_m_s ** 2
-        kf.P = np.diag([r[0, 0], v0, r[1, 1], v0])
-        kf.P[0, 2] = kf.P[2, 0] = r[0, 1]
-        return kf
+        p = np.diag([r[0, 0], v0, r[1, 1], v0])
+        p[0, 2] = p[2, 0] = r[0, 1]
+        return p
 
     def _r(self, d: Detection) -> F64:
         if d.measurement_cov_m2 is not None:
@@ -226,7 +211,11 @@ class ObstacleTracker:
 
     # --- updates ------------------------------------------------------------------------
     def update(self, d: Detection) -> bool:
-        """Fold one detection in. Returns False if rejected (older than max_lateness_s)."""
+        """Fold one detection in. Returns False if rejected (older than max_lateness_s).
+
+        A detection newer than the state predicts it to the detection's stamp; one with the
+        same stamp is fused at it; a late one (within max_lateness_s) is used at the state's
+        time, its noise inflated by the motion over the lag (velocity models)."""
         tr = self.tracks.get(d.obstacle_id)
         if tr is None:
             if len(self.tracks) >= self.cfg.max_tracks:  # bounded work per tick, whatever arrives
@@ -242,63 +231,30 @@ class ObstacleTracker:
             self.rejected_late += 1
             return False
         tr.estimate = None  # the filter changes below
-        if cfg.model == "static":
-            self._update_static(tr, d, r, dt)
-            return True
-        kf, imm = tr.kf, tr.imm
-        if dt > 0:
-            if imm is not None:
-                imm.filters[0].F, imm.filters[0].Q = _static4_fq(dt, cfg.drift_m2_s)
-                imm.filters[1].F, imm.filters[1].Q = _cv_fq(dt, cfg.accel_noise_m_s2)
-                imm.predict()
-            else:
-                kf.F, kf.Q = _cv_fq(dt, cfg.accel_noise_m_s2)
-                kf.predict()
-            tr.t = d.stamp
-        elif dt < 0:
-            # late detection: use it at the filter's time, its noise inflated by the motion
-            # over the lag (position uncertainty of a lagged measurement).
-            lag = -dt
-            p = imm.P if imm is not None else kf.P
-            r = r + lag * lag * p[np.ix_(_VEL, _VEL)] + cfg.accel_noise_m_s2 ** 2 * lag ** 3 / 3 * np.eye(2)
-        tr.radius_m = d.radius_m
-        z = d.position_enu_m.reshape(2, 1)
-        if imm is not None:
-            # the static member's spread (its measurement noise is then R + S)
-            nu = (z.ravel() - (kf.H @ kf.x).ravel())
+        if cfg.model == "constant_velocity":
+            tr.x, tr.p, tr.last_nis = tracker_kernels.cv_update(tr.x, tr.p, d.position_enu_m, r, dt,
+                                                                cfg.accel_noise_m_s2 ** 2)
+        else:
+            # the static model's and auto's static member's spread (its measurement noise R + S)
             w = max(1.0 / (tr.n_innov + 1), 1.0 / cfg.spread_window)
             tr.n_innov += 1
-            tr.vv_sum, tr.corr_sum, tr.spread = tracker_kernels.spread_update(
-                nu, kf.P[np.ix_(_POS, _POS)], r, tr.vv_sum, tr.corr_sum, w, tr.n_innov >= 10, cfg.initial_spread_m2)
-            imm.filters[0].R = r + tr.spread
-            imm.filters[1].R = r
-            imm.update(z)
-            best = imm.filters[int(np.argmax(imm.mu))]
-            tr.last_nis = float(best.mahalanobis) ** 2
-        else:
-            kf.update(z, R=r)
-            tr.last_nis = float(kf.mahalanobis) ** 2  # normalized innovation squared, y' S^-1 y (filterpy's S, y)
+            if cfg.model == "static":
+                tr.x, tr.p, tr.vv_sum, tr.corr_sum, tr.spread, tr.last_nis = tracker_kernels.static_update(
+                    tr.x, tr.p, d.position_enu_m, r, cfg.drift_m2_s * dt, dt > 0, tr.vv_sum, tr.corr_sum, w,
+                    tr.n_innov >= 10, cfg.initial_spread_m2)
+            else:
+                assert tr.members_x is not None and tr.members_p is not None and tr.mu is not None
+                (tr.members_x, tr.members_p, tr.mu, tr.x, tr.p, tr.vv_sum, tr.corr_sum, tr.spread,
+                 tr.last_nis) = tracker_kernels.imm_update(
+                    tr.members_x, tr.members_p, tr.mu, self._switching, tr.p, d.position_enu_m, r, dt,
+                    cfg.drift_m2_s, cfg.accel_noise_m_s2 ** 2, tr.vv_sum, tr.corr_sum, w, tr.n_innov >= 10,
+                    cfg.initial_spread_m2)
+        if dt > 0:
+            tr.t = d.stamp
+        tr.radius_m = d.radius_m
         tr.last_seen = max(tr.last_seen, d.stamp)
         tr.updates += 1
         return True
-
-    def _update_static(self, tr: Track, d: Detection, r: F64, dt: float) -> None:
-        """The static model's update, compiled (tracker_kernels.static_update: filterpy's
-        predict and update with F = H = I), its x and P kept in the track's KalmanFilter for
-        the read-outs."""
-        cfg, kf = self.cfg, tr.kf
-        if dt > 0:
-            tr.t = d.stamp
-        tr.radius_m = d.radius_m
-        w = max(1.0 / (tr.n_innov + 1), 1.0 / cfg.spread_window)
-        tr.n_innov += 1
-        x, p, tr.vv_sum, tr.corr_sum, tr.spread, nis = tracker_kernels.static_update(
-            kf.x.ravel(), kf.P, d.position_enu_m, r, cfg.drift_m2_s * dt, dt > 0, tr.vv_sum, tr.corr_sum, w,
-            tr.n_innov >= 10, cfg.initial_spread_m2)
-        kf.x, kf.P = x.reshape(2, 1), p
-        tr.last_nis = nis
-        tr.last_seen = max(tr.last_seen, d.stamp)
-        tr.updates += 1
 
     def expire(self, t: float) -> list[str]:
         """Remove tracks unobserved for max_age_s; returns their ids (each logged)."""
@@ -324,21 +280,18 @@ class ObstacleTracker:
     def _read_out(self, tr: Track) -> TrackEstimate:
         cfg = self.cfg
         if cfg.model == "static":
-            kf = tr.kf
-            return TrackEstimate(tr.obstacle_id, tr.t, tr.radius_m, kf.x.ravel(), kf.P + tr.spread, model="static",
+            return TrackEstimate(tr.obstacle_id, tr.t, tr.radius_m, tr.x, tr.p + tr.spread, model="static",
                                  last_seen=tr.last_seen)
         if cfg.model == "constant_velocity":
-            return _cv_estimate(tr.obstacle_id, tr.t, tr.last_seen, tr.radius_m, tr.kf.x, tr.kf.P,
-                                "constant_velocity")
-        imm = tr.imm
-        mu = np.asarray(imm.mu, float)
-        modes = (("static", float(mu[0])), ("constant_velocity", float(mu[1])))
-        return _cv_estimate(tr.obstacle_id, tr.t, tr.last_seen, tr.radius_m, imm.x, imm.P, "auto",
-                            extra_pos_cov=mu[0] * tr.spread, modes=modes)
+            return _cv_estimate(tr.obstacle_id, tr.t, tr.last_seen, tr.radius_m, tr.x, tr.p, "constant_velocity")
+        assert tr.mu is not None
+        modes = (("static", float(tr.mu[0])), ("constant_velocity", float(tr.mu[1])))
+        return _cv_estimate(tr.obstacle_id, tr.t, tr.last_seen, tr.radius_m, tr.x, tr.p, "auto",
+                            extra_pos_cov=tr.mu[0] * tr.spread, modes=modes)
 
     def position_speed(self, tr: Track) -> tuple[float, float, float]:
         """The track's mean position and speed now, cheaply (for ranking, no copy)."""
-        x = (tr.imm.x if tr.imm is not None else tr.kf.x).ravel()
+        x = tr.x
         if self.cfg.model == "static":
             return float(x[0]), float(x[1]), 0.0
         return float(x[0]), float(x[2]), math.hypot(float(x[1]), float(x[3]))
