@@ -161,10 +161,10 @@ def test_gps_places_a_vehicle_whose_origin_is_where_it_booted(tmp_path: Path) ->
     # placement is under test here; grazing the obstacle is the chance constraint's (issue 12)
     assert s.goal_reached and s.min_clearance_m > -0.5
     tr = f.truth()
-    # on the world path before the obstacle, and back on it at the world goal (the way back
-    # after the detour is slow by design: the reference's cross-track clamp)
-    before = (tr["x_enu_m"] > 21.0) & (tr["x_enu_m"] < 27.0)
-    assert before.any() and float(np.max(np.abs(tr["y_enu_m"][before] - 10.0))) < 1.0
+    # it took off where the world says it stands, and ends at the world goal (in between, the
+    # guide's way round the obstacle)
+    up = np.flatnonzero(tr["z_enu_m"] > 1.0)
+    assert len(up) and float(np.hypot(tr["x_enu_m"][up[0]] - 20.0, tr["y_enu_m"][up[0]] - 10.0)) < 0.5
     assert abs(float(tr["x_enu_m"][-1]) - 50.0) < 1.0 and abs(float(tr["y_enu_m"][-1]) - 10.0) < 0.5
 
 

@@ -145,3 +145,23 @@ def test_a_corner_whose_free_point_is_a_dead_end_is_passed_by() -> None:
     assert cos.min() > np.cos(np.radians(135.0))                     # never turns back
     assert g.moved == ("waypoint 1 inside a: passed by",)
     np.testing.assert_allclose(pts[-1], [10.0, 20.0], atol=1e-9)
+
+
+def test_the_schedule_says_a_blocked_way_once_and_holds_after_its_time() -> None:
+    from smpc_offboard.app.guiding import GuideSchedule
+    from smpc_offboard.core.control.results import Diagnostics
+
+    def diag(state: str) -> Diagnostics:
+        return Diagnostics("ok", True, 1, 0.0, "none", 0, 0, 0, 0.0, 0.0, 0.0, 0.0, np.zeros(3), False, np.zeros(3),
+                           guide=state)
+
+    s = GuideSchedule(hold_after_s=10.0)
+    evs, hold = s.watch(0.0, 0.0, diag("detour"))
+    assert [e.kind for e in evs] == ["guide_detour"] and hold == ""
+    evs, hold = s.watch(1.0, 1.0, diag("blocked: no way through to waypoint 2"))
+    assert [e.kind for e in evs] == ["guide_blocked"] and hold == ""
+    assert s.watch(5.0, 5.0, diag("blocked: no way through to waypoint 2")) == ([], "")
+    evs, hold = s.watch(11.0, 11.0, diag("blocked: no way through to waypoint 2"))
+    assert hold == "the way is blocked: no way through to waypoint 2 for 10 s"
+    evs, _ = s.watch(12.0, 12.0, diag("detour"))
+    assert [e.kind for e in evs] == ["guide_clear"] and evs[0]["waited_s"] == pytest.approx(11.0)

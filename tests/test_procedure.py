@@ -359,15 +359,15 @@ def test_phase_events_only_for_changes() -> None:
 def test_tick_flags_latch_until_the_next_flight_and_wake_once() -> None:
     flags = TickFlags()
     flags.on_tick(TickOutput(None, None))
-    assert flags.read() == (False, False, None) and not flags.wake.is_set()
+    assert flags.read() == (False, False, None, "") and not flags.wake.is_set()
     flags.on_tick(TickOutput(None, None, goal_reached=True))
     assert flags.wake.is_set()
     flags.wake.clear()
     flags.on_tick(TickOutput(None, None))  # the goal stays said
     flags.on_tick(TickOutput(None, None, phase=Phase.PASSIVE, reason="left"))
-    assert flags.read() == (True, False, "left") and flags.wake.is_set()
+    assert flags.read() == (True, False, "left", "") and flags.wake.is_set()
     flags.new_flight()
-    assert flags.read() == (False, False, None)
+    assert flags.read() == (False, False, None, "")
 
 
 def test_a_changed_config_changes_the_procedure() -> None:

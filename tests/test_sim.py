@@ -30,7 +30,7 @@ def test_the_short_scenario_flies_to_its_goal_through_the_procedure() -> None:
     s = fl.summary()
     assert (s["exit_code"], s["exit_reason"], s["phase_end"]) == (0, "mission complete", "passive")
     assert s["goal_reached"] and s["collisions"] == 0
-    kinds = [e.kind for e in fl.daemon_events if e.kind not in ("status", "phase")]
+    kinds = [e.kind for e in fl.daemon_events if e.kind not in ("status", "phase", "guide_detour")]
     assert kinds == ["preflight_passed", "mode_confirmed", "armed", "goal", "mode_confirmed"]
     modes = [e["mode"] for e in fl.daemon_events if e.kind == "mode_confirmed"]
     assert modes == ["OFFBOARD", "AUTO.LOITER"]  # the simulator's flight ends in Hold, not a landing
@@ -52,20 +52,23 @@ def test_the_short_scenario_flies_to_its_goal_through_the_procedure() -> None:
     assert fl.t[-1] - armed.t == pytest.approx(fl.goal_time_s + f.hold_at_goal_s, abs=0.03)
 
 
-def test_a_goal_covered_by_a_static_obstacle_ends_in_a_no_progress_hold_with_exit_4() -> None:
-    """A static cylinder on the goal: the vehicle stops short of it, and after
-    flight.no_progress_timeout_s without progress the procedure asks for Hold and ends with 4,
-    its reason in the flight's summary, as the daemon does (issue 27: such flights ran to the
-    simulator's time limit)."""
+def test_a_goal_covered_by_a_static_obstacle_ends_in_a_hold_with_exit_4() -> None:
+    """A static cylinder on the goal: the guide says the goal is covered and the vehicle waits
+    at the nearest free point; after flight.blocked_hold_s the procedure asks for Hold and ends
+    with 4, the reason in the flight's summary, as the daemon does (issue 27: such flights ran
+    to the simulator's time limit)."""
     blocked = _short(obstacles=[{"id": "g", "center_enu_m": [30.0, 0.0], "radius_m": 2.5, "motion": "static"}])
-    opts = SimOptions(seed=2, seconds=60.0, flight=FlightConfig(land=False, no_progress_timeout_s=5.0))
+    opts = SimOptions(seed=2, seconds=60.0, flight=FlightConfig(land=False, blocked_hold_s=5.0,
+                                                                no_progress_timeout_s=30.0))
     fl = fly(blocked, None, opts)
     s = fl.summary()
     assert s["exit_code"] == 4 and s["phase_end"] == "passive"
-    assert s["exit_reason"] == "no progress along the mission for 5 s: holding"
+    assert s["exit_reason"] == "the goal is covered by g for 5 s: holding"
     assert not s["goal_reached"] and s["collisions"] == 0 and s["goal_time_s"] is None
     said = [e.kind for e in fl.daemon_events]
-    assert said.count("no_progress") == 1 and "goal" not in said
+    assert said.count("guide_blocked") == 1 and "goal" not in said and "no_progress" not in said
+    end = fl.pos_enu_m[-1, :2]
+    assert 2.5 < float(np.hypot(*(end - [30.0, 0.0]))) < 6.0   # waited outside the obstacle, near the goal
     hold = [e for e in fl.events if e.kind == "mock.mode" and e["new"] == "AUTO.LOITER"]
     assert len(hold) == 1 and hold[0]["why"] == "commanded"
     assert hold[0].t < 40.0  # well before the time limit

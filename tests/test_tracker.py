@@ -204,3 +204,17 @@ def test_the_read_out_is_kept_between_updates_and_made_again_after_one(model: st
     np.testing.assert_array_equal(after.position_enu_m, fresh.position_enu_m)
     np.testing.assert_array_equal(after.position_cov_m2, fresh.position_cov_m2)
     assert not np.array_equal(after.position_enu_m, first.position_enu_m)
+
+
+def test_detections_that_claim_an_exact_position_do_not_break_the_filter() -> None:
+    """A zero measurement covariance is valid on the wire; two such detections at one stamp
+    used to leave every model a singular innovation covariance (LinAlgError in the feed)."""
+    import numpy as np
+
+    for model in ("static", "constant_velocity", "auto"):
+        tr = ObstacleTracker(TrackerConfig(model=model))
+        for k in range(30):
+            stamp = 1.0 + 0.05 * (k // 2)     # each stamp twice
+            assert tr.update(Detection("o", stamp, np.array([3.0, 4.0]), 1.0, np.zeros((2, 2))))
+        (p,) = tr.predict(3.0, np.array([0.1, 0.2]))
+        assert np.all(np.isfinite(p.means_enu_m)) and np.allclose(p.means_enu_m[0], [3.0, 4.0], atol=1e-3)

@@ -23,7 +23,7 @@ from scipy.linalg import block_diag
 
 from smpc_offboard.contracts.types import Detection, TrackEstimate
 from smpc_offboard.core.tracking import kernels as tracker_kernels
-from smpc_offboard.core.tracking.tracker import ObstacleTracker, Track, TrackerConfig, predict_many
+from smpc_offboard.core.tracking.tracker import R_FLOOR_M2, ObstacleTracker, Track, TrackerConfig, predict_many
 
 ROOT = Path(__file__).resolve().parents[1]
 F64 = np.ndarray
@@ -50,7 +50,7 @@ class _Reference:
 
     def _r(self, d: Detection) -> np.ndarray:
         if d.measurement_cov_m2 is not None:
-            return np.asarray(d.measurement_cov_m2, float).copy()
+            return np.asarray(d.measurement_cov_m2, float) + R_FLOOR_M2 * np.eye(2)  # the tracker's floor
         return np.eye(2) * self.cfg.default_measurement_std_m ** 2
 
     def update(self, d: Detection) -> None:
@@ -178,7 +178,7 @@ class _VelocityReference:
 
     def _r(self, d: Detection) -> F64:
         if d.measurement_cov_m2 is not None:
-            return np.asarray(d.measurement_cov_m2, float).copy()
+            return np.asarray(d.measurement_cov_m2, float) + R_FLOOR_M2 * np.eye(2)  # the tracker's floor
         return np.eye(2) * self.cfg.default_measurement_std_m ** 2
 
     @property

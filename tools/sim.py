@@ -42,6 +42,7 @@ from smpc_offboard.contracts.types import Detection, ObstaclePrediction, Setpoin
 from smpc_offboard.core import frames
 from smpc_offboard.core.control.config import ControllerConfig
 from smpc_offboard.core.control.controller import SmpcController, StepResult
+from smpc_offboard.core.control.guide import GuidePath
 from smpc_offboard.core.frames import euler_zxy_from_quat
 from smpc_offboard.core.missions import Mission
 from smpc_offboard.core.tracking.tracker import ObstacleTracker, TrackerConfig
@@ -214,7 +215,10 @@ class DaemonSide:
         self.phase = Phase.CONNECTING
         self.events: list[Event] = []
         self.goal = self.no_progress = False
+        self.hold_reason = ""
         self.left_offboard: str | None = None
+        self.guide: GuidePath | None = None   # planned at a tick's request, followed from the next tick
+        self.guide_previous: GuidePath | None = None
         self.t_start: float | None = None   # the flight's start: arming
         self.goal_t: float | None = None    # the first tick at the goal, from arming
         self.last_step_ms = math.nan
@@ -244,7 +248,8 @@ class DaemonSide:
             # the HEARTBEAT's mode and armed flag now (a command of this step acts at once on the mock);
             # no ESTIMATOR_STATUS and SYS_STATUS in the simulator
             inp = ProcedureInput(t, t, st, 0.0, ap.mode.px4_name, ap.armed, int(ap.land.state), None, None, has_feed,
-                                 tracks, reply, self.goal, self.no_progress, self.left_offboard)
+                                 tracks, reply, self.goal, self.no_progress, self.left_offboard, False,
+                                 self.hold_reason)
             out = self.procedure.step(inp)
             self.events.extend(out.events)
             if out.start_flight is not None:
@@ -262,17 +267,22 @@ class DaemonSide:
         mission = Mission(self.sc.mission, st.pos_enu_m)
         self.policy.start_flight(PolicyFlight(mission, SmpcController(self.ctl_cfg, mission), ramp_start, t))
         self.goal = self.no_progress = False
-        self.left_offboard = None
+        self.hold_reason, self.left_offboard, self.guide, self.guide_previous = "", None, None, None
         self.t_start = t
 
     def tick(self, t: float, st: VehicleState, ap: Autopilot, preds: list[ObstaclePrediction],
              feed_age_s: float | None) -> TickOutput:
         """The control loop's tick (loop.py's tick_once): the policy, its phase and flags."""
         t0 = time.perf_counter()
+        guide, self.guide = self.guide, None
         out = self.policy.tick(TickInput(t, t, self.phase, st, 0.0, ap.mode.px4_name, int(ap.land.state), preds,
-                                         feed_age_s, False, self.last_step_ms))
+                                         feed_age_s, False, self.last_step_ms, guide))
         if out.result is not None:
             self.last_step_ms = (time.perf_counter() - t0) * 1e3
+        fl = self.policy.flight
+        if out.guide_request is not None and fl is not None:
+            # the daemon's worker plans it beside the loop and hands it to a later tick: here, the next
+            self.guide = self.guide_previous = fl.controller.plan_guide(out.guide_request, self.guide_previous)
         self.events.extend(out.events)
         if out.phase is not None:
             self.set_phase(t, out.phase, out.reason)
@@ -284,6 +294,7 @@ class DaemonSide:
             self.goal_t = t - self.t_start
         if out.no_progress and not self.no_progress:
             self.no_progress = self.woken = True
+            self.hold_reason = out.reason
         return out
 
 

@@ -69,6 +69,8 @@ class FlightConfig:
     feed_stop_s: float = spec(1.5, gt=0.0, doc="time to bring the mission speed to zero")
     max_state_age_preflight_s: float = spec(0.5, gt=0.0)
     min_battery_percent: int = spec(20, ge=0, le=100)
+    blocked_hold_s: float = spec(
+        20.0, gt=0.0, doc="the guide finds no way through (or the goal covered) this long: Hold, and exit 4")
     no_progress_timeout_s: float = spec(
         30.0, gt=0.0, doc="flying with no progress along the mission this long: Hold, and exit 4")
 

@@ -50,3 +50,6 @@ SIGNAL = kind("signal", "signal {name}: stopping")
 ENDED = kind("ended", "flight ended (exit {code}): {reason}")
 SUMMARY = kind("summary", "summary: {ticks} ticks, {setpoints_sent} setpoints, goal reached {goal_reached}, "
                "step p50/p99 {step_ms_p50}/{step_ms_p99} ms, tick p50/p99 {tick_ms_p50}/{tick_ms_p99} ms")
+GUIDE_DETOUR = kind("guide_detour", "guide: round the obstacles ahead{moved_text}")
+GUIDE_BLOCKED = kind("guide_blocked", "guide: {why}: waiting (Hold in {hold_s:.0f} s unless it clears)", "warning")
+GUIDE_CLEAR = kind("guide_clear", "guide: the way is clear again after {waited_s:.1f} s")

@@ -23,6 +23,7 @@ import numpy as np
 from smpc_offboard.app import events as ev
 from smpc_offboard.app.config import LoopConfig
 from smpc_offboard.app.gate import NoGate
+from smpc_offboard.app.guide_worker import GuideWorker
 from smpc_offboard.app.policy import Phase, TickInput, TickOutput, TickPolicy
 from smpc_offboard.contracts import wire
 from smpc_offboard.contracts.events import Event
@@ -174,6 +175,7 @@ class ControlLoop:
         self._last_step_ms = math.nan
         self._stop = threading.Event()
         self.gate = gate if gate is not None else NoGate()
+        self.guides = GuideWorker(self.gate)
 
     # --- one tick ------------------------------------------------------------------------
     def tick_once(self) -> TickOutput:
@@ -189,10 +191,13 @@ class ControlLoop:
             preds = self.feed.predictions(t_wall, fl.controller.stage_offsets_s,
                                           None if st is None else st.pos_enu_m, fl.controller.cfg.max_obstacles)
             feed_age = self.feed.accept_age_s(t_mono) if preds else None
+        guide = self.guides.take(fl.controller) if fl is not None else None
         inp = TickInput(t_mono, t_wall, phase, st, age, mode, self.vehicle.landed_state(), preds, feed_age,
-                        self.stopping(), self._last_step_ms)
+                        self.stopping(), self._last_step_ms, guide)
         t0 = clock.perf()
         out = self.policy.tick(inp)
+        if out.guide_request is not None and fl is not None:
+            self.guides.submit(fl.controller, out.guide_request)  # planned beside the loop (guide_worker.py)
         if out.result is not None:
             self._last_step_ms = (clock.perf() - t0) * 1e3  # the policy's tick: the SMPC's step and little else
             self.last_result = out.result
@@ -272,6 +277,7 @@ class ControlLoop:
                                 rss_mb=rss_mb()))
 
     def run(self) -> None:
+        self.guides.start()
         clock, stats = self.clock, self.stats
         period = 1.0 / self.cfg.rate_hz
         next_t = clock.monotonic()
@@ -309,3 +315,4 @@ class ControlLoop:
 
     def stop(self) -> None:
         self._stop.set()
+        self.guides.stop()

@@ -10,19 +10,21 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from smpc_offboard.app import events as ev
 from smpc_offboard.app.config import FlightConfig, LoopConfig
+from smpc_offboard.app.guiding import GuideSchedule
 from smpc_offboard.app.procedure import Phase
 from smpc_offboard.contracts.events import Event
 from smpc_offboard.contracts.types import ObstaclePrediction, Setpoint, VehicleState
 from smpc_offboard.core import frames
 from smpc_offboard.core.control.controller import SmpcController, StepResult
+from smpc_offboard.core.control.guide import GuidePath, GuideRequest
+from smpc_offboard.core.control.results import Diagnostics
 from smpc_offboard.core.missions import Mission
-from smpc_offboard.io.mavlink import px4
 
 
 @dataclass(frozen=True)
@@ -38,6 +40,7 @@ class TickInput:
     feed_age_s: float | None = None     # since the last accepted detection; None: no feed or no tracks
     stopping: bool = False              # a stop was asked for: the procedure is handing over
     last_step_ms: float = math.nan      # the previous tick's step, for the status event
+    guide: GuidePath | None = None      # a guide planned since the last tick (guiding.py), to follow now
 
 
 @dataclass(frozen=True)
@@ -49,7 +52,8 @@ class TickOutput:
     reason: str = ""
     goal_reached: bool = False
     stale_started: bool = False         # telemetry went stale on this tick
-    no_progress: bool = False           # flying with no progress for flight.no_progress_timeout_s
+    no_progress: bool = False           # flying with no progress (or the way blocked): Hold, with the reason
+    guide_request: GuideRequest | None = None   # a guide to plan, outside the tick
 
 
 @dataclass
@@ -76,6 +80,9 @@ class Flight:
     t_start_wall: float = 0.0
 
 
+LANDED_STATE_IN_AIR = 2  # MAV_LANDED_STATE_IN_AIR (MAVLink's common enum)
+
+
 class TickPolicy:
     STATUS_EVERY_S = 2.0
 
@@ -85,9 +92,11 @@ class TickPolicy:
         self.hover_thrust_normalized, self.hover_thrust_n = hover_thrust_normalized, hover_thrust_n
         self.flight: Flight | None = None
         self.mem = _Memory()
+        self.guides = GuideSchedule(flight.blocked_hold_s)
 
     def start_flight(self, flight: Flight) -> None:
         self.flight = flight
+        self.guides = GuideSchedule(self.flight_cfg.blocked_hold_s)
 
     def level(self, thrust_normalized: float) -> Setpoint:
         """A level attitude at the vehicle's latest yaw, at this thrust."""
@@ -112,43 +121,66 @@ class TickPolicy:
         return float(max(0.0, 1.0 - (feed_age_s - f.feed_timeout_s) / f.feed_stop_s)), out
 
     def tick(self, inp: TickInput) -> TickOutput:
-        loop, fcfg, mem = self.loop, self.flight_cfg, self.mem
-        st, phase, t = inp.state, inp.phase, inp.t_wall
+        st, phase, fl = inp.state, inp.phase, self.flight
         events: list[Event] = []
-        fresh = st is not None and inp.state_age_s <= loop.stale_state_s
+        fresh = st is not None and inp.state_age_s <= self.loop.stale_state_s
         if st is not None:
-            mem.yaw_enu_rad = frames.yaw_enu_of(st.q_enu_flu)
+            self.mem.yaw_enu_rad = frames.yaw_enu_of(st.q_enu_flu)
         result: StepResult | None = None
-        goal = False
-        fl = self.flight
+        goal, hold, req = False, "", None
         if phase.controlling and fresh and fl is not None and st is not None:
-            scale, evs = self.speed_scale(t, inp.feed_age_s)
-            events += evs
-            result = fl.controller.step(t, st, inp.predictions, speed_scale=scale)
-            d = result.diagnostics
-            if inp.t_mono - mem.last_status_mono >= self.STATUS_EVERY_S:
-                mem.last_status_mono = inp.t_mono
-                pos = st.pos_enu_m
-                near = min((float(np.hypot(*(pos[:2] - p.means_enu_m[0])) - p.radius_m) for p in inp.predictions),
-                           default=math.inf)
-                events.append(ev.STATUS(t, phase=phase.value, x=pos[0], y=pos[1], z=pos[2],
-                                        speed_m_s=float(np.linalg.norm(st.vel_enu_m_s)), clearance_m=near,
-                                        step_ms=inp.last_step_ms, solve_ms=d.solve_time_s * 1e3,
-                                        solver_status=d.status))
-            goal = (phase is Phase.FLYING and d.progress_s >= fl.mission.duration_s - 1e-6
-                    and fl.mission.at_goal(st.pos_enu_m))
-            events += self.solver_events(t, d.ok, d.status, d.fallback)
-            ccfg = fl.controller.cfg
-            if ccfg.risk.mode == "flight" and not mem.risk_told and d.risk_spent > ccfg.risk.per_flight:
-                mem.risk_told = True
-                events.append(ev.RISK_BUDGET_SPENT(t, spent=d.risk_spent, budget=ccfg.risk.per_flight))
-            stuck = phase is Phase.FLYING and not goal and self._stuck(inp.t_mono, d.progress_s)
-            if stuck and not mem.stuck_told:
-                mem.stuck_told = True
-                events.append(ev.NO_PROGRESS(t, seconds=fcfg.no_progress_timeout_s, progress_s=d.progress_s,
-                                             duration_s=fl.mission.duration_s))
-                return TickOutput(self._ramped(result.setpoint, inp.t_mono), result, tuple(events),
-                                  reason="no progress along the mission", no_progress=True)
+            result, goal, hold, req = self._control(inp, st, fl, events)
+            if hold:
+                return TickOutput(self._ramped(result.setpoint, inp.t_mono), result, tuple(events), reason=hold,
+                                  no_progress=True, guide_request=req)
+        out = self._command(inp, fresh, result, goal, events)
+        return replace(out, guide_request=req) if req is not None else out
+
+    def _control(self, inp: TickInput, st: VehicleState, fl: Flight, events: list[Event]
+                 ) -> tuple[StepResult, bool, str, GuideRequest | None]:
+        """The SMPC's step and what it means: (its result, the goal reached, a reason to hold, a
+        guide to plan)."""
+        fcfg, mem, phase, t = self.flight_cfg, self.mem, inp.phase, inp.t_wall
+        scale, evs = self.speed_scale(t, inp.feed_age_s)
+        events += evs
+        if inp.guide is not None:
+            fl.controller.follow_guide(inp.guide)
+        result = fl.controller.step(t, st, inp.predictions, speed_scale=scale)
+        d = result.diagnostics
+        if inp.t_mono - mem.last_status_mono >= self.STATUS_EVERY_S:
+            mem.last_status_mono = inp.t_mono
+            events.append(self._status(t, phase, st, inp, d))
+        goal = (phase is Phase.FLYING and d.progress_s >= fl.mission.duration_s - 1e-6
+                and fl.mission.at_goal(st.pos_enu_m))
+        events += self.solver_events(t, d.ok, d.status, d.fallback)
+        ccfg = fl.controller.cfg
+        if ccfg.risk.mode == "flight" and not mem.risk_told and d.risk_spent > ccfg.risk.per_flight:
+            mem.risk_told = True
+            events.append(ev.RISK_BUDGET_SPENT(t, spent=d.risk_spent, budget=ccfg.risk.per_flight))
+        req = self.guides.request(inp.t_mono, t, fl.controller, st, inp.predictions)
+        evs, hold = self.guides.watch(inp.t_mono, t, d)
+        events += evs
+        if phase is not Phase.FLYING or goal or mem.stuck_told:
+            return result, goal, "", req
+        if not hold and self._stuck(inp.t_mono, d.progress_s):
+            events.append(ev.NO_PROGRESS(t, seconds=fcfg.no_progress_timeout_s, progress_s=d.progress_s,
+                                         duration_s=fl.mission.duration_s))
+            hold = "no progress along the mission"
+        mem.stuck_told = bool(hold)
+        return result, goal, hold, req
+
+    def _status(self, t: float, phase: Phase, st: VehicleState, inp: TickInput, d: Diagnostics) -> Event:
+        pos = st.pos_enu_m
+        near = min((float(np.hypot(*(pos[:2] - p.means_enu_m[0])) - p.radius_m) for p in inp.predictions),
+                   default=math.inf)
+        return ev.STATUS(t, phase=phase.value, x=pos[0], y=pos[1], z=pos[2],
+                         speed_m_s=float(np.linalg.norm(st.vel_enu_m_s)), clearance_m=near,
+                         step_ms=inp.last_step_ms, solve_ms=d.solve_time_s * 1e3, solver_status=d.status)
+
+    def _command(self, inp: TickInput, fresh: bool, result: StepResult | None, goal: bool,
+                 events: list[Event]) -> TickOutput:
+        """What is sent in this phase: the SMPC's setpoint, a level hover, idle, or nothing."""
+        loop, fcfg, mem, st, phase, t = self.loop, self.flight_cfg, self.mem, inp.state, inp.phase, inp.t_wall
         if phase in (Phase.FLYING, Phase.HOLDING):
             if inp.vehicle_mode != "OFFBOARD" and not inp.stopping:
                 why = f"the vehicle left OFFBOARD (now {inp.vehicle_mode}): stopped commanding"
@@ -179,7 +211,7 @@ class TickPolicy:
         elif phase is Phase.EXITING:  # a level hover keeps OFFBOARD alive while Hold is asked for
             sp = self.level(self.hover_thrust_normalized if st is not None and not st.landed else fcfg.idle_thrust)
         elif phase is Phase.WAIT_PILOT:
-            in_air = inp.landed_state == px4.LANDED_STATE_IN_AIR
+            in_air = inp.landed_state == LANDED_STATE_IN_AIR
             sp = self.level(self.hover_thrust_normalized if in_air else fcfg.idle_thrust)
         return TickOutput(sp, result, tuple(events), goal_reached=goal)
 

@@ -117,6 +117,7 @@ class ProcedureInput:
     no_progress: bool = False           # ... no progress for flight.no_progress_timeout_s (latched)
     left_offboard: str | None = None    # ... the policy stopped commanding: the vehicle left OFFBOARD (why)
     stop: bool = False                  # SIGINT/SIGTERM
+    hold_reason: str = ""               # why the ticks ask for the Hold (no progress, the way blocked)
 
 
 @dataclass(frozen=True)
@@ -202,6 +203,7 @@ class Procedure:
         self._deadline = 0.0
         self._exchange: _Exchange | None = None
         self._preflight_state: VehicleState | None = None
+        self._hold_reason = ""
 
     @property
     def flight_time_s(self) -> float | None:
@@ -320,7 +322,8 @@ class Procedure:
 
     def _flying(self, inp: ProcedureInput, o: _Out) -> None:
         if inp.no_progress:
-            self._move(o, Phase.EXITING, "no progress along the mission: asking for Hold")
+            self._move(o, Phase.EXITING, f"{inp.hold_reason or 'no progress along the mission'}: asking for Hold")
+            self._hold_reason = inp.hold_reason
             self._ask(o, Command("mode", HOLD), self._after_no_progress_hold)
         elif inp.goal:
             self.goal_wall = inp.t_wall
@@ -388,8 +391,10 @@ class Procedure:
 
     def _after_no_progress_hold(self, ok: bool, inp: ProcedureInput, o: _Out) -> None:
         self._move(o, Phase.PASSIVE, "Hold confirmed" if ok else "Hold NOT confirmed")
-        self._end(o, 4, f"no progress along the mission for {self.cfg.no_progress_timeout_s:g} s: "
-                        f"holding{'' if ok else ' (Hold not confirmed)'}")
+        why = self._hold_reason
+        if not why or why == "no progress along the mission":
+            why = f"no progress along the mission for {self.cfg.no_progress_timeout_s:g} s"
+        self._end(o, 4, f"{why}: holding{'' if ok else ' (Hold not confirmed)'}")
 
     def _after_land(self, ok: bool, inp: ProcedureInput, o: _Out) -> None:
         if not ok:

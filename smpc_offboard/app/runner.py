@@ -54,6 +54,7 @@ class TickFlags:
         self.wake = threading.Event()
         self.goal = False
         self.no_progress = False
+        self.hold_reason = ""
         self.left_offboard: str | None = None
 
     def on_tick(self, out: TickOutput) -> None:
@@ -61,6 +62,8 @@ class TickFlags:
             new = ((out.goal_reached and not self.goal) or (out.no_progress and not self.no_progress)
                    or (out.phase is Phase.PASSIVE and self.left_offboard is None))
             self.goal |= out.goal_reached
+            if out.no_progress and not self.no_progress:
+                self.hold_reason = out.reason
             self.no_progress |= out.no_progress
             if out.phase is Phase.PASSIVE and self.left_offboard is None:
                 self.left_offboard = out.reason
@@ -69,11 +72,11 @@ class TickFlags:
 
     def new_flight(self) -> None:
         with self._lock:
-            self.goal, self.no_progress, self.left_offboard = False, False, None
+            self.goal, self.no_progress, self.left_offboard, self.hold_reason = False, False, None, ""
 
-    def read(self) -> tuple[bool, bool, str | None]:
+    def read(self) -> tuple[bool, bool, str | None, str]:
         with self._lock:
-            return self.goal, self.no_progress, self.left_offboard
+            return self.goal, self.no_progress, self.left_offboard, self.hold_reason
 
 
 class ProcedureRunner:
@@ -106,11 +109,11 @@ class ProcedureRunner:
         st, age = self.link.state()
         mode, armed, _ = self.link.mode()
         est, battery = self.link.health()
-        goal, stuck, left = self.flags.read()
+        goal, stuck, left, hold_reason = self.flags.read()
         return ProcedureInput(self.clock.monotonic(), self.clock.wall(), st, age, mode, armed,
                               self.link.landed_state(), est, battery, self.feed is not None,
                               self.feed.track_count() if self.feed is not None else 0, reply, goal, stuck, left,
-                              self.stop.is_set())
+                              self.stop.is_set(), hold_reason)
 
     def apply(self, out: ProcedureOutput) -> None:
         for e in out.events:

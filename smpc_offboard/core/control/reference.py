@@ -73,10 +73,15 @@ class MissionReference:
 
     @property
     def guide_state(self) -> str:
+        """"" (the mission), "detour", "blocked: why" (held where it is), or "covered: id" once
+        the reference waits at the free point nearest a covered goal."""
         g = self.guide
         if g is None:
             return ""
-        return f"blocked: {g.blocked}" if g.blocked else f"covered: {g.covered}" if g.covered else "detour"
+        if g.blocked:
+            return f"blocked: {g.blocked}"
+        arrived = self.guide_progress_s is not None and self.guide_progress_s >= g.path.duration_s - 1e-6
+        return f"covered: {g.covered}" if g.covered and arrived else "detour"
 
     def step(self, p0: F64, dt_tick: float, speed_scale: float) -> StageReference:
         """speed_scale in [0, 1] slows the mission's clock (0: stop where the reference is)."""
@@ -84,7 +89,7 @@ class MissionReference:
         tau, pos, vel, acc, rel = self._along(m, self.progress_s, p0, dt_tick, speed_scale)
         self.progress_s = tau
         g = self.guide
-        if g is not None and tau >= g.end_progress_s - 1e-6 and not g.blocked:
+        if g is not None and tau >= g.end_progress_s - 1e-6 and not (g.blocked or g.covered):
             self.follow(None)   # past the guide's end on the mission: the mission again
             g = None
         if g is None:

@@ -56,9 +56,14 @@ log = logging.getLogger(__name__)
 _POS, _VEL = slice(0, None, 2), slice(1, None, 2)
 
 
+R_FLOOR_M2 = 1e-6
+
+
 @dataclass(frozen=True)
 class TrackerConfig:
-    model: Literal["static", "constant_velocity", "auto"] = spec("static")
+    model: Literal["static", "constant_velocity", "auto"] = spec(
+        "auto", doc="auto (default): an IMM of a parked and a constant-velocity obstacle, each predicted by the model "
+                    "that explains its detections; static: parked with a spread; constant_velocity")
     default_measurement_std_m: float = spec(0.2, gt=0.0, doc="when a detection carries no covariance")
     drift_m2_s: float = spec(0.002, ge=0.0, doc="static: random walk of the mean")
     unobserved_growth_m2_s: float = spec(0.5, ge=0.0, doc="extra variance per second while unobserved")
@@ -206,7 +211,9 @@ class ObstacleTracker:
 
     def _r(self, d: Detection) -> F64:
         if d.measurement_cov_m2 is not None:
-            return np.asarray(d.measurement_cov_m2, float).copy()
+            # a detector may claim an exact position (a zero covariance is valid on the wire): 1 mm
+            # floors it, else two such detections at one stamp leave the filter a singular innovation
+            return np.asarray(d.measurement_cov_m2, float) + R_FLOOR_M2 * np.eye(2)
         return np.eye(2) * self.cfg.default_measurement_std_m ** 2
 
     # --- updates ------------------------------------------------------------------------
