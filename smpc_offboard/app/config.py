@@ -28,6 +28,7 @@ from smpc_offboard.core.model import QuadParams
 from smpc_offboard.core.tracking.sources import SourcesConfig
 from smpc_offboard.core.tracking.tracker import TrackerConfig
 from smpc_offboard.io.mavlink.config import LinkConfig
+from smpc_offboard.io.ros2.config import Ros2Config
 
 
 @dataclass(frozen=True)
@@ -117,10 +118,24 @@ class DaemonConfig:
     zenoh: ZenohConfig = spec(ZenohConfig())
     log: LogConfig = spec(LogConfig())
     viz: VizConfig = spec(VizConfig())
+    ros2: Ros2Config = spec(Ros2Config(), doc="the daemon on a ROS 2 graph through rmw_zenoh (io/ros2, docs/ros2.md)")
 
     def __post_init__(self) -> None:
         if not self.scenario and self.mission is None:
             raise ConfigError([("scenario", "give a scenario file or a [mission] table")])
+        if self.ros2.enabled:
+            _check_ros2(self.ros2, self.zenoh)
+
+
+def _check_ros2(r: Ros2Config, z: ZenohConfig) -> None:
+    """The ROS 2 bridge feeds the obstacle feed, which lives on the native session; and rmw_zenohd
+    listens where the native peer would (7447 by default): one of them must move."""
+    if not z.enabled:
+        raise ConfigError([("ros2.enabled", "needs zenoh.enabled (the bridge feeds the daemon's obstacle feed); "
+                                            "set zenoh.listen to a free endpoint instead of turning zenoh off")])
+    if not z.config_file and not r.config_file and r.router == z.listen:
+        raise ConfigError([("zenoh.listen", f"{z.listen} is ros2.router, where rmw_zenohd listens: give the "
+                                            "daemon's native peer another endpoint (e.g. tcp/127.0.0.1:7448)")])
 
 
 def load_config(path: str | Path | None, overrides: list[tuple[str, Any]] = ()) -> DaemonConfig:  # type: ignore[assignment]
