@@ -90,6 +90,7 @@ class Daemon:
         self.feed: Any = None
         self.session: Any = None
         self.outputs: Any = None
+        self.ros2: Any = None  # the ROS 2 bridge (io/ros2), when [ros2] enabled
         self.pub_q: queue.Queue[tuple[str, bytes] | None] = queue.Queue(maxsize=1000)
         self.flightlog: FlightLog | None = None
         self.live: Any = None
@@ -156,6 +157,8 @@ class Daemon:
             self.emit(ev.FOXGLOVE(now(), host=host, port=self.live.port))
         if cfg.zenoh.enabled:  # before the handshake: a bad zenoh config is said at once
             self._open_zenoh()
+        if cfg.ros2.enabled:  # the ROS 2 graph (docs/ros2.md): its detections into the feed, our outputs out
+            self._open_ros2()
         compiled.warm_up()  # the core's compiled kernels (QP, tracker) loaded now, not in the first tick
         try:
             self.link.open()
@@ -221,6 +224,16 @@ class Daemon:
                                  gate=self.gate, limits=cfg.plausibility, sources=cfg.sources,
                                  box=(self.ctl_cfg.bounds_min_enu_m, self.ctl_cfg.bounds_max_enu_m))
         self.feed.start()
+
+    def _open_ros2(self) -> None:
+        try:
+            from smpc_offboard.io.ros2.bridge import Ros2Bridge
+
+            self.ros2 = Ros2Bridge(self.cfg.ros2, self.feed, vehicle_state=self.link.state, gate=self.gate,
+                                   emit=self.emit, hardware_id=self.cfg.link.connection)
+            self.ros2.open()
+        except (ImportError, ConnectionError) as e:  # no rosbags (the ros2 extra), no router
+            raise FlightAbort(2, str(e)) from None
 
     def _start_thread(self, name: str, fn: Callable[[], None]) -> None:
         th = threading.Thread(target=fn, name=name, daemon=True)
@@ -465,6 +478,8 @@ class Daemon:
                 self.outputs.close()
             except Exception as e:  # a closing session must not hide the summary
                 log.warning("zenoh close: %s", e)
+        if self.ros2 is not None:
+            self.ros2.close()
         if self.session is not None:
             self.session.close()
         self.link.close()
@@ -493,6 +508,8 @@ class Daemon:
 
     # --- publishing (its own thread) ---------------------------------------------------------
     def _publish(self, what: str, payload: bytes) -> None:
+        if self.ros2 is not None:
+            self.ros2.offer(what, payload)
         try:
             self.pub_q.put_nowait((what, payload))
         except queue.Full:
