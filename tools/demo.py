@@ -1,16 +1,22 @@
 """The loopback demo flight: mock PX4, obstacle publisher and the daemon, real MAVLink and Zenoh.
 
     python -m tools.demo [SCENARIO] [--seed N] [--base-port P] [--out DIR] [--json] [--timeout S]
-        [--publish detections|tracks|both]
+        [--publish detections|tracks|both] [--ros2 [--ros2-flood HZ]]
 
 Starts `mock-vehicle` and the obstacle publisher (both with --truth-log) and the daemon as
 child processes from the checkout, each awaited by its READY line; shows the daemon's
 progress; stops the children in reverse order with SIGTERM; prints a summary scored from the
 two truth logs (collisions counted at 10 Hz) and, with --json, one JSON object last; writes
 the flight log (MCAP) and its plots. `--publish tracks` feeds the daemon tracks from the
-obstacle-tracker publisher instead of raw detections (its tracker's model: auto).
+obstacle-tracker publisher instead of raw detections (its tracker's model: auto). `--ros2`
+flies from ROS 2 detections alone: a router stands in for rmw_zenohd, tools.ros2_publisher
+sends vision_msgs/msg/Detection3DArray and the daemon's bridge (ros2.enabled) feeds them to its
+tracker; `--ros2-flood HZ` adds a flood of HZ Detection3DArray messages of 10 detections each
+(far outside the world: decoded, checked and refused) to load the bridge while it flies.
 Ports: by default PX4 SITL's (14580 -> 14540, 18570 -> 14550) and zenoh 7447; --base-port P
-moves them to P (mock offboard), P+1 (daemon), P+2 (mock GCS), P+3 (GCS), P+4 (zenoh).
+moves them to P (mock offboard), P+1 (daemon), P+2 (mock GCS), P+3 (GCS), P+4 (zenoh),
+P+5 (the ROS 2 router; with --ros2 and PX4's defaults the router has 7447, the daemon's native
+peer 7448).
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ from typing import Any
 
 from smpc_offboard.contracts.scenario import load_scenario
 from tools.loopback import LoopbackFlight, LoopbackPorts
-from tools.procs import ChildError
+from tools.procs import ChildError, start_child
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,6 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="serve the flight live to Foxglove (open ws://HOST:PORT in Foxglove)")
     ap.add_argument("--publish", choices=["detections", "tracks", "both"], default="detections",
                     help="what the obstacle publisher sends the daemon")
+    ap.add_argument("--ros2", action="store_true", help="obstacles from ROS 2 detections alone (rmw_zenoh's wire)")
+    ap.add_argument("--ros2-flood", type=float, default=0.0, metavar="HZ",
+                    help="with --ros2: also flood the bridge with HZ Detection3DArray messages of 10 detections")
     ap.add_argument("--daemon-arg", action="append", default=[], help="extra argument for the daemon")
     ap.add_argument("--publisher-arg", action="append", default=[], help="extra argument for the publisher")
     return ap
@@ -51,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     sc = load_scenario(a.scenario)
-    ports = LoopbackPorts.at(a.base_port) if a.base_port else LoopbackPorts.px4_defaults()
+    ports = LoopbackPorts.at(a.base_port) if a.base_port else LoopbackPorts.px4_defaults(a.ros2)
     echo = not a.quiet
     summary: dict[str, Any] = {}
     codes: dict[str, int] = {}
@@ -59,9 +68,13 @@ def main(argv: list[str] | None = None) -> int:
     flight = LoopbackFlight(a.out, a.scenario, seed=a.seed, ports=ports, echo_daemon=echo,
                             mock_args=["--wind"] if a.wind else [],
                             daemon_args=[*(["--foxglove", a.foxglove] if a.foxglove else []), *a.daemon_arg],
-                            publisher_args=["--publish", a.publish, *a.publisher_arg])
+                            publisher_args=[*([] if a.ros2 else ["--publish", a.publish]), *a.publisher_arg],
+                            ros2=a.ros2)
     try:
         flight.__enter__()
+        if a.ros2 and a.ros2_flood > 0:
+            flight.kids.add(start_child("ros2-flood", "tools.ros2_bench", [
+                "flood", "--router", ports.router_endpoint, "--rate", f"{a.ros2_flood:g}"]))
     except ChildError as e:
         print(f"demo: a child failed to start: {e}", file=sys.stderr)
         return 1
@@ -81,10 +94,11 @@ def main(argv: list[str] | None = None) -> int:
     losses = len(flight.mock.events("mock.failsafe"))
     s = flight.score()
     result: dict[str, Any] = {
-        "scenario": sc.name, "seed": a.seed, "publish": a.publish, **s.as_dict(),
+        "scenario": sc.name, "seed": a.seed, "publish": "ros2" if a.ros2 else a.publish, **s.as_dict(),
         "step_ms_p50": summary.get("step_ms_p50"), "step_ms_p99": summary.get("step_ms_p99"),
         "solve_ms_p50": summary.get("solve_ms_p50"), "solve_ms_p99": summary.get("solve_ms_p99"),
         "tick_ms_p99": summary.get("tick_ms_p99"), "tick_overruns": summary.get("tick_overruns"),
+        "feed": summary.get("feed"), "ros2": _ros2_summary(flight), "ros2_flood_hz": a.ros2_flood,
         "offboard_losses": losses, "daemon_exit": codes.get("smpc-offboard"), "timed_out": timed_out,
         "log": str(flight.log), "vehicle_truth": str(flight.vt), "obstacle_truth": str(flight.ot),
     }
@@ -103,6 +117,12 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(result))
     ok = s.goal_reached and not timed_out and codes.get("smpc-offboard") == 0
     return 0 if ok else 1
+
+
+def _ros2_summary(flight: LoopbackFlight) -> dict[str, Any] | None:
+    """The bridge's counts (its ros2_summary event), with --ros2."""
+    evs = flight.daemon.events("ros2_summary") if flight.daemon is not None and flight.ros2 else []
+    return dict(evs[-1].fields) if evs else None
 
 
 if __name__ == "__main__":

@@ -4,7 +4,11 @@ line and stopped by pid. The demo (tools.demo) and the loopback tests both launc
 
 Ports: `LoopbackPorts.free()` picks free ones (tests); `LoopbackPorts.px4_defaults()` is PX4
 SITL's (14580 -> 14540, 18570 -> 14550) and zenoh 7447; `LoopbackPorts.at(P)` puts them at
-P (mock offboard), P+1 (daemon), P+2 (mock GCS), P+3 (GCS), P+4 (zenoh).
+P (mock offboard), P+1 (daemon), P+2 (mock GCS), P+3 (GCS), P+4 (zenoh), P+5 (ROS 2 router).
+With `ros2=True` the obstacles come from ROS 2 alone: a router stands in for rmw_zenohd (at
+7447 with PX4's defaults, where the daemon's native peer then moves to 7448), the ROS 2
+publisher (tools.ros2_publisher) sends Detection3DArray to the daemon's bridge, and no native
+detection is sent.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ import numpy as np
 from smpc_offboard.contracts.events import Event
 from smpc_offboard.contracts.scenario import load_scenario
 from smpc_offboard.core.missions import Mission
-from tools.procs import REPO_ROOT, Child, Children, free_ports, free_tcp_port, spawn_child, start_child
+from tools.procs import REPO_ROOT, Child, Children, free_ports, spawn_child, start_child
 from tools.scoring import Score, read_vehicle_truth, score
 
 
@@ -29,23 +33,32 @@ class LoopbackPorts:
     gcs_local: int
     gcs_remote: int
     zenoh: int
+    ros2_router: int = 0
 
     @staticmethod
     def free() -> LoopbackPorts:
         udp = free_ports(4)
-        return LoopbackPorts(udp[0], udp[1], udp[2], udp[3], free_tcp_port())
+        tcp = free_ports(2, "tcp")
+        return LoopbackPorts(udp[0], udp[1], udp[2], udp[3], tcp[0], tcp[1])
 
     @staticmethod
-    def px4_defaults() -> LoopbackPorts:
-        return LoopbackPorts(14580, 14540, 18570, 14550, 7447)
+    def px4_defaults(ros2: bool = False) -> LoopbackPorts:
+        """PX4 SITL's and zenoh's; with ROS 2 the router has 7447 (rmw_zenohd's) and the
+        daemon's native peer 7448."""
+        return LoopbackPorts(14580, 14540, 18570, 14550, 7448, 7447) if ros2 else \
+            LoopbackPorts(14580, 14540, 18570, 14550, 7447, 7448)
 
     @staticmethod
     def at(base: int) -> LoopbackPorts:
-        return LoopbackPorts(base, base + 1, base + 2, base + 3, base + 4)
+        return LoopbackPorts(base, base + 1, base + 2, base + 3, base + 4, base + 5)
 
     @property
     def endpoint(self) -> str:
         return f"tcp/127.0.0.1:{self.zenoh}"
+
+    @property
+    def router_endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.ros2_router}"
 
 
 @dataclass
@@ -61,11 +74,13 @@ class LoopbackFlight:
     start_daemon: bool = True
     start_publisher: bool = True
     echo_daemon: bool = False
+    ros2: bool = False                    # obstacles from ROS 2 alone (see above)
     kids: Children = field(default_factory=Children)
     mock: Child | None = None
     daemon: Child | None = None
     publisher: Child | None = None
     relay: Child | None = None
+    router: Child | None = None
 
     def __post_init__(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
@@ -99,6 +114,9 @@ class LoopbackFlight:
         # with a relay, the mock sends to the relay, which forwards to the daemon's port
         mock_to = p.off_remote if self.relay_args is None else free_ports(1)[0]
         try:
+            if self.ros2:   # the graph's router first: the daemon's bridge is its client from the start
+                self.router = self.kids.add(start_child("ros2-router", "tools.ros2_router", [
+                    "--listen", p.router_endpoint]))
             self.mock = self.kids.add(spawn_child("mock-vehicle", "mock_vehicle", [
                 "--scenario", self.scenario, "--truth-log", str(self.vt), *self._seed(),
                 "--offboard-local-port", str(p.off_local), "--offboard-remote-port", str(mock_to),
@@ -120,15 +138,24 @@ class LoopbackFlight:
         return self
 
     def _spawn_daemon(self) -> Child:
+        # the publisher's cylinders are boxes of 2r x 2r: their inscribed circle is the cylinder
+        ros2 = ["--set", "ros2.enabled=true", "--set", f"ros2.router={self.ports.router_endpoint}",
+                "--set", "ros2.footprint=inscribed"] if self.ros2 else []
         return spawn_child("smpc-offboard", "smpc_offboard", [
             "run", "--scenario", self.scenario, "--connection", f"udpin:127.0.0.1:{self.ports.off_remote}",
-            "--zenoh-listen", self.endpoint, "--log", str(self.log), *self.daemon_args], echo=self.echo_daemon)
+            "--zenoh-listen", self.endpoint, "--log", str(self.log), *ros2, *self.daemon_args],
+            echo=self.echo_daemon)
 
     def start_the_daemon(self) -> None:
         self.daemon = self.kids.add(self._spawn_daemon()).wait_ready()
 
     def start_the_publisher(self) -> None:
-        """Started after the daemon: its READY waits for the daemon's zenoh peer."""
+        """Started after the daemon: its READY waits for the daemon's zenoh peer (or the router)."""
+        if self.ros2:
+            self.publisher = self.kids.add(start_child("ros2-publisher", "tools.ros2_publisher", [
+                "--scenario", self.scenario, "--router", self.ports.router_endpoint, "--truth-log", str(self.ot),
+                *self._seed(), *self.publisher_args]))
+            return
         self.publisher = self.kids.add(start_child("obstacle-publisher", "tools.obstacle_publisher", [
             "--scenario", self.scenario, "--connect", self.endpoint, "--truth-log", str(self.ot),
             "--summary-every", "0", *self._seed(), *self.publisher_args]))
