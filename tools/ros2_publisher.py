@@ -23,6 +23,7 @@ import math
 import signal
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -75,7 +76,7 @@ class ArrayWriter:
         self.r = codec.rotation_from_xyzw((0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)))
         self.t = np.asarray(translation, float)
 
-    def message(self, stamp: float, dets: list[tuple[str, float, np.ndarray, float, np.ndarray | None]]) -> Any:
+    def message(self, stamp: float, dets: Sequence[tuple[str, float, np.ndarray, float, np.ndarray | None]]) -> Any:
         s, out = self.sch, []
         header = s.msg("std_msgs/msg/Header", stamp=codec.ros_time(s, stamp), frame_id=self.frame_id)
         for oid, t_det, pos_world, radius, cov_world in dets:

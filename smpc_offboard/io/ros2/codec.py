@@ -142,16 +142,16 @@ def detection_from_pose(sch: Schema, payload: bytes, frames: FrameMap, obstacle_
 
 
 # --- out ------------------------------------------------------------------------------------------
-def _time(sch: Schema, t_s: float) -> Any:
+def ros_time(sch: Schema, t_s: float) -> Any:
     sec = math.floor(t_s)
     return sch.msg("builtin_interfaces/msg/Time", sec=int(sec), nanosec=min(int(round((t_s - sec) * 1e9)), 999_999_999))
 
 
-def _header(sch: Schema, t_s: float, frame: str) -> Any:
-    return sch.msg("std_msgs/msg/Header", stamp=_time(sch, t_s), frame_id=frame)
+def ros_header(sch: Schema, t_s: float, frame: str) -> Any:
+    return sch.msg("std_msgs/msg/Header", stamp=ros_time(sch, t_s), frame_id=frame)
 
 
-def _pose(sch: Schema, xyz: Sequence[float] | np.ndarray,
+def ros_pose(sch: Schema, xyz: Sequence[float] | np.ndarray,
           q_wxyz: Sequence[float] | np.ndarray = (1.0, 0.0, 0.0, 0.0)) -> Any:
     w, x, y, z = (float(c) for c in q_wxyz)
     return sch.msg("geometry_msgs/msg/Pose",
@@ -161,15 +161,15 @@ def _pose(sch: Schema, xyz: Sequence[float] | np.ndarray,
 
 def path_message(sch: Schema, t_s: float, frame: str, dt_s: float, positions_enu_m: np.ndarray) -> Any:
     """The plan: stage k at t + k dt (k = 1..N), positions in the world, no orientation."""
-    poses = [sch.msg(sm.POSE_STAMPED, header=_header(sch, t_s + (k + 1) * dt_s, frame), pose=_pose(sch, p))
+    poses = [sch.msg(sm.POSE_STAMPED, header=ros_header(sch, t_s + (k + 1) * dt_s, frame), pose=ros_pose(sch, p))
              for k, p in enumerate(np.asarray(positions_enu_m, float))]
-    return sch.msg(sm.PATH, header=_header(sch, t_s, frame), poses=poses)
+    return sch.msg(sm.PATH, header=ros_header(sch, t_s, frame), poses=poses)
 
 
 def pose_message(sch: Schema, t_s: float, frame: str, pos_enu_m: Sequence[float] | np.ndarray,
                  q_enu_flu: Sequence[float] | np.ndarray) -> Any:
     """The vehicle: position in the world, attitude of its FLU body in ENU (w, x, y, z in)."""
-    return sch.msg(sm.POSE_STAMPED, header=_header(sch, t_s, frame), pose=_pose(sch, pos_enu_m, q_enu_flu))
+    return sch.msg(sm.POSE_STAMPED, header=ros_header(sch, t_s, frame), pose=ros_pose(sch, pos_enu_m, q_enu_flu))
 
 
 def _pose_cov(cov_m2: np.ndarray) -> np.ndarray:
@@ -181,10 +181,10 @@ def _pose_cov(cov_m2: np.ndarray) -> np.ndarray:
 def tracks_message(sch: Schema, t_s: float, frame: str, tracks: Sequence[Track], height_m: float) -> Any:
     """The tracked obstacles: each a detection whose hypothesis carries mean and covariance,
     its box the cylinder's (2r x 2r x height, standing on the ground)."""
-    header = _header(sch, t_s, frame)
+    header = ros_header(sch, t_s, frame)
     dets = []
     for oid, r, mean, cov in tracks:
-        centre = _pose(sch, (mean[0], mean[1], 0.5 * height_m))
+        centre = ros_pose(sch, (mean[0], mean[1], 0.5 * height_m))
         hyp = sch.msg("vision_msgs/msg/ObjectHypothesisWithPose",
                       hypothesis=sch.msg("vision_msgs/msg/ObjectHypothesis", class_id="obstacle", score=1.0),
                       pose=sch.msg("geometry_msgs/msg/PoseWithCovariance", pose=centre, covariance=_pose_cov(cov)))
@@ -203,7 +203,7 @@ def _ellipse(cov_m2: np.ndarray, k: float = 2.0) -> tuple[float, float, float]:
 
 def markers_message(sch: Schema, t_s: float, frame: str, tracks: Sequence[Track], height_m: float) -> Any:
     """For RViz: DELETEALL, then per track its cylinder and its 2-sigma ellipse on the ground."""
-    header = _header(sch, t_s, frame)
+    header = ros_header(sch, t_s, frame)
 
     def marker(ns: str, i: int, action: int, **kw: Any) -> Any:
         return sch.blank("visualization_msgs/msg/Marker", header=header, ns=ns, id=i, action=action, **kw)
@@ -213,12 +213,12 @@ def markers_message(sch: Schema, t_s: float, frame: str, tracks: Sequence[Track]
 
     out = [marker("", 0, 3)]   # DELETEALL: a track that went is no longer drawn
     for i, (_, r, mean, cov) in enumerate(tracks):
-        out.append(marker("obstacles", i, 0, type=3, pose=_pose(sch, (mean[0], mean[1], 0.5 * height_m)),
+        out.append(marker("obstacles", i, 0, type=3, pose=ros_pose(sch, (mean[0], mean[1], 0.5 * height_m)),
                           scale=sch.msg("geometry_msgs/msg/Vector3", x=2.0 * r, y=2.0 * r, z=height_m),
                           color=colour(0.9, 0.2, 0.2, 0.5)))
         a, b, yaw = _ellipse(cov)
         q = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
-        out.append(marker("covariance", i, 0, type=3, pose=_pose(sch, (mean[0], mean[1], 0.05), q),
+        out.append(marker("covariance", i, 0, type=3, pose=ros_pose(sch, (mean[0], mean[1], 0.05), q),
                           scale=sch.msg("geometry_msgs/msg/Vector3", x=a, y=b, z=0.1),
                           color=colour(1.0, 0.8, 0.1, 0.6)))
     return sch.msg(sm.MARKER_ARRAY, markers=out)
@@ -232,4 +232,4 @@ def diagnostics_message(sch: Schema, t_s: float, name: str, hardware_id: str, le
     status = sch.msg("diagnostic_msgs/msg/DiagnosticStatus", level=LEVELS[level], name=name, message=text,
                      hardware_id=hardware_id,
                      values=[sch.msg("diagnostic_msgs/msg/KeyValue", key=k, value=str(v)) for k, v in values.items()])
-    return sch.msg(sm.DIAGNOSTIC_ARRAY, header=_header(sch, t_s, ""), status=[status])
+    return sch.msg(sm.DIAGNOSTIC_ARRAY, header=ros_header(sch, t_s, ""), status=[status])
