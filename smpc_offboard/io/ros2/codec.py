@@ -160,8 +160,9 @@ def ros_pose(sch: Schema, xyz: Sequence[float] | np.ndarray,
 
 
 def path_message(sch: Schema, t_s: float, frame: str, dt_s: float, positions_enu_m: np.ndarray) -> Any:
-    """The plan: stage k at t + k dt (k = 1..N), positions in the world, no orientation."""
-    poses = [sch.msg(sm.POSE_STAMPED, header=ros_header(sch, t_s + (k + 1) * dt_s, frame), pose=ros_pose(sch, p))
+    """The plan: stage k at t + k dt (k = 0..N, stage 0 the vehicle now), positions in the world,
+    no orientation."""
+    poses = [sch.msg(sm.POSE_STAMPED, header=ros_header(sch, t_s + k * dt_s, frame), pose=ros_pose(sch, p))
              for k, p in enumerate(np.asarray(positions_enu_m, float))]
     return sch.msg(sm.PATH, header=ros_header(sch, t_s, frame), poses=poses)
 
