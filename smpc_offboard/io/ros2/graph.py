@@ -17,7 +17,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-import xxhash
+try:
+    import xxhash
+except ImportError as e:  # the `ros2` extra
+    raise ImportError("the ROS 2 bridge needs xxhash: pip install 'smpc-offboard[ros2]'") from e
 from zenoh import ZBytes
 from zenoh.ext import Int64, UInt8, z_deserialize, z_serialize
 
