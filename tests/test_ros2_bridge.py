@@ -92,12 +92,30 @@ def test_the_bridge_on_the_graph(router: str) -> None:
         wrong.put(b"\x00\x01\x00\x00")
         wait_until(lambda: bridge.stats.rejected["type"] == 1, 10.0, "another type on the topic, counted")
 
-        plan = np.column_stack([np.arange(30.0), np.zeros(30), np.full(30, 10.0)])
+        others: dict[str, Any] = {}
+        subs = [obs.declare_subscriber(graph.data_key(0, topic, sch.types[typ].dds_name, sch.types[typ].type_hash),
+                                       lambda s, typ=typ: others.__setitem__(typ, sch.deserialize(
+                                           s.payload.to_bytes(), typ)))
+                for topic, typ in (("/smpc/pose", sm.POSE_STAMPED), ("/smpc/tracks", sm.DETECTION3D_ARRAY),
+                                   ("/diagnostics", sm.DIAGNOSTIC_ARRAY))]
+        plan = np.column_stack([np.arange(31.0), np.zeros(31), np.full(31, 10.0)])
         t_end = time.monotonic() + 3.0
         while time.monotonic() < t_end:   # the daemon's loop offering its outputs
-            bridge.offer("plan", wire.encode_plan(time.time(), 0.1, plan))
+            now = time.time()
+            bridge.offer("plan", wire.encode_plan(now, 0.1, plan))
+            bridge.offer("state", wire.encode_vehicle_state(now, [1.0, 2.0, 10.0], [0.0, 0.0, 0.0], "OFFBOARD", True))
+            bridge.offer("tracks", wire.encode_tracks(now, feed.snapshot(now)))
             time.sleep(0.02)
-        sub.undeclare()
+        for s_ in (sub, *subs):
+            s_.undeclare()
+        pose = others[sm.POSE_STAMPED].pose
+        assert [pose.position.x, pose.position.y, pose.position.z, pose.orientation.w] == [1.0, 2.0, 10.0, 1.0]
+        assert sorted(d.id for d in others[sm.DETECTION3D_ARRAY].detections) == ["o1", "o2"]
+        (status,) = others[sm.DIAGNOSTIC_ARRAY].status
+        values = {v.key: v.value for v in status.values}
+        # planning, but the last detection is seconds old: WARN, and why
+        assert (status.level, status.message, values["mode"], values["tracks"], values["ros2_accepted"]) == \
+            (1, "planning; the obstacle feed is silent", "OFFBOARD", "2", "2")
         times = [g[0] for g in got]
         assert len(got) >= 20 and (len(got) - 1) / (times[-1] - times[0]) >= 9.0
         seqs = [g[2][0] for g in got]

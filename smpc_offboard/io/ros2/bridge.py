@@ -160,10 +160,9 @@ class Ros2Bridge:
         return self._feed(results)
 
     def _feed(self, results: list[Detection | codec.Rejected]) -> int:
-        took, first_cause = 0, ""
+        took = 0
         for r in results:
             if isinstance(r, codec.Rejected):
-                first_cause = first_cause or r.cause
                 self._count(r.cause, str(r))
                 continue
             # the native detection's path, whole: the wire's decode and checks, plausibility, tracker
@@ -173,7 +172,6 @@ class Ros2Bridge:
                 self.stats.detections += 1
                 self.stats.accepted += ok
             if not ok:
-                first_cause = first_cause or "feed"
                 self._count("feed", f"the feed refused {r.obstacle_id} (its stats say why)")
         with self._lock:
             self.stats.received += 1
