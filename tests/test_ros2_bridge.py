@@ -99,13 +99,13 @@ def test_the_bridge_on_the_graph(router: str) -> None:
                 for topic, typ in (("/smpc/pose", sm.POSE_STAMPED), ("/smpc/tracks", sm.DETECTION3D_ARRAY),
                                    ("/diagnostics", sm.DIAGNOSTIC_ARRAY))]
         plan = np.column_stack([np.arange(31.0), np.zeros(31), np.full(31, 10.0)])
-        t_end = time.monotonic() + 3.0
-        while time.monotonic() < t_end:   # the daemon's loop offering its outputs
-            now = time.time()
-            bridge.offer("plan", wire.encode_plan(now, 0.1, plan))
-            bridge.offer("state", wire.encode_vehicle_state(now, [1.0, 2.0, 10.0], [0.0, 0.0, 0.0], "OFFBOARD", True))
-            bridge.offer("tracks", wire.encode_tracks(now, feed.snapshot(now)))
-            time.sleep(0.02)
+        now = time.time()
+        bridge.offer("state", wire.encode_vehicle_state(now, [1.0, 2.0, 10.0], [0.0, 0.0, 0.0], "OFFBOARD", True))
+        bridge.offer("tracks", wire.encode_tracks(now, feed.snapshot(now)))
+        t_end = time.monotonic() + 4.0
+        while time.monotonic() < t_end:   # the daemon's loop offering its plans (at 20 Hz here)
+            bridge.offer("plan", wire.encode_plan(time.time(), 0.1, plan))
+            time.sleep(0.05)
         for s_ in (sub, *subs):
             s_.undeclare()
         pose = others[sm.POSE_STAMPED].pose
@@ -117,7 +117,7 @@ def test_the_bridge_on_the_graph(router: str) -> None:
         assert (status.level, status.message, values["mode"], values["tracks"], values["ros2_accepted"]) == \
             (1, "planning; the obstacle feed is silent", "OFFBOARD", "2", "2")
         times = [g[0] for g in got]
-        assert len(got) >= 20 and (len(got) - 1) / (times[-1] - times[0]) >= 9.0
+        assert len(got) >= 25 and (len(got) - 1) / (times[-1] - times[0]) >= 9.0, len(got)
         seqs = [g[2][0] for g in got]
         assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))   # every sample numbered, none skipped
         mp = next(t for t in _tokens(obs) if "/MP/" in t and "%smpc%path" in t)
