@@ -21,10 +21,10 @@ import zenoh
 from smpc_offboard.contracts import wire
 from smpc_offboard.contracts.types import VehicleState
 from smpc_offboard.core.tracking.tracker import ObstacleTracker, TrackerConfig
-from smpc_offboard.io.ros2 import graph
+from smpc_offboard.io.ros2 import codec, graph
 from smpc_offboard.io.ros2 import schema as sm
 from smpc_offboard.io.ros2.bridge import Ros2Bridge
-from smpc_offboard.io.ros2.config import Ros2Config
+from smpc_offboard.io.ros2.config import PoseInput, Ros2Config
 from smpc_offboard.io.ros2.schema import Schema
 from smpc_offboard.io.zenoh_feed import ObstacleFeed, make_config
 from tools.procs import Child, free_tcp_port, start_child, wait_until
@@ -63,7 +63,7 @@ def _tokens(s: zenoh.Session) -> list[str]:
 
 
 def test_the_bridge_on_the_graph(router: str) -> None:
-    bridge, feed = _bridge(router)
+    bridge, feed = _bridge(router, pose_inputs=(PoseInput("/lead/pose", "lead", 0.6),))
     sch = bridge.schema
     obs = _client(router)
     try:
@@ -71,9 +71,9 @@ def test_the_bridge_on_the_graph(router: str) -> None:
         det, path = sch.types[sm.DETECTION3D_ARRAY], sch.types[sm.PATH]
         want = {f"@ros2_lv/0/{zid}/0/0/NN/%/%/smpc_offboard",
                 f"@ros2_lv/0/{zid}/0/1/MS/%/%/smpc_offboard/%detections/{det.dds_name}/{det.type_hash}/2::,10:,:,:,,",
-                f"@ros2_lv/0/{zid}/0/2/MP/%/%/smpc_offboard/%smpc%path/{path.dds_name}/{path.type_hash}/::,10:,:,:,,"}
+                f"@ros2_lv/0/{zid}/0/3/MP/%/%/smpc_offboard/%smpc%path/{path.dds_name}/{path.type_hash}/::,10:,:,:,,"}
         wait_until(lambda: want <= set(_tokens(obs)), 10.0, "the node's, its subscription's and the Path's tokens")
-        assert len([t for t in _tokens(obs) if f"/{zid}/" in t]) == 1 + 1 + 5   # node, /detections, five outputs
+        assert len([t for t in _tokens(obs) if f"/{zid}/" in t]) == 1 + 2 + 5   # node, two inputs, five outputs
 
         got: list[tuple[float, Any, tuple[int, int, bytes]]] = []
         sub = obs.declare_subscriber(graph.data_key(0, "/smpc/path", path.dds_name, path.type_hash),
@@ -88,6 +88,13 @@ def test_the_bridge_on_the_graph(router: str) -> None:
                 attachment=graph.encode_attachment(1, int(now * 1e9), bytes(16)))
         wait_until(lambda: bridge.stats.accepted == 2, 10.0, "both detections in the tracker")
         assert feed.track_count() == 2 and feed.stats.accepted == 2
+        pc = sch.types[sm.POSE_COV_STAMPED]
+        lead = sch.msg(sm.POSE_COV_STAMPED, header=codec.ros_header(sch, time.time(), "map"),
+                       pose=sch.msg("geometry_msgs/msg/PoseWithCovariance", pose=codec.ros_pose(sch, (3.0, 1.0, 0.0)),
+                                    covariance=np.eye(6).reshape(36) * 0.05))
+        obs.put(graph.data_key(0, "/lead/pose", pc.dds_name, pc.type_hash), sch.serialize(lead, sm.POSE_COV_STAMPED),
+                attachment=graph.encode_attachment(1, time.time_ns(), bytes(16)))
+        wait_until(lambda: feed.track_count() == 3, 10.0, "the pose input's obstacle tracked")
         wrong = obs.declare_publisher(graph.data_key(0, "/detections", path.dds_name, path.type_hash))
         wrong.put(b"\x00\x01\x00\x00")
         wait_until(lambda: bridge.stats.rejected["type"] == 1, 10.0, "another type on the topic, counted")
@@ -110,12 +117,12 @@ def test_the_bridge_on_the_graph(router: str) -> None:
             s_.undeclare()
         pose = others[sm.POSE_STAMPED].pose
         assert [pose.position.x, pose.position.y, pose.position.z, pose.orientation.w] == [1.0, 2.0, 10.0, 1.0]
-        assert sorted(d.id for d in others[sm.DETECTION3D_ARRAY].detections) == ["o1", "o2"]
+        assert sorted(d.id for d in others[sm.DETECTION3D_ARRAY].detections) == ["lead", "o1", "o2"]
         (status,) = others[sm.DIAGNOSTIC_ARRAY].status
         values = {v.key: v.value for v in status.values}
         # planning, but the last detection is seconds old: WARN, and why
         assert (status.level, status.message, values["mode"], values["tracks"], values["ros2_accepted"]) == \
-            (1, "planning; the obstacle feed is silent", "OFFBOARD", "2", "2")
+            (1, "planning; the obstacle feed is silent", "OFFBOARD", "3", "3")
         times = [g[0] for g in got]
         assert len(got) >= 25 and (len(got) - 1) / (times[-1] - times[0]) >= 9.0, len(got)
         seqs = [g[2][0] for g in got]
