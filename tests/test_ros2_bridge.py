@@ -188,7 +188,7 @@ def fuzzed(sch: Schema, n: int, seed: int) -> list[bytes]:
 
 
 def test_ten_thousand_fuzzed_payloads_all_refused_and_counted(router: str) -> None:
-    bridge, feed = _bridge(router)
+    bridge, feed = _bridge(router, queue_depth=20_000)   # room for all: every payload decoded, none shed
     sch = bridge.schema
     payloads = fuzzed(sch, 10_000, seed=30)
     pubs = _client(router)
@@ -201,7 +201,7 @@ def test_ten_thousand_fuzzed_payloads_all_refused_and_counted(router: str) -> No
             pub.put(p, attachment=graph.encode_attachment(i + 1, time.time_ns(), bytes(16)))
         wait_until(lambda: bridge.stats.received == len(payloads), 120.0, "every payload received")
         s = bridge.stats_dict()
-        assert s["rejected_messages"] == len(payloads) and s["accepted"] == 0 and s["empty"] == 0, s
+        assert s["rejected_messages"] == len(payloads) and s["accepted"] == 0 and s["empty"] == s["shed"] == 0, s
         assert feed.stats.accepted == 0 and feed.track_count() == 0
         # every refusal has its cause: the codec's for what never decoded, the feed's own for the rest
         assert s["rejected"]["cdr"] >= 4 * len(payloads) // 5 - 5

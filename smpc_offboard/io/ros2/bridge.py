@@ -1,11 +1,13 @@
 """The daemon on a ROS 2 graph (rmw_zenoh): ROS 2 detections in, its plan, pose, tracks and
 status out.
 
-In: each Detection3DArray (and each configured PoseWithCovarianceStamped) is decoded on
-Zenoh's thread into the project's Detections in the world frame (codec.py), and each of those
-goes through the obstacle feed exactly as a native detection does (`ObstacleFeed.handle`:
-the wire's checks, the plausibility rules, the tracker, the counts by cause). What the codec
-refuses is counted here by cause; nothing raises into Zenoh.
+In: Zenoh's callback files each message under its publisher (inbox.py: publishers served in
+turn, so a flooding one cannot starve the others); the bridge's worker decodes each
+Detection3DArray (and each configured PoseWithCovarianceStamped) into the project's Detections
+in the world frame (codec.py), and each of those goes through the obstacle feed exactly as a
+native detection does (`ObstacleFeed.handle`: the wire's checks, the plausibility rules, the
+tracker, the counts by cause). What the codec refuses is counted here by cause; nothing
+raises into Zenoh.
 Out: the daemon's native outputs (state, plan, tracks: the JSON the control loop publishes)
 are offered here as they go out (`offer`, a dict store on the loop's thread); the bridge's
 own thread turns the latest into ROS 2 messages at `publish_hz`, with the vehicle's attitude
@@ -27,9 +29,10 @@ import numpy as np
 from smpc_offboard.contracts import wire
 from smpc_offboard.contracts.events import Event, kind
 from smpc_offboard.contracts.types import Detection, VehicleState
-from smpc_offboard.io.ros2 import codec
+from smpc_offboard.io.ros2 import codec, graph
 from smpc_offboard.io.ros2 import schema as sm
 from smpc_offboard.io.ros2.config import Ros2Config
+from smpc_offboard.io.ros2.inbox import FairInbox
 from smpc_offboard.io.ros2.node import Publisher, Ros2Node
 from smpc_offboard.io.ros2.schema import Schema
 
@@ -50,12 +53,13 @@ class BridgeStats:
     detections: int = 0               # decoded detections handed to the feed
     accepted: int = 0                 # ... and taken by it
     empty: int = 0                    # well-formed messages with no detection
+    shed: int = 0                     # pushed out of a publisher's queue before decoding
     published: Counter[str] = field(default_factory=Counter)
 
     def as_dict(self) -> dict[str, Any]:
         return {"received": self.received, "rejected_messages": self.rejected_messages,
                 "rejected": dict(self.rejected), "detections": self.detections, "accepted": self.accepted,
-                "empty": self.empty, "published": dict(self.published)}
+                "empty": self.empty, "shed": self.shed, "published": dict(self.published)}
 
 
 class Ros2Bridge:
@@ -78,6 +82,8 @@ class Ros2Bridge:
         self._pubs: dict[str, Publisher] = {}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._worker: threading.Thread | None = None
+        self.inbox: FairInbox[tuple[Callable[[bytes], int], bytes]] = FairInbox(cfg.queue_depth)
         self._logged: set[str] = set()
 
     # --- lifecycle ---------------------------------------------------------------------------
@@ -98,6 +104,8 @@ class Ros2Bridge:
                 self._pubs[topic] = self.node.publisher(topic, ros_type)
         self._thread = threading.Thread(target=self._run, name="ros2-pub", daemon=True)
         self._thread.start()
+        self._worker = threading.Thread(target=self._work, name="ros2-in", daemon=True)
+        self._worker.start()
         if self.emit is not None:
             self.emit(ROS2_READY(self.wall(), node=f"{cfg.namespace.rstrip('/')}/{cfg.node_name}",
                                  domain_id=cfg.domain_id, distribution=cfg.distribution,
@@ -105,8 +113,10 @@ class Ros2Bridge:
 
     def close(self) -> None:
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(2.0)
+        self.inbox.close()
+        for th in (self._thread, self._worker):
+            if th is not None:
+                th.join(2.0)
         self.node.close()
         if self.emit is not None:
             self.emit(ROS2_SUMMARY(self.wall(), **self.stats_dict()))
@@ -121,21 +131,39 @@ class Ros2Bridge:
     def _subscribe(self, topic: str, ros_type: str, handle: Callable[[bytes], int]) -> None:
         t = self.schema.types[ros_type]
 
-        def on_sample(sample: Any) -> None:
-            if self.gate is not None:
-                self.gate.wait_idle()
+        def on_sample(sample: Any) -> None:   # on Zenoh's thread: file it, decode nothing
             try:
                 parts = str(sample.key_expr).rsplit("/", 2)
                 payload = sample.payload.to_bytes()
+                source = graph.decode_attachment(sample.attachment.to_bytes())[2] if sample.attachment else b""
+            except ValueError:   # no rmw_zenoh attachment: served, with the other such, as one publisher
+                source = b""
             except Exception as e:  # a sample we cannot even read
                 self._refuse("cdr", f"unreadable sample: {e}")
                 return
             if parts[-2:] != [t.dds_name, t.type_hash]:
                 self._refuse("type", f"{parts[-2]}/{parts[-1][:20]} on {topic}, want {t.dds_name}/{t.type_hash[:20]}")
                 return
-            handle(payload)
+            if not self.inbox.put(source, (handle, payload)):
+                with self._lock:
+                    self.stats.received += 1
+                    self.stats.shed += 1
 
         self.node.subscribe(topic, ros_type, on_sample)
+
+    def _work(self) -> None:
+        """The inbox, publishers in turn, decoded and fed (waiting while a control tick runs)."""
+        while not self._stop.is_set():
+            item = self.inbox.get(0.2)
+            if item is None:
+                continue
+            if self.gate is not None:
+                self.gate.wait_idle()
+            handle, payload = item
+            try:
+                handle(payload)
+            except Exception as e:  # a bug must not stop the bridge's input: counted as the payload's
+                self._refuse("cdr", f"{type(e).__name__}: {e}")
 
     def handle_detections(self, payload: bytes) -> int:
         """One Detection3DArray (also the entry point of tests and the benchmark): the number
