@@ -40,8 +40,8 @@ log = logging.getLogger(__name__)
 
 ROS2_READY = kind("ros2_ready", "on the ROS 2 graph: node {node} (domain {domain_id}, {distribution}) via "
                   "{router}; detections from {inputs}")
-ROS2_SUMMARY = kind("ros2_summary", "ROS 2: {received} messages in ({rejected_messages} refused), {detections} "
-                    "detections to the feed ({accepted} accepted); {published} messages out")
+ROS2_SUMMARY = kind("ros2_summary", "ROS 2: {received} messages in ({rejected_messages} refused, {shed} shed), "
+                    "{detections} detections to the feed ({accepted} accepted); {published} messages out")
 PLAN_STALE_S = 1.0   # a plan older than this is no longer published (the daemon stopped planning)
 
 
@@ -135,12 +135,14 @@ class Ros2Bridge:
             try:
                 parts = str(sample.key_expr).rsplit("/", 2)
                 payload = sample.payload.to_bytes()
-                source = graph.decode_attachment(sample.attachment.to_bytes())[2] if sample.attachment else b""
-            except ValueError:   # no rmw_zenoh attachment: served, with the other such, as one publisher
-                source = b""
+                raw = sample.attachment.to_bytes() if sample.attachment is not None else b""
             except Exception as e:  # a sample we cannot even read
                 self._refuse("cdr", f"unreadable sample: {e}")
                 return
+            try:
+                source = graph.decode_attachment(raw)[2]
+            except ValueError:   # no rmw_zenoh attachment: served, with the other such, as one publisher
+                source = b""
             if parts[-2:] != [t.dds_name, t.type_hash]:
                 self._refuse("type", f"{parts[-2]}/{parts[-1][:20]} on {topic}, want {t.dds_name}/{t.type_hash[:20]}")
                 return
