@@ -77,8 +77,9 @@ def decode_bench(a: argparse.Namespace) -> int:
     stamp = time.time() - a.messages * 0.01   # the last message stamped now: all within the feed's window
     payloads = arrays(sch, a.messages, a.detections, a.seed, stamp)
     frames = codec.FrameMap("map")
-    natives = [[wire.encode_detection(d) for d in codec.detections_from_array(sch, p, frames, "inscribed")
-                if not isinstance(d, codec.Rejected)] for p in payloads[:]]
+    natives = [[(f"smpc/obstacles/{d.obstacle_id}/detection", wire.encode_detection(d))
+                for d in codec.detections_from_array(sch, p, frames, "inscribed") if not isinstance(d, codec.Rejected)]
+               for p in payloads]
 
     def fresh_feed() -> ObstacleFeed:
         # no session (handle() only); the clock held at the last stamp, however long the run takes
@@ -95,8 +96,8 @@ def decode_bench(a: argparse.Namespace) -> int:
         it = iter(natives)
 
         def native(_p: bytes, feed: ObstacleFeed = feed, it: Any = it) -> None:
-            for n in next(it):
-                feed.handle(f"smpc/obstacles/{wire.decode_detection(n).obstacle_id}/detection", n)
+            for key, n in next(it):
+                feed.handle(key, n)
         results["native"].append(_time(native, payloads))
     print(f"ros2_bench decode: {a.messages} Detection3DArray x {a.detections} detections, {a.repeats} repeats, "
           f"{len(payloads[0])} bytes each ({a.distribution}; indicative: a shared machine)")
