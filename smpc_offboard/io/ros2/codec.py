@@ -55,32 +55,27 @@ class FrameMap:
         for f in transforms:
             self._map[f.frame_id] = (rotation_from_xyzw(f.rotation_xyzw), np.asarray(f.translation_m, float))
 
-    def place(self, frame_id: str, pos_m: np.ndarray,
-              cov_m2: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
-        """A position (3,) and its covariance (3, 3) in the world's x, y: ((2,), (2, 2) or None)."""
+    def place(self, frame_id: str, point: Any, pose_cov: np.ndarray | None) -> tuple[Any, Any]:
+        """A geometry_msgs Point and its pose's 6x6 row-major covariance (or None) as a position
+        and a 2x2 covariance in the world's x, y. An all-zero position covariance is "unknown"
+        (ROS's convention): None, left to the tracker's own measurement noise."""
         if frame_id not in self._map:
             raise Rejected("frame", f"unknown frame_id {frame_id[:40]!r} (ros2.world_frame, ros2.frames)")
         rt = self._map[frame_id]
-        if rt is None:
-            return pos_m[:2], None if cov_m2 is None else cov_m2[:2, :2]
+        if rt is None:   # the world frame: the x, y parts as they are (the common case, kept cheap)
+            cov = None
+            if pose_cov is not None:
+                cxx, cxy, cyx, cyy = (pose_cov.item(i) for i in (0, 1, 6, 7))
+                cov = [[cxx, cxy], [cyx, cyy]] if (cxx or cxy or cyx or cyy) else None
+            return (point.x, point.y), cov
         r, t = rt
-        world = r @ pos_m + t
-        return world[:2], None if cov_m2 is None else (r @ cov_m2 @ r.T)[:2, :2]
+        world = r @ np.array([point.x, point.y, point.z], float) + t
+        c3 = None if pose_cov is None else np.asarray(pose_cov, float).reshape(6, 6)[:3, :3]
+        return world[:2], None if c3 is None or not c3.any() else (r @ c3 @ r.T)[:2, :2]
 
 
 def stamp_s(t: Any) -> float:
     return float(t.sec) + 1e-9 * float(t.nanosec)
-
-
-def _position_cov(covariance: np.ndarray) -> np.ndarray | None:
-    """The position block of a 6x6 row-major pose covariance; all zeros is "unknown" (ROS's
-    convention), left to the tracker's own measurement noise."""
-    c = np.asarray(covariance, float).reshape(6, 6)[:3, :3]
-    return None if not c.any() else c
-
-
-def _point(p: Any) -> np.ndarray:
-    return np.array([p.x, p.y, p.z], float)
 
 
 def footprint_radius_m(size: Any, footprint: str) -> float:
@@ -92,13 +87,13 @@ def footprint_radius_m(size: Any, footprint: str) -> float:
     return r
 
 
-def _detection(oid: str, stamp: float, pos_m: np.ndarray, cov_m2: np.ndarray | None, frame: str,
+def _detection(oid: str, stamp: float, point: Any, pose_cov: np.ndarray | None, frame: str,
                radius_m: float, frames: FrameMap) -> Detection:
     if not oid:
         raise Rejected("id", "empty id (a tracker's id is what the daemon tracks)")
     if stamp <= 0:
         raise Rejected("stamp", "the header's stamp is zero")
-    xy, cov = frames.place(frame, pos_m, cov_m2)
+    xy, cov = frames.place(frame, point, pose_cov)
     try:
         return Detection(oid, stamp, xy, radius_m, cov)
     except ValueError as e:   # non-finite numbers: the types refuse them
@@ -120,10 +115,10 @@ def detections_from_array(sch: Schema, payload: bytes, frames: FrameMap, footpri
             stamp = stamp_s(d.header.stamp) or stamp_s(msg.header.stamp)
             radius = footprint_radius_m(d.bbox.size, footprint)
             if d.results:
-                best = max(d.results, key=lambda h: h.hypothesis.score)
-                pos, cov = _point(best.pose.pose.position), _position_cov(best.pose.covariance)
+                best = d.results[0] if len(d.results) == 1 else max(d.results, key=lambda h: h.hypothesis.score)
+                pos, cov = best.pose.pose.position, best.pose.covariance
             else:
-                pos, cov = _point(d.bbox.center.position), None
+                pos, cov = d.bbox.center.position, None
             out.append(_detection(id_prefix + d.id if d.id else "", stamp, pos, cov, frame, radius, frames))
         except Rejected as r:
             out.append(r)
@@ -137,8 +132,8 @@ def detection_from_pose(sch: Schema, payload: bytes, frames: FrameMap, obstacle_
         msg = sch.deserialize(payload, sm.POSE_COV_STAMPED)
     except Exception as e:
         raise Rejected("cdr", f"{type(e).__name__}: {str(e)[:80]}") from None
-    return _detection(obstacle_id, stamp_s(msg.header.stamp), _point(msg.pose.pose.position),
-                      _position_cov(msg.pose.covariance), msg.header.frame_id, radius_m, frames)
+    return _detection(obstacle_id, stamp_s(msg.header.stamp), msg.pose.pose.position, msg.pose.covariance,
+                      msg.header.frame_id, radius_m, frames)
 
 
 # --- out ------------------------------------------------------------------------------------------
