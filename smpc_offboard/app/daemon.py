@@ -85,6 +85,7 @@ class Daemon:
         self.feed: Any = None
         self.session: Any = None
         self.publisher: Publisher | None = None
+        self.ros2: Any = None  # the ROS 2 bridge (io/ros2), when [ros2] is enabled
         self.flightlog: FlightLog | None = None
         self.live: Any = None
         self.log_path: Path | None = None
@@ -134,6 +135,8 @@ class Daemon:
             self.emit(ev.FOXGLOVE(now(), host=self.live.host, port=self.live.port))
         if cfg.zenoh.enabled:  # before the handshake: a bad zenoh config is said at once
             self.session, self.feed = parts.open_zenoh(cfg, self.ctl_cfg, self.tracker, self.gate)
+        if cfg.ros2.enabled:  # the ROS 2 graph (docs/ros2.md): its detections into the feed, our outputs out
+            self.ros2 = parts.open_ros2(cfg, self.feed, self.link, self.gate, self.emit)
         compiled.warm_up()  # the core's compiled kernels (QP, tracker) loaded now, not in the first tick
         parts.open_link(self.link, cfg)
         if not self.shadow:  # shadow sends no command at all: the vehicle's default rates
@@ -171,9 +174,16 @@ class Daemon:
             self.policy, self.link, cfg.loop, phase=lambda: self.phase, stopping=self.stop_event.is_set,
             on_output=self._on_tick, emit=self.emit, feed=self.feed, clock=self.clock, shadow=self.shadow,
             record=lambda rec: flightlog.write("/smpc/tick", rec["t"], rec), view=self.live,
-            publish=self.publisher.offer if self.publisher is not None else None, gate=self.gate)
+            publish=self._publish if self.publisher is not None or self.ros2 is not None else None, gate=self.gate)
         self._loop_thread = threading.Thread(target=self.loop.run, name="control-loop", daemon=True)
         self._loop_thread.start()
+
+    def _publish(self, what: str, payload: bytes) -> None:
+        """The loop's outputs (never blocking the tick): to the native publisher, and to ROS 2."""
+        if self.ros2 is not None:
+            self.ros2.offer(what, payload)
+        if self.publisher is not None:
+            self.publisher.offer(what, payload)
 
     def start_flight(self, start: StartFlight) -> None:
         """The procedure's word: the mission from where the vehicle is, a new controller."""
@@ -209,6 +219,8 @@ class Daemon:
             self.feed.stop()
         if self.publisher is not None:
             self.publisher.stop()
+        if self.ros2 is not None:
+            self.ros2.close()
         if self.session is not None:
             self.session.close()
         self.link.close()
@@ -231,6 +243,7 @@ class Daemon:
             "goal_reached": self.procedure.goal_wall is not None,
             "flight_time_s": round(flight_s, 2) if flight_s is not None else None,
             "feed": self.feed.stats_dict() if self.feed else None, "link": self.link.stats_dict(),
+            **({"ros2": self.ros2.stats_dict()} if self.ros2 is not None else {}),
             "phase": self.phase.value,
             "exit_code": code, "reason": self.exit_reason, "log": str(self.log_path or ""),
             "log_dropped": self.flightlog.dropped if self.flightlog else 0, "gate_waits": self.gate.waits,
