@@ -82,10 +82,14 @@ PLANS: dict[str, Plan] = {
                          (Generated(3, SMOKE_KNOBS),), (DEFAULT,), seeds=1, rows=("variant",), detail=True),
     "random-worlds": Plan(
         "generated worlds (tools.worlds: 1-3 legs of 6-14 m at 2-4 m/s, 4-10 obstacles of 2-6 m of every motion, "
-        "waypoints inside obstacles, pairs with gaps, crossing obstacles) at the default and with the tracker's "
-        "models", (Generated(),), (DEFAULT, v("tracker static", {"tracker.model": "static"}),
-                                   v("tracker auto", {"tracker.model": "auto"})),
-        seeds=3, rows=("variant",), detail=True),
+        "waypoints inside obstacles, pairs with gaps, crossing obstacles), never tuned on, at the default",
+        (Generated(),), (DEFAULT,), seeds=3, rows=("variant",), detail=True),
+    "random-worlds-parts": Plan(
+        "the generated worlds with each part of the default taken away: the guide path, the IMM tracker, both "
+        "(the default before issue 27)", (Generated(60, first_seed=2001),),
+        (DEFAULT, v("no guide", {"controller.guide.enabled": False}), v("tracker static", {"tracker.model": "static"}),
+         v("no guide, tracker static", {"controller.guide.enabled": False, "tracker.model": "static"})),
+        seeds=1, rows=("variant",), detail=True),
     "environments": Plan(
         "Fig. 5-8: the default and the paper's SMPC (delta 0.05 per stage, the tracker's covariance) against the "
         "deterministic controller (the obstacles' means, no covariance; -scp: converged within each step)",

@@ -78,6 +78,21 @@ def open_zenoh(cfg: DaemonConfig, ctl_cfg: ControllerConfig, tracker: ObstacleTr
     return session, feed
 
 
+def open_ros2(cfg: DaemonConfig, feed: Any, link: VehicleLink, gate: TickGate | NoGate,
+              emit: Callable[[Event], None]) -> Any:
+    """The ROS 2 bridge (io/ros2, docs/ros2.md), opened: its detections into the feed, our
+    outputs out. No rosbags (the ros2 extra) or no router: exit 2."""
+    try:
+        from smpc_offboard.io.ros2.bridge import Ros2Bridge
+
+        bridge = Ros2Bridge(cfg.ros2, feed, vehicle_state=link.state, gate=gate, emit=emit,
+                            hardware_id=cfg.link.connection)
+        bridge.open()
+        return bridge
+    except (ImportError, ConnectionError) as e:
+        raise FlightAbort(2, str(e)) from None
+
+
 def open_link(link: VehicleLink, cfg: DaemonConfig) -> None:
     """The link open and locked onto an autopilot (exit 2 for a bad key or address, 1 for no vehicle)."""
     try:
