@@ -163,5 +163,6 @@ def test_the_schedule_says_a_blocked_way_once_and_holds_after_its_time() -> None
     assert s.watch(5.0, 5.0, diag("blocked: no way through to waypoint 2")) == ([], "")
     evs, hold = s.watch(11.0, 11.0, diag("blocked: no way through to waypoint 2"))
     assert hold == "the way is blocked: no way through to waypoint 2 for 10 s"
-    evs, _ = s.watch(12.0, 12.0, diag("detour"))
+    assert s.watch(12.0, 12.0, diag("detour"))[0] == []            # clear, but not for long yet
+    evs, _ = s.watch(13.5, 13.5, diag("detour"))
     assert [e.kind for e in evs] == ["guide_clear"] and evs[0]["waited_s"] == pytest.approx(11.0)

@@ -28,7 +28,9 @@ class GuideSchedule:
     hold_after_s: float
     next_request_mono: float = -math.inf
     blocked_since_mono: float | None = None
+    clear_since_mono: float | None = None
     last_state: str = ""
+    CLEAR_S = 1.0   # a wait ends once the way has been clear this long (a new guide may flicker)
 
     def request(self, t_mono: float, t_wall: float, ctl: SmpcController, state: VehicleState,
                 predictions: Sequence[ObstaclePrediction]) -> GuideRequest | None:
@@ -47,16 +49,21 @@ class GuideSchedule:
         state, last = d.guide, self.last_state
         self.last_state = state
         waiting = state.startswith(("blocked", "covered"))
+        if waiting:
+            self.clear_since_mono = None
         if waiting and self.blocked_since_mono is None:
             self.blocked_since_mono = t_mono
             why = state.replace("blocked: ", "").replace("covered: ", "the goal is covered by ")
             events.append(ev.GUIDE_BLOCKED(t_wall, why=why, hold_s=self.hold_after_s))
         elif not waiting and self.blocked_since_mono is not None:
-            events.append(ev.GUIDE_CLEAR(t_wall, waited_s=t_mono - self.blocked_since_mono))
-            self.blocked_since_mono = None
+            if self.clear_since_mono is None:
+                self.clear_since_mono = t_mono
+            elif t_mono - self.clear_since_mono >= self.CLEAR_S:
+                events.append(ev.GUIDE_CLEAR(t_wall, waited_s=self.clear_since_mono - self.blocked_since_mono))
+                self.blocked_since_mono = self.clear_since_mono = None
         if state == "detour" and last == "":
             events.append(ev.GUIDE_DETOUR(t_wall, moved_text=""))
-        if waiting and self.blocked_since_mono is not None and t_mono - self.blocked_since_mono >= self.hold_after_s:
+        if self.blocked_since_mono is not None and t_mono - self.blocked_since_mono >= self.hold_after_s:
             what = state.replace("blocked: ", "the way is blocked: ").replace("covered: ", "the goal is covered by ")
             return events, f"{what} for {self.hold_after_s:g} s"
         return events, ""

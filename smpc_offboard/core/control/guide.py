@@ -73,16 +73,24 @@ class GuidePath:
     detour: bool              # it leaves the mission's own path
     blocked: str = ""         # why there is no way through ("" when there is)
     covered: str = ""         # the obstacle over the goal ("" when the goal is clear)
-    moved: tuple[str, ...] = ()   # the waypoints moved out of an obstacle
+    moved: tuple[str, ...] = ()   # the waypoints moved out of an obstacle, or passed by
+    marks_t_s: F64 | None = None          # times along the guide at which ...
+    marks_progress_s: F64 | None = None   # ... the mission's progress is this (its waypoints reached or passed by)
+
+    def mission_progress(self, guide_progress_s: float) -> float | None:
+        """The mission's progress at a time along the guide (None without marks)."""
+        if self.marks_t_s is None or self.marks_progress_s is None:
+            return None
+        return float(np.interp(guide_progress_s, self.marks_t_s, self.marks_progress_s))
 
 
 def inflated_obstacles(cfg: GuideConfig, predictions: Sequence[ObstaclePrediction], r_safe_m: float,
                        stage_dt_s: float, gap_width_m: float = 0.0) -> tuple[GuideObstacle, ...]:
     """Each predicted obstacle as a disk: its mean now, grown beyond r_obs by r_safe + z sigma_max
     + the clearance + (moving) its speed times motion_lookahead_s; but where two obstacles
-    leave a gap, by at most half of what leaves a strip of gap_width_m between them (never
-    less than r_safe): the risk allocation's gap floor (risk.py), so that the guide does not
-    close a gap the MPC may take."""
+    leave a gap wide enough for a strip of gap_width_m and both r_safe, by at most half of
+    what leaves that strip: the risk allocation's gap floor (risk.py), so that the guide does
+    not close a gap the MPC may take. A narrower gap stays closed: too narrow for the budget."""
     if not predictions:
         return ()
     z = float(chance.back_off_factor(cfg.delta))
@@ -98,7 +106,11 @@ def inflated_obstacles(cfg: GuideConfig, predictions: Sequence[ObstaclePredictio
         d = np.hypot(*(means[:, None, :] - means[None, :, :]).transpose(2, 0, 1))
         gaps = d - radii[:, None] - radii[None, :]
         np.fill_diagonal(gaps, np.inf)
-        grow = np.maximum(np.minimum(grow, 0.5 * (gaps.min(axis=1) - gap_width_m)), r_safe_m)
+        gap = gaps.min(axis=1)
+        # a gap wide enough for the strip and both r_safe is kept open (as the risk's gap floor does);
+        # a narrower one is too narrow for the budget: the obstacles keep their whole inflation (closed)
+        wide = gap >= gap_width_m + 2.0 * r_safe_m
+        grow = np.where(wide, np.maximum(np.minimum(grow, 0.5 * (gap - gap_width_m)), r_safe_m), grow)
     return tuple(GuideObstacle(p.obstacle_id, means[i], float(radii[i] + grow[i])) for i, p in enumerate(predictions))
 
 
@@ -191,11 +203,13 @@ def _segment_distance(c: F64, a: F64, b: F64) -> float:
     return float(np.hypot(*(c - (a + t * d))))
 
 
-def _route(mission: Mission, after_s: float, end_s: float) -> F64:
-    """The mission's waypoints (3-D) after after_s and before end_s, then its point at end_s."""
+def _route(mission: Mission, after_s: float, end_s: float) -> tuple[F64, F64]:
+    """The mission's waypoints (3-D) after after_s and before end_s, then its point at end_s;
+    and their times on the mission."""
     later = (mission.waypoint_times_s > after_s + 1e-6) & (mission.waypoint_times_s < end_s - 1e-6)
     end = mission.sample(np.array([end_s])).pos_enu_m[0]
-    return np.vstack([mission.waypoints_enu_m[later].reshape(-1, 3), end])
+    return (np.vstack([mission.waypoints_enu_m[later].reshape(-1, 3), end]),
+            np.concatenate([mission.waypoint_times_s[later], [end_s]]))
 
 
 @dataclass(frozen=True)
@@ -205,19 +219,22 @@ class _Route:
     covered: str = ""
     moved: tuple[str, ...] = ()
     detour: bool = False
+    marks: tuple[tuple[float, float], ...] = ()   # (length along the route, the mission's progress there)
 
     @property
     def length_m(self) -> float:
         return float(np.sum(np.hypot(*np.diff(self.points[:, :2], axis=0).T)))
 
 
-def _route_from(cfg: GuideConfig, start: F64, route: F64, obstacles: Sequence[GuideObstacle],
-                ends_at_goal: bool) -> _Route:
+def _route_from(cfg: GuideConfig, start: F64, route: F64, times: F64, obstacles: Sequence[GuideObstacle],
+                ends_at_goal: bool, start_s: float) -> _Route:
     """The shortest way from start through each waypoint of the route; one inside an obstacle
     is moved to the nearest free point, or passed by where the route would turn back there;
-    the last, if inside, moved (a covered goal is waited for there)."""
+    the last, if inside, moved (a covered goal is waited for there). Marked with the mission's
+    progress at each waypoint reached or passed by (where the route comes nearest it)."""
     corners, z_at, moved = [start[:2]], [float(start[2])], []
-    covered, detour, a = "", False, start[:2]
+    marks, passing = [(0.0, start_s)], []
+    covered, detour, a, along = "", False, start[:2], 0.0
     for k, wp in enumerate(route):
         last = k == len(route) - 1
         b, hit = free_point(wp[:2], obstacles, (a, route[min(k + 1, len(route) - 1)]))
@@ -227,6 +244,7 @@ def _route_from(cfg: GuideConfig, start: F64, route: F64, obstacles: Sequence[Gu
                 # a corner inside an obstacle whose nearest free point the route would have to come
                 # back from: passed by, on the way round that obstacle to the next
                 moved.append(f"waypoint {k + 1} inside {hit}: passed by")
+                passing.append((wp[:2], float(times[k])))
                 continue
             if last and ends_at_goal:
                 covered = hit
@@ -238,12 +256,26 @@ def _route_from(cfg: GuideConfig, start: F64, route: F64, obstacles: Sequence[Gu
                           moved=tuple(moved), detour=True)
         detour = detour or len(leg) > 2
         lengths = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(leg, axis=0).T))])
+        marks += [(along + _nearest_along(leg, lengths, p), t) for p, t in passing]
+        passing = []
+        along += float(lengths[-1])
+        marks.append((along, float(times[k])))
         frac = lengths / max(lengths[-1], 1e-9)
         z_at += list(z_at[-1] + frac[1:] * (float(wp[2]) - z_at[-1]))
         corners += list(leg[1:])
         a = b
     return _Route(np.column_stack([np.array(corners), np.array(z_at)]), covered=covered, moved=tuple(moved),
-                  detour=detour)
+                  detour=detour, marks=tuple(marks))
+
+
+def _nearest_along(leg: F64, lengths: F64, p: F64) -> float:
+    """How far along the polyline leg (its cumulative lengths) it comes nearest p."""
+    d = np.diff(leg, axis=0)
+    dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-18)
+    t = np.clip(np.einsum("ij,ij->i", p - leg[:-1], d) / dd, 0.0, 1.0)
+    dist = np.hypot(*(leg[:-1] + t[:, None] * d - p).T)
+    i = int(np.argmin(dist))
+    return float(lengths[i] + t[i] * (lengths[i + 1] - lengths[i]))
 
 
 def _doubles_back(a: F64, b: F64, c: F64, obstacles: Sequence[GuideObstacle], cfg: GuideConfig) -> bool:
@@ -289,21 +321,27 @@ def plan(cfg: GuideConfig, mission: Mission, req: GuideRequest, previous: GuideP
     for frac in (1.0, 0.75, 0.5, 0.25):
         end_s = min(req.progress_s + frac * cfg.lookahead_m / speed, mission.duration_s)
         at_goal = end_s >= mission.duration_s - 1e-6
-        new = _route_from(cfg, start, _route(mission, req.progress_s, end_s), req.obstacles, at_goal)
+        new = _route_from(cfg, start, *_route(mission, req.progress_s, end_s), req.obstacles, at_goal,
+                          req.progress_s)
         if not new.blocked or at_goal:
             break
     if previous is not None and not previous.blocked and not new.blocked:
         # the clearance is a buffer: an old route that a jitter brings within it is still good
         rest = _still_free(previous.path, start[:2], 0.5 * cfg.lookahead_m, req.obstacles, cfg.clearance_m)
         if rest is not None:
-            cut_s = mission.project(rest[-1], req.progress_s + 0.5 * cfg.lookahead_m / speed, (-30.0, 30.0))
-            tail = _route_from(cfg, rest[-1], _route(mission, cut_s, end_s), req.obstacles, at_goal)
+            cut_s = max(mission.project(rest[-1], req.progress_s + 0.5 * cfg.lookahead_m / speed, (-30.0, 30.0)),
+                        req.progress_s)
+            tail = _route_from(cfg, rest[-1], *_route(mission, cut_s, end_s), req.obstacles, at_goal, cut_s)
             kept = np.vstack([start, rest[1:], tail.points[1:]])
             kept_len = float(np.sum(np.hypot(*np.diff(kept[:, :2], axis=0).T)))
             if not tail.blocked and kept_len <= keep_ratio * new.length_m:
-                new = _Route(kept, covered=tail.covered, moved=tail.moved, detour=True)
+                head = float(np.sum(np.hypot(*np.diff(np.vstack([start, rest[1:]])[:, :2], axis=0).T)))
+                new = _Route(kept, covered=tail.covered, moved=tail.moved, detour=True,
+                             marks=((0.0, req.progress_s), *((head + a, t) for a, t in tail.marks)))
     if new.blocked:
         hold = TimedPath.at_speed(np.vstack([start, start + [1e-3, 0.0, 0.0]]), speed)
         return GuidePath(req.t, hold, req.progress_s, True, blocked=new.blocked, covered=new.covered, moved=new.moved)
+    marks = np.array(new.marks) if new.marks else np.array([[0.0, req.progress_s]])
     return GuidePath(req.t, TimedPath.at_speed(new.points, speed), end_s, new.detour, covered=new.covered,
-                     moved=new.moved)
+                     moved=new.moved, marks_t_s=marks[:, 0] / speed,
+                     marks_progress_s=np.maximum.accumulate(marks[:, 1]))

@@ -85,19 +85,24 @@ class MissionReference:
 
     def step(self, p0: F64, dt_tick: float, speed_scale: float) -> StageReference:
         """speed_scale in [0, 1] slows the mission's clock (0: stop where the reference is)."""
-        m = self.mission
-        tau, pos, vel, acc, rel = self._along(m, self.progress_s, p0, dt_tick, speed_scale)
-        self.progress_s = tau
-        g = self.guide
-        if g is not None and tau >= g.end_progress_s - 1e-6 and not (g.blocked or g.covered):
+        m, g = self.mission, self.guide
+        if g is not None and self.progress_s is not None and self.progress_s >= g.end_progress_s - 1e-6 \
+                and not (g.blocked or g.covered):
             self.follow(None)   # past the guide's end on the mission: the mission again
             g = None
         if g is None:
-            self.last_ref_enu_m = pos[0]
+            tau, pos, vel, acc, rel = self._along(m, self.progress_s, p0, dt_tick, speed_scale)
+            self.progress_s, self.last_ref_enu_m = tau, pos[0]
             return StageReference(tau, self._yaw(m.direction_xy(tau), dt_tick), pos, rel, vel, acc,
                                   m.direction_xy(tau))
         tau_g, pos, vel, acc, rel = self._along(g.path, self.guide_progress_s, p0, dt_tick, speed_scale)
         self.guide_progress_s, self.last_ref_enu_m = tau_g, pos[0]
+        # the mission's progress along the guide: its marks (the waypoints reached or passed by), never back
+        marked = g.mission_progress(tau_g)
+        if marked is None:
+            marked, *_ = self._along(m, self.progress_s, p0, dt_tick, speed_scale)
+        tau = max(marked, -math.inf if self.progress_s is None else self.progress_s)
+        self.progress_s = tau
         direction = g.path.direction_xy(tau_g)
         return StageReference(tau, self._yaw(direction, dt_tick), pos, rel, vel, acc, direction)
 
