@@ -78,6 +78,11 @@ class Counters:
     events_total: int = 0
 
 
+# the navigation commands that put the vehicle in a mode
+NAV_MODES: dict[int, Mode] = {Cmd.NAV_LAND: Mode.AUTO_LAND, Cmd.NAV_TAKEOFF: Mode.AUTO_TAKEOFF,
+                              Cmd.NAV_RETURN_TO_LAUNCH: Mode.AUTO_RTL, Cmd.NAV_LOITER_UNLIM: Mode.AUTO_LOITER}
+
+
 class Autopilot:
     """PX4-like flight stack over a Plant. No clock, no socket."""
 
@@ -85,14 +90,11 @@ class Autopilot:
                  wind: bool = False, sensor_noise: bool = False, origin_at_start: bool = False,
                  legacy_offboard_reject: bool = False) -> None:
         self.af = Airframe.from_spec(scenario.vehicle)
-        st = PlantState()
-        st.pos_enu_m = np.asarray(scenario.vehicle.start_enu_m, float).copy()
         yaw = scenario.vehicle.start_yaw_enu_rad
-        st.q_enu_flu = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+        st = PlantState(pos_enu_m=np.asarray(scenario.vehicle.start_enu_m, float).copy(),
+                        q_enu_flu=np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]))
         self.plant = Plant(self.af, st)
-        self.dt = 1.0 / rate_hz
-        self.t = 0.0
-        self.sysid = sysid
+        self.dt, self.t, self.sysid = 1.0 / rate_hz, 0.0, sysid
         self.params = default_params(self.af, sysid)
         self.control = FlightControl(self.af, self.params)
         self.armed = False
@@ -112,14 +114,9 @@ class Autopilot:
         self.counters = Counters()
         self.listeners: list[Callable[[Event], None]] = []  # told of every event as it happens
         self._sp: OffboardSetpoint | None = None
-        self._stream_start = -np.inf
-        self._last_pol = -np.inf
-        self._hold_pos: F64 = st.pos_enu_m.copy()
-        self._hold_yaw = yaw
-        self._thrust_sp = 0.0
-        self._q_sp = st.q_enu_flu.copy()
-        self._takeoff_alt = 0.0
-        self._home = st.pos_enu_m.copy()
+        self._stream_start = self._last_pol = -np.inf
+        self._hold_pos, self._hold_yaw, self._home = st.pos_enu_m.copy(), yaw, st.pos_enu_m.copy()
+        self._thrust_sp, self._q_sp, self._takeoff_alt = 0.0, st.q_enu_flu.copy(), 0.0
         self.refused_modes: set[str] = set()  # fault injection (mock-vehicle --refuse-mode)
 
     # --- events -------------------------------------------------------------------------
@@ -232,23 +229,18 @@ class Autopilot:
                 return Result.DENIED
             self.set_mode(mode, "commanded")
             return Result.ACCEPTED
-        if command_id == Cmd.NAV_LAND:
-            self.set_mode(Mode.AUTO_LAND, "NAV_LAND")
-            return Result.ACCEPTED
         if command_id == Cmd.NAV_TAKEOFF:
             if not self.armed:
                 return Result.DENIED
-            self.set_mode(Mode.AUTO_TAKEOFF, "NAV_TAKEOFF")
             if np.isfinite(raw7) and raw7 > 0:
+                self.set_mode(Mode.AUTO_TAKEOFF, "NAV_TAKEOFF")
                 self._takeoff_alt = raw7 - self.origin_enu_m[2]
-            return Result.ACCEPTED
-        if command_id == Cmd.NAV_RETURN_TO_LAUNCH:
-            self.set_mode(Mode.AUTO_RTL, "NAV_RETURN_TO_LAUNCH")
-            return Result.ACCEPTED
-        if command_id == Cmd.NAV_LOITER_UNLIM:
-            self.set_mode(Mode.AUTO_LOITER, "NAV_LOITER_UNLIM")
-            return Result.ACCEPTED
-        return Result.UNSUPPORTED
+                return Result.ACCEPTED
+        mode = NAV_MODES.get(command_id)
+        if mode is None:
+            return Result.UNSUPPORTED
+        self.set_mode(mode, Cmd(command_id).name)
+        return Result.ACCEPTED
 
     def _arm(self, arm: bool, force: bool) -> Result:
         if arm:

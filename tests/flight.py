@@ -1,6 +1,5 @@
 """Loopback flights for the daemon tests: the launcher the demo uses (tools.loopback), on free ports."""
 
-from tools.loopback import LoopbackFlight as Flight
-from tools.loopback import LoopbackPorts
+from tools.loopback import LoopbackFlight, LoopbackPorts
 
-__all__ = ["Flight", "LoopbackPorts"]
+__all__ = ["LoopbackFlight", "LoopbackPorts"]

@@ -18,14 +18,14 @@ from smpc_offboard.contracts import events
 from smpc_offboard.io.flightlog import read_log
 from smpc_offboard.io.plots import plot_log
 from smpc_offboard.io.zenoh_feed import make_config
-from tests.flight import Flight
+from tests.flight import LoopbackFlight
 from tests.mavclient import Client
 from tools.procs import REPO_ROOT
 
 pytestmark = pytest.mark.loopback
 
 
-def _wait_truth(f: Flight, cond: object, timeout_s: float) -> dict[str, np.ndarray]:
+def _wait_truth(f: LoopbackFlight, cond: object, timeout_s: float) -> dict[str, np.ndarray]:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         time.sleep(0.3)
@@ -40,7 +40,7 @@ def _wait_truth(f: Flight, cond: object, timeout_s: float) -> dict[str, np.ndarr
 
 def test_handshake_then_flight_through_obstacles(tmp_path: Path) -> None:
     """(1) armed in OFFBOARD within 10 s of start; (2) reaches the goal, no collision."""
-    with Flight(tmp_path) as f:
+    with LoopbackFlight(tmp_path) as f:
         t_offboard = f.mock_event_time("mock.mode", 10.0, lambda e: e["new"] == "OFFBOARD")
         t_armed = f.mock_event_time("mock.armed", 10.0)
         assert t_offboard <= t_armed <= 10.0
@@ -66,7 +66,7 @@ def test_handshake_then_flight_through_obstacles(tmp_path: Path) -> None:
 
 def test_daemon_killed_mid_flight_mock_holds(tmp_path: Path) -> None:
     """(3) the daemon killed: the mock leaves OFFBOARD at COM_OF_LOSS_T and holds."""
-    with Flight(tmp_path) as f:
+    with LoopbackFlight(tmp_path) as f:
         _wait_truth(f, lambda tr: tr["z_enu_m"][-1] > 3.0, 30.0)
         f.daemon.send_signal(signal.SIGKILL)  # type: ignore[union-attr]
         fs = f.mock.wait_event("mock.failsafe", 5.0)  # type: ignore[union-attr]
@@ -92,7 +92,7 @@ def test_daemon_killed_mid_flight_mock_holds(tmp_path: Path) -> None:
 
 def test_sensor_outage_vehicle_slows_and_stops(tmp_path: Path) -> None:
     """(4) the obstacle sensor goes silent mid-flight: the vehicle slows below 0.5 m/s."""
-    with Flight(tmp_path, publisher_args=["--outage", "6:40"]) as f:
+    with LoopbackFlight(tmp_path, publisher_args=["--outage", "6:40"]) as f:
         silent = f.daemon.wait_event("feed_silent", 20.0)  # type: ignore[union-attr]
         t_stop = silent.t + 1.5 + 1.5  # the stop ramp, then settled
         tr = _wait_truth(f, lambda tr: tr["t_unix_s"][-1] > t_stop + 1.5, 20.0)
@@ -109,7 +109,7 @@ def test_sensor_outage_vehicle_slows_and_stops(tmp_path: Path) -> None:
 
 def test_sigterm_switches_to_hold_and_exits_zero(tmp_path: Path) -> None:
     """(5) SIGTERM mid-flight: vehicle in Hold, daemon exit code 0."""
-    with Flight(tmp_path) as f:
+    with LoopbackFlight(tmp_path) as f:
         _wait_truth(f, lambda tr: tr["x_enu_m"][-1] > 3.0, 30.0)
         f.daemon.send_signal(signal.SIGTERM)  # type: ignore[union-attr]
         code = f.wait_daemon_exit(15.0)
@@ -122,7 +122,7 @@ def test_sigterm_switches_to_hold_and_exits_zero(tmp_path: Path) -> None:
 
 def test_refused_mode_switch_is_reported(tmp_path: Path) -> None:
     """(6) the vehicle refuses OFFBOARD: the daemon says so and never arms it."""
-    with Flight(tmp_path, mock_args=["--refuse-mode", "OFFBOARD"]) as f:
+    with LoopbackFlight(tmp_path, mock_args=["--refuse-mode", "OFFBOARD"]) as f:
         code = f.wait_daemon_exit(30.0)
     assert code == 3
     ended = f.daemon.events("ended")  # type: ignore[union-attr]
@@ -151,7 +151,7 @@ def test_gps_places_a_vehicle_whose_origin_is_where_it_booted(tmp_path: Path) ->
     """(7) PX4-like local origin at the start position and no --local-origin: the daemon asks
     for GPS_GLOBAL_ORIGIN, places the vehicle at world (20, 10, 0) and flies the world path."""
     scen = _shifted_short(tmp_path)
-    with Flight(tmp_path, scenario=str(scen), mock_args=["--origin-at-start"]) as f:
+    with LoopbackFlight(tmp_path, scenario=str(scen), mock_args=["--origin-at-start"]) as f:
         code = f.wait_daemon_exit(90.0)
     assert code == 0
     placed = f.daemon.events("placed")  # type: ignore[union-attr]
@@ -171,7 +171,7 @@ def test_gps_places_a_vehicle_whose_origin_is_where_it_booted(tmp_path: Path) ->
 def test_without_an_anchor_the_local_origin_places_it(tmp_path: Path) -> None:
     """No geodetic anchor: --local-origin (typed as the README shows it) places the vehicle."""
     scen = _shifted_short(tmp_path, anchor=False)
-    with Flight(tmp_path, scenario=str(scen), mock_args=["--origin-at-start"],
+    with LoopbackFlight(tmp_path, scenario=str(scen), mock_args=["--origin-at-start"],
                 daemon_args=["--local-origin", "20,10,0"]) as f:
         placed = f.daemon.wait_event("placed", 20.0)  # type: ignore[union-attr]
         f.daemon.wait_event("phase", 30.0, lambda e: e["new"] == "flying")  # type: ignore[union-attr]
@@ -187,7 +187,7 @@ def test_no_world_position_refuses_to_arm(tmp_path: Path) -> None:
     """Neither an anchor nor --local-origin: pre-arm refusal, exit 2 before READY (nothing is
     touched), and the vehicle never armed."""
     scen = _shifted_short(tmp_path, anchor=False)
-    with Flight(tmp_path, scenario=str(scen), mock_args=["--origin-at-start"], start_daemon=False,
+    with LoopbackFlight(tmp_path, scenario=str(scen), mock_args=["--origin-at-start"], start_daemon=False,
                 start_publisher=False) as f:
         proc = subprocess.run(
             [sys.executable, "-m", "smpc_offboard", "run", "--scenario", str(scen), "--no-zenoh",
@@ -204,7 +204,7 @@ def test_no_world_position_refuses_to_arm(tmp_path: Path) -> None:
 
 def test_shadow_sends_nothing(tmp_path: Path) -> None:
     """(8) --shadow: the mock receives no SET_ATTITUDE_TARGET and no command."""
-    with Flight(tmp_path, daemon_args=["--shadow"]) as f:
+    with LoopbackFlight(tmp_path, daemon_args=["--shadow"]) as f:
         sess = zenoh.open(make_config("client", connect=[f.endpoint], connect_timeout_s=5.0))
         states: list[bytes] = []
         sub = sess.declare_subscriber("smpc/vehicles/1/state", lambda s: states.append(s.payload.to_bytes()))
@@ -233,7 +233,7 @@ def test_no_arm_waits_for_the_pilot_then_flies(tmp_path: Path) -> None:
     waits for the pilot (its wait_pilot phase), so that a daemon that armed, commanded or
     climbed there fails; the pilot's arming in OFFBOARD then shows the daemon was streaming
     (PX4 refuses it without a live setpoint stream)."""
-    with Flight(tmp_path, daemon_args=["--no-arm"]) as f:
+    with LoopbackFlight(tmp_path, daemon_args=["--no-arm"]) as f:
         pilot = Client(f.gcs_remote)
         try:
             waiting = f.daemon.wait_event("phase", 30.0, lambda e: e["new"] == "wait_pilot")  # type: ignore[union-attr]
@@ -262,7 +262,7 @@ def test_stale_telemetry_hover_then_stop_commanding(tmp_path: Path) -> None:
     3 s after the vehicle is in the air here (9 s). At 9 s, a loaded CI machine still had the
     daemon waiting for the HEARTBEAT that confirms arming, and the gap fell before the flight."""
     gap_s = 12.0
-    with Flight(tmp_path, mock_args=["--telemetry-gap", f"{gap_s:g}:4"]) as f:
+    with LoopbackFlight(tmp_path, mock_args=["--telemetry-gap", f"{gap_s:g}:4"]) as f:
         t_air = f.mock.wait_event("mock.in_air", 20.0).t  # type: ignore[union-attr]
         assert t_air < gap_s - 0.5, f"in the air at {t_air:.1f} s: the gap at {gap_s:g} s would not be in flight"
         t_fs = f.mock.wait_event("mock.failsafe", 15.0).t  # type: ignore[union-attr]
@@ -282,7 +282,7 @@ def test_stale_telemetry_hover_then_stop_commanding(tmp_path: Path) -> None:
 def test_flies_from_wgs84_detections(tmp_path: Path) -> None:
     """Detections as lat/lon (the publisher's --frame wgs84): the daemon places them with the
     scenario's anchor and flies around the obstacle as from world ENU ones."""
-    with Flight(tmp_path, publisher_args=["--frame", "wgs84"]) as f:
+    with LoopbackFlight(tmp_path, publisher_args=["--frame", "wgs84"]) as f:
         code = f.wait_daemon_exit(90.0)
     assert code == 0
     summary = f.summary()
@@ -303,7 +303,7 @@ def _log_sources(log: Path) -> dict[str, set[str]]:
 def test_flies_from_tracks_alone(tmp_path: Path) -> None:
     """The obstacle-tracker publisher (--publish tracks, the IMM tracker) and no detections:
     the daemon predicts the obstacle from the tracks and flies the short scenario clear of it."""
-    with Flight(tmp_path, publisher_args=["--publish", "tracks"]) as f:
+    with LoopbackFlight(tmp_path, publisher_args=["--publish", "tracks"]) as f:
         code = f.wait_daemon_exit(90.0)
     assert code == 0, f.daemon.output()[-2000:]  # type: ignore[union-attr]
     summary = f.summary()
@@ -325,7 +325,8 @@ def test_flies_from_tracks_and_detections_mixed(tmp_path: Path) -> None:
     scenario = tmp_path / "two.toml"
     scenario.write_text(text + '\n[[obstacles]]\nid = "o2"\ncenter_enu_m = [24.0, -3.5]\nradius_m = 1.5\n'
                                'motion = "gaussian"\ncovariance_m2 = [[0.1, 0.0], [0.0, 0.1]]\nredraw_hz = 10.0\n')
-    with Flight(tmp_path, scenario=str(scenario), publisher_args=["--publish", "tracks", "--tracks-only", "o1"]) as f:
+    with LoopbackFlight(tmp_path, scenario=str(scenario),
+                        publisher_args=["--publish", "tracks", "--tracks-only", "o1"]) as f:
         code = f.wait_daemon_exit(90.0)
     assert code == 0, f.daemon.output()[-2000:]  # type: ignore[union-attr]
     summary = f.summary()
@@ -344,7 +345,7 @@ def test_an_obstacle_on_the_goal_ends_in_a_hold_with_exit_4(tmp_path: Path) -> N
                                                                          "center_enu_m = [30.0, 0.0]")
     scenario = tmp_path / "blocked.toml"
     scenario.write_text(text)
-    with Flight(tmp_path, scenario=str(scenario),
+    with LoopbackFlight(tmp_path, scenario=str(scenario),
                 daemon_args=["--set", "flight.no_progress_timeout_s=5"]) as f:
         code = f.wait_daemon_exit(90.0)
         f.mock.wait_event("mock.mode", 10.0, lambda e: e["new"] == "AUTO.LOITER")  # type: ignore[union-attr]
@@ -359,7 +360,7 @@ def test_an_obstacle_on_the_goal_ends_in_a_hold_with_exit_4(tmp_path: Path) -> N
 def test_both_ways_for_one_obstacle_the_track_is_used_and_the_detections_counted(tmp_path: Path) -> None:
     """--publish both: every detection of o1 also goes out as a track; the daemon uses the
     track, counts the detections as shadowed, and says so once."""
-    with Flight(tmp_path, publisher_args=["--publish", "both"]) as f:
+    with LoopbackFlight(tmp_path, publisher_args=["--publish", "both"]) as f:
         code = f.wait_daemon_exit(90.0)
     assert code == 0, f.daemon.output()[-2000:]  # type: ignore[union-attr]
     summary = f.summary()

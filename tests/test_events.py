@@ -85,7 +85,7 @@ def test_event_lines_from_three_threads_stay_whole(monkeypatch: pytest.MonkeyPat
     import sys
     import threading
 
-    from smpc_offboard.app.daemon import _stdout_line
+    from smpc_offboard.app.daemon import stdout_line
 
     out = _YieldingOut()
     monkeypatch.setattr(sys, "stdout", out)
@@ -93,7 +93,7 @@ def test_event_lines_from_three_threads_stay_whole(monkeypatch: pytest.MonkeyPat
 
     def run() -> None:
         for _ in range(300):
-            _stdout_line(line)
+            stdout_line(line)
 
     threads = [threading.Thread(target=run) for _ in range(3)]
     for t in threads:

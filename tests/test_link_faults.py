@@ -12,13 +12,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.flight import Flight
+from tests.flight import LoopbackFlight
 
 pytestmark = pytest.mark.loopback
 PROOF_OF_LIFE_S = 0.5   # PX4: setpoints further apart than this are no stream (px4-offboard-facts.md)
 
 
-def _when_flying(f: Flight, timeout_s: float = 30.0, height_m: float = 3.0) -> None:
+def _when_flying(f: LoopbackFlight, timeout_s: float = 30.0, height_m: float = 3.0) -> None:
     deadline = time.monotonic() + timeout_s
     while True:
         try:
@@ -31,15 +31,15 @@ def _when_flying(f: Flight, timeout_s: float = 30.0, height_m: float = 3.0) -> N
         time.sleep(0.1)
 
 
-def _mock_exit(f: Flight) -> dict[str, object]:
+def _mock_exit(f: LoopbackFlight) -> dict[str, object]:
     assert f.mock is not None
     evs = f.mock.events("mock.exit")
     assert evs, f.mock.output()[-1500:]
     return dict(evs[-1].fields)
 
 
-def _gap_flight(tmp_path: Path, gap_s: float) -> tuple[Flight, int]:
-    f = Flight(tmp_path, relay_args=["--signal-gap", str(gap_s)])
+def _gap_flight(tmp_path: Path, gap_s: float) -> tuple[LoopbackFlight, int]:
+    f = LoopbackFlight(tmp_path, relay_args=["--signal-gap", str(gap_s)])
     with f:
         _when_flying(f)
         assert f.relay is not None
@@ -88,8 +88,8 @@ def test_telemetry_gap_two_seconds_the_failsafe_takes_over(tmp_path: Path) -> No
     assert float(np.min(tr["z_enu_m"][tr["t_unix_s"] > tr["t_unix_s"][0] + 10])) > 1.0  # never fell
 
 
-def _faulty_flight(tmp_path: Path, args: list[str]) -> tuple[Flight, int]:
-    f = Flight(tmp_path, relay_args=args)
+def _faulty_flight(tmp_path: Path, args: list[str]) -> tuple[LoopbackFlight, int]:
+    f = LoopbackFlight(tmp_path, relay_args=args)
     with f:
         code = f.wait_daemon_exit(120.0)
     return f, code
@@ -123,7 +123,7 @@ def test_five_percent_loss_reaches_the_goal(tmp_path: Path) -> None:
 def test_cpu_starvation_of_the_daemon(tmp_path: Path) -> None:
     """The daemon stopped (SIGSTOP) for 0.2 s every second of the flight: its overruns are
     counted, the setpoint stream never pauses past PX4's proof-of-life limit, goal reached."""
-    f = Flight(tmp_path)
+    f = LoopbackFlight(tmp_path)
     with f:
         _when_flying(f)
         assert f.daemon is not None
@@ -156,7 +156,7 @@ def test_ten_thousand_new_ids_mid_flight_do_not_take_the_flight(tmp_path: Path) 
     from smpc_offboard.contracts.types import Detection
     from smpc_offboard.io.zenoh_feed import make_config
 
-    f = Flight(tmp_path)
+    f = LoopbackFlight(tmp_path)
     with f:
         _when_flying(f)
         s = zenoh.open(make_config("client", connect=[f.endpoint], connect_timeout_s=5.0))

@@ -12,7 +12,7 @@ import pytest
 
 from smpc_offboard.app.config import FlightConfig, LoopConfig, controller_for_scenario
 from smpc_offboard.app.loop import ControlLoop
-from smpc_offboard.app.policy import Flight, Phase, TickInput, TickOutput, TickPolicy
+from smpc_offboard.app.policy import ActiveFlight, Phase, TickInput, TickOutput, TickPolicy
 from smpc_offboard.contracts.events import Event
 from smpc_offboard.contracts.scenario import MissionSpec, load_scenario
 from smpc_offboard.contracts.types import ObstaclePrediction, VehicleState
@@ -35,7 +35,7 @@ def _state(t: float, pos: tuple[float, float, float] = (0.0, 0.0, 5.0), yaw: flo
 def _policy(ramp_start: float | None = None, spec: MissionSpec = SHORT.mission, **flight: float) -> TickPolicy:
     p = TickPolicy(LoopConfig(), FlightConfig(**flight), HOVER, HOVER_N)  # type: ignore[arg-type]
     mission = Mission(spec, np.array([0.0, 0.0, 5.0]))
-    p.start_flight(Flight(mission, SmpcController(controller_for_scenario(SHORT), mission), ramp_start))
+    p.start_flight(ActiveFlight(mission, SmpcController(controller_for_scenario(SHORT), mission), ramp_start))
     return p
 
 
@@ -282,7 +282,7 @@ def test_a_spent_flight_budget_is_said_once() -> None:
     p = TickPolicy(LoopConfig(), FlightConfig(), HOVER, HOVER_N)
     mission = Mission(SHORT.mission, np.array([0.0, 0.0, 5.0]))
     cfg = controller_for_scenario(SHORT, {"risk.mode": "flight", "risk.per_flight": 1e-4})
-    p.start_flight(Flight(mission, SmpcController(cfg, mission), None))
+    p.start_flight(ActiveFlight(mission, SmpcController(cfg, mission), None))
     near = ObstaclePrediction("n", 2.0, np.tile([0.0, 2.5], (30, 1)), np.tile(0.05 * np.eye(2), (30, 1, 1)))
     said: list[tuple[int, Event]] = []
     for i in range(100):   # 2 s

@@ -15,7 +15,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
-from tests.flight import Flight  # noqa: E402
+from tests.flight import LoopbackFlight  # noqa: E402
 
 pytestmark = pytest.mark.loopback
 
@@ -50,7 +50,7 @@ def _unsigned_attacks(mock_port: int, daemon_port: int, seconds: float) -> int:
 def test_signed_daemon_flies_a_signed_vehicle_that_ignores_the_unsigned(tmp_path: Path) -> None:
     key = tmp_path / "mavlink.key"
     key.write_text(bytes(range(32)).hex() + "\n")
-    with Flight(tmp_path, mock_args=["--signing-key", str(key)], daemon_args=["--signing-key", str(key)]) as f:
+    with LoopbackFlight(tmp_path, mock_args=["--signing-key", str(key)], daemon_args=["--signing-key", str(key)]) as f:
         assert f.mock is not None and f.daemon is not None
         assert f.mock.ready["signing"] == "on" and f.daemon.ready["signing"] == "on"
         f.mock.wait_event("mock.armed", 15.0)
@@ -113,7 +113,7 @@ def test_unsigned_a_lone_heartbeat_from_another_port_cannot_take_the_link(tmp_pa
             time.sleep(0.02)
         sock.close()
 
-    f = Flight(tmp_path, start_daemon=False, start_publisher=False)
+    f = LoopbackFlight(tmp_path, start_daemon=False, start_publisher=False)
     with f:
         th = threading.Thread(target=rogue, args=(f.off_remote,), daemon=True)
         th.start()

@@ -18,7 +18,7 @@ from mcap.reader import make_reader
 
 from smpc_offboard.io import viz
 from smpc_offboard.io.flightlog import FlightLog
-from tests.flight import Flight
+from tests.flight import LoopbackFlight
 from tools.procs import free_tcp_port
 
 COV = np.array([[0.5, 0.2], [0.2, 0.3]])
@@ -88,7 +88,7 @@ def test_live_view_streams_the_flight(tmp_path: Path) -> None:
     """The daemon with --foxglove: a WebSocket client subscribes and receives scene updates
     at 10-20 Hz carrying the vehicle's position as it climbs."""
     port = free_tcp_port()
-    with Flight(tmp_path, daemon_args=["--foxglove", f"127.0.0.1:{port}"]) as f:
+    with LoopbackFlight(tmp_path, daemon_args=["--foxglove", f"127.0.0.1:{port}"]) as f:
         f.daemon.wait_event("foxglove", 20.0)  # type: ignore[union-attr]
         with ws_client.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"],  # type: ignore[arg-type]
                                open_timeout=10) as ws:

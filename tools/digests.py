@@ -33,7 +33,7 @@ import numpy as np
 from tools.procs import REPO_ROOT
 
 if TYPE_CHECKING:
-    from tools.sim import Flight
+    from tools.sim import FlightRecord
 
 STORE = REPO_ROOT / "docs" / "results" / "digests.json"
 
@@ -87,7 +87,7 @@ CONFIGS: tuple[tuple[str, str, dict[str, Any]], ...] = (   # (scenario, edit, ov
 )
 
 
-def digest(fl: Flight) -> str:
+def digest(fl: FlightRecord) -> str:
     """The first 16 hex digits of a SHA-256 over the flight's arrays and counters."""
     h = hashlib.sha256()
     for a in (fl.t, fl.pos_enu_m, fl.vel_enu_m_s, fl.sp_q_enu_flu, fl.sp_thrust, fl.ref_enu_m):

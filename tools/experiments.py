@@ -47,7 +47,7 @@ from tools import experiment_report as report
 from tools import scoring, worlds
 from tools.experiment_table import PLANS, FromFile, Generated, Pairs, Plan, Variant
 from tools.procs import REPO_ROOT
-from tools.sim import Flight, SimOptions, fly
+from tools.sim import FlightRecord, SimOptions, fly
 
 SCHEMA = 1              # the record's format: part of every key
 RESULTS = REPO_ROOT / "runs" / "experiments"
@@ -151,11 +151,11 @@ def experiments() -> dict[str, Experiment]:
 
 
 # --- one flight ------------------------------------------------------------------------------
-def fly_setting(setting: Setting, seed: int) -> Flight:
+def fly_setting(setting: Setting, seed: int) -> FlightRecord:
     return fly(setting.scenario, setting.controller, replace(setting.sim, seed=seed), setting.tracker)
 
 
-def flight_figures(fl: Flight, setting: Setting, summary: dict[str, Any]) -> dict[str, Any]:
+def flight_figures(fl: FlightRecord, setting: Setting, summary: dict[str, Any]) -> dict[str, Any]:
     """What the report needs of a flight beyond its summary: its collision steps by cause, the
     path's cusps, how it ended and whether the goal was clear then (tools.scoring)."""
     sc = setting.scenario

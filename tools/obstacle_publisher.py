@@ -26,13 +26,14 @@ import sys
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
 from mock_vehicle.world import Detector, ObstacleWorld
 from smpc_offboard.contracts import wire
 from smpc_offboard.contracts.events import kind, ready_line
-from smpc_offboard.contracts.scenario import load_scenario
+from smpc_offboard.contracts.scenario import DetectorSpec, Scenario, load_scenario
 from smpc_offboard.contracts.tomlconf import ConfigError
 from smpc_offboard.contracts.types import Detection
 from smpc_offboard.core.tracking.tracker import ObstacleTracker, TrackerConfig
@@ -78,6 +79,69 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+class Publishing:
+    """The world, the detector and the tracker on the wall clock, put on the session's keys."""
+
+    def __init__(self, a: argparse.Namespace, sc: Scenario, det_spec: DetectorSpec, session: Any,
+                 as_track: set[str], as_detection: set[str]) -> None:
+        self.a, self.sc, self.as_track, self.as_detection = a, sc, as_track, as_detection
+        enc = zenoh.Encoding.APPLICATION_JSON
+        self.pubs = {o.id: tuple(session.declare_publisher(f"{a.prefix}/obstacles/{o.id}/{what}", encoding=enc)
+                                 for what in ("detection", "truth", "track")) for o in sc.obstacles}
+        self.tracker = ObstacleTracker(TrackerConfig(model=a.tracker_model))
+        self.wall0, self.mono0 = time.time(), time.monotonic()
+        self.world = ObstacleWorld(sc.obstacles, a.seed, t0=0.0)
+        self.detector = Detector(det_spec, a.seed + 7919, t0=0.0, outages=a.outage)
+        self.truth_fh = a.truth_log.open("w", newline="") if a.truth_log else None
+        self.truth_w = csv.writer(self.truth_fh) if self.truth_fh else None
+        if self.truth_w:
+            self.truth_w.writerow(TRUTH_HEADER)
+        self.n_det = self.n_truth = self.n_tracks = 0
+        self.last_truth = -1.0
+
+    def step(self, t: float) -> None:
+        a, world, detector = self.a, self.world, self.detector
+        world.advance(t)
+        if detector.due(t):
+            detector.measure(t, world)
+        for d in detector.release(t):
+            msg = Detection(d.obstacle_id, self.wall0 + d.stamp, d.position_enu_m, d.radius_m, d.covariance_m2)
+            if d.obstacle_id in self.as_detection:
+                self.pubs[d.obstacle_id][0].put(wire.encode_detection(msg, a.frame, self.sc.scenario.world_origin_lla))
+                self.n_det += 1
+            if d.obstacle_id in self.as_track and self.tracker.update(msg):
+                est = self.tracker.estimate(self.tracker.tracks[d.obstacle_id])
+                self.pubs[d.obstacle_id][2].put(wire.encode_track(est))
+                self.n_tracks += 1
+        if any(ob.redrawn for ob in world.obs) or t - self.last_truth >= 1.0 / a.truth_rate:
+            stamp = self.wall0 + t
+            for oid, pos, r, vel in world.truth():
+                tr = wire.Truth(oid, stamp, (float(pos[0]), float(pos[1])), r, (float(vel[0]), float(vel[1])))
+                self.pubs[oid][1].put(wire.encode_truth(tr))
+                if self.truth_w:
+                    self.truth_w.writerow([f"{stamp:.4f}", oid, f"{pos[0]:.4f}", f"{pos[1]:.4f}", f"{r:g}"])
+                self.n_truth += 1
+            for ob in world.obs:
+                ob.redrawn = False
+            self.last_truth = t
+
+    def counts(self, t: float) -> dict[str, Any]:
+        return {"elapsed_s": t, "detections": self.n_det, "truth": self.n_truth, "tracks": self.n_tracks,
+                "dropped": self.detector.dropped, "silenced": self.detector.silenced}
+
+    def close(self) -> None:
+        if self.truth_fh:
+            self.truth_fh.close()
+
+
+def _detector_spec(a: argparse.Namespace, sc: Scenario) -> DetectorSpec:
+    det_spec = sc.detector
+    for k, v in (("rate_hz", a.rate), ("noise_m", a.noise), ("dropout", a.dropout), ("delay_s", a.delay)):
+        if v is not None:
+            det_spec = replace(det_spec, **{k: v})
+    return det_spec
+
+
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     try:
@@ -88,10 +152,13 @@ def main(argv: list[str] | None = None) -> int:
     if a.frame == "wgs84" and sc.scenario.world_origin_lla is None:
         print("obstacle-publisher: --frame wgs84 needs the scenario's world_origin_lla", file=sys.stderr)
         return 2
-    det_spec = sc.detector
-    for k, v in (("rate_hz", a.rate), ("noise_m", a.noise), ("dropout", a.dropout), ("delay_s", a.delay)):
-        if v is not None:
-            det_spec = replace(det_spec, **{k: v})
+    only = {x for x in a.tracks_only.split(",") if x}
+    unknown = only - {o.id for o in sc.obstacles}
+    if unknown:
+        print(f"obstacle-publisher: --tracks-only: no obstacle {', '.join(sorted(unknown))} in {a.scenario}",
+              file=sys.stderr)
+        return 2
+    det_spec = _detector_spec(a, sc)
     running = True
 
     def stop(signum: int, _f: object) -> None:
@@ -106,79 +173,29 @@ def main(argv: list[str] | None = None) -> int:
     except zenoh.ZError as e:
         print(f"obstacle-publisher: cannot open zenoh session: {e}", file=sys.stderr)
         return 1
-    enc = zenoh.Encoding.APPLICATION_JSON
-    pubs = {o.id: (session.declare_publisher(f"{a.prefix}/obstacles/{o.id}/detection", encoding=enc),
-                   session.declare_publisher(f"{a.prefix}/obstacles/{o.id}/truth", encoding=enc),
-                   session.declare_publisher(f"{a.prefix}/obstacles/{o.id}/track", encoding=enc))
-            for o in sc.obstacles}
-    only = {x for x in a.tracks_only.split(",") if x}
-    unknown = only - {o.id for o in sc.obstacles}
-    if unknown:
-        print(f"obstacle-publisher: --tracks-only: no obstacle {', '.join(sorted(unknown))} in {a.scenario}",
-              file=sys.stderr)
-        session.close()
-        return 2
     as_track = {o.id for o in sc.obstacles if a.publish != "detections" and (not only or o.id in only)}
     as_detection = {o.id for o in sc.obstacles if a.publish == "both" or o.id not in as_track}
-    tracker = ObstacleTracker(TrackerConfig(model=a.tracker_model))
-    wall0 = time.time()
-    mono0 = time.monotonic()
-    world = ObstacleWorld(sc.obstacles, a.seed, t0=0.0)
-    detector = Detector(det_spec, a.seed + 7919, t0=0.0, outages=a.outage)
-    truth_fh = a.truth_log.open("w", newline="") if a.truth_log else None
-    truth_w = csv.writer(truth_fh) if truth_fh else None
-    if truth_w:
-        truth_w.writerow(TRUTH_HEADER)
+    pub = Publishing(a, sc, det_spec, session, as_track, as_detection)
     print(ready_line("obstacle-publisher", obstacles=len(sc.obstacles), rate_hz=f"{det_spec.rate_hz:g}",
                      publish=a.publish, tracks=",".join(sorted(as_track)) or "-",
                      prefix=a.prefix, connect=a.connect if a.zenoh_config is None else a.zenoh_config,
                      scenario=sc.name), flush=True)
-    n_det = n_truth = n_tracks = 0
-    last_truth = -1.0
     next_summary = a.summary_every
     tick = 1.0 / max(det_spec.rate_hz, a.truth_rate, 100.0)
     try:
         while running:
-            t = time.monotonic() - mono0
+            t = time.monotonic() - pub.mono0
             if a.duration and t >= a.duration:
                 break
-            world.advance(t)
-            if detector.due(t):
-                detector.measure(t, world)
-            for d in detector.release(t):
-                msg = Detection(d.obstacle_id, wall0 + d.stamp, d.position_enu_m, d.radius_m, d.covariance_m2)
-                if d.obstacle_id in as_detection:
-                    pubs[d.obstacle_id][0].put(wire.encode_detection(msg, a.frame, sc.scenario.world_origin_lla))
-                    n_det += 1
-                if d.obstacle_id in as_track and tracker.update(msg):
-                    est = tracker.estimate(tracker.tracks[d.obstacle_id])
-                    pubs[d.obstacle_id][2].put(wire.encode_track(est))
-                    n_tracks += 1
-            redrawn = any(ob.redrawn for ob in world.obs)
-            if redrawn or t - last_truth >= 1.0 / a.truth_rate:
-                stamp = wall0 + t
-                for oid, pos, r, vel in world.truth():
-                    tr = wire.Truth(oid, stamp, (float(pos[0]), float(pos[1])), r, (float(vel[0]), float(vel[1])))
-                    pubs[oid][1].put(wire.encode_truth(tr))
-                    if truth_w:
-                        truth_w.writerow([f"{stamp:.4f}", oid, f"{pos[0]:.4f}", f"{pos[1]:.4f}", f"{r:g}"])
-                    n_truth += 1
-                for ob in world.obs:
-                    ob.redrawn = False
-                last_truth = t
+            pub.step(t)
             if a.summary_every and t >= next_summary:
-                print(PUBLISHER_STATUS(wall0 + t, elapsed_s=t, detections=n_det, rate_hz=n_det / t, truth=n_truth,
-                                       tracks=n_tracks,
-                                       dropped=detector.dropped, silenced=detector.silenced).line(), flush=True)
+                print(PUBLISHER_STATUS(pub.wall0 + t, rate_hz=pub.n_det / t, **pub.counts(t)).line(), flush=True)
                 next_summary += a.summary_every
-            time.sleep(max(0.0, tick - ((time.monotonic() - mono0) - t)))
+            time.sleep(max(0.0, tick - ((time.monotonic() - pub.mono0) - t)))
     finally:
-        if truth_fh:
-            truth_fh.close()
-        t = time.monotonic() - mono0
-        print(PUBLISHER_EXIT(wall0 + t, elapsed_s=t, detections=n_det, truth=n_truth, tracks=n_tracks,
-                             dropped=detector.dropped,
-                             silenced=detector.silenced).line(), flush=True)
+        pub.close()
+        t = time.monotonic() - pub.mono0
+        print(PUBLISHER_EXIT(pub.wall0 + t, **pub.counts(t)).line(), flush=True)
         session.close()
     return 0
 

@@ -31,8 +31,7 @@ from numpy.typing import NDArray
 from mock_vehicle.autopilot import Autopilot
 from mock_vehicle.world import Detector, ObstacleWorld
 from smpc_offboard.app.config import FlightConfig, LoopConfig, controller_for_scenario
-from smpc_offboard.app.policy import Flight as PolicyFlight
-from smpc_offboard.app.policy import TickInput, TickOutput, TickPolicy
+from smpc_offboard.app.policy import ActiveFlight, TickInput, TickOutput, TickPolicy
 from smpc_offboard.app.procedure import Phase, Procedure, ProcedureInput, Reply, mavlink_command, phase_event
 from smpc_offboard.app.runner import ProcedureRunner
 from smpc_offboard.contracts.events import Event
@@ -95,7 +94,7 @@ def loop_config(opts: SimOptions) -> LoopConfig:
 
 
 @dataclass
-class Flight:
+class FlightRecord:
     """What a simulated flight recorded, per control tick the controller ran in (phases flying
     and holding), and how the daemon's procedure ended it."""
 
@@ -265,7 +264,7 @@ class DaemonSide:
 
     def start_flight(self, t: float, st: VehicleState, ramp_start: float | None) -> None:
         mission = Mission(self.sc.mission, st.pos_enu_m)
-        self.policy.start_flight(PolicyFlight(mission, SmpcController(self.ctl_cfg, mission), ramp_start, t))
+        self.policy.start_flight(ActiveFlight(mission, SmpcController(self.ctl_cfg, mission), ramp_start, t))
         self.goal = self.no_progress = False
         self.hold_reason, self.left_offboard, self.guide, self.guide_previous = "", None, None, None
         self.t_start = t
@@ -329,7 +328,7 @@ class _Record:
 
 
 def fly(sc: Scenario, ctl_cfg: ControllerConfig | None = None, opts: SimOptions | None = None,
-        tracker_cfg: TrackerConfig | None = None) -> Flight:
+        tracker_cfg: TrackerConfig | None = None) -> FlightRecord:
     """One simulated flight of the scenario, flown by the daemon's procedure and tick policy,
     deterministic for opts.seed."""
     opts = opts or SimOptions()
@@ -384,7 +383,7 @@ def fly(sc: Scenario, ctl_cfg: ControllerConfig | None = None, opts: SimOptions 
 
 
 def _flight(sc: Scenario, cfg: ControllerConfig, ap: Autopilot, side: DaemonSide, rec: _Record,
-            otruth: dict[str, list[tuple[float, float, float]]], wall: float) -> Flight:
+            otruth: dict[str, list[tuple[float, float, float]]], wall: float) -> FlightRecord:
     """The recorded flight, scored."""
     radii = {o.id: o.radius_m for o in sc.obstacles}
     obstacles = {oid: (np.array([r[0] for r in rows]), np.array([r[1:] for r in rows]), radii[oid])
@@ -400,7 +399,7 @@ def _flight(sc: Scenario, cfg: ControllerConfig, ap: Autopilot, side: DaemonSide
                          np.linalg.norm(vel, axis=1) if len(vel) else None)
     n_tight, n_viol = row_validity(rec.tight, obstacles, cfg.obstacles.r_safe_m, t_end=ap.t)
     end = side.procedure.ending
-    return Flight(t_arr, pos, vel, armed, np.asarray(r["q"]).reshape(-1, 4), np.asarray(r["thr"]), r["fb"],
+    return FlightRecord(t_arr, pos, vel, armed, np.asarray(r["q"]).reshape(-1, 4), np.asarray(r["thr"]), r["fb"],
                   np.asarray(r["ms"]), np.asarray(r["ref"]).reshape(-1, 3), obstacles, score, side.goal_t, wall,
                   ap.t / wall if wall > 0 else float("inf"), cfg.bounds.max_tilt_rad, cfg.bounds.max_thrust_normalized,
                   events=list(ap.counters.events), boundary_ticks=rec.boundary_ticks, rows_tight=n_tight,

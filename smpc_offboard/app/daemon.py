@@ -29,7 +29,7 @@ from smpc_offboard.app.config import DaemonConfig, controller_with_environment, 
 from smpc_offboard.app.gate import NoGate, TickGate
 from smpc_offboard.app.loop import Clock, ControlLoop, SystemClock
 from smpc_offboard.app.placement import place_vehicle
-from smpc_offboard.app.policy import Flight, TickOutput, TickPolicy
+from smpc_offboard.app.policy import ActiveFlight, TickOutput, TickPolicy
 from smpc_offboard.app.procedure import Phase, Procedure, StartFlight, phase_event
 from smpc_offboard.app.publisher import Publisher
 from smpc_offboard.app.runner import ProcedureRunner, TickFlags
@@ -50,7 +50,7 @@ log = logging.getLogger(__name__)
 _STDOUT_LOCK = threading.Lock()
 
 
-def _stdout_line(line: str) -> None:
+def stdout_line(line: str) -> None:
     """One line for programs on stdout, whole: the control loop and the procedure emit from
     their own threads, and print() writes the text and its newline apart (two events once
     shared a line, and a reader missed one)."""
@@ -66,7 +66,7 @@ class Daemon:
                  clock: Clock | None = None, out: Callable[[str], None] | None = None) -> None:
         self.cfg = cfg
         self.clock = clock or SystemClock()
-        self._out = out or _stdout_line
+        self._out = out or stdout_line
         self.no_arm = no_arm or not cfg.flight.arm
         self.shadow = shadow or cfg.flight.shadow
         self.mission_spec, env = resolve_mission(cfg)
@@ -189,7 +189,7 @@ class Daemon:
         """The procedure's word: the mission from where the vehicle is, a new controller."""
         assert self.policy is not None
         mission = Mission(self.mission_spec, start.state.pos_enu_m)
-        self.policy.start_flight(Flight(mission, SmpcController(self.ctl_cfg, mission), start.ramp_start_mono,
+        self.policy.start_flight(ActiveFlight(mission, SmpcController(self.ctl_cfg, mission), start.ramp_start_mono,
                                         self.clock.wall()))
 
     # --- the run (main thread) -------------------------------------------------------------

@@ -57,7 +57,7 @@ class TickOutput:
 
 
 @dataclass
-class _Memory:
+class PolicyMemory:
     stale_since: float | None = None
     stale_told: bool = False
     feed_silent: bool = False
@@ -71,7 +71,7 @@ class _Memory:
 
 
 @dataclass
-class Flight:
+class ActiveFlight:
     """One flight's controller and mission, and when its thrust ramp started."""
 
     mission: Mission
@@ -90,11 +90,11 @@ class TickPolicy:
                  hover_thrust_n: float) -> None:
         self.loop, self.flight_cfg = loop, flight
         self.hover_thrust_normalized, self.hover_thrust_n = hover_thrust_normalized, hover_thrust_n
-        self.flight: Flight | None = None
-        self.mem = _Memory()
+        self.flight: ActiveFlight | None = None
+        self.mem = PolicyMemory()
         self.guides = GuideSchedule(flight.blocked_hold_s)
 
-    def start_flight(self, flight: Flight) -> None:
+    def start_flight(self, flight: ActiveFlight) -> None:
         self.flight = flight
         self.guides = GuideSchedule(self.flight_cfg.blocked_hold_s)
 
@@ -136,7 +136,7 @@ class TickPolicy:
         out = self._command(inp, fresh, result, goal, events)
         return replace(out, guide_request=req) if req is not None else out
 
-    def _control(self, inp: TickInput, st: VehicleState, fl: Flight, events: list[Event]
+    def _control(self, inp: TickInput, st: VehicleState, fl: ActiveFlight, events: list[Event]
                  ) -> tuple[StepResult, bool, str, GuideRequest | None]:
         """The SMPC's step and what it means: (its result, the goal reached, a reason to hold, a
         guide to plan)."""

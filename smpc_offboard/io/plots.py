@@ -12,14 +12,14 @@ import numpy as np
 
 from smpc_offboard.io.flightlog import read_log
 
+Tracks = dict[str, list[Any]]
+
 
 def plot_log(log: Path, out: Path | None = None, scenario: str | None = None) -> list[Path]:
+    """The four figures of a flight log, as PNG files in out (default: beside the log)."""
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.patches import Circle, Ellipse
-
     recs = [r for r in read_log(log) if "state" in r]
     if not recs:
         raise ValueError(f"{log}: no tick records")
@@ -28,12 +28,28 @@ def plot_log(log: Path, out: Path | None = None, scenario: str | None = None) ->
     t = np.array([r["t"] for r in recs])
     t = t - t[0]
     pos = np.array([r["state"]["pos"] for r in recs])
-    tracks: dict[str, list[Any]] = {}
+    tracks: Tracks = {}
     for ti, r in zip(t, recs, strict=True):
         for tr in r.get("tracks", []):
             tracks.setdefault(tr["id"], []).append((ti, tr["mean"], tr["cov"], tr["r"], tr["clearance"]))
-    files = []
-    # 2-D path
+    return [_path_2d(pos, tracks, out / "path_2d.png"), _path_3d(pos, tracks, out / "path_3d.png"),
+            _distance(t, recs, tracks, out / "distance.png"), _solve_time(recs, out / "solve_time.png")]
+
+
+def _save(fig: Any, path: Path, dpi: int = 110, tight: bool = True) -> Path:
+    import matplotlib.pyplot as plt
+
+    if tight:
+        fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
+def _path_2d(pos: np.ndarray, tracks: Tracks, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle, Ellipse
+
     fig, ax = plt.subplots(figsize=(10, 5))
     for oid, rows in tracks.items():
         _, m, c, r, _ = rows[-1]
@@ -50,29 +66,31 @@ def plot_log(log: Path, out: Path | None = None, scenario: str | None = None) ->
     ax.set_ylabel("y north [m]")
     ax.set_title("path and obstacles (mean, radius + 2 sigma)")
     ax.legend(loc="upper right")
-    files.append(out / "path_2d.png")
-    fig.tight_layout()
-    fig.savefig(files[-1], dpi=110)
-    plt.close(fig)
-    # 3-D
+    return _save(fig, path)
+
+
+def _path_3d(pos: np.ndarray, tracks: Tracks, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
     fig = plt.figure(figsize=(8, 6))
     ax3 = fig.add_subplot(projection="3d")
     ax3.plot(pos[:, 0], pos[:, 1], pos[:, 2], "tab:blue")
     ztop = max(float(pos[:, 2].max()) * 1.2, 1.0)
     for _oid, rows in tracks.items():
         _, m, _, r, _ = rows[-1]
-        a = np.linspace(0, 2 * np.pi, 40)
-        z = np.linspace(0, ztop, 2)
-        aa, zz = np.meshgrid(a, z)
+        aa, zz = np.meshgrid(np.linspace(0, 2 * np.pi, 40), np.linspace(0, ztop, 2))
         ax3.plot_surface(m[0] + r * np.cos(aa), m[1] + r * np.sin(aa), zz, color="tab:red", alpha=0.2)
     ax3.set_xlabel("x [m]")
     ax3.set_ylabel("y [m]")
     ax3.set_zlabel("z [m]")
-    files.append(out / "path_3d.png")
-    fig.savefig(files[-1], dpi=100)
-    plt.close(fig)
-    # distance to each obstacle: the true one (the simulation's truth, when the log has it)
-    # with its collision steps marked, beside the distance to the estimated centre
+    return _save(fig, path, dpi=100, tight=False)
+
+
+def _distance(t: np.ndarray, recs: list[dict[str, Any]], tracks: Tracks, path: Path) -> Path:
+    """The true distance to each obstacle (the simulation's truth, when the log has it) with its
+    collision steps marked, beside the distance to the estimated centre."""
+    import matplotlib.pyplot as plt
+
     truth: dict[str, list[tuple[float, float, float]]] = {}
     for ti, r in zip(t, recs, strict=True):
         p_xy = np.asarray(r["state"]["pos"][:2], float)
@@ -88,8 +106,7 @@ def plot_log(log: Path, out: Path | None = None, scenario: str | None = None) ->
             tt, d, rr = (np.array(v) for v in zip(*truth[oid], strict=True))
             ax.plot(tt, d, color=col, lw=1.2, label=f"{oid} true")
             # collision steps at the MPC step (10 Hz), as the scorer counts them
-            keep = np.r_[True, np.diff(np.floor(tt * 10.0)) > 0]
-            hit = keep & (d < rr)
+            hit = np.r_[True, np.diff(np.floor(tt * 10.0)) > 0] & (d < rr)
             n_coll += int(hit.sum())
             if hit.any():
                 ax.plot(tt[hit], d[hit], "x", color="k", ms=6, mew=1.5)
@@ -108,11 +125,12 @@ def plot_log(log: Path, out: Path | None = None, scenario: str | None = None) ->
     if radii:
         ax.set_ylim(0, max(3 * max(radii), 1.0))
         ax.legend(fontsize=7, ncol=4)
-    files.append(out / "distance.png")
-    fig.tight_layout()
-    fig.savefig(files[-1], dpi=110)
-    plt.close(fig)
-    # solve times
+    return _save(fig, path)
+
+
+def _solve_time(recs: list[dict[str, Any]], path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
     solve = np.array([r["diag"]["solve_ms"] for r in recs if "diag" in r])
     step = np.array([r["diag"].get("step_ms", np.nan) for r in recs if "diag" in r])
     step = step[np.isfinite(step)]
@@ -127,8 +145,4 @@ def plot_log(log: Path, out: Path | None = None, scenario: str | None = None) ->
         ax.legend(fontsize=8)
     ax.set_title(", ".join(title), fontsize=9)
     ax.set_xlabel("time per control step [ms]")
-    files.append(out / "solve_time.png")
-    fig.tight_layout()
-    fig.savefig(files[-1], dpi=110)
-    plt.close(fig)
-    return files
+    return _save(fig, path)

@@ -275,6 +275,45 @@ class CondensedQp(QpForm):
         zn = z[self.problem.n_stages * self.problem.nz:]
         return float(self._q_bar @ (z * z) + zn @ self.p_terminal @ zn)
 
+    def _was_binding(self, n_rows: int, act: NDArray[np.int64], m: int, n_obs_rows: int, c0: int,
+                     n_c: int) -> NDArray[np.bool_]:
+        """The rows that bound the previous solution, one stage on: DAQP's warm working set."""
+        N, n_s = self.problem.n_stages, self._n_soft_rows
+        was = np.zeros(n_rows, dtype=bool)
+        keys = self.obstacle_keys
+        if self._active_prev_obs:  # only obstacles that had a binding row are kept
+            was_obs = was[:n_obs_rows].reshape(m, N)
+            slot_of = {keys[j]: r for r, j in enumerate(act.tolist()) if j < len(keys)}
+            for key, hit in self._active_prev_obs.items():
+                r = slot_of.get(key)
+                if r is not None:
+                    was_obs[r, :-1] = hit[1:]
+        was[n_obs_rows:n_obs_rows + 2 * n_s] = self._active_prev_soft
+        was[c0:c0 + n_c] = self._active_prev_cmd
+        was[c0 + n_c:] = self._active_prev_speed
+        return was
+
+    def _remember(self, w: F64, tight: NDArray[np.bool_], act: NDArray[np.int64], m: int, n_obs_rows: int,
+                  c0: int, n_c: int) -> None:
+        """This solution and the rows that bind it, shifted a stage on, for the next warm start."""
+        pr, lay, N, n_s = self.problem, self.layout, self.problem.n_stages, self._n_soft_rows
+        keys = self.obstacle_keys
+        self._w_prev = w
+        tight_o = tight[:n_obs_rows].reshape(m, N)
+        self._active_prev_obs = {keys[act[r]]: tight_o[r] for r in np.flatnonzero(tight_o.any(axis=1)).tolist()
+                                 if act[r] < len(keys)}
+        n_row = lay.n_soft
+        soft_next = np.zeros(2 * n_s, dtype=bool)        # one stage on: stage k takes k+1's
+        t_lo, t_hi = tight[n_obs_rows:n_obs_rows + n_s], tight[n_obs_rows + n_s:n_obs_rows + 2 * n_s]
+        soft_next[:n_s - n_row], soft_next[n_s:-n_row] = t_lo[n_row:], t_hi[n_row:]
+        self._active_prev_soft = soft_next
+        self._active_prev_cmd = tight[c0:c0 + n_c].copy()
+        if self._n_speed_rows:
+            n_sides = len(pr.speed_normals)
+            speed_next = np.zeros(self._n_speed_rows, dtype=bool)
+            speed_next[:-n_sides] = tight[c0 + n_c + n_sides:]
+            self._active_prev_speed = speed_next
+
     def _row_layout(self, m: int) -> tuple[F64, NDArray[np.int32], F64, F64]:
         """For m active obstacles, per candidate row (obstacle rows, soft lower, soft upper,
         command rows): its margin for the first guess, its DAQP sense when warm-started, and
@@ -344,19 +383,7 @@ class CondensedQp(QpForm):
                                              self._t_blk, self._t_avg)
         v = kernels.row_values(w_guess, n_v, gam_xy, obs_a, act, fixed_rows)
         keep = kernels.near_bounds(v, lo_all, hi_all, margin)
-        # rows binding at the previous solution, one stage on
-        was = np.zeros(len(v), dtype=bool)
-        keys = self.obstacle_keys
-        if self._active_prev_obs:  # only obstacles that had a binding row are kept
-            was_obs = was[:n_obs_rows].reshape(m, N)
-            slot_of = {keys[j]: r for r, j in enumerate(act.tolist()) if j < len(keys)}
-            for key, hit in self._active_prev_obs.items():
-                r = slot_of.get(key)
-                if r is not None:
-                    was_obs[r, :-1] = hit[1:]
-        was[n_obs_rows:n_obs_rows + 2 * n_s] = self._active_prev_soft
-        was[c0:c0 + n_c] = self._active_prev_cmd
-        was[c0 + n_c:] = self._active_prev_speed
+        was = self._was_binding(len(v), act, m, n_obs_rows, c0, n_c)
         total_t, total_it = 0.0, 0
         warm = True
         for _round in range(self.MAX_ROUNDS):
@@ -377,22 +404,7 @@ class CondensedQp(QpForm):
         else:
             return QpSolution(None, False, "row generation did not converge", total_it, total_t, np.nan)
         self.rows_used = len(a_rows)
-        self._w_prev = w
-        tight = kernels.tight_rows(v, lo_all, hi_all, keep)
-        tight_o = tight[:n_obs_rows].reshape(m, N)
-        self._active_prev_obs = {keys[act[r]]: tight_o[r] for r in np.flatnonzero(tight_o.any(axis=1)).tolist()
-                                 if act[r] < len(keys)}
-        n_row = lay.n_soft
-        soft_next = np.zeros(2 * n_s, dtype=bool)        # one stage on: stage k takes k+1's
-        t_lo, t_hi = tight[n_obs_rows:n_obs_rows + n_s], tight[n_obs_rows + n_s:n_obs_rows + 2 * n_s]
-        soft_next[:n_s - n_row], soft_next[n_s:-n_row] = t_lo[n_row:], t_hi[n_row:]
-        self._active_prev_soft = soft_next
-        self._active_prev_cmd = tight[c0:c0 + n_c].copy()
-        if n_sp:
-            n_sides = len(pr.speed_normals)
-            speed_next = np.zeros(n_sp, dtype=bool)
-            speed_next[:-n_sides] = tight[c0 + n_c + n_sides:]
-            self._active_prev_speed = speed_next
+        self._remember(w, kernels.tight_rows(v, lo_all, hi_all, keep), act, m, n_obs_rows, c0, n_c)
         x = kernels.sparse_vector(z_free, self._gam, self._t_blk, w, n_v, lay.u0, lay.sigma0, lay.n_var)
         h = self._h
 

@@ -180,17 +180,37 @@ class SparseQp(QpForm):
 
     def _build(self) -> None:
         pr = self.problem
-        lay, N, M, nz, nu = pr.layout, pr.n_stages, pr.max_obstacles, pr.nz, pr.nu
-        w = pr.weights
+        lay, nz, nu = pr.layout, pr.nz, pr.nu
         # pattern of Az/Bz over yaw
         probes = [pr.augmented(p) for p in (0.0, 0.7, 2.3)]
         self._az_pat = np.any([np.abs(a) > 1e-15 for a, _ in probes], axis=0)
         self._bz_pat = np.any([np.abs(b) > 1e-15 for _, b in probes], axis=0)
-        az_r, az_c = np.nonzero(self._az_pat)
-        bz_r, bz_c = np.nonzero(self._bz_pat)
-        all_z, all_u = np.arange(nz), np.arange(nu)
+        self._build_cost(np.arange(nz), np.arange(nu))
+        # constraints, block by block; self.rows names each block's first row
+        ta = _Triplets()
+        rows: dict[str, int] = {}
+        row = self._model_rows(ta, rows, 0)
+        row = self._obstacle_rows(ta, rows, row)
+        row = self._bound_rows(ta, rows, row)
+        self.rows = rows
+        self._a, self._a_pos = _csc_with_slots(*ta.arrays(), (row, lay.n_var))
+        self._l = np.full(row, -INF)
+        self._u = np.full(row, INF)
+        self._l[rows["slacks"]:rows["soft"]] = 0.0
+        self._l[rows["blocks"]:rows["obstacles"]] = 0.0
+        self._u[rows["blocks"]:rows["obstacles"]] = 0.0
+        self._u[rows["speed"]:rows["commands"]] = pr.speed_h
+        self._u[rows["commands"]:] = pr.command_h
+        lo_u, hi_u = pr.input_bounds()
+        n_in = pr.n_stages * nu
+        self._l[rows["inputs"]:rows["inputs"] + n_in] = np.tile(lo_u, pr.n_stages)
+        self._u[rows["inputs"]:rows["inputs"] + n_in] = np.tile(hi_u, pr.n_stages)
+        self._stale.update({"obstacles", "initial", "affine", "reference", "previous", "soft"})
 
-        # cost: P = 2 blockdiag(Q,...,Q, P_N; R...), upper triangle
+    def _build_cost(self, all_z: NDArray[np.int64], all_u: NDArray[np.int64]) -> None:
+        """P = 2 blockdiag(Q, ..., Q, P_N; R, ...), upper triangle, and the slacks' linear cost."""
+        pr = self.problem
+        lay, N, nz, w = pr.layout, pr.n_stages, pr.nz, pr.weights
         tp = _Triplets()
         for k in range(N):
             tp.add(lay.z(k, all_z), lay.z(k, all_z), 2.0 * pr.q_stage)
@@ -206,21 +226,24 @@ class SparseQp(QpForm):
         if rr.any():
             for k in range(1, N):
                 tp.add(lay.u(k - 1, all_u), lay.u(k, all_u), -2.0 * rr)
-        n_slack = M + lay.n_soft_groups
+        n_slack = pr.max_obstacles + lay.n_soft_groups
         tp.add(lay.sigma0 + np.arange(n_slack), lay.sigma0 + np.arange(n_slack), 2.0 * w.slack_quadratic)
         self._p, self._p_pos = _csc_with_slots(*tp.arrays(), (lay.n_var, lay.n_var))
         self._q = np.zeros(lay.n_var)
         self._q[lay.sigma0:lay.eps0] = w.rho_obstacle
         self._q[lay.eps0:] = w.rho_soft
 
-        # constraints, block by block; self.rows names each block's first row
-        ta = _Triplets()
-        rows: dict[str, int] = {}
-        row = 0
-        rows["initial"] = row                                   # z_0 = measured
+    def _model_rows(self, ta: _Triplets, rows: dict[str, int], row: int) -> int:
+        """z_0 = measured; z_{k+1} - Az z_k - Bz u_k = c_k; the input bounds; u_k = u_{k-1} in a block."""
+        pr = self.problem
+        lay, N, nz, nu = pr.layout, pr.n_stages, pr.nz, pr.nu
+        all_z, all_u = np.arange(nz), np.arange(nu)
+        az_r, az_c = np.nonzero(self._az_pat)
+        bz_r, bz_c = np.nonzero(self._bz_pat)
+        rows["initial"] = row
         ta.add(row + all_z, lay.z(0, all_z), 1.0)
         row += nz
-        rows["dynamics"] = row                                  # z_{k+1} - Az z_k - Bz u_k = c_k
+        rows["dynamics"] = row
         self._az_slots, self._bz_slots = [], []
         for k in range(N):
             r0 = row + k * nz
@@ -229,16 +252,22 @@ class SparseQp(QpForm):
             self._az_slots.append(ta.add(r0 + az_r, lay.z(k, az_c), 0.0))
             self._bz_slots.append(ta.add(r0 + bz_r, lay.u(k, bz_c), 0.0))
         row += N * nz
-        rows["inputs"] = row                                    # hard input bounds
+        rows["inputs"] = row
         for k in range(N):
             ta.add(row + k * nu + all_u, lay.u(k, all_u), 1.0)
         row += N * nu
-        rows["blocks"] = row                                    # u_k = u_{k-1} inside a block
+        rows["blocks"] = row
         for k in (np.flatnonzero(np.diff(pr.block_of_stage) == 0) + 1).tolist():
             ta.add(row + all_u, lay.u(k, all_u), 1.0)
             ta.add(row + all_u, lay.u(k - 1, all_u), -1.0)
             row += nu
-        rows["obstacles"] = row                                 # a_x x_k + a_y y_k + sigma_j >= b, k = 1..N
+        return row
+
+    def _obstacle_rows(self, ta: _Triplets, rows: dict[str, int], row: int) -> int:
+        """a_x x_k + a_y y_k + sigma_j >= b, k = 1..N (values set each step); sigma, eps >= 0."""
+        pr = self.problem
+        lay, N, M = pr.layout, pr.n_stages, pr.max_obstacles
+        rows["obstacles"] = row
         obs_x, obs_y = np.zeros((M, N), np.int64), np.zeros((M, N), np.int64)
         px, py = lay.states.pos.start, lay.states.pos.start + 1
         for j in range(M):
@@ -249,10 +278,17 @@ class SparseQp(QpForm):
                 ta.add(r, lay.sigma0 + j, 1.0)
         self._obs_x, self._obs_y = obs_x, obs_y
         row += M * N
-        rows["slacks"] = row                                    # sigma >= 0, eps >= 0
+        rows["slacks"] = row
+        n_slack = M + lay.n_soft_groups
         ta.add(row + np.arange(n_slack), lay.sigma0 + np.arange(n_slack), 1.0)
-        row += n_slack
-        rows["soft"] = row                                      # lo <= s + eps, s - eps <= hi, k = 1..N
+        return row + n_slack
+
+    def _bound_rows(self, ta: _Triplets, rows: dict[str, int], row: int) -> int:
+        """The soft bounds lo <= s + eps, s - eps <= hi; the speed polygon n' v_xy - eps_vel <= h;
+        the command rows G v <= h on each block's first stage."""
+        pr = self.problem
+        lay, N, nu = pr.layout, pr.n_stages, pr.nu
+        rows["soft"] = row
         soft_lo_rows, soft_hi_rows = [], []
         for k in range(N):
             for g, group in enumerate(lay.soft):
@@ -267,34 +303,20 @@ class SparseQp(QpForm):
                 soft_hi_rows.append(row + n + np.arange(n))
                 row += 2 * n
         self._soft_lo_rows, self._soft_hi_rows = np.concatenate(soft_lo_rows), np.concatenate(soft_hi_rows)
-        rows["speed"] = row                                     # n' v_xy - eps_vel <= h, k = 1..N
-        normals = pr.speed_normals
+        rows["speed"] = row
         vx = lay.states.vel.start
         e_vel = lay.eps0 + lay.soft_group_index("velocity")
         for k in range(N):
-            for n in normals:
+            for n in pr.speed_normals:
                 ta.add(np.full(2, row), lay.z(k + 1, np.array([vx, vx + 1])), n)
                 ta.add(row, e_vel, -1.0)
                 row += 1
-        rows["commands"] = row                                  # G v <= h on each block's first stage
+        rows["commands"] = row
         for i, g in enumerate(pr.command_g):
             cols = np.flatnonzero(g)
             blk, inp = np.divmod(cols, nu)
             ta.add(np.full(len(cols), row + i), lay.u0 + pr.block_start[blk] * nu + inp, g[cols])
-        row += len(pr.command_g)
-        self.rows = rows
-        self._a, self._a_pos = _csc_with_slots(*ta.arrays(), (row, lay.n_var))
-        self._l = np.full(row, -INF)
-        self._u = np.full(row, INF)
-        self._l[rows["slacks"]:rows["soft"]] = 0.0
-        self._l[rows["blocks"]:rows["obstacles"]] = 0.0
-        self._u[rows["blocks"]:rows["obstacles"]] = 0.0
-        self._u[rows["speed"]:rows["commands"]] = pr.speed_h
-        self._u[rows["commands"]:] = pr.command_h
-        lo_u, hi_u = pr.input_bounds()
-        self._l[rows["inputs"]:rows["inputs"] + N * nu] = np.tile(lo_u, N)
-        self._u[rows["inputs"]:rows["inputs"] + N * nu] = np.tile(hi_u, N)
-        self._stale.update({"obstacles", "initial", "affine", "reference", "previous", "soft"})
+        return row + len(pr.command_g)
 
     def _changed(self, what: str) -> None:
         self._stale.add(what)

@@ -173,6 +173,11 @@ class Telemetry:
     counts: Counter[str] = field(default_factory=Counter)
 
 
+# the latest of each of these messages, kept as it is
+_LATEST = {"EXTENDED_SYS_STATE": "ext_state", "SYS_STATUS": "sys_status", "ESTIMATOR_STATUS": "estimator",
+           "GPS_GLOBAL_ORIGIN": "gps_origin", "HOME_POSITION": "home", "GLOBAL_POSITION_INT": "global_position"}
+
+
 class VehicleLink:
     """Policy of the MAVLink side. Constructing it opens nothing: call open()."""
 
@@ -285,18 +290,8 @@ class VehicleLink:
                 tel.attitude, tel.attitude_mono = m, now_m
             elif t == "HEARTBEAT" and comp == self.target_component:
                 tel.heartbeat, tel.heartbeat_mono = m, now_m
-            elif t == "EXTENDED_SYS_STATE":
-                tel.ext_state = m
-            elif t == "SYS_STATUS":
-                tel.sys_status = m
-            elif t == "ESTIMATOR_STATUS":
-                tel.estimator = m
-            elif t == "GPS_GLOBAL_ORIGIN":
-                tel.gps_origin = m
-            elif t == "HOME_POSITION":
-                tel.home = m
-            elif t == "GLOBAL_POSITION_INT":
-                tel.global_position = m
+            elif t in _LATEST:
+                setattr(tel, _LATEST[t], m)
         if t == "COMMAND_ACK":
             with self._cond:
                 self._acks[int(m.command)] = m
