@@ -142,7 +142,7 @@ def test_a_corner_whose_free_point_is_a_dead_end_is_passed_by() -> None:
     seg = np.diff(pts, axis=0)
     seg = seg[np.hypot(*seg.T) > 1e-6]
     cos = np.einsum("ij,ij->i", seg[:-1], seg[1:]) / (np.hypot(*seg[:-1].T) * np.hypot(*seg[1:].T))
-    assert cos.min() > np.cos(np.radians(135.0))                     # never turns back
+    assert cos.min() > np.cos(np.radians(100.0))                     # never turns back
     assert g.moved == ("waypoint 1 inside a: passed by",)
     np.testing.assert_allclose(pts[-1], [10.0, 20.0], atol=1e-9)
 
@@ -166,3 +166,15 @@ def test_the_schedule_says_a_blocked_way_once_and_holds_after_its_time() -> None
     assert s.watch(12.0, 12.0, diag("detour"))[0] == []            # clear, but not for long yet
     evs, _ = s.watch(13.5, 13.5, diag("detour"))
     assert [e.kind for e in evs] == ["guide_clear"] and evs[0]["waited_s"] == pytest.approx(11.0)
+
+
+def test_from_inside_an_inflated_disk_the_way_leaves_it_never_deeper() -> None:
+    """The vehicle 1 m inside an obstacle's inflation (4 m from a centre of a 5 m disk): the
+    way to a point on the far side goes round, never nearer the centre than it starts (a way
+    that ignored the disk it starts in cut straight through the obstacle)."""
+    disk = _disk("o", 0.0, 0.0, 5.0)
+    leg = shortest_leg(np.array([-4.0, 0.0]), np.array([8.0, 0.0]), [disk], 12)
+    assert leg is not None and len(leg) > 2
+    seg = np.linspace(0.0, 1.0, 50)
+    pts = np.vstack([a + seg[:, None] * (b - a) for a, b in zip(leg[:-1], leg[1:], strict=True)])
+    assert np.hypot(*pts.T).min() >= 4.0 - 1e-6

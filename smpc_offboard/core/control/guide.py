@@ -161,16 +161,25 @@ def _unit(v: F64) -> F64:
     return out
 
 
+def _leaving(a: F64, centers: F64, radii: F64) -> F64:
+    """The disks' radii for a way out of a: a disk that holds a (the vehicle nearer than the
+    inflation) shrunk to a's distance from its centre, so that the way may leave it but not go
+    deeper."""
+    d = np.hypot(*(centers - a).T)
+    return np.where(d < radii, np.maximum(d - 1e-6, 0.0), radii)
+
+
 def shortest_leg(a: F64, b: F64, obstacles: Sequence[GuideObstacle], sides: int) -> F64 | None:
     """The shortest path a -> b (2-D) around the disks, as its corners (M, 2) from a to b;
-    None when there is none. Disks that hold a are ignored for the edges that leave a."""
+    None when there is none. From a inside a disk, the edges leaving a may leave it, not go
+    deeper (_leaving)."""
     near = [o for o in obstacles if _segment_distance(o.center_xy, a, b) < o.radius_m + 0.5 * float(np.hypot(*(b - a)))]
     if not near:
         return np.vstack([a, b])
     centers = np.array([o.center_xy for o in near])
     radii = np.array([o.radius_m for o in near])
-    own = _inside(a, centers, radii)   # the start may lie in a disk (the vehicle nearer than the inflation)
-    if not (_blocked(a[None], b[None], centers, radii)[0] & ~own).any():
+    out_of_a = _leaving(a, centers, radii)
+    if not _blocked(a[None], b[None], centers, out_of_a)[0].any():
         return np.vstack([a, b])
     ang = (np.arange(sides) + 0.5) * (2.0 * np.pi / sides)
     ring = np.stack([np.cos(ang), np.sin(ang)], -1) / math.cos(math.pi / sides) * 1.001  # circumscribed, a hair out
@@ -180,9 +189,8 @@ def shortest_leg(a: F64, b: F64, obstacles: Sequence[GuideObstacle], sides: int)
     n = len(nodes)
     i, j = np.triu_indices(n, 1)
     hit = _blocked(nodes[i], nodes[j], centers, radii)
-    if own.any():
-        from_a = i == 0
-        hit[from_a] &= ~own[None, :]
+    from_a = i == 0
+    hit[from_a] = _blocked(nodes[i[from_a]], nodes[j[from_a]], centers, out_of_a)
     ok = ~hit.any(axis=1)
     w = np.hypot(*(nodes[j[ok]] - nodes[i[ok]]).T) + 1e-12
     graph = csr_matrix((np.concatenate([w, w]), (np.concatenate([i[ok], j[ok]]), np.concatenate([j[ok], i[ok]]))),
@@ -279,14 +287,14 @@ def _nearest_along(leg: F64, lengths: F64, p: F64) -> float:
 
 
 def _doubles_back(a: F64, b: F64, c: F64, obstacles: Sequence[GuideObstacle], cfg: GuideConfig) -> bool:
-    """Whether the way a -> b -> c turns back at b (by more than 135 degrees): b then is a dead
+    """Whether the way a -> b -> c turns back at b (by more than 100 degrees): b then is a dead
     end the reference could not follow (a path that retraces itself projects ambiguously)."""
     into, out = shortest_leg(a, b, obstacles, cfg.polygon_sides), shortest_leg(b, c, obstacles, cfg.polygon_sides)
     if into is None or out is None:
         return False
     u, v = into[-1] - into[-2], out[1] - out[0]
     nu, nv = float(np.hypot(*u)), float(np.hypot(*v))
-    return nu > 1e-9 and nv > 1e-9 and float(u @ v) / (nu * nv) < math.cos(math.radians(135.0))
+    return nu > 1e-9 and nv > 1e-9 and float(u @ v) / (nu * nv) < math.cos(math.radians(100.0))
 
 
 def _still_free(path: TimedPath, pos_xy: F64, keep_m: float, obstacles: Sequence[GuideObstacle],
@@ -303,8 +311,9 @@ def _still_free(path: TimedPath, pos_xy: F64, keep_m: float, obstacles: Sequence
     if obstacles:
         centers = np.array([o.center_xy for o in obstacles])
         radii = np.array([o.radius_m for o in obstacles]) - slack_m
-        own = _inside(pos_xy, centers, radii)
-        if (_blocked(rest[:-1, :2], rest[1:, :2], centers, radii) & ~own).any():
+        hit = _blocked(rest[:-1, :2], rest[1:, :2], centers, radii)
+        hit[0] = _blocked(rest[:1, :2], rest[1:2, :2], centers, _leaving(pos_xy, centers, radii))[0]
+        if hit.any():
             return None
     return rest
 
