@@ -42,11 +42,15 @@ def _assert_chi2_mean(values: list[float], dof: int) -> None:
     lo, hi = chi2.ppf([0.005, 0.995], dof * n) / n
     assert lo <= np.mean(values) <= hi, np.mean(values)
 
+# the static model is the paper's own (a fixed mean, a redraw); the default `auto` is tested below
+STATIC = TrackerConfig(model="static")
+
+
 def test_spread_converges_to_the_truth_on_the_papers_model() -> None:
     """60 s of 20 Hz detections: within 15 % in >= 95 of 100 seeds, 5 % on average."""
     errs = []
     for seed in range(100):
-        tr, _ = _run(PAPER, 60.0, seed, TrackerConfig())
+        tr, _ = _run(PAPER, 60.0, seed, STATIC)
         p = tr.predict(T0 + 60.0, np.arange(1, 31) * 0.1)[0]
         c = p.covs_enu_m2
         errs.append(float(np.max(np.abs(np.diag(c[0]) - 1.0))))
@@ -68,7 +72,7 @@ def test_static_model_nis_and_nees_in_chi_square_bounds() -> None:
 
         # the world's mean is fixed: the matched model has no drift (the default drift is
         # deliberately conservative for real obstacles)
-        tr, _ = _run(PAPER, 30.0, 500 + seed, TrackerConfig(drift_m2_s=0.0), on_update=collect)
+        tr, _ = _run(PAPER, 30.0, 500 + seed, TrackerConfig(model="static", drift_m2_s=0.0), on_update=collect)
         nis.extend(samples[::20])  # thinned: NIS of a static mean is nearly independent
         t = tr.tracks["o1"]
         e = t.x - np.array(PAPER.center_enu_m)
@@ -106,7 +110,7 @@ def _det(oid: str, t: float, x: float, y: float, r: float = 1.0) -> Detection:
 
 
 def test_unobserved_tracks_widen_then_expire_with_a_warning(caplog: pytest.LogCaptureFixture) -> None:
-    tr = ObstacleTracker(TrackerConfig(max_age_s=5.0))
+    tr = ObstacleTracker(TrackerConfig(model="static", max_age_s=5.0))
     for i in range(40):
         tr.update(_det("a", i * 0.05, 1.0, 2.0))
     c_fresh = tr.predict(T0 + 2.0, np.array([0.1]))[0].covs_enu_m2[0, 0, 0]

@@ -70,7 +70,14 @@ def replay(sc: Any, cfg: Any, seq: list[Any], solver: str,
            active: list[bool] | None = None) -> tuple[np.ndarray, list[tuple[Any, ...]]]:
     ctl = SmpcController(replace(cfg, solver=solver), Mission(sc.mission, sc.vehicle.start_enu_m))
     times, qps = [], []
+    guide, next_guide = None, -np.inf
     for st, preds in seq:
+        # the guide path is planned outside the tick (the daemon's worker): here too, untimed; the
+        # step that follows it is timed
+        if st.t >= next_guide and (req := ctl.guide_request(st.t, st, preds)) is not None:
+            guide = ctl.plan_guide(req, guide)
+            ctl.follow_guide(guide)
+            next_guide = st.t + cfg.guide.period_s
         t0 = time.perf_counter()
         r = ctl.step(st.t, st, preds)
         times.append(time.perf_counter() - t0)
