@@ -43,6 +43,17 @@ class LoopConfig:
         1.0, gt=0.0, le=50.0,
         doc="Python's thread switch interval: how long another thread may hold the interpreter before "
             "the control loop gets it back (sys.setswitchinterval; CPython's default is 5 ms)")
+    realtime: Literal["auto", "off", "required"] = spec(
+        "auto", doc="real-time scheduling of the control loop's thread (realtime.py): auto takes it when "
+                    "permitted (root, CAP_SYS_NICE or an rtprio limit), else lowers its nice, and warns when it "
+                    "got less than real time; required: refuse to fly without it; off: leave the thread as it is")
+    realtime_policy: Literal["fifo", "rr"] = spec("fifo", doc="SCHED_FIFO or SCHED_RR")
+    realtime_priority: int = spec(
+        10, ge=1, le=98, doc="its real-time priority: above every normal thread, below the kernel's interrupt "
+                             "threads (50) and a PX4 on the same computer; lowered to RLIMIT_RTPRIO if that is less")
+    fallback_nice: int = spec(
+        -10, ge=-20, le=0, doc="its nice when real time is refused (as far as RLIMIT_NICE permits)")
+    cpus: tuple[int, ...] = spec((), ge=0, doc="pin the loop's thread to these CPUs (empty: where the system runs it)")
 
 
 @dataclass(frozen=True)

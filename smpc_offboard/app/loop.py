@@ -2,8 +2,10 @@
 the policy (policy.py) and carries out what it says: send, log, view, publish.
 
 Time comes from an injected Clock, so a test steps the loop tick by tick (`tick_once`) with
-a manual clock and a fake vehicle; `run()` is the real thing, on its own thread, ticking at
-a fixed rate on the monotonic clock (re-phased after an overrun, never a burst to catch up).
+a manual clock and a fake vehicle; `start()` is the real thing: `run()` on a thread of its
+own, which first claims a CPU (realtime.py: real-time scheduling when permitted) and says what
+it got in a loop_sched event, then ticks at a fixed rate on the monotonic clock (re-phased
+after an overrun, never a burst to catch up).
 """
 
 from __future__ import annotations
@@ -24,8 +26,9 @@ from smpc_offboard.app import events as ev
 from smpc_offboard.app.config import LoopConfig
 from smpc_offboard.app.gate import NoGate
 from smpc_offboard.app.policy import Phase, TickInput, TickOutput, TickPolicy
+from smpc_offboard.app.realtime import LinuxSched, RealtimeRefused, SchedOs, SchedOutcome, SchedRequest, claim_cpu
 from smpc_offboard.contracts import wire
-from smpc_offboard.contracts.events import Event
+from smpc_offboard.contracts.events import Event, Severity
 from smpc_offboard.contracts.types import ObstaclePrediction, Setpoint, VehicleState
 from smpc_offboard.core import frames
 
@@ -135,6 +138,7 @@ class LoopStats:
     stale_events: int = 0
     sent: int = 0
     tick_failures: int = 0
+    sched: str = ""   # the scheduling the loop's thread got (realtime.Got)
     solve_ms: Timings = field(default_factory=Timings)
     step_ms: Timings = field(default_factory=Timings)
     tick_ms: Timings = field(default_factory=Timings)
@@ -147,7 +151,7 @@ class LoopStats:
         out: dict[str, Any] = {"ticks": self.ticks, "tick_overruns": self.overruns, "setpoints_sent": self.sent,
                                "fallbacks": self.fallbacks, "hard_limited": self.hard_limited,
                                "risk_spent": round(self.risk_spent, 5), "stale_events": self.stale_events,
-                               "tick_failures": self.tick_failures}
+                               "tick_failures": self.tick_failures, "sched": self.sched}
         for name in ("solve_ms", "step_ms", "tick_ms", "latency_ms"):
             v = getattr(self, name)
             out[f"{name}_p50"], out[f"{name}_p99"] = pct(v, 50), pct(v, 99)
@@ -161,7 +165,7 @@ class ControlLoop:
                  feed: FeedPort | None = None, clock: Clock | None = None, shadow: bool = False,
                  record: Callable[[dict[str, Any]], None] | None = None,
                  view: Any = None, publish: Callable[[str, bytes], None] | None = None,
-                 gate: Any = None) -> None:
+                 gate: Any = None, sched_os: SchedOs | None = None) -> None:
         self.policy, self.vehicle, self.cfg, self.feed = policy, vehicle, cfg, feed
         self.clock = clock or SystemClock()
         self.phase, self.stopping, self.on_output, self.emit = phase, stopping, on_output, emit
@@ -174,6 +178,10 @@ class ControlLoop:
         self._last_step_ms = math.nan
         self._stop = threading.Event()
         self.gate = gate if gate is not None else NoGate()
+        self.sched_os: SchedOs = sched_os or LinuxSched()
+        self.sched: SchedOutcome | None = None
+        self._claimed = threading.Event()
+        self._refused: RealtimeRefused | None = None
 
     # --- one tick ------------------------------------------------------------------------
     def tick_once(self) -> TickOutput:
@@ -271,6 +279,30 @@ class ControlLoop:
                                 tick_ms_max=float(a.max()), overruns=self.stats.overruns - overruns0,
                                 rss_mb=rss_mb()))
 
+    def start(self) -> threading.Thread:
+        """run() on a thread of its own ("control-loop"), once that thread has claimed its CPU;
+        raises RealtimeRefused (the thread ended, nothing ticked) when loop.realtime is
+        "required" and real time was refused."""
+        th = threading.Thread(target=self._claim_and_run, name="control-loop", daemon=True)
+        th.start()
+        self._claimed.wait()
+        if self._refused is not None:
+            th.join()
+            raise self._refused
+        return th
+
+    def _claim_and_run(self) -> None:
+        try:
+            self.sched = claim_cpu(SchedRequest.of(self.cfg), threading.get_native_id(), self.sched_os)
+        except RealtimeRefused as e:
+            self._refused = e
+            self._claimed.set()
+            return
+        self.stats.sched = self.sched.got
+        self.emit(sched_event(self.clock.wall(), self.sched))
+        self._claimed.set()
+        self.run()
+
     def run(self) -> None:
         clock, stats = self.clock, self.stats
         period = 1.0 / self.cfg.rate_hz
@@ -309,3 +341,16 @@ class ControlLoop:
 
     def stop(self) -> None:
         self._stop.set()
+
+
+def sched_event(t: float, got: SchedOutcome) -> Event:
+    """The loop_sched event: info when real time (or off, as configured), else a warning."""
+    prio = f" priority {got.priority}" if got.priority is not None else ""
+    nice = f" nice {got.nice}" if got.nice is not None and not got.realtime else ""
+    pinned = f" on CPUs {list(got.cpus)}" if got.cpus else ""
+    detail = {"fifo": " (SCHED_FIFO)", "rr": " (SCHED_RR)", "off": " as the system runs it (loop.realtime = off)",
+              "nice": ": not real-time", "none": ": not real-time, nothing lowered its nice"}[got.got]
+    why = f"; {got.why}" if got.why else ""
+    severity: Severity = "info" if got.realtime or got.got == "off" else "warning"
+    return ev.LOOP_SCHED(t, severity, policy=got.got, detail=f"{prio}{nice}{pinned}{detail}{why}",
+                         priority=got.priority, nice=got.nice, cpus=list(got.cpus), why=got.why)
