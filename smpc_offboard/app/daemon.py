@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from smpc_offboard.app import events as ev
+from smpc_offboard.app import realtime
 from smpc_offboard.app.config import DaemonConfig, controller_with_environment, resolve_mission, world_anchor
 from smpc_offboard.app.gate import NoGate, TickGate
 from smpc_offboard.app.loop import Clock, ControlLoop, SystemClock
@@ -137,6 +138,10 @@ class Daemon:
     def setup(self) -> None:
         cfg, now = self.cfg, self.clock.wall
         sys.setswitchinterval(cfg.loop.gil_switch_interval_ms / 1e3)
+        try:  # said now, not after the handshake: the loop claims it when it starts
+            realtime.check_required(realtime.SchedRequest.of(cfg.loop))
+        except realtime.RealtimeRefused as e:
+            raise FlightAbort(2, f"loop.realtime = required: {e}") from None
         log_path = Path(cfg.log.path) if cfg.log.path else Path("runs") / _stamp_name(now())
         try:  # said now, not after the handshake: the log must be writable
             log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -204,7 +209,10 @@ class Daemon:
             on_output=self._on_tick, emit=self.emit, feed=self.feed, clock=self.clock, shadow=self.shadow,
             record=lambda rec: flightlog.write("/smpc/tick", rec["t"], rec),
             view=self.live, publish=self._publish if self.outputs is not None else None, gate=self.gate)
-        self._start_thread("control-loop", self.loop.run)
+        try:  # its thread claims real-time scheduling first (realtime.py) and says what it got
+            self._threads.append(self.loop.start())
+        except realtime.RealtimeRefused as e:
+            raise FlightAbort(2, f"loop.realtime = required: {e}") from None
 
     def _open_zenoh(self) -> None:
         cfg = self.cfg
