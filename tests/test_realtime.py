@@ -110,6 +110,12 @@ def test_required_real_time_refused_raises_naming_the_fix() -> None:
     assert claim_cpu(SchedRequest(mode="required"), TID, FakeSched()).got == "fifo"
 
 
+def test_nice_mode_only_lowers_the_nice() -> None:
+    k = FakeSched()
+    got = claim_cpu(SchedRequest(mode="nice", fallback_nice=-7), TID, k)
+    assert got == SchedOutcome("nice", None, -7, (), "") and k.calls == [("nice", TID, -7)]
+
+
 def test_off_touches_nothing() -> None:
     k = FakeSched()
     assert claim_cpu(SchedRequest(mode="off", cpus=(1,)), TID, k) == SchedOutcome("off")
@@ -235,14 +241,17 @@ def test_required_and_refused_the_loop_never_ticks() -> None:
 
 
 @pytest.mark.parametrize(("got", "severity", "text"), [
-    (SchedOutcome("fifo", 10), "info", "control loop thread: fifo priority 10 (SCHED_FIFO)"),
-    (SchedOutcome("off"), "info", "control loop thread: off as the system runs it (loop.realtime = off)"),
+    (SchedOutcome("fifo", 10), "info", "SCHED_FIFO priority 10"),
+    (SchedOutcome("off"), "info", "as the system runs it (loop.realtime = off)"),
+    (SchedOutcome("nice", None, -10, (1,)), "info", "nice -10, not real-time, on CPUs [1]"),
+    (SchedOutcome("fifo", 5, None, (), "priority 10 above RLIMIT_RTPRIO 5"), "warning",
+     "SCHED_FIFO priority 5 (priority 10 above RLIMIT_RTPRIO 5)"),
     (SchedOutcome("none", None, 0, (), "SCHED_FIFO refused: x"), "warning",
-     "control loop thread: none nice 0: not real-time, nothing lowered its nice; SCHED_FIFO refused: x"),
+     "not real-time, nice 0 as it was (SCHED_FIFO refused: x)"),
 ])
-def test_the_event_is_a_warning_unless_real_time_or_off(got: SchedOutcome, severity: str, text: str) -> None:
+def test_the_event_warns_when_the_thread_got_less_than_asked(got: SchedOutcome, severity: str, text: str) -> None:
     e = sched_event(1.0, got)
-    assert (e.severity, e.text) == (severity, text)
+    assert (e.severity, e.text) == (severity, f"control loop thread: {text}")
 
 
 # --- the daemon in loopback --------------------------------------------------------------------

@@ -43,10 +43,11 @@ class LoopConfig:
         1.0, gt=0.0, le=50.0,
         doc="Python's thread switch interval: how long another thread may hold the interpreter before "
             "the control loop gets it back (sys.setswitchinterval; CPython's default is 5 ms)")
-    realtime: Literal["auto", "off", "required"] = spec(
+    realtime: Literal["auto", "off", "required", "nice"] = spec(
         "auto", doc="real-time scheduling of the control loop's thread (realtime.py): auto takes it when "
                     "permitted (root, CAP_SYS_NICE or an rtprio limit), else lowers its nice, and warns when it "
-                    "got less than real time; required: refuse to fly without it; off: leave the thread as it is")
+                    "got less than real time; required: refuse to fly without it; nice: only lower its nice "
+                    "(fallback_nice); off: leave the thread as it is")
     realtime_policy: Literal["fifo", "rr"] = spec("fifo", doc="SCHED_FIFO or SCHED_RR")
     realtime_priority: int = spec(
         10, ge=1, le=98, doc="its real-time priority: above every normal thread, below the kernel's interrupt "

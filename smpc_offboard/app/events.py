@@ -42,7 +42,7 @@ NO_PROGRESS = kind("no_progress", "no progress along the mission for {seconds:.0
 RISK_BUDGET_SPENT = kind("risk_budget_spent", "the flight's risk budget is spent: {spent:.4f} expected collision "
                          "steps against risk_per_flight {budget} (the obstacles leave less room than the budget "
                          "needs); flying on at the least risk that still gets through", "warning")
-LOOP_SCHED = kind("loop_sched", "control loop thread: {policy}{detail}")
+LOOP_SCHED = kind("loop_sched", "control loop thread: {detail}")
 TICK_FAILED = kind("tick_failed", "tick failed: {error}", "error")
 LOOP_STATS = kind("loop_stats", "loop over the last {window_s:.0f} s: {ticks} ticks, tick p50/p99/max "
                   "{tick_ms_p50:.2f}/{tick_ms_p99:.2f}/{tick_ms_max:.2f} ms, {overruns} overruns, RSS {rss_mb:.1f} MB",

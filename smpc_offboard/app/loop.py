@@ -344,13 +344,12 @@ class ControlLoop:
 
 
 def sched_event(t: float, got: SchedOutcome) -> Event:
-    """The loop_sched event: info when real time (or off, as configured), else a warning."""
-    prio = f" priority {got.priority}" if got.priority is not None else ""
-    nice = f" nice {got.nice}" if got.nice is not None and not got.realtime else ""
-    pinned = f" on CPUs {list(got.cpus)}" if got.cpus else ""
-    detail = {"fifo": " (SCHED_FIFO)", "rr": " (SCHED_RR)", "off": " as the system runs it (loop.realtime = off)",
-              "nice": ": not real-time", "none": ": not real-time, nothing lowered its nice"}[got.got]
-    why = f"; {got.why}" if got.why else ""
-    severity: Severity = "info" if got.realtime or got.got == "off" else "warning"
-    return ev.LOOP_SCHED(t, severity, policy=got.got, detail=f"{prio}{nice}{pinned}{detail}{why}",
-                         priority=got.priority, nice=got.nice, cpus=list(got.cpus), why=got.why)
+    """The loop_sched event: a warning when the thread got less than it asked for."""
+    desc = {"fifo": f"SCHED_FIFO priority {got.priority}", "rr": f"SCHED_RR priority {got.priority}",
+            "nice": f"nice {got.nice}, not real-time", "none": f"not real-time, nice {got.nice} as it was",
+            "off": "as the system runs it (loop.realtime = off)"}[got.got]
+    pinned = f", on CPUs {list(got.cpus)}" if got.cpus else ""
+    why = f" ({got.why})" if got.why else ""
+    severity: Severity = "warning" if got.why else "info"
+    return ev.LOOP_SCHED(t, severity, policy=got.got, detail=f"{desc}{pinned}{why}", priority=got.priority,
+                         nice=got.nice, cpus=list(got.cpus), why=got.why)

@@ -12,7 +12,8 @@ Permission: root, CAP_SYS_NICE, or an RLIMIT_RTPRIO limit (`ulimit -r`, systemd'
 LimitRTPRIO=) give real-time scheduling; a priority above the limit is lowered to it. A
 negative nice needs CAP_SYS_NICE or RLIMIT_NICE likewise. `loop.realtime`:
 "auto" takes what is permitted and says so (a warning when it got less than real time),
-"required" refuses to fly without it, "off" leaves the thread as it is.
+"required" refuses to fly without it, "nice" only lowers the thread's nice, "off" leaves the
+thread as it is.
 
 `claim_cpu` is the decision, on an injected `SchedOs` (tests fake the system calls).
 """
@@ -28,7 +29,7 @@ from typing import TYPE_CHECKING, Literal, Protocol
 if TYPE_CHECKING:
     from smpc_offboard.app.config import LoopConfig
 
-RealtimeMode = Literal["auto", "off", "required"]
+RealtimeMode = Literal["auto", "off", "required", "nice"]
 RealtimePolicy = Literal["fifo", "rr"]
 Got = Literal["fifo", "rr", "nice", "none", "off"]
 
@@ -107,7 +108,7 @@ class SchedOutcome:
     priority: int | None = None   # the real-time priority, when fifo or rr
     nice: int | None = None       # the thread's nice now (None when not read)
     cpus: tuple[int, ...] = ()    # pinned to these, when asked for and permitted
-    why: str = ""                 # why it got less than it asked for (empty: all of it)
+    why: str = ""                 # why it got less than it asked for (empty: all it asked for)
 
     @property
     def realtime(self) -> bool:
@@ -125,6 +126,8 @@ def claim_cpu(req: SchedRequest, tid: int, sys_: SchedOs) -> SchedOutcome:
     if req.mode == "off":
         return SchedOutcome("off")
     cpus, why_cpus = _pin(req.cpus, tid, sys_)
+    if req.mode == "nice":
+        return _fallback_nice(req, tid, sys_, cpus, why_cpus)
     try:
         sys_.set_realtime(tid, req.policy, req.priority)
         return SchedOutcome(req.policy, req.priority, None, cpus, why_cpus)
