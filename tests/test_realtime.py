@@ -65,7 +65,7 @@ class FakeSched:
         return self.rtprio
 
     def nice_floor(self) -> int:
-        return -20 if self.privileged else self.floor
+        return self.floor  # RLIMIT_NICE's: a privileged thread is not held to it
 
     def set_cpus(self, tid: int, cpus: frozenset[int]) -> None:
         self.calls.append(("cpus", tid, tuple(sorted(cpus))))
@@ -94,14 +94,21 @@ def test_refused_real_time_falls_back_to_the_nice_the_limit_permits() -> None:
     assert (got.got, got.nice, got.priority) == ("nice", -10, None)
     assert "SCHED_FIFO refused: Operation not permitted" in got.why
     part = claim_cpu(SchedRequest(fallback_nice=-10), TID, FakeSched(privileged=False, floor=-4))
-    assert (part.got, part.nice) == ("nice", -4) and "nice -10 beyond RLIMIT_NICE" in part.why
+    assert (part.got, part.nice) == ("nice", -4) and "nice -10 beyond RLIMIT_NICE: -4" in part.why
+
+
+def test_a_privileged_thread_gets_its_nice_whatever_rlimit_nice_says() -> None:
+    """Root's RLIMIT_NICE is 0 (floor 20) but CAP_SYS_NICE is not held to it."""
+    k = FakeSched(privileged=True, floor=20)
+    assert claim_cpu(SchedRequest(mode="nice"), TID, k) == SchedOutcome("nice", None, -10)
+    assert k.calls == [("nice", TID, -10)]
 
 
 def test_refused_real_time_and_no_nice_allowed_leaves_the_thread_and_says_why() -> None:
     k = FakeSched(privileged=False, floor=20, nice_now=0)
     got = claim_cpu(SchedRequest(), TID, k)
     assert (got.got, got.nice) == ("none", 0) and not got.realtime
-    assert "RLIMIT_NICE" in got.why and not [c for c in k.calls if c[0] == "nice"]
+    assert "nice -10 refused: Permission denied" in got.why and k.nice_now == 0
 
 
 def test_required_real_time_refused_raises_naming_the_fix() -> None:

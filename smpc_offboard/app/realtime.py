@@ -73,7 +73,7 @@ class LinuxSched:
         return 99 if soft == resource.RLIM_INFINITY else int(soft)
 
     def nice_floor(self) -> int:
-        """The lowest nice an unprivileged thread may take: 20 - RLIMIT_NICE (20: none)."""
+        """The lowest nice RLIMIT_NICE lets an unprivileged thread take: 20 - the limit."""
         if not hasattr(resource, "RLIMIT_NICE"):
             return 20
         soft = resource.getrlimit(resource.RLIMIT_NICE)[0]
@@ -149,16 +149,25 @@ def claim_cpu(req: SchedRequest, tid: int, sys_: SchedOs) -> SchedOutcome:
 
 
 def _fallback_nice(req: SchedRequest, tid: int, sys_: SchedOs, cpus: tuple[int, ...], why: str) -> SchedOutcome:
+    """The nice asked for; refused, the lowest RLIMIT_NICE permits (a privileged thread is not
+    held to that limit, so it is read only after a refusal)."""
     now = sys_.nice(tid)
-    target = max(req.fallback_nice, sys_.nice_floor())
-    if target >= now:
-        return SchedOutcome("none", None, now, cpus, _join(why, f"nice {req.fallback_nice} refused (RLIMIT_NICE)"))
+    if req.fallback_nice >= now:
+        return SchedOutcome("nice", None, now, cpus, why)
     try:
-        sys_.set_nice(tid, target)
+        sys_.set_nice(tid, req.fallback_nice)
+        return SchedOutcome("nice", None, req.fallback_nice, cpus, why)
     except OSError as e:
-        return SchedOutcome("none", None, now, cpus, _join(why, f"nice {target} refused: {_err(e)}"))
-    note = "" if target == req.fallback_nice else f"nice {req.fallback_nice} beyond RLIMIT_NICE"
-    return SchedOutcome("nice", None, target, cpus, _join(why, note))
+        first = e
+    floor = sys_.nice_floor()
+    if floor < now:
+        try:
+            sys_.set_nice(tid, floor)
+            return SchedOutcome("nice", None, floor, cpus,
+                                _join(why, f"nice {req.fallback_nice} beyond RLIMIT_NICE: {floor}"))
+        except OSError as e:
+            first = e
+    return SchedOutcome("none", None, now, cpus, _join(why, f"nice {req.fallback_nice} refused: {_err(first)}"))
 
 
 def _pin(cpus: tuple[int, ...], tid: int, sys_: SchedOs) -> tuple[tuple[int, ...], str]:
