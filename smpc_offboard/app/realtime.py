@@ -143,8 +143,8 @@ def claim_cpu(req: SchedRequest, tid: int, sys_: SchedOs) -> SchedOutcome:
             first = e
     why = _join(f"SCHED_{req.policy.upper()} refused: {_err(first)}", why_cpus)
     if req.mode == "required":
-        raise RealtimeRefused(why + " (give the daemon CAP_SYS_NICE or an rtprio limit: README, "
-                                    "'A real vehicle'; or set loop.realtime = \"auto\")")
+        raise RealtimeRefused(why + " (give the daemon CAP_SYS_NICE or an rtprio limit, as the README's "
+                                    "'Real-time scheduling' says; or set loop.realtime = \"auto\")")
     return _fallback_nice(req, tid, sys_, cpus, why)
 
 
