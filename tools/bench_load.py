@@ -13,6 +13,8 @@ them alike. Prints per flight and as medians: the daemon's tick p50/p99 (its sum
 tick overruns, the mock's offboard-loss failsafes, goal reached, and the scheduling the
 control loop got (its loop_sched event; none from code that has none); the 1-minute load
 average before each flight says how busy the machine already was. `--json`: one object.
+A flight whose children did not start (a READY too late on a very busy machine) is flown
+again, up to `--start-retries` times, and counted.
 
 Each flight is `python -m tools.demo` run with that checkout as the working directory, so
 that every child imports that checkout's code. Ports: a free block of five per flight, or
@@ -65,6 +67,7 @@ class FlightFigures:
     sched: str | None           # the loop_sched event's policy, or None
     load_avg_1min: float
     error: str = ""
+    start_failures: int = 0     # tries whose children did not start (retried: they say nothing of the loop)
 
 
 def free_base_port() -> int:
@@ -126,7 +129,21 @@ def daemon_events(stderr: str, kind: str) -> list[dict[str, Any]]:
     return out
 
 
+START_FAILED = "a child failed to start"
+
+
 def fly(code: Code, scenario: str, loaded: bool, rnd: int, args: argparse.Namespace) -> FlightFigures:
+    """One flight; a try whose children failed to start (a READY too late on a busy machine)
+    is flown again, up to --start-retries times, and counted."""
+    for tries in range(args.start_retries + 1):
+        f = fly_once(code, scenario, loaded, rnd, args)
+        f.start_failures = tries
+        if START_FAILED not in f.error:
+            break
+    return f
+
+
+def fly_once(code: Code, scenario: str, loaded: bool, rnd: int, args: argparse.Namespace) -> FlightFigures:
     base = args.base_port or free_base_port()
     out = args.out / f"{code.label}-{'loaded' if loaded else 'quiet'}-{rnd}"
     cmd = [sys.executable, "-m", "tools.demo", scenario, "--base-port", str(base), "--out", str(out),
@@ -145,7 +162,8 @@ def fly(code: Code, scenario: str, loaded: bool, rnd: int, args: argparse.Namesp
     if lines:
         result = json.loads(lines[-1])
     elif not err:
-        err = "no summary from the demo: " + (stderr.strip().splitlines() or ["(no output)"])[-1]
+        said = [ln for ln in stderr.splitlines() if START_FAILED in ln] or stderr.strip().splitlines()
+        err = "no summary from the demo: " + (said or ["(no output)"])[-1]
     summ = (daemon_events(stderr, "summary") or [{}])[-1]
     sched = daemon_events(stderr, "loop_sched")
     return FlightFigures(code.label, loaded, rnd, summ.get("tick_ms_p50"), result.get("tick_ms_p99"),
@@ -172,6 +190,7 @@ def medians(flights: Sequence[FlightFigures]) -> dict[str, dict[str, Any]]:
         d["goals"] = f"{sum(f.goal_reached for f in fs)}/{len(fs)}"
         d["max_tick_ms_p99"] = max((f.tick_ms_p99 for f in fs if f.tick_ms_p99 is not None), default=None)
         d["offboard_losses_total"] = sum(f.offboard_losses or 0 for f in fs)
+        d["start_failures"] = sum(f.start_failures for f in fs)
     return out
 
 
@@ -181,7 +200,8 @@ def _row(f: FlightFigures) -> str:
 
     return (f"{f.label:<14} {'loaded' if f.loaded else 'quiet':<7} {f.round:>2} {num(f.tick_ms_p50, 8)} "
             f"{num(f.tick_ms_p99, 8)} {num(f.tick_overruns, 5)} {num(f.offboard_losses, 6)} "
-            f"{'yes' if f.goal_reached else 'NO':>4} {f.sched or '-':<10} {f.load_avg_1min:>5} {f.error}")
+            f"{'yes' if f.goal_reached else 'NO':>4} {f.sched or '-':<10} {f.load_avg_1min:>5} "
+            f"{f'(start failed {f.start_failures}x) ' if f.start_failures else ''}{f.error}")
 
 
 def parse_codes(args: argparse.Namespace) -> list[Code]:
@@ -212,6 +232,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--base-port", type=int, help="ports P..P+4 for every flight (default: free ones)")
     ap.add_argument("--out", type=Path, help="flight logs (default: a temporary directory)")
     ap.add_argument("--timeout", type=float, default=240.0, help="per flight")
+    ap.add_argument("--start-retries", type=int, default=2,
+                    help="fly again when a child failed to start (counted in start_failures)")
     ap.add_argument("--json", action="store_true", help="one JSON object, last")
     return ap
 
