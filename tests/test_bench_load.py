@@ -41,7 +41,7 @@ def test_the_daemons_events_are_read_from_the_demos_echo() -> None:
 
 
 def _f(label: str, loaded: bool, p99: float | None, over: int | None, goal: bool = True) -> FlightFigures:
-    return FlightFigures(label, loaded, 0, 2.0, p99, over, 0 if p99 is not None else None, goal,
+    return FlightFigures(label, loaded, 0, 2.0, p99, None, over, 0 if p99 is not None else None, goal,
                          0 if goal else None, "fifo", 1.0)
 
 

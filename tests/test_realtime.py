@@ -332,3 +332,44 @@ def test_required_real_time_refused_exits_2_naming_the_key_before_waiting_for_a_
     assert p.returncode == 2, p.stderr[-1500:]
     assert "loop.realtime = required" in p.stderr and "SCHED_FIFO refused" in p.stderr
     assert "Traceback" not in p.stderr
+
+
+# --- how late the ticks start ------------------------------------------------------------------
+class OversleepingClock:
+    """Time that a tick does not move and each sleep overshoots by `extra_s` (a thread woken
+    late, or kept waiting for the interpreter); the loop is stopped after `ticks` sleeps."""
+
+    def __init__(self, loop_stop: list[ControlLoop], extra_s: list[float]) -> None:
+        self.t, self.extra_s, self.loop_stop = 100.0, extra_s, loop_stop
+
+    def monotonic(self) -> float:
+        return self.t
+
+    def wall(self) -> float:
+        return 1.7e9 + self.t
+
+    def perf(self) -> float:
+        return self.t
+
+    def sleep(self, seconds: float) -> None:
+        self.t += seconds + (self.extra_s.pop(0) if self.extra_s else 0.0)
+        if not self.extra_s:
+            self.loop_stop[0].stop()
+
+
+def test_a_tick_woken_late_is_an_overrun_that_says_how_late() -> None:
+    """Ticks take no time here: the overrun is the sleep's, and late_ms says so."""
+    holder: list[ControlLoop] = []
+    clock = OversleepingClock(holder, [0.0] * 10 + [0.025] + [0.0] * 10)
+    events: list[Event] = []
+    cfg = LoopConfig(rate_hz=50.0)
+    loop = ControlLoop(TickPolicy(cfg, FlightConfig(), 0.5, 10.0), NoVehicle(), cfg, phase=lambda: Phase.PASSIVE,
+                       stopping=lambda: False, on_output=lambda o: None, emit=events.append, clock=clock)
+    holder.append(loop)
+    loop.run()
+    over = [e for e in events if e.kind == "overrun"]
+    assert loop.stats.overruns == 1 and len(over) == 1
+    assert over[0]["tick_ms"] == 0.0 and over[0]["late_ms"] == pytest.approx(25.0)
+    late = loop.stats.late_ms
+    assert len(late) == loop.stats.ticks - 5 and late.percentile(100) == pytest.approx(25.0, rel=0.003)
+    assert loop.stats.summary()["late_ms_p50"] == pytest.approx(late.LO_MS)  # the others on time

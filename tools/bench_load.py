@@ -10,9 +10,10 @@ killed by pid after it). Flights go in turn: for each round, quiet then loaded, 
 each the checkouts one after the other (this one, `--repo` checkouts, `--variant`s of this
 one with extra daemon arguments), so that the machine's drift (other users) touches all of
 them alike. Prints per flight and as medians: the daemon's tick p50/p99 (its summary event),
-tick overruns, the mock's offboard-loss failsafes, goal reached, and the scheduling the
-control loop got (its loop_sched event; none from code that has none); the 1-minute load
-average before each flight says how busy the machine already was. `--json`: one object.
+how late its ticks started (p99: the wake-up and the wait for the interpreter), tick
+overruns, the mock's offboard-loss failsafes, goal reached, and the scheduling the control
+loop got (its loop_sched event; none from code that has none); the 1-minute load average
+before each flight says how busy the machine already was. `--json`: one object.
 A flight whose children did not start (a READY too late on a very busy machine) is flown
 again, up to `--start-retries` times, and counted.
 
@@ -60,6 +61,7 @@ class FlightFigures:
     round: int
     tick_ms_p50: float | None
     tick_ms_p99: float | None
+    late_ms_p99: float | None   # how late a tick started (the wake-up, the GIL); None from code without it
     tick_overruns: int | None
     offboard_losses: int | None
     goal_reached: bool
@@ -167,6 +169,7 @@ def fly_once(code: Code, scenario: str, loaded: bool, rnd: int, args: argparse.N
     summ = (daemon_events(stderr, "summary") or [{}])[-1]
     sched = daemon_events(stderr, "loop_sched")
     return FlightFigures(code.label, loaded, rnd, summ.get("tick_ms_p50"), result.get("tick_ms_p99"),
+                         summ.get("late_ms_p99"),
                          result.get("tick_overruns"), result.get("offboard_losses"),
                          bool(result.get("goal_reached")), result.get("daemon_exit"),
                          sched[-1].get("policy") if sched else None, round(load_avg, 2), err)
@@ -184,7 +187,8 @@ def medians(flights: Sequence[FlightFigures]) -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {}
     for key, fs in groups.items():
         d: dict[str, Any] = out.setdefault(key, {})
-        for name in ("tick_ms_p50", "tick_ms_p99", "tick_overruns", "offboard_losses", "load_avg_1min"):
+        for name in ("tick_ms_p50", "tick_ms_p99", "late_ms_p99", "tick_overruns", "offboard_losses",
+                     "load_avg_1min"):
             vals = [getattr(f, name) for f in fs if getattr(f, name) is not None]
             d[name] = round(statistics.median(vals), 3) if vals else None
         d["goals"] = f"{sum(f.goal_reached for f in fs)}/{len(fs)}"
@@ -199,7 +203,7 @@ def _row(f: FlightFigures) -> str:
         return f"{'-' if v is None else v:>{w}}"
 
     return (f"{f.label:<14} {'loaded' if f.loaded else 'quiet':<7} {f.round:>2} {num(f.tick_ms_p50, 8)} "
-            f"{num(f.tick_ms_p99, 8)} {num(f.tick_overruns, 5)} {num(f.offboard_losses, 6)} "
+            f"{num(f.tick_ms_p99, 8)} {num(f.late_ms_p99, 8)} {num(f.tick_overruns, 5)} {num(f.offboard_losses, 6)} "
             f"{'yes' if f.goal_reached else 'NO':>4} {f.sched or '-':<10} {f.load_avg_1min:>5} "
             f"{f'(start failed {f.start_failures}x) ' if f.start_failures else ''}{f.error}")
 
@@ -246,8 +250,8 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench_load-") as tmp:
         args.out = (args.out or Path(tmp)).resolve()
         flights: list[FlightFigures] = []
-        print(f"{'code':<14} {'load':<7} {'#':>2} {'tick p50':>8} {'tick p99':>8} {'over':>5} {'losses':>6} "
-              f"{'goal':>4} {'sched':<10} {'ldavg':>5}", file=sys.stderr)
+        print(f"{'code':<14} {'load':<7} {'#':>2} {'tick p50':>8} {'tick p99':>8} {'late p99':>8} {'over':>5} "
+              f"{'losses':>6} {'goal':>4} {'sched':<10} {'ldavg':>5}", file=sys.stderr)
         for rnd in range(args.flights):
             for loaded in ((True,) if args.no_quiet else (False, True)):
                 for code in codes:

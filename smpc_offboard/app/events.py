@@ -32,8 +32,8 @@ LEFT_OFFBOARD = kind("left_offboard", "the vehicle left OFFBOARD (now {mode}): s
 STATUS = kind("status", "status {phase} pos=({x:.1f}, {y:.1f}, {z:.1f}) speed={speed_m_s:.1f} "
               "nearest_clearance={clearance_m:.2f} step_ms={step_ms:.2f} solve_ms={solve_ms:.3f} {solver_status}",
               "debug")
-OVERRUN = kind("overrun", "tick overrun #{count}: {tick_ms:.1f} ms (period {period_ms:.1f} ms, step {step_ms:.2f} ms) "
-               "in phase {phase}", "warning")
+OVERRUN = kind("overrun", "tick overrun #{count}: {tick_ms:.1f} ms, started {late_ms:.1f} ms late (period "
+               "{period_ms:.1f} ms, step {step_ms:.2f} ms) in phase {phase}", "warning")
 SOLVER_FAILING = kind("solver_failing", "the QP failed {failures} ticks in a row ({status}): {fallback} setpoint sent",
                       "warning")
 SOLVER_BACK = kind("solver_back", "the QP solves again after {failures} failed ticks")

@@ -143,6 +143,7 @@ class LoopStats:
     step_ms: Timings = field(default_factory=Timings)
     tick_ms: Timings = field(default_factory=Timings)
     latency_ms: Timings = field(default_factory=Timings)
+    late_ms: Timings = field(default_factory=Timings)  # a tick's start after its due time: the wake-up and the GIL
 
     def summary(self) -> dict[str, Any]:
         def pct(v: Timings, q: float) -> float | None:
@@ -152,7 +153,7 @@ class LoopStats:
                                "fallbacks": self.fallbacks, "hard_limited": self.hard_limited,
                                "risk_spent": round(self.risk_spent, 5), "stale_events": self.stale_events,
                                "tick_failures": self.tick_failures, "sched": self.sched}
-        for name in ("solve_ms", "step_ms", "tick_ms", "latency_ms"):
+        for name in ("solve_ms", "step_ms", "tick_ms", "latency_ms", "late_ms"):
             v = getattr(self, name)
             out[f"{name}_p50"], out[f"{name}_p99"] = pct(v, 50), pct(v, 99)
         return out
@@ -310,7 +311,7 @@ class ControlLoop:
         window: list[float] = []
         w_t0, w_over = next_t, 0
         while not self._stop.is_set():
-            next_t += period
+            due, next_t = next_t, next_t + period
             t0 = clock.monotonic()
             try:
                 with self.gate.tick():
@@ -324,6 +325,7 @@ class ControlLoop:
             stats.ticks += 1
             if stats.ticks > 5:
                 stats.tick_ms.append(dt * 1e3)
+                stats.late_ms.append((t0 - due) * 1e3)
                 window.append(dt * 1e3)
             if self.cfg.stats_every_s > 0 and clock.monotonic() - w_t0 >= self.cfg.stats_every_s and window:
                 self._window_stats(window, w_t0, w_over)
@@ -334,7 +336,8 @@ class ControlLoop:
                 n = stats.overruns
                 if n <= 10 or n % 100 == 0:  # say when and how long, without flooding the log
                     self.emit(ev.OVERRUN(clock.wall(), count=n, tick_ms=dt * 1e3, period_ms=period * 1e3,
-                                         step_ms=self._last_step_ms, phase=self.phase().value))
+                                         step_ms=self._last_step_ms, phase=self.phase().value,
+                                         late_ms=(t0 - due) * 1e3))
                 next_t = clock.monotonic()  # re-phase
             else:
                 clock.sleep(wait)
