@@ -26,6 +26,7 @@ from smpc_offboard.app.realtime import (
     SchedRequest,
     check_required,
     claim_cpu,
+    lower_others,
 )
 from smpc_offboard.contracts.events import Event
 from smpc_offboard.contracts.tomlconf import ConfigError
@@ -43,9 +44,10 @@ class FakeSched:
     privileged: bool = True
     rtprio: int = 0          # RLIMIT_RTPRIO
     floor: int = 20          # the lowest nice without privilege (20 - RLIMIT_NICE)
-    nice_now: int = 0
+    nice_now: int = 0        # every thread's nice, until set
     pin_ok: bool = True
     calls: list[tuple[object, ...]] = field(default_factory=list)
+    nices: dict[int, int] = field(default_factory=dict)
 
     def set_realtime(self, tid: int, policy: RealtimePolicy, priority: int) -> None:
         self.calls.append(("rt", tid, policy, priority))
@@ -56,10 +58,10 @@ class FakeSched:
         self.calls.append(("nice", tid, nice))
         if not self.privileged and nice < self.floor:
             raise PermissionError(13, "Permission denied")
-        self.nice_now = nice
+        self.nices[tid] = nice
 
     def nice(self, tid: int) -> int:
-        return self.nice_now
+        return self.nices.get(tid, self.nice_now)
 
     def rtprio_limit(self) -> int:
         return self.rtprio
@@ -71,6 +73,9 @@ class FakeSched:
         self.calls.append(("cpus", tid, tuple(sorted(cpus))))
         if not self.pin_ok:
             raise OSError(22, "Invalid argument")
+
+    def threads(self) -> list[int]:
+        return [1, TID, 7]
 
 
 # --- the decision ----------------------------------------------------------------------------
@@ -108,7 +113,7 @@ def test_refused_real_time_and_no_nice_allowed_leaves_the_thread_and_says_why() 
     k = FakeSched(privileged=False, floor=20, nice_now=0)
     got = claim_cpu(SchedRequest(), TID, k)
     assert (got.got, got.nice) == ("none", 0) and not got.realtime
-    assert "nice -10 refused: Permission denied" in got.why and k.nice_now == 0
+    assert "nice -10 refused: Permission denied" in got.why and k.nices == {}
 
 
 def test_required_real_time_refused_raises_naming_the_fix() -> None:
@@ -135,6 +140,15 @@ def test_pinning_is_applied_or_its_refusal_said_without_losing_real_time() -> No
     assert k.calls[0] == ("cpus", TID, (0, 1))
     got = claim_cpu(SchedRequest(cpus=(7,)), TID, FakeSched(pin_ok=False))
     assert got.got == "fifo" and got.cpus == () and "pinning to CPUs [7] refused" in got.why
+
+
+def test_the_other_threads_nice_is_lowered_and_the_loops_left_alone() -> None:
+    k = FakeSched()
+    assert lower_others(-5, TID, k) == (2, "")
+    assert [c for c in k.calls if c[0] == "nice"] == [("nice", 1, -5), ("nice", 7, -5)]
+    assert lower_others(0, TID, FakeSched()) == (0, "")
+    n, why = lower_others(-5, TID, FakeSched(privileged=False, floor=0))
+    assert n == 0 and "others' nice -5: Permission denied" in why
 
 
 def test_check_required_refuses_at_start_up_only_for_required() -> None:

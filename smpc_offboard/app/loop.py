@@ -17,7 +17,7 @@ import threading
 import time
 import traceback
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -26,7 +26,15 @@ from smpc_offboard.app import events as ev
 from smpc_offboard.app.config import LoopConfig
 from smpc_offboard.app.gate import NoGate
 from smpc_offboard.app.policy import Phase, TickInput, TickOutput, TickPolicy
-from smpc_offboard.app.realtime import LinuxSched, RealtimeRefused, SchedOs, SchedOutcome, SchedRequest, claim_cpu
+from smpc_offboard.app.realtime import (
+    LinuxSched,
+    RealtimeRefused,
+    SchedOs,
+    SchedOutcome,
+    SchedRequest,
+    claim_cpu,
+    lower_others,
+)
 from smpc_offboard.contracts import wire
 from smpc_offboard.contracts.events import Event, Severity
 from smpc_offboard.contracts.types import ObstaclePrediction, Setpoint, VehicleState
@@ -299,6 +307,9 @@ class ControlLoop:
             self._refused = e
             self._claimed.set()
             return
+        if self.cfg.others_nice < 0:
+            n, why = lower_others(self.cfg.others_nice, threading.get_native_id(), self.sched_os)
+            self.sched = replace(self.sched, others_lowered=n, why="; ".join(w for w in (self.sched.why, why) if w))
         self.stats.sched = self.sched.got
         self.emit(sched_event(self.clock.wall(), self.sched))
         self._claimed.set()
@@ -352,7 +363,8 @@ def sched_event(t: float, got: SchedOutcome) -> Event:
             "nice": f"nice {got.nice}, not real-time", "none": f"not real-time, nice {got.nice} as it was",
             "off": "as the system runs it (loop.realtime = off)"}[got.got]
     pinned = f", on CPUs {list(got.cpus)}" if got.cpus else ""
+    pinned += f", {got.others_lowered} other threads' nice lowered" if got.others_lowered else ""
     why = f" ({got.why})" if got.why else ""
     severity: Severity = "warning" if got.why else "info"
     return ev.LOOP_SCHED(t, severity, policy=got.got, detail=f"{desc}{pinned}{why}", priority=got.priority,
-                         nice=got.nice, cpus=list(got.cpus), why=got.why)
+                         nice=got.nice, cpus=list(got.cpus), others_lowered=got.others_lowered, why=got.why)

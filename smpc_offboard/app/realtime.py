@@ -48,6 +48,7 @@ class SchedOs(Protocol):
     def rtprio_limit(self) -> int: ...
     def nice_floor(self) -> int: ...
     def set_cpus(self, tid: int, cpus: frozenset[int]) -> None: ...
+    def threads(self) -> list[int]: ...
 
 
 class LinuxSched:
@@ -84,6 +85,13 @@ class LinuxSched:
             raise OSError("sched_setaffinity is not available on this platform")
         os.sched_setaffinity(tid, cpus)
 
+    def threads(self) -> list[int]:
+        """This process's thread ids (Linux /proc; none elsewhere)."""
+        try:
+            return [int(t) for t in os.listdir("/proc/self/task")]
+        except OSError:
+            return []
+
 
 @dataclass(frozen=True)
 class SchedRequest:
@@ -94,10 +102,12 @@ class SchedRequest:
     priority: int = 10
     fallback_nice: int = -10
     cpus: tuple[int, ...] = ()
+    others_nice: int = 0
 
     @staticmethod
     def of(cfg: LoopConfig) -> SchedRequest:
-        return SchedRequest(cfg.realtime, cfg.realtime_policy, cfg.realtime_priority, cfg.fallback_nice, cfg.cpus)
+        return SchedRequest(cfg.realtime, cfg.realtime_policy, cfg.realtime_priority, cfg.fallback_nice, cfg.cpus,
+                            cfg.others_nice)
 
 
 @dataclass(frozen=True)
@@ -109,6 +119,7 @@ class SchedOutcome:
     nice: int | None = None       # the thread's nice now (None when not read)
     cpus: tuple[int, ...] = ()    # pinned to these, when asked for and permitted
     why: str = ""                 # why it got less than it asked for (empty: all it asked for)
+    others_lowered: int = 0       # the process's other threads whose nice was lowered (others_nice)
 
     @property
     def realtime(self) -> bool:
@@ -203,3 +214,22 @@ def check_required(req: SchedRequest, sys_: SchedOs | None = None) -> None:
     th.join()
     if refused:
         raise refused[0]
+
+
+def lower_others(nice: int, keep_tid: int, sys_: SchedOs) -> tuple[int, str]:
+    """The process's other threads (the link's, zenoh's, the log's) to `nice`, so that one
+    holding the interpreter when a tick is due is not kept off the CPU as long; the count
+    lowered, and why not all (empty: all)."""
+    if nice >= 0:
+        return 0, ""
+    n, refused = 0, ""
+    for tid in sys_.threads():
+        if tid == keep_tid:
+            continue
+        try:
+            if sys_.nice(tid) > nice:
+                sys_.set_nice(tid, nice)
+                n += 1
+        except OSError as e:  # a thread that ended meanwhile, or not permitted
+            refused = refused or f"others' nice {nice}: {_err(e)}"
+    return n, refused
