@@ -149,6 +149,10 @@ def test_the_other_threads_nice_is_lowered_and_the_loops_left_alone() -> None:
     assert lower_others(0, TID, FakeSched()) == (0, "")
     n, why = lower_others(-5, TID, FakeSched(privileged=False, floor=0))
     assert n == 0 and "others' nice -5: Permission denied" in why
+    k = FakeSched()
+    got = claim_cpu(SchedRequest(others_nice=-5), TID, k)
+    assert (got.got, got.others_lowered, got.why) == ("fifo", 2, "") and k.nices == {1: -5, 7: -5}
+    assert claim_cpu(SchedRequest(mode="off", others_nice=-5), TID, FakeSched()) == SchedOutcome("off")
 
 
 def test_check_required_refuses_at_start_up_only_for_required() -> None:

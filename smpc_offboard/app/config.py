@@ -56,8 +56,9 @@ class LoopConfig:
         -10, ge=-20, le=0, doc="its nice when real time is refused (as far as RLIMIT_NICE permits)")
     cpus: tuple[int, ...] = spec((), ge=0, doc="pin the loop's thread to these CPUs (empty: where the system runs it)")
     others_nice: int = spec(
-        0, ge=-20, le=0, doc="the daemon's other threads to this nice when the loop starts (0: leave them), so that "
-                             "one holding the interpreter when a tick is due gets the CPU back sooner")
+        0, ge=-20, le=0, doc="the daemon's other threads to this nice when the loop starts (0: leave them; "
+                             "not with realtime = off), so that one holding the interpreter when a tick is due "
+                             "gets the CPU back sooner")
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ import threading
 import time
 import traceback
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
@@ -33,7 +33,6 @@ from smpc_offboard.app.realtime import (
     SchedOutcome,
     SchedRequest,
     claim_cpu,
-    lower_others,
 )
 from smpc_offboard.contracts import wire
 from smpc_offboard.contracts.events import Event, Severity
@@ -298,21 +297,20 @@ class ControlLoop:
         if self._refused is not None:
             th.join()
             raise self._refused
+        if self.sched is None:  # a bug in the claim: its traceback is on stderr
+            raise RuntimeError("the control loop's thread failed before its first tick")
         return th
 
     def _claim_and_run(self) -> None:
         try:
             self.sched = claim_cpu(SchedRequest.of(self.cfg), threading.get_native_id(), self.sched_os)
+            self.stats.sched = self.sched.got
+            self.emit(sched_event(self.clock.wall(), self.sched))
         except RealtimeRefused as e:
             self._refused = e
-            self._claimed.set()
             return
-        if self.cfg.others_nice < 0:
-            n, why = lower_others(self.cfg.others_nice, threading.get_native_id(), self.sched_os)
-            self.sched = replace(self.sched, others_lowered=n, why="; ".join(w for w in (self.sched.why, why) if w))
-        self.stats.sched = self.sched.got
-        self.emit(sched_event(self.clock.wall(), self.sched))
-        self._claimed.set()
+        finally:  # start() waits for this, whatever happened
+            self._claimed.set()
         self.run()
 
     def run(self) -> None:

@@ -23,7 +23,7 @@ from __future__ import annotations
 import os
 import resource
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Literal, Protocol
 
 if TYPE_CHECKING:
@@ -133,9 +133,18 @@ def _err(e: OSError) -> str:
 def claim_cpu(req: SchedRequest, tid: int, sys_: SchedOs) -> SchedOutcome:
     """Real-time scheduling for thread `tid` if permitted (at the priority asked for, or the
     RLIMIT_RTPRIO limit when that is lower), else its nice lowered to `fallback_nice` (or as
-    far as RLIMIT_NICE permits), else nothing; raises RealtimeRefused for "required"."""
+    far as RLIMIT_NICE permits), else nothing; raises RealtimeRefused for "required". Then,
+    with `others_nice`, the process's other threads lowered to it. "off" touches nothing."""
     if req.mode == "off":
         return SchedOutcome("off")
+    got = _claim_thread(req, tid, sys_)
+    if req.others_nice >= 0:
+        return got
+    n, why = lower_others(req.others_nice, tid, sys_)
+    return replace(got, others_lowered=n, why=_join(got.why, why))
+
+
+def _claim_thread(req: SchedRequest, tid: int, sys_: SchedOs) -> SchedOutcome:
     cpus, why_cpus = _pin(req.cpus, tid, sys_)
     if req.mode == "nice":
         return _fallback_nice(req, tid, sys_, cpus, why_cpus)
