@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from smpc_offboard.app import events as ev
+from smpc_offboard.app import realtime
 from smpc_offboard.app import setup as parts
 from smpc_offboard.app.config import DaemonConfig, controller_with_environment, resolve_mission
 from smpc_offboard.app.gate import NoGate, TickGate
@@ -129,6 +130,10 @@ class Daemon:
     def setup(self) -> None:
         cfg, now = self.cfg, self.clock.wall
         sys.setswitchinterval(cfg.loop.gil_switch_interval_ms / 1e3)
+        try:  # said now, not after the handshake: the loop claims it when it starts
+            realtime.check_required(realtime.SchedRequest.of(cfg.loop))
+        except realtime.RealtimeRefused as e:
+            raise FlightAbort(2, f"loop.realtime = required: {e}") from None
         self.flightlog, self.log_path = parts.open_flightlog(cfg, now(), self.gate)
         if cfg.viz.foxglove:
             self.live = parts.open_live_view(cfg)
@@ -175,8 +180,10 @@ class Daemon:
             on_output=self._on_tick, emit=self.emit, feed=self.feed, clock=self.clock, shadow=self.shadow,
             record=lambda rec: flightlog.write("/smpc/tick", rec["t"], rec), view=self.live,
             publish=self._publish if self.publisher is not None or self.ros2 is not None else None, gate=self.gate)
-        self._loop_thread = threading.Thread(target=self.loop.run, name="control-loop", daemon=True)
-        self._loop_thread.start()
+        try:  # its thread claims real-time scheduling first (realtime.py) and says what it got
+            self._loop_thread = self.loop.start()
+        except realtime.RealtimeRefused as e:
+            raise FlightAbort(2, f"loop.realtime = required: {e}") from None
 
     def _publish(self, what: str, payload: bytes) -> None:
         """The loop's outputs (never blocking the tick): to the native publisher, and to ROS 2."""

@@ -32,8 +32,8 @@ LEFT_OFFBOARD = kind("left_offboard", "the vehicle left OFFBOARD (now {mode}): s
 STATUS = kind("status", "status {phase} pos=({x:.1f}, {y:.1f}, {z:.1f}) speed={speed_m_s:.1f} "
               "nearest_clearance={clearance_m:.2f} step_ms={step_ms:.2f} solve_ms={solve_ms:.3f} {solver_status}",
               "debug")
-OVERRUN = kind("overrun", "tick overrun #{count}: {tick_ms:.1f} ms (period {period_ms:.1f} ms, step {step_ms:.2f} ms) "
-               "in phase {phase}", "warning")
+OVERRUN = kind("overrun", "tick overrun #{count}: {tick_ms:.1f} ms, started {late_ms:.1f} ms late (period "
+               "{period_ms:.1f} ms, step {step_ms:.2f} ms) in phase {phase}", "warning")
 SOLVER_FAILING = kind("solver_failing", "the QP failed {failures} ticks in a row ({status}): {fallback} setpoint sent",
                       "warning")
 SOLVER_BACK = kind("solver_back", "the QP solves again after {failures} failed ticks")
@@ -42,6 +42,7 @@ NO_PROGRESS = kind("no_progress", "no progress along the mission for {seconds:.0
 RISK_BUDGET_SPENT = kind("risk_budget_spent", "the flight's risk budget is spent: {spent:.4f} expected collision "
                          "steps against risk_per_flight {budget} (the obstacles leave less room than the budget "
                          "needs); flying on at the least risk that still gets through", "warning")
+LOOP_SCHED = kind("loop_sched", "control loop thread: {detail}")
 TICK_FAILED = kind("tick_failed", "tick failed: {error}", "error")
 LOOP_STATS = kind("loop_stats", "loop over the last {window_s:.0f} s: {ticks} ticks, tick p50/p99/max "
                   "{tick_ms_p50:.2f}/{tick_ms_p99:.2f}/{tick_ms_max:.2f} ms, {overruns} overruns, RSS {rss_mb:.1f} MB",

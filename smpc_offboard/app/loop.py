@@ -2,8 +2,10 @@
 the policy (policy.py) and carries out what it says: send, log, view, publish.
 
 Time comes from an injected Clock, so a test steps the loop tick by tick (`tick_once`) with
-a manual clock and a fake vehicle; `run()` is the real thing, on its own thread, ticking at
-a fixed rate on the monotonic clock (re-phased after an overrun, never a burst to catch up).
+a manual clock and a fake vehicle; `start()` is the real thing: `run()` on a thread of its
+own, which first claims a CPU (realtime.py: real-time scheduling when permitted) and says what
+it got in a loop_sched event, then ticks at a fixed rate on the monotonic clock (re-phased
+after an overrun, never a burst to catch up).
 """
 
 from __future__ import annotations
@@ -25,8 +27,16 @@ from smpc_offboard.app.config import LoopConfig
 from smpc_offboard.app.gate import NoGate
 from smpc_offboard.app.guide_worker import GuideWorker
 from smpc_offboard.app.policy import Phase, TickInput, TickOutput, TickPolicy
+from smpc_offboard.app.realtime import (
+    LinuxSched,
+    RealtimeRefused,
+    SchedOs,
+    SchedOutcome,
+    SchedRequest,
+    claim_cpu,
+)
 from smpc_offboard.contracts import wire
-from smpc_offboard.contracts.events import Event
+from smpc_offboard.contracts.events import Event, Severity
 from smpc_offboard.contracts.types import ObstaclePrediction, Setpoint, VehicleState
 from smpc_offboard.core import frames
 
@@ -136,10 +146,12 @@ class LoopStats:
     stale_events: int = 0
     sent: int = 0
     tick_failures: int = 0
+    sched: str = ""   # the scheduling the loop's thread got (realtime.Got)
     solve_ms: Timings = field(default_factory=Timings)
     step_ms: Timings = field(default_factory=Timings)
     tick_ms: Timings = field(default_factory=Timings)
     latency_ms: Timings = field(default_factory=Timings)
+    late_ms: Timings = field(default_factory=Timings)  # a tick's start after its due time: the wake-up and the GIL
 
     def summary(self) -> dict[str, Any]:
         def pct(v: Timings, q: float) -> float | None:
@@ -148,8 +160,8 @@ class LoopStats:
         out: dict[str, Any] = {"ticks": self.ticks, "tick_overruns": self.overruns, "setpoints_sent": self.sent,
                                "fallbacks": self.fallbacks, "hard_limited": self.hard_limited,
                                "risk_spent": round(self.risk_spent, 5), "stale_events": self.stale_events,
-                               "tick_failures": self.tick_failures}
-        for name in ("solve_ms", "step_ms", "tick_ms", "latency_ms"):
+                               "tick_failures": self.tick_failures, "sched": self.sched}
+        for name in ("solve_ms", "step_ms", "tick_ms", "latency_ms", "late_ms"):
             v = getattr(self, name)
             out[f"{name}_p50"], out[f"{name}_p99"] = pct(v, 50), pct(v, 99)
         return out
@@ -162,7 +174,7 @@ class ControlLoop:
                  feed: FeedPort | None = None, clock: Clock | None = None, shadow: bool = False,
                  record: Callable[[dict[str, Any]], None] | None = None,
                  view: Any = None, publish: Callable[[str, bytes], None] | None = None,
-                 gate: Any = None) -> None:
+                 gate: Any = None, sched_os: SchedOs | None = None) -> None:
         self.policy, self.vehicle, self.cfg, self.feed = policy, vehicle, cfg, feed
         self.clock = clock or SystemClock()
         self.phase, self.stopping, self.on_output, self.emit = phase, stopping, on_output, emit
@@ -176,6 +188,10 @@ class ControlLoop:
         self._stop = threading.Event()
         self.gate = gate if gate is not None else NoGate()
         self.guides = GuideWorker(self.gate)
+        self.sched_os: SchedOs = sched_os or LinuxSched()
+        self.sched: SchedOutcome | None = None
+        self._claimed = threading.Event()
+        self._refused: RealtimeRefused | None = None
 
     # --- one tick ------------------------------------------------------------------------
     def tick_once(self) -> TickOutput:
@@ -276,6 +292,32 @@ class ControlLoop:
                                 tick_ms_max=float(a.max()), overruns=self.stats.overruns - overruns0,
                                 rss_mb=rss_mb()))
 
+    def start(self) -> threading.Thread:
+        """run() on a thread of its own ("control-loop"), once that thread has claimed its CPU;
+        raises RealtimeRefused (the thread ended, nothing ticked) when loop.realtime is
+        "required" and real time was refused."""
+        th = threading.Thread(target=self._claim_and_run, name="control-loop", daemon=True)
+        th.start()
+        self._claimed.wait()
+        if self._refused is not None:
+            th.join()
+            raise self._refused
+        if self.sched is None:  # a bug in the claim: its traceback is on stderr
+            raise RuntimeError("the control loop's thread failed before its first tick")
+        return th
+
+    def _claim_and_run(self) -> None:
+        try:
+            self.sched = claim_cpu(SchedRequest.of(self.cfg), threading.get_native_id(), self.sched_os)
+            self.stats.sched = self.sched.got
+            self.emit(sched_event(self.clock.wall(), self.sched))
+        except RealtimeRefused as e:
+            self._refused = e
+            return
+        finally:  # start() waits for this, whatever happened
+            self._claimed.set()
+        self.run()
+
     def run(self) -> None:
         self.guides.start()
         clock, stats = self.clock, self.stats
@@ -284,7 +326,7 @@ class ControlLoop:
         window: list[float] = []
         w_t0, w_over = next_t, 0
         while not self._stop.is_set():
-            next_t += period
+            due, next_t = next_t, next_t + period
             t0 = clock.monotonic()
             try:
                 with self.gate.tick():
@@ -298,6 +340,7 @@ class ControlLoop:
             stats.ticks += 1
             if stats.ticks > 5:
                 stats.tick_ms.append(dt * 1e3)
+                stats.late_ms.append((t0 - due) * 1e3)
                 window.append(dt * 1e3)
             if self.cfg.stats_every_s > 0 and clock.monotonic() - w_t0 >= self.cfg.stats_every_s and window:
                 self._window_stats(window, w_t0, w_over)
@@ -308,7 +351,8 @@ class ControlLoop:
                 n = stats.overruns
                 if n <= 10 or n % 100 == 0:  # say when and how long, without flooding the log
                     self.emit(ev.OVERRUN(clock.wall(), count=n, tick_ms=dt * 1e3, period_ms=period * 1e3,
-                                         step_ms=self._last_step_ms, phase=self.phase().value))
+                                         step_ms=self._last_step_ms, phase=self.phase().value,
+                                         late_ms=(t0 - due) * 1e3))
                 next_t = clock.monotonic()  # re-phase
             else:
                 clock.sleep(wait)
@@ -316,3 +360,16 @@ class ControlLoop:
     def stop(self) -> None:
         self._stop.set()
         self.guides.stop()
+
+
+def sched_event(t: float, got: SchedOutcome) -> Event:
+    """The loop_sched event: a warning when the thread got less than it asked for."""
+    desc = {"fifo": f"SCHED_FIFO priority {got.priority}", "rr": f"SCHED_RR priority {got.priority}",
+            "nice": f"nice {got.nice}, not real-time", "none": f"not real-time, nice {got.nice} as it was",
+            "off": "as the system runs it (loop.realtime = off)"}[got.got]
+    pinned = f", on CPUs {list(got.cpus)}" if got.cpus else ""
+    pinned += f", {got.others_lowered} other threads' nice lowered" if got.others_lowered else ""
+    why = f" ({got.why})" if got.why else ""
+    severity: Severity = "warning" if got.why else "info"
+    return ev.LOOP_SCHED(t, severity, policy=got.got, detail=f"{desc}{pinned}{why}", priority=got.priority,
+                         nice=got.nice, cpus=list(got.cpus), others_lowered=got.others_lowered, why=got.why)
