@@ -14,7 +14,7 @@ from smpc_offboard.contracts.types import ObstaclePrediction, VehicleState
 from smpc_offboard.core.control.config import ControllerConfig, ObstacleConfig, ReferenceConfig, RiskConfig
 from smpc_offboard.core.control.controller import SmpcController
 from smpc_offboard.core.control.fallback import fallback_command
-from smpc_offboard.core.control.reference import IntegralAction, MissionReference
+from smpc_offboard.core.control.reference import IntegralAction, MissionReference, near_speed_scale
 from smpc_offboard.core.control.results import Plan
 from smpc_offboard.core.control.risk import FlightRisk, ObstacleRisk, RiskLedger, StageRisk
 from smpc_offboard.core.control.rows import ObstacleRows, linearization_points
@@ -33,6 +33,20 @@ def _pred(oid: str, xy: tuple[float, float], r: float = 1.0, var: float = 0.25) 
 
 
 # --- the reference ---------------------------------------------------------------------------
+def test_near_an_obstacle_the_mission_slows_by_the_time_to_its_edge() -> None:
+    """Known answers: an obstacle of radius 1, sigma 0.5, r_safe 0.5, its centre 4 m away: its
+    edge 2 m beyond r_safe and one sigma. At 4 m/s that is 0.5 s, inside slow_within_s = 1 s:
+    scale 0.5, floored at 0.7; at 2 m/s, 1 s: no slowing; none without obstacles or when off."""
+    cfg = ReferenceConfig(slow_within_s=1.0, slow_floor=0.7)
+    p0, near = np.array([0.0, 0.0, 5.0]), [_pred("a", (4.0, 0.0), r=1.0, var=0.25)]
+    assert near_speed_scale(cfg, p0, np.array([4.0, 0.0, 0.0]), near, 0.5) == pytest.approx(0.7)
+    assert near_speed_scale(ReferenceConfig(slow_within_s=1.0, slow_floor=0.1), p0, np.array([0.0, 4.0, 1.0]),
+                            near, 0.5) == pytest.approx(0.5)
+    assert near_speed_scale(cfg, p0, np.array([2.0, 0.0, 0.0]), near, 0.5) == pytest.approx(1.0)
+    assert near_speed_scale(cfg, p0, np.array([4.0, 0.0, 0.0]), [], 0.5) == 1.0
+    assert near_speed_scale(ReferenceConfig(slow_within_s=0.0), p0, np.array([4.0, 0.0, 0.0]), near, 0.5) == 1.0
+
+
 def test_progress_leads_the_vehicle_by_at_most_lead_s_and_slows_with_the_scale() -> None:
     mission = Mission(LINE, (0.0, 0.0, 5.0))        # already at height: the path starts here
     ref = MissionReference(ReferenceConfig(lead_s=1.0), mission, STAGES)
@@ -137,16 +151,18 @@ def test_stage_obstacle_and_flight_allocations() -> None:
 
 def test_the_gap_floor_keeps_a_strip_open() -> None:
     """Two obstacles of radius 1 with 4 m between their edges, r_safe 0.5, a 1 m strip: each
-    may back off (4 - 1 - 1) / 2 = 1 m, so its delta is no smaller than 1 - Phi(1 / sigma)."""
+    may back off (4 - 1 - 1) / 2 = 1 m, so its delta is no smaller than 1 - Phi(1 / sigma), up to
+    gap_delta_max: a gap that needs more stays closed (the budget's share at most gap_delta_max)."""
     rows = ObstacleRows(ObstacleConfig(r_safe_m=0.5), max_obstacles=10, n_stages=30)
     geo = rows.geometry([_pred("a", (10.0, 3.0)), _pred("b", (10.0, -3.0))], np.tile([0.0, 0.0], (30, 1)),
                         np.zeros(2), np.array([1.0, 0.0]))
     mission = Mission(LINE, (0.0, 0.0, 5.0))
-    flight = FlightRisk(RiskConfig(mode="flight", per_flight=1e-6, delta=0.5, gap_width_m=1.0), 0.5, 0.1,
-                        mission, RiskLedger())
     from scipy.stats import norm
 
-    np.testing.assert_allclose(flight.deltas(geo, 0.0), norm.sf(1.0 / 0.5), rtol=1e-9)
+    for cap, want in ((0.5, norm.sf(1.0 / 0.5)), (0.01, 0.01)):
+        flight = FlightRisk(RiskConfig(mode="flight", per_flight=1e-6, delta=0.5, gap_width_m=1.0, gap_delta_max=cap),
+                            0.5, 0.1, mission, RiskLedger())
+        np.testing.assert_allclose(flight.deltas(geo, 0.0), want, rtol=1e-9)
 
 
 # --- shaping and the fallback ---------------------------------------------------------------

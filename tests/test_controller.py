@@ -565,7 +565,8 @@ def _inside_step(recovery: float) -> SmpcController:
     """env1's controller, the vehicle 6.4 m from a static obstacle's centre (radius 5,
     covariance I: inside its tightened boundary), flying at it at 1 m/s."""
     sc = load_scenario(ROOT / "scenarios/env1.toml")
-    cfg = config_for(sc, {"risk.mode": "stage", "risk.delta": 0.05, "obstacles.recovery_acc_m_s2": recovery})
+    cfg = config_for(sc, {"risk.mode": "stage", "risk.delta": 0.05, "obstacles.recovery_acc_m_s2": recovery,
+                          "reference.slow_within_s": 0.0})  # the rows alone, the reference at its speed
     ctl = SmpcController(cfg, Mission(sc.mission, sc.vehicle.start_enu_m))
     st = VehicleState(0.0, [-26.4, 25.0, 10.0], [1.0, 0.0, 0.0], [1, 0, 0, 0], armed=True)
     preds = [ObstaclePrediction("o", 5.0, np.tile([-20.0, 25.0], (30, 1)), np.tile(np.eye(2), (30, 1, 1)))]

@@ -83,15 +83,21 @@ def test_a_covered_goal_and_a_closed_route_are_said() -> None:
 
 def test_inflation_keeps_the_chance_constraints_and_the_gap() -> None:
     """r + r_safe + Phi^-1(1 - delta) sigma + clearance for one alone; two whose edges are 6 m
-    apart keep a 2 m strip (each grown by (6 - 2) / 2 = 2 m), never less than r_safe."""
+    apart keep a 2 m strip (each grown by (6 - 2) / 2 = 2 m, not 2.15) when each side's back-off
+    at the gap's delta fits (sigma 0.4 m: r_safe + 2.88 sigma = 1.65 m), and stay closed, their
+    whole inflation, when it does not (sigma 1 m: 3.38 m a side, 8.8 m with the strip)."""
     cov = np.tile(np.eye(2), (30, 1, 1))
     alone = inflated_obstacles(GuideConfig(delta=0.0227501319, clearance_m=0.5),
-                               [ObstaclePrediction("a", 2.0, np.tile([0.0, 0.0], (30, 1)), cov)], 0.5, 0.1, 2.0)
+                               [ObstaclePrediction("a", 2.0, np.tile([0.0, 0.0], (30, 1)), cov)], 0.5, 0.1, 2.0, 0.002)
     assert alone[0].radius_m == pytest.approx(2.0 + 0.5 + 2.0 + 0.5, abs=1e-6)
-    pair = inflated_obstacles(GuideConfig(), [ObstaclePrediction("a", 2.0, np.tile([0.0, 0.0], (30, 1)), cov),
-                                              ObstaclePrediction("b", 2.0, np.tile([10.0, 0.0], (30, 1)), cov)],
-                              0.5, 0.1, 2.0)
-    assert [o.radius_m for o in pair] == pytest.approx([4.0, 4.0])
+
+    def pair(c: np.ndarray) -> list[float]:
+        return [o.radius_m for o in inflated_obstacles(
+            GuideConfig(), [ObstaclePrediction("a", 2.0, np.tile([0.0, 0.0], (30, 1)), c),
+                                              ObstaclePrediction("b", 2.0, np.tile([10.0, 0.0], (30, 1)), c)],
+            0.5, 0.1, 2.0, 0.002)]
+    assert pair(0.16 * cov) == pytest.approx([4.0, 4.0])
+    assert pair(cov) == pytest.approx([2.0 + 0.5 + 2.878 + 0.5] * 2, abs=1e-3)  # delta 0.002
     moving = ObstaclePrediction("m", 1.0, np.array([[0.1 * k, 0.0] for k in range(30)]), 0.0 * cov)
     assert inflated_obstacles(GuideConfig(clearance_m=0.0), [moving], 0.5, 0.1)[0].radius_m == pytest.approx(
         1.0 + 0.5 + 1.0 * 1.5)   # 1 m/s for 1.5 s

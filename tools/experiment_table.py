@@ -84,6 +84,11 @@ PLANS: dict[str, Plan] = {
         "generated worlds (tools.worlds: 1-3 legs of 6-14 m at 2-4 m/s, 4-10 obstacles of 2-6 m of every motion, "
         "waypoints inside obstacles, pairs with gaps, crossing obstacles), never tuned on, at the default",
         (Generated(),), (DEFAULT,), seeds=3, rows=("variant",), detail=True),
+    "tuning-worlds": Plan(
+        "the generated worlds the guide, the gap rule and the slowing were tuned on (1000-1039, 3000-3239; "
+        "random-worlds and random-worlds-parts are never looked at while tuning): where a change is tried first", (
+            Generated(40, first_seed=1000), Generated(240, first_seed=3000)), (DEFAULT,), seeds=1, rows=("variant",),
+        detail=True),
     "random-worlds-parts": Plan(
         "the generated worlds with each part of the default taken away: the guide path, the IMM tracker, both "
         "(the default before issue 27)", (Generated(60, first_seed=2001),),

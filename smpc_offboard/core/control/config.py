@@ -28,6 +28,11 @@ class ReferenceConfig:
         1.0, ge=0.0, doc="each stage's reference at most this far across the path from the vehicle (0: off): "
                          "a detour's way back is pulled by this, not by the whole detour, which made the plan "
                          "sprint around the obstacle to get back")
+    slow_within_s: float = spec(
+        1.0, ge=0.0, doc="the mission's clock slows where the nearest obstacle's edge (beyond r_safe and one sigma) "
+                         "is less than this far ahead at the vehicle's speed: a pass at speed leaves no time for "
+                         "what its prediction missed (0: off)")
+    slow_floor: float = spec(0.7, gt=0.0, le=1.0, doc="the least of that slowing: a share of the mission's speed")
     yaw_policy: Literal["path", "fixed"] = spec("path", doc="path: face the direction of travel")
     yaw_enu_rad: float = spec(0.0, doc="yaw_policy = fixed")
     yaw_rate_limit_rad_s: float = spec(1.0, gt=0.0)
@@ -90,6 +95,10 @@ class RiskConfig:
         2.0, ge=0.0,
         doc="mode = flight: where two obstacles leave a gap, each backs off at most so much that a strip this wide "
             "stays between them (with r_safe); the share of the budget rises there, and the ledger shows it; 0: never")
+    gap_delta_max: float = spec(
+        0.002, gt=0.0, le=0.5,
+        doc="mode = flight: the most a gap may raise a row's delta; a gap that needs more is too narrow for the "
+            "budget and stays closed (the guide goes round it, or waits and holds)")
 
 
 @dataclass(frozen=True)

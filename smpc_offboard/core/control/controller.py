@@ -30,7 +30,13 @@ from smpc_offboard.core.control import guide, rows_kernel
 from smpc_offboard.core.control.config import ControllerConfig, resolve_solver
 from smpc_offboard.core.control.fallback import fallback_command, hover_plan
 from smpc_offboard.core.control.guide import GuidePath, GuideRequest
-from smpc_offboard.core.control.reference import IntegralAction, MissionReference, StageReference, clamp
+from smpc_offboard.core.control.reference import (
+    IntegralAction,
+    MissionReference,
+    StageReference,
+    clamp,
+    near_speed_scale,
+)
 from smpc_offboard.core.control.results import Diagnostics, ObstacleRows, Plan, StepResult
 from smpc_offboard.core.control.risk import RiskLedger, make_allocator
 from smpc_offboard.core.control.rows import ObstacleRows as RowBuilder
@@ -121,10 +127,11 @@ class SmpcController:
         g, progress = self.cfg.guide, self.reference.progress_s
         if not g.enabled or progress is None or progress < self.mission.takeoff_end_s - 1e-6:
             return None
-        gap = self.cfg.risk.gap_width_m if self.cfg.risk.mode == "flight" else 0.0
+        risk = self.cfg.risk
+        gap = (risk.gap_width_m, min(risk.delta, risk.gap_delta_max)) if risk.mode == "flight" else (0.0, 0.0)
         # other vehicles move on plans of their own: the MPC's rows keep clear of them, the guide does not route
         fixed = [p for p in predictions if p.source != "vehicle"]
-        obstacles = guide.inflated_obstacles(g, fixed, self.cfg.obstacles.r_safe_m, self.cfg.mpc_dt_s, gap)
+        obstacles = guide.inflated_obstacles(g, fixed, self.cfg.obstacles.r_safe_m, self.cfg.mpc_dt_s, *gap)
         return GuideRequest(t, np.array(state.pos_enu_m, dtype=float), progress, obstacles)
 
     def plan_guide(self, request: GuideRequest, previous: GuidePath | None = None) -> GuidePath:
@@ -155,6 +162,10 @@ class SmpcController:
         dt_tick = 0.0 if mem.t is None else clamp(t - mem.t, 0.0, 1.0)
         mem.t = t
         p0, vel = np.asarray(state.pos_enu_m, float), np.asarray(state.vel_enu_m_s, float)
+        g = self.reference.guide
+        if g is None or not (g.blocked or g.covered):  # on the way (a wait point is no place to slow)
+            fixed = [p for p in predictions if p.source != "vehicle"]   # other vehicles: their own plans
+            scale *= near_speed_scale(cfg.reference, p0, vel, fixed, cfg.obstacles.r_safe_m)
         ref = self.reference.step(p0, dt_tick, scale)
         yaw = ref.yaw_enu_rad
         self.qp.set_yaw(yaw)

@@ -85,32 +85,35 @@ class GuidePath:
 
 
 def inflated_obstacles(cfg: GuideConfig, predictions: Sequence[ObstaclePrediction], r_safe_m: float,
-                       stage_dt_s: float, gap_width_m: float = 0.0) -> tuple[GuideObstacle, ...]:
+                       stage_dt_s: float, gap_width_m: float = 0.0,
+                       gap_delta: float = 0.0) -> tuple[GuideObstacle, ...]:
     """Each predicted obstacle as a disk: its mean now, grown beyond r_obs by r_safe + z sigma_max
-    + the clearance + (moving) its speed times motion_lookahead_s; but where two obstacles
-    leave a gap wide enough for a strip of gap_width_m and both r_safe, by at most half of
-    what leaves that strip: the risk allocation's gap floor (risk.py), so that the guide does
-    not close a gap the MPC may take. A narrower gap stays closed: too narrow for the budget."""
+    + the clearance + (moving) its speed times motion_lookahead_s. Where two obstacles leave a
+    gap that a strip of gap_width_m fits with each side backed off by r_safe + Phi^-1(1 - gap_delta)
+    sigma, each grows by at most half of what leaves that strip: the risk allocation's gap floor
+    (risk.py, capped at gap_delta as well), so that the guide does not close a gap the MPC may
+    take. A narrower gap stays closed: too narrow for the budget."""
     if not predictions:
         return ()
     z = float(chance.back_off_factor(cfg.delta))
     means = np.array([p.means_enu_m[0] for p in predictions], dtype=float)
     radii = np.array([p.radius_m for p in predictions], dtype=float)
-    grow = np.empty(len(predictions))
+    grow, sigma = np.empty(len(predictions)), np.empty(len(predictions))
     for i, p in enumerate(predictions):
-        sigma = math.sqrt(max(float(np.linalg.eigvalsh(p.covs_enu_m2[0])[-1]), 0.0))
+        sigma[i] = math.sqrt(max(float(np.linalg.eigvalsh(p.covs_enu_m2[0])[-1]), 0.0))
         k = min(len(p.means_enu_m) - 1, 10)   # about a second of the prediction: its speed
         speed = float(np.hypot(*(p.means_enu_m[k] - means[i]))) / max(k * stage_dt_s, 1e-9) if k else 0.0
-        grow[i] = r_safe_m + z * sigma + cfg.clearance_m + speed * cfg.motion_lookahead_s
-    if gap_width_m > 0.0 and len(predictions) > 1:
+        grow[i] = r_safe_m + z * sigma[i] + cfg.clearance_m + speed * cfg.motion_lookahead_s
+    if gap_width_m > 0.0 and gap_delta > 0.0 and len(predictions) > 1:
         d = np.hypot(*(means[:, None, :] - means[None, :, :]).transpose(2, 0, 1))
         gaps = d - radii[:, None] - radii[None, :]
         np.fill_diagonal(gaps, np.inf)
-        gap = gaps.min(axis=1)
-        # a gap wide enough for the strip and both r_safe is kept open (as the risk's gap floor does);
-        # a narrower one is too narrow for the budget: the obstacles keep their whole inflation (closed)
-        wide = gap >= gap_width_m + 2.0 * r_safe_m
-        grow = np.where(wide, np.maximum(np.minimum(grow, 0.5 * (gap - gap_width_m)), r_safe_m), grow)
+        j = gaps.argmin(axis=1)
+        gap = gaps[np.arange(len(j)), j]
+        # the least each side may back off in a gap: r_safe and the gap floor's largest delta
+        least = r_safe_m + float(chance.back_off_factor(gap_delta)) * sigma
+        wide = gap >= gap_width_m + least + least[j]
+        grow = np.where(wide, np.maximum(np.minimum(grow, 0.5 * (gap - gap_width_m)), least), grow)
     return tuple(GuideObstacle(p.obstacle_id, means[i], float(radii[i] + grow[i])) for i, p in enumerate(predictions))
 
 

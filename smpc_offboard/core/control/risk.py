@@ -132,7 +132,7 @@ class FlightRisk:
         d = np.minimum(chance.row_delta_for_collision_risk(np.full(len(geo.ids), self.step_risk),
                                                            geo.sigma_obstacle, self.r_safe_m), cfg.delta)
         if cfg.gap_width_m > 0.0 and len(geo.radii_all) > 1:
-            d = np.maximum(d, np.minimum(self.gap_floor(geo), cfg.delta))
+            d = np.maximum(d, np.minimum(self.gap_floor(geo), min(cfg.delta, cfg.gap_delta_max)))
         return d
 
     def gap_floor(self, geo: RowGeometry) -> F64:
