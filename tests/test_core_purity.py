@@ -71,7 +71,8 @@ def _reach(mod: str) -> set[str]:
 
 
 CORE = _modules(PKG / "core", "smpc_offboard.core") + _modules(PKG / "contracts", "smpc_offboard.contracts")
-PURE_APP = ["smpc_offboard.app.policy", "smpc_offboard.app.procedure", "smpc_offboard.app.guiding"]
+PURE_APP = ["smpc_offboard.app.policy", "smpc_offboard.app.procedure", "smpc_offboard.app.guiding",
+            "smpc_offboard.app.fleet"]
 
 
 @pytest.mark.parametrize("mod", CORE + [m for m in PURE_APP if _path(m) is not None])

@@ -24,6 +24,7 @@ from smpc_offboard.contracts.tomlconf import (
 )
 from smpc_offboard.contracts.wire import Plausibility
 from smpc_offboard.core.control.config import ControllerConfig
+from smpc_offboard.core.fleet.plans import NeighbourConfig
 from smpc_offboard.core.model import QuadParams
 from smpc_offboard.core.tracking.sources import SourcesConfig
 from smpc_offboard.core.tracking.tracker import TrackerConfig
@@ -93,6 +94,27 @@ class ZenohConfig:
 
 
 @dataclass(frozen=True)
+class FleetConfig:
+    """Several vehicles, one daemon each (docs/fleet.md): each publishes its plan with its
+    uncertainty (smpc.vehicle.plan/2 on <prefix>/vehicles/<vid>/plan) and keeps clear of the
+    others' in the same chance constraints and risk budget as obstacles."""
+
+    enabled: bool = spec(True, doc="publish this vehicle's plan and take the other vehicles' (needs zenoh)")
+    vehicle_radius_m: float = spec(0.5, gt=0.0, le=10.0, doc="this vehicle's radius: what the others keep clear of")
+    priority: int = spec(0, ge=0, le=1000, doc="published with the plan (higher: others give way first; "
+                                               "docs/fleet.md)")
+    placement_sigma_m: float = spec(
+        0.3, ge=0.0, le=50.0,
+        doc="1-sigma horizontal error of this vehicle's place in the world (plain GPS 1-2 m, RTK 0.02-0.05 m, "
+            "one SITL world 0): in the covariance it publishes, so placement errors count for both vehicles")
+    plan_hz: float = spec(10.0, ge=10.0, le=200.0, doc="the plan is published this often while the SMPC solves")
+    tracking_floor_m2: float = spec(0.01, gt=0.0, le=100.0,
+                                    doc="least variance (m^2) of the published covariance at every stage")
+    neighbours: NeighbourConfig = spec(NeighbourConfig(), doc="how the other vehicles' plans are taken "
+                                                              "(core.fleet.plans)")
+
+
+@dataclass(frozen=True)
 class LogConfig:
     path: str = spec("", doc="MCAP flight log; empty: runs/flight-<time>.mcap")
     level: Literal["debug", "info", "warning", "error"] = spec(
@@ -121,6 +143,7 @@ class DaemonConfig:
     log: LogConfig = spec(LogConfig())
     viz: VizConfig = spec(VizConfig())
     ros2: Ros2Config = spec(Ros2Config(), doc="the daemon on a ROS 2 graph through rmw_zenoh (io/ros2, docs/ros2.md)")
+    fleet: FleetConfig = spec(FleetConfig(), doc="other vehicles' plans, and ours for them (docs/fleet.md)")
 
     def __post_init__(self) -> None:
         if not self.scenario and self.mission is None:

@@ -16,10 +16,11 @@ import numpy as np
 
 from smpc_offboard.app import events as ev
 from smpc_offboard.app.config import FlightConfig, LoopConfig
+from smpc_offboard.app.fleet import FleetSide, plan_phase
 from smpc_offboard.app.guiding import GuideSchedule
 from smpc_offboard.app.procedure import Phase
 from smpc_offboard.contracts.events import Event
-from smpc_offboard.contracts.types import ObstaclePrediction, Setpoint, VehicleState
+from smpc_offboard.contracts.types import ObstaclePrediction, Setpoint, VehiclePlan, VehicleState
 from smpc_offboard.core import frames
 from smpc_offboard.core.control.controller import SmpcController, StepResult
 from smpc_offboard.core.control.guide import GuidePath, GuideRequest
@@ -41,6 +42,7 @@ class TickInput:
     stopping: bool = False              # a stop was asked for: the procedure is handing over
     last_step_ms: float = math.nan      # the previous tick's step, for the status event
     guide: GuidePath | None = None      # a guide planned since the last tick (guiding.py), to follow now
+    neighbours: Sequence[VehiclePlan] = ()   # the other vehicles' latest plans (io/fleet.py), fleet on
 
 
 @dataclass(frozen=True)
@@ -54,6 +56,7 @@ class TickOutput:
     stale_started: bool = False         # telemetry went stale on this tick
     no_progress: bool = False           # flying with no progress (or the way blocked): Hold, with the reason
     guide_request: GuideRequest | None = None   # a guide to plan, outside the tick
+    plan: VehiclePlan | None = None     # this vehicle's plan to publish for the others (fleet on)
 
 
 @dataclass
@@ -87,8 +90,8 @@ class TickPolicy:
     STATUS_EVERY_S = 2.0
 
     def __init__(self, loop: LoopConfig, flight: FlightConfig, hover_thrust_normalized: float,
-                 hover_thrust_n: float) -> None:
-        self.loop, self.flight_cfg = loop, flight
+                 hover_thrust_n: float, fleet: FleetSide | None = None) -> None:
+        self.loop, self.flight_cfg, self.fleet = loop, flight, fleet
         self.hover_thrust_normalized, self.hover_thrust_n = hover_thrust_normalized, hover_thrust_n
         self.flight: Flight | None = None
         self.mem = _Memory()
@@ -128,13 +131,33 @@ class TickPolicy:
             self.mem.yaw_enu_rad = frames.yaw_enu_of(st.q_enu_flu)
         result: StepResult | None = None
         goal, hold, req = False, "", None
+        if self.fleet is not None and fresh and st is not None:
+            self.fleet.observe(inp.t_wall, st)
         if phase.controlling and fresh and fl is not None and st is not None:
             result, goal, hold, req = self._control(inp, st, fl, events)
-            if hold:
-                return TickOutput(self._ramped(result.setpoint, inp.t_mono), result, tuple(events), reason=hold,
-                                  no_progress=True, guide_request=req)
-        out = self._command(inp, fresh, result, goal, events)
-        return replace(out, guide_request=req) if req is not None else out
+        if hold:
+            assert result is not None
+            out = TickOutput(self._ramped(result.setpoint, inp.t_mono), result, tuple(events), reason=hold,
+                             no_progress=True)
+        else:
+            out = self._command(inp, fresh, result, goal, events)
+        plan = self._plan(inp, result) if self.fleet is not None else None
+        return replace(out, guide_request=req, plan=plan) if req is not None or plan is not None else out
+
+    def _plan(self, inp: TickInput, result: StepResult | None) -> VehiclePlan | None:
+        """The plan to publish now (fleet.plan_hz): the SMPC's, or, armed in the air with no
+        SMPC flying it (Hold, landing, a failsafe, shadow), the vehicle coasting at its velocity;
+        nothing on the ground or without a fresh state."""
+        fs, st = self.fleet, inp.state
+        assert fs is not None
+        if st is None or inp.state_age_s > self.loop.stale_state_s or not fs.due(inp.t_wall):
+            return None
+        phase = plan_phase(inp.phase, inp.vehicle_mode)
+        if result is not None and inp.phase is not Phase.SHADOW:   # shadow: the SMPC's plan is not flown
+            return fs.plan(inp.t_wall, result.plan.positions_enu_m, phase)
+        if st.armed and inp.landed_state == LANDED_STATE_IN_AIR:
+            return fs.coast(inp.t_wall, st, phase)
+        return None
 
     def _control(self, inp: TickInput, st: VehicleState, fl: Flight, events: list[Event]
                  ) -> tuple[StepResult, bool, str, GuideRequest | None]:
@@ -145,7 +168,13 @@ class TickPolicy:
         events += evs
         if inp.guide is not None:
             fl.controller.follow_guide(inp.guide)
-        result = fl.controller.step(t, st, inp.predictions, speed_scale=scale)
+        preds = inp.predictions
+        if self.fleet is not None and inp.neighbours:   # the other vehicles: obstacles of source "vehicle"
+            preds = [*preds, *self.fleet.neighbours(inp.neighbours, t, fl.controller.stage_offsets_s, st)]
+            inp = replace(inp, predictions=preds)
+        result = fl.controller.step(t, st, preds, speed_scale=scale)
+        if self.fleet is not None:
+            self.fleet.solved(t, result.plan.positions_enu_m)
         d = result.diagnostics
         if inp.t_mono - mem.last_status_mono >= self.STATUS_EVERY_S:
             mem.last_status_mono = inp.t_mono
