@@ -19,7 +19,7 @@ import pytest
 import zenoh
 
 from smpc_offboard.contracts import wire
-from smpc_offboard.contracts.types import VehicleState
+from smpc_offboard.contracts.types import VehiclePlan, VehicleState
 from smpc_offboard.core.tracking.tracker import ObstacleTracker, TrackerConfig
 from smpc_offboard.io.ros2 import codec, graph
 from smpc_offboard.io.ros2 import schema as sm
@@ -111,7 +111,8 @@ def test_the_bridge_on_the_graph(router: str) -> None:
         bridge.offer("tracks", wire.encode_tracks(now, feed.snapshot(now)))
         t_end = time.monotonic() + 4.0
         while time.monotonic() < t_end:   # the daemon's loop offering its plans (at 20 Hz here)
-            bridge.offer("plan", wire.encode_plan(time.time(), 0.1, plan))
+            bridge.offer("plan", wire.encode_plan(VehiclePlan("1", time.time(), 0.1 * np.arange(31), plan,
+                                                            np.tile(0.01 * np.eye(2), (31, 1, 1)), 0.5)))
             time.sleep(0.05)
         for s_ in (sub, *subs):
             s_.undeclare()

@@ -160,7 +160,8 @@ def test_pose_input(sch: Schema) -> None:
 def test_every_output_round_trips_through_rosbags(sch: Schema) -> None:
     rng = np.random.default_rng(5)
     plan = rng.uniform(-50, 50, (30, 3))
-    p = sch.deserialize(sch.serialize(codec.path_message(sch, 1000.25, "map", 0.1, plan), sm.PATH), sm.PATH)
+    msg = codec.path_message(sch, 1000.25, "map", 0.1 * np.arange(30), plan)
+    p = sch.deserialize(sch.serialize(msg, sm.PATH), sm.PATH)
     assert p.header.frame_id == "map" and len(p.poses) == 30
     np.testing.assert_allclose([[q.pose.position.x, q.pose.position.y, q.pose.position.z] for q in p.poses], plan)
     np.testing.assert_allclose([codec.stamp_s(q.header.stamp) for q in p.poses], 1000.25 + 0.1 * np.arange(30),

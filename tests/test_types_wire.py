@@ -138,8 +138,6 @@ def test_other_payload_round_trips() -> None:
     assert wire.decode_truth(wire.encode_truth(t)) == t
     s = wire.decode_vehicle_state(wire.encode_vehicle_state(1.0, [1, 2, 3], [0, 0, 0], "OFFBOARD", True))
     assert s["mode"] == "OFFBOARD" and s["position"] == [1.0, 2.0, 3.0]
-    p = wire.decode_plan(wire.encode_plan(1.0, 0.1, np.ones((30, 3))))
-    assert len(p["positions"]) == 30
     tr = wire.decode_tracks(wire.encode_tracks(1.0, [("o1", 5.0, np.zeros(2), np.eye(2))]))
     assert tr["tracks"][0]["id"] == "o1"
     with pytest.raises(wire.WireError):

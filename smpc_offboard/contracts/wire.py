@@ -16,16 +16,17 @@ import numpy as np
 
 from smpc_offboard.contracts import geodesy
 from smpc_offboard.contracts.tomlconf import spec
-from smpc_offboard.contracts.types import TRACK_MODELS, Detection, TrackEstimate
+from smpc_offboard.contracts.types import TRACK_MODELS, VEHICLE_PHASES, Detection, TrackEstimate, VehiclePlan
 
 DETECTION = "smpc.obstacle.detection/1"
 TRACK = "smpc.obstacle.track/1"
 TRUTH = "smpc.obstacle.truth/1"
 VEHICLE_STATE = "smpc.vehicle.state/1"
-PLAN = "smpc.vehicle.plan/1"
+PLAN = "smpc.vehicle.plan/2"
 TRACKS = "smpc.vehicle.tracks/1"
 ENCODING = "application/json"
 MAX_PAYLOAD_BYTES = 65536
+MAX_PLAN_STAGES = 1000   # the decode's bound (the plausibility's max_plan_stages is tighter)
 
 
 class WireError(ValueError):
@@ -33,7 +34,7 @@ class WireError(ValueError):
 
     CAUSES = (
         "too_large", "parse", "not_object", "schema", "frame", "shape_kind", "missing_field",
-        "type", "non_finite", "radius", "covariance", "id", "stamp", "position", "implausible",
+        "type", "non_finite", "radius", "covariance", "id", "stamp", "position", "implausible", "plan",
     )
 
     def __init__(self, cause: str, detail: str) -> None:
@@ -250,46 +251,91 @@ def decode_track(payload: bytes | str) -> TrackEstimate:
 
 @dataclass(frozen=True)
 class Plausibility:
-    """What a detection or a track may claim and still steer the vehicle (the feed's checks,
-    after the decode's): a larger radius, a wider covariance (m^2, or m^2/s^2 for a track's
-    velocity), a faster track, a stamp from the future, a position far outside the world:
-    rejected as `implausible` (or `stamp`) and counted."""
+    """What a detection, a track or another vehicle's plan may claim and still steer the
+    vehicle (the feeds' checks, after the decode's): a larger radius, a wider covariance (m^2,
+    or m^2/s^2 for a track's velocity), a faster track or plan, a stamp from the future, a
+    position far outside the world, a plan of too many stages or too long: rejected as
+    `implausible` (or `stamp`) and counted."""
 
     max_radius_m: float = spec(50.0, gt=0.0, doc="larger obstacles are not an obstacle detector's")
-    max_covariance_m2: float = spec(100.0, gt=0.0, doc="largest eigenvalue of a detection's covariance")
+    max_covariance_m2: float = spec(100.0, gt=0.0, doc="largest eigenvalue of a detection's (or a plan stage's) "
+                                                       "covariance")
     max_future_s: float = spec(0.5, ge=0.0, doc="a stamp this far ahead of our clock is refused (clock skew)")
     max_past_s: float = spec(
         30.0, gt=0.0, doc="a detection, or a track last observed, this long before our clock is refused")
     box_margin_m: float = spec(50.0, ge=0.0, doc="positions this far outside the environment box are refused")
-    max_speed_m_s: float = spec(20.0, gt=0.0, doc="a track's velocity at most (m/s)")
+    max_speed_m_s: float = spec(20.0, gt=0.0, doc="a track's velocity, a plan's speed between stages, at most (m/s)")
+    max_vehicle_radius_m: float = spec(10.0, gt=0.0, doc="another vehicle's radius at most (m)")
+    max_plan_stages: int = spec(200, ge=2, doc="a plan's stages at most (N+1)")
+    max_plan_span_s: float = spec(60.0, gt=0.0, doc="a plan's last stage at most this long after its stamp")
+    max_plan_past_s: float = spec(5.0, gt=0.0, doc="a plan this long before our clock is refused (one that old is "
+                                                   "dropped anyway: fleet.neighbours.timeout_s)")
 
 
-def check_plausible(d: Detection | TrackEstimate, limits: Plausibility, now_wall: float,
-                    box: tuple[Sequence[float], Sequence[float]] | None = None) -> None:
-    """WireError('implausible' | 'stamp') for a well-formed detection or track that cannot be
-    true: the same rules for both, and for a track its velocity's speed and covariance."""
-    if d.radius_m > limits.max_radius_m:
-        raise WireError("implausible", f"radius {d.radius_m:g} m > {limits.max_radius_m:g}")
-    covs = [d.measurement_cov_m2] if isinstance(d, Detection) else [d.position_cov_m2, d.velocity_cov_m2_s2]
+def _check_covs(covs: Sequence[np.ndarray | None], limits: Plausibility) -> None:
     for c in covs:
         if c is not None:
             big = float(np.max(np.linalg.eigvalsh(np.asarray(c))))
             if big > limits.max_covariance_m2:
                 raise WireError("implausible", f"covariance {big:.3g} > {limits.max_covariance_m2:g}")
+
+
+def _check_stamp(stamp: float, seen: float, max_past_s: float, limits: Plausibility, now_wall: float) -> None:
+    if stamp > now_wall + limits.max_future_s:
+        raise WireError("stamp", f"{stamp - now_wall:.3g} s in the future")
+    if seen < now_wall - max_past_s:
+        raise WireError("stamp", f"observed {now_wall - seen:.3g} s ago")
+
+
+def _check_box(xy: np.ndarray, limits: Plausibility, box: tuple[Sequence[float], Sequence[float]] | None) -> None:
+    """Every row of xy (K, 2) inside the box and its margin."""
+    if box is None:
+        return
+    lo, hi, m = box[0], box[1], limits.box_margin_m
+    out = ((xy[:, 0] < lo[0] - m) | (xy[:, 0] > hi[0] + m) | (xy[:, 1] < lo[1] - m) | (xy[:, 1] > hi[1] + m))
+    if out.any():
+        x, y = (float(v) for v in xy[int(np.argmax(out))])
+        raise WireError("implausible", f"position ({x:.1f}, {y:.1f}) more than {m:g} m outside the world")
+
+
+def check_plausible(d: Detection | TrackEstimate | VehiclePlan, limits: Plausibility, now_wall: float,
+                    box: tuple[Sequence[float], Sequence[float]] | None = None) -> None:
+    """WireError('implausible' | 'stamp') for a well-formed detection, track or plan that
+    cannot be true: the same rules for all (radius, covariances, stamps, the box), and for a
+    track its velocity's speed, for a plan its speed between stages, its stages and its span."""
+    if isinstance(d, VehiclePlan):
+        _check_plan(d, limits, now_wall, box)
+        return
+    if d.radius_m > limits.max_radius_m:
+        raise WireError("implausible", f"radius {d.radius_m:g} m > {limits.max_radius_m:g}")
+    _check_covs([d.measurement_cov_m2] if isinstance(d, Detection) else [d.position_cov_m2, d.velocity_cov_m2_s2],
+                limits)
     if isinstance(d, TrackEstimate) and d.velocity_enu_m_s is not None:
         speed = float(np.hypot(*d.velocity_enu_m_s))
         if speed > limits.max_speed_m_s:
             raise WireError("implausible", f"speed {speed:.3g} m/s > {limits.max_speed_m_s:g}")
-    if d.stamp > now_wall + limits.max_future_s:
-        raise WireError("stamp", f"{d.stamp - now_wall:.3g} s in the future")
-    seen = d.stamp if isinstance(d, Detection) else d.seen
-    if seen < now_wall - limits.max_past_s:
-        raise WireError("stamp", f"observed {now_wall - seen:.3g} s ago")
-    if box is not None:
-        lo, hi, m = box[0], box[1], limits.box_margin_m
-        x, y = float(d.position_enu_m[0]), float(d.position_enu_m[1])
-        if not (lo[0] - m <= x <= hi[0] + m and lo[1] - m <= y <= hi[1] + m):
-            raise WireError("implausible", f"position ({x:.1f}, {y:.1f}) more than {m:g} m outside the world")
+    _check_stamp(d.stamp, d.stamp if isinstance(d, Detection) else d.seen, limits.max_past_s, limits, now_wall)
+    _check_box(np.asarray(d.position_enu_m, float)[None, :2], limits, box)
+
+
+def _check_plan(p: VehiclePlan, limits: Plausibility, now_wall: float,
+                box: tuple[Sequence[float], Sequence[float]] | None) -> None:
+    """A plan cannot take a flight: bounded radius, stages, span, speeds and covariances."""
+    if p.radius_m > limits.max_vehicle_radius_m:
+        raise WireError("implausible", f"vehicle radius {p.radius_m:g} m > {limits.max_vehicle_radius_m:g}")
+    n = len(p.times_s)
+    if n > limits.max_plan_stages:
+        raise WireError("implausible", f"{n} stages > {limits.max_plan_stages}")
+    if p.times_s[-1] > limits.max_plan_span_s:
+        raise WireError("implausible", f"plan spans {p.times_s[-1]:.3g} s > {limits.max_plan_span_s:g}")
+    step = np.linalg.norm(np.diff(p.positions_enu_m, axis=0), axis=1) / np.diff(p.times_s)
+    if float(step.max()) > limits.max_speed_m_s:
+        raise WireError("implausible", f"speed {float(step.max()):.3g} m/s between stages > {limits.max_speed_m_s:g}")
+    big = float(np.max(np.linalg.eigvalsh(p.covs_enu_m2)))
+    if big > limits.max_covariance_m2:
+        raise WireError("implausible", f"covariance {big:.3g} > {limits.max_covariance_m2:g}")
+    _check_stamp(p.stamp, p.stamp, limits.max_plan_past_s, limits, now_wall)
+    _check_box(p.positions_enu_m[:, :2], limits, box)
 
 
 @dataclass(frozen=True)
@@ -341,26 +387,83 @@ def decode_vehicle_state(payload: bytes | str) -> dict[str, Any]:
     return obj
 
 
-def encode_plan(stamp: float, dt: float, positions_enu_m: np.ndarray) -> bytes:
+def encode_plan(p: VehiclePlan) -> bytes:
+    """Another vehicle's plan (smpc.vehicle.plan/2, world ENU): its stage times from the stamp,
+    positions (0.1 mm), horizontal covariances per stage (exact: a rounded one may not stay
+    positive semi-definite), radius, phase and priority."""
     return json.dumps({
-        "schema": PLAN, "stamp": stamp, "dt": dt,
-        "positions": np.round(np.asarray(positions_enu_m, dtype=float), 4).tolist(),
+        "schema": PLAN, "id": p.vehicle_id, "stamp": p.stamp, "frame": "world_enu",
+        "times": [round(float(x), 6) for x in p.times_s],
+        "positions": np.round(p.positions_enu_m, 4).tolist(),
+        "covariances": p.covs_enu_m2.tolist(),
+        "radius": float(p.radius_m), "phase": p.phase, "priority": int(p.priority),
     }, separators=(",", ":")).encode()
 
 
-def decode_plan(payload: bytes | str) -> dict[str, Any]:
-    obj = _obj(payload)
-    _schema(obj, PLAN)
-    _num(obj, "stamp")
-    if _num(obj, "dt") <= 0:
-        raise WireError("type", "dt must be positive")
-    pos = obj.get("positions")
-    if not isinstance(pos, list) or not all(isinstance(p, list) and len(p) == 3 for p in pos):
-        raise WireError("type", "positions must be N x 3")
-    arr = np.asarray(pos, dtype=float)
-    if not np.all(np.isfinite(arr)):
-        raise WireError("non_finite", "positions")
-    return obj
+def _numbers(v: Any, key: str, shape: tuple[int, ...]) -> np.ndarray:
+    """A float array of this shape (-1: any length) from nested lists of JSON numbers (not
+    booleans, not strings), all finite; WireError("type" | "non_finite") otherwise."""
+    flat: list[Any] = [v]
+    for _ in shape:   # one level of lists per dimension
+        if {type(x) for x in flat} != {list}:
+            raise WireError("type", f"{key} must be an array of shape {_shape_text(shape)}")
+        flat = [y for x in flat for y in x]
+    if not {type(x) for x in flat} <= _NUMBER_TYPES:   # exact types: a boolean is not a number here
+        raise WireError("type", f"{key} must hold numbers")
+    try:
+        a = np.array(v, dtype=float)
+    except OverflowError:   # an integer past the float range
+        raise WireError("non_finite", key) from None
+    except ValueError:      # ragged
+        raise WireError("type", f"{key} must be an array of shape {_shape_text(shape)}") from None
+    if a.ndim != len(shape) or any(w != -1 and w != g for w, g in zip(shape, a.shape)):
+        raise WireError("type", f"{key} must be an array of shape {_shape_text(shape)}")
+    if not np.isfinite(a).all():
+        raise WireError("non_finite", key)
+    return a
+
+
+_NUMBER_TYPES = {int, float}
+
+
+def _shape_text(shape: tuple[int, ...]) -> str:
+    return "x".join("N" if s < 0 else str(s) for s in shape)
+
+
+def decode_plan(payload: bytes | str) -> VehiclePlan:
+    """Another vehicle's plan, validated: N+1 stage times from 0, increasing; N+1 positions
+    (x, y, z); N+1 symmetric positive semi-definite 2x2 covariances; a positive radius; a
+    known phase; an integer priority. What it may claim: check_plausible."""
+    obj, vid, stamp = _header(payload, PLAN)
+    if obj.get("frame") != "world_enu":
+        raise WireError("frame", f"{str(obj.get('frame'))[:40]!r} (plans are world_enu)")
+    for k in ("times", "positions", "covariances"):
+        if k not in obj:
+            raise WireError("missing_field", k)
+    times = _numbers(obj["times"], "times", (-1,))
+    n = len(times)
+    if n < 2 or n > MAX_PLAN_STAGES or times[0] != 0.0 or not np.all(np.diff(times) > 0.0):
+        raise WireError("plan", f"times: 2 to {MAX_PLAN_STAGES}, from 0, increasing (got {n})")
+    pos = _numbers(obj["positions"], "positions", (n, 3))
+    covs = _numbers(obj["covariances"], "covariances", (n, 2, 2))
+    scale = np.maximum(1.0, np.abs(covs).max(axis=(1, 2)))   # check_covariance's rule, for every stage at once
+    if np.any(np.abs(covs - np.swapaxes(covs, 1, 2)).max(axis=(1, 2)) > 1e-9 * scale):
+        raise WireError("covariance", "covariances not symmetric")
+    if np.any(np.linalg.eigvalsh(covs).min(axis=1) < -1e-12 * scale):
+        raise WireError("covariance", "covariances not positive semi-definite")
+    radius = _num(obj, "radius")
+    if radius <= 0:
+        raise WireError("radius", f"{radius}")
+    phase = obj.get("phase")
+    if phase not in VEHICLE_PHASES:
+        raise WireError("type", f"phase must be one of {VEHICLE_PHASES}, got {str(phase)[:40]!r}")
+    prio = obj.get("priority", 0)
+    if isinstance(prio, bool) or not isinstance(prio, int) or not -2**31 <= prio < 2**31:
+        raise WireError("type", "priority must be an integer")
+    try:
+        return VehiclePlan(vid, stamp, times, pos, covs, radius, str(phase), prio)
+    except ValueError as e:  # what the type checks beyond the decode's (its tolerances)
+        raise WireError("plan", str(e)) from None
 
 
 def encode_tracks(stamp: float, tracks: Sequence[tuple[str, float, np.ndarray, np.ndarray]]) -> bytes:

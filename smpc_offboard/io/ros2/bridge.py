@@ -28,7 +28,7 @@ import numpy as np
 
 from smpc_offboard.contracts import wire
 from smpc_offboard.contracts.events import Event, kind
-from smpc_offboard.contracts.types import Detection, VehicleState
+from smpc_offboard.contracts.types import Detection, VehiclePlan, VehicleState
 from smpc_offboard.io.ros2 import codec, graph
 from smpc_offboard.io.ros2 import schema as sm
 from smpc_offboard.io.ros2.config import Ros2Config
@@ -268,8 +268,8 @@ class Ros2Bridge:
         cfg, frame, sch = self.cfg, self.cfg.world_frame, self.schema
         latest = dict(self._latest)
         plan = wire.decode_plan(latest["plan"]) if "plan" in latest else None
-        if plan is not None and t - plan["stamp"] < PLAN_STALE_S:
-            self._put(cfg.path_topic, codec.path_message(sch, plan["stamp"], frame, plan["dt"], plan["positions"]),
+        if plan is not None and t - plan.stamp < PLAN_STALE_S:
+            self._put(cfg.path_topic, codec.path_message(sch, plan.stamp, frame, plan.times_s, plan.positions_enu_m),
                       sm.PATH, t)
         st, age = self.vehicle_state() if self.vehicle_state is not None else (None, 0.0)
         if st is not None:
@@ -286,7 +286,7 @@ class Ros2Bridge:
                                                               self.hardware_id, level, text, values),
                   sm.DIAGNOSTIC_ARRAY, t)
 
-    def status(self, t: float, latest: dict[str, bytes], plan: dict[str, Any] | None,
+    def status(self, t: float, latest: dict[str, bytes], plan: VehiclePlan | None,
                n_tracks: int) -> tuple[str, str, dict[str, Any]]:
         """The status: ok while the daemon plans and the feed is fresh; warn without a plan or
         with a silent feed; stale before the daemon published anything."""
@@ -295,14 +295,14 @@ class Ros2Bridge:
         age = self.feed.accept_age_s(time.monotonic())
         values: dict[str, Any] = {
             "mode": state["mode"] if state else "", "armed": state["armed"] if state else "",
-            "plan_age_s": round(t - plan["stamp"], 3) if plan else "", "tracks": n_tracks,
+            "plan_age_s": round(t - plan.stamp, 3) if plan else "", "tracks": n_tracks,
             "feed_received": feed["received"], "feed_accepted": feed["accepted"],
             "feed_rejected": sum(feed["rejected"].values()), "feed_age_s": "" if age is None else round(age, 3),
             **{f"ros2_{k}": v for k, v in self.stats_dict().items() if k != "rejected"},
         }
         if state is None:
             return "stale", "no vehicle state yet", values
-        if plan is None or t - plan["stamp"] >= PLAN_STALE_S:
+        if plan is None or t - plan.stamp >= PLAN_STALE_S:
             return "warn", "not planning", values
         if age is None or age > 1.0:
             return "warn", "planning; the obstacle feed is silent", values

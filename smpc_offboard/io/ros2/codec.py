@@ -154,11 +154,12 @@ def ros_pose(sch: Schema, xyz: Sequence[float] | np.ndarray,
                    orientation=sch.msg("geometry_msgs/msg/Quaternion", x=x, y=y, z=z, w=w))
 
 
-def path_message(sch: Schema, t_s: float, frame: str, dt_s: float, positions_enu_m: np.ndarray) -> Any:
-    """The plan: stage k at t + k dt (k = 0..N, stage 0 the vehicle now), positions in the world,
-    no orientation."""
-    poses = [sch.msg(sm.POSE_STAMPED, header=ros_header(sch, t_s + k * dt_s, frame), pose=ros_pose(sch, p))
-             for k, p in enumerate(np.asarray(positions_enu_m, float))]
+def path_message(sch: Schema, t_s: float, frame: str, times_s: Sequence[float] | np.ndarray,
+                 positions_enu_m: np.ndarray) -> Any:
+    """The plan: stage k at t + times_s[k] (k = 0..N, stage 0 the vehicle now), positions in the
+    world, no orientation."""
+    poses = [sch.msg(sm.POSE_STAMPED, header=ros_header(sch, t_s + float(tk), frame), pose=ros_pose(sch, p))
+             for tk, p in zip(times_s, np.asarray(positions_enu_m, float), strict=True)]
     return sch.msg(sm.PATH, header=ros_header(sch, t_s, frame), poses=poses)
 
 
