@@ -27,7 +27,7 @@ from smpc_offboard.app.guide_worker import GuideWorker
 from smpc_offboard.app.policy import Phase, TickInput, TickOutput, TickPolicy
 from smpc_offboard.contracts import wire
 from smpc_offboard.contracts.events import Event
-from smpc_offboard.contracts.types import ObstaclePrediction, Setpoint, VehicleState
+from smpc_offboard.contracts.types import ObstaclePrediction, Setpoint, VehiclePlan, VehicleState
 from smpc_offboard.core import frames
 
 log = logging.getLogger(__name__)
@@ -115,6 +115,12 @@ class FeedPort(Protocol):
     def truth_snapshot(self) -> dict[str, tuple[tuple[float, float], float]]: ...
 
 
+class FleetPort(Protocol):
+    """What the loop needs of the other vehicles' plans (io.fleet.PlanFeed has it)."""
+
+    def plans(self, t_wall: float) -> list[VehiclePlan]: ...
+
+
 def rss_mb() -> float:
     """This process's resident memory now (Linux /proc; the peak elsewhere)."""
     try:
@@ -162,8 +168,8 @@ class ControlLoop:
                  feed: FeedPort | None = None, clock: Clock | None = None, shadow: bool = False,
                  record: Callable[[dict[str, Any]], None] | None = None,
                  view: Any = None, publish: Callable[[str, bytes], None] | None = None,
-                 gate: Any = None) -> None:
-        self.policy, self.vehicle, self.cfg, self.feed = policy, vehicle, cfg, feed
+                 gate: Any = None, fleet: FleetPort | None = None) -> None:
+        self.policy, self.vehicle, self.cfg, self.feed, self.fleet = policy, vehicle, cfg, feed, fleet
         self.clock = clock or SystemClock()
         self.phase, self.stopping, self.on_output, self.emit = phase, stopping, on_output, emit
         self.shadow = shadow
@@ -192,8 +198,9 @@ class ControlLoop:
                                           None if st is None else st.pos_enu_m, fl.controller.cfg.max_obstacles)
             feed_age = self.feed.accept_age_s(t_mono) if preds else None
         guide = self.guides.take(fl.controller) if fl is not None else None
+        near = self.fleet.plans(t_wall) if self.fleet is not None and phase.controlling else []
         inp = TickInput(t_mono, t_wall, phase, st, age, mode, self.vehicle.landed_state(), preds, feed_age,
-                        self.stopping(), self._last_step_ms, guide)
+                        self.stopping(), self._last_step_ms, guide, near)
         t0 = clock.perf()
         out = self.policy.tick(inp)
         if out.guide_request is not None and fl is not None:
@@ -218,8 +225,10 @@ class ControlLoop:
         # log, view and publish (queued: off this thread)
         to_log = self.record is not None and self._k % cfg.log_every == 0
         to_view = self.view is not None and self.view.due(t_wall)  # the viewer's rate, not the tick's
+        if out.plan is not None and self.publish is not None:   # fleet.plan_hz: the others fly by it
+            self.publish("plan", wire.encode_plan(out.plan))
         if st is not None and (to_log or to_view):
-            rec = self.tick_record(t_wall, phase, st, age, out, preds)
+            rec = self.tick_record(t_wall, phase, st, age, out, preds, near)
             if to_log and self.record is not None:
                 self.record(rec)
             if to_view:
@@ -227,8 +236,6 @@ class ControlLoop:
         if st is not None and self.publish is not None and t_mono - self._last_pub >= 1.0 / cfg.publish_hz:
             self._last_pub = t_mono
             self.publish("state", wire.encode_vehicle_state(t_wall, st.pos_enu_m, st.vel_enu_m_s, mode, _armed))
-            if out.result is not None:
-                self.publish("plan", wire.encode_plan(t_wall, out.result.plan.dt_s, out.result.plan.positions_enu_m))
             if self.feed is not None:
                 self.publish("tracks", wire.encode_tracks(t_wall, self.feed.snapshot(t_wall)))
         self._k += 1
@@ -240,7 +247,7 @@ class ControlLoop:
         self.stats.sent += 1
 
     def tick_record(self, t: float, phase: Phase, st: VehicleState, age: float, out: TickOutput,
-                    preds: Sequence[ObstaclePrediction]) -> dict[str, Any]:
+                    preds: Sequence[ObstaclePrediction], near: Sequence[VehiclePlan] = ()) -> dict[str, Any]:
         """The flight log's /smpc/tick record (and the live view's input)."""
         rec: dict[str, Any] = {"t": t, "phase": phase.value, "age_s": round(age, 4),
                                "state": {"pos": st.pos_enu_m, "vel": st.vel_enu_m_s, "q": st.q_enu_flu,
@@ -265,6 +272,9 @@ class ControlLoop:
                               "clearance": float(np.linalg.norm(pos - p.means_enu_m[0]) - p.radius_m),
                               "source": p.source, **({"modes": dict(p.mode_probabilities)} if p.mode_probabilities
                                                      else {})} for p in preds]
+        if near:   # the other vehicles, as their latest plans say (the scene draws them)
+            rec["vehicles"] = [{"id": p.vehicle_id, "r": p.radius_m, "phase": p.phase, "age_s": round(t - p.stamp, 3),
+                                "plan": np.round(p.positions_enu_m, 2), "cov": p.covs_enu_m2[0]} for p in near]
         return rec
 
     # --- the thread ------------------------------------------------------------------------
