@@ -42,6 +42,11 @@ def _run_parser(sub: Any) -> None:
                    help="serve the flight live to Foxglove (WebSocket; default 127.0.0.1:8765)")
     p.add_argument("--signing-key", metavar="FILE",
                    help="MAVLink 2 signing: the 32-byte secret as 64 hex characters (link.signing_key_file)")
+    p.add_argument("--instance", type=int, metavar="I",
+                   help="PX4 multi-vehicle SITL instance I: connection udpin:127.0.0.1:(14540+I), the vehicle's "
+                        "and our system id 1+I, vehicle id 1+I (each overridden by its own flag or key)")
+    p.add_argument("--vehicle-id", help="this vehicle's id on zenoh: <prefix>/vehicles/<id>/... (zenoh.vehicle_id; "
+                                        "default the MAVLink system id)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any config key")
 
 
@@ -86,13 +91,15 @@ def run_overrides(a: argparse.Namespace) -> list[tuple[str, Any]]:
     """The config overrides that `run`'s flags stand for (ConfigError on a bad value)."""
     from smpc_offboard.contracts.tomlconf import parse_override
 
-    overrides: list[tuple[str, Any]] = []
+    overrides: list[tuple[str, Any]] = _instance_overrides(a)
     for kv in a.set:
         overrides.append(parse_override(kv))
     if a.scenario:
         overrides.append(("scenario", a.scenario))
     if a.connection:
         overrides.append(("link.connection", a.connection))
+    if a.vehicle_id:
+        overrides.append(("zenoh.vehicle_id", a.vehicle_id))
     if a.zenoh_listen:
         overrides.append(("zenoh.listen", a.zenoh_listen))
     if a.zenoh_config:
@@ -119,6 +126,21 @@ def run_overrides(a: argparse.Namespace) -> list[tuple[str, Any]]:
             raise ConfigError([("--local-origin", f"wants X,Y,Z (three numbers), got {a.local_origin!r}")])
         overrides.append(("flight.local_origin_enu_m", xyz))
     return overrides
+
+
+PX4_OFFBOARD_PORT = 14540   # PX4 SITL instance i sends its offboard (API) link to 14540 + i
+
+
+def _instance_overrides(a: argparse.Namespace) -> list[tuple[str, Any]]:
+    """PX4's multi-vehicle conventions for --instance I (before every other flag and --set,
+    which override them): offboard port 14540 + I, system id 1 + I (the vehicle's and ours)."""
+    i = a.instance
+    if i is None:
+        return []
+    if not 0 <= i <= 254:
+        raise ConfigError([("--instance", f"wants 0..254 (system id 1 + I), got {i}")])
+    return [("link.connection", f"udpin:127.0.0.1:{PX4_OFFBOARD_PORT + i}"), ("link.target_system", 1 + i),
+            ("link.source_system", 1 + i), ("zenoh.vehicle_id", str(1 + i))]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -92,6 +92,11 @@ class ZenohConfig:
     vehicle_id: str = spec("", doc="default: the vehicle's MAVLink system id")
     enabled: bool = spec(True)
 
+    def __post_init__(self) -> None:
+        v = self.vehicle_id
+        if len(v) > 64 or any(c in v for c in "/*$# "):   # a key expression's chunk, and the plan's id (wire)
+            raise ConfigError([("vehicle_id", f"{v[:70]!r}: at most 64 characters, none of / * $ # or space")])
+
 
 @dataclass(frozen=True)
 class FleetConfig:

@@ -26,6 +26,7 @@ import numpy as np
 from smpc_offboard.app import events as ev
 from smpc_offboard.app import setup as parts
 from smpc_offboard.app.config import DaemonConfig, controller_with_environment, resolve_mission
+from smpc_offboard.app.fleet import FleetSide
 from smpc_offboard.app.gate import NoGate, TickGate
 from smpc_offboard.app.loop import Clock, ControlLoop, SystemClock
 from smpc_offboard.app.placement import place_vehicle
@@ -83,6 +84,9 @@ class Daemon:
         self.loop: ControlLoop | None = None
         self._loop_thread: threading.Thread | None = None
         self.feed: Any = None
+        self.plans: Any = None      # the other vehicles' plans (io.fleet.PlanFeed), fleet on
+        self.fleet: FleetSide | None = None
+        self.vehicle_id = ""
         self.session: Any = None
         self.publisher: Publisher | None = None
         self.ros2: Any = None  # the ROS 2 bridge (io/ros2), when [ros2] is enabled
@@ -144,12 +148,14 @@ class Daemon:
         self.local_origin_enu_m = place_vehicle(self.link, cfg, self.clock, shadow=self.shadow,
                                                 stopped=self.stop_event.wait, emit=self.emit)
         self.ctl_cfg = parts.with_vehicle_hover(self.link, self.ctl_cfg, self.emit, now)
+        self.vehicle_id = vid = cfg.zenoh.vehicle_id or str(self.link.target_system)
         if cfg.zenoh.enabled:
             from smpc_offboard.io.zenoh_feed import Outputs
 
-            vid = cfg.zenoh.vehicle_id or str(self.link.target_system)
             self.publisher = Publisher(Outputs(self.session, cfg.zenoh.prefix, vid), self.gate)
             self.publisher.start()
+            if cfg.fleet.enabled:   # the others' plans, ours left out (docs/fleet.md)
+                self.plans = parts.open_plans(cfg, self.session, vid, self.ctl_cfg, self.gate, self._fleet_event)
         self.flightlog.write("/smpc/meta", now(), {"schema": "smpc.log.meta/1", "mission": self.mission_spec.kind,
                                                    "controller": _jsonable(self.ctl_cfg),
                                                    "sysid": self.link.target_system})
@@ -169,14 +175,30 @@ class Daemon:
         cfg, flightlog = self.cfg, self.flightlog
         assert flightlog is not None
         p = self.ctl_cfg.params
-        self.policy = TickPolicy(cfg.loop, cfg.flight, self.ctl_cfg.hover_thrust_normalized, p.hover_thrust_n)
+        if self.plans is not None:
+            self.fleet = FleetSide(cfg.fleet, self.vehicle_id, self.ctl_cfg.horizon, self.ctl_cfg.mpc_dt_s)
+        self.policy = TickPolicy(cfg.loop, cfg.flight, self.ctl_cfg.hover_thrust_normalized, p.hover_thrust_n,
+                                 fleet=self.fleet)
         self.loop = ControlLoop(
             self.policy, self.link, cfg.loop, phase=lambda: self.phase, stopping=self.stop_event.is_set,
             on_output=self._on_tick, emit=self.emit, feed=self.feed, clock=self.clock, shadow=self.shadow,
             record=lambda rec: flightlog.write("/smpc/tick", rec["t"], rec), view=self.live,
-            publish=self._publish if self.publisher is not None or self.ros2 is not None else None, gate=self.gate)
+            publish=self._publish if self.publisher is not None or self.ros2 is not None else None, gate=self.gate,
+            fleet=self.plans)
         self._loop_thread = threading.Thread(target=self.loop.run, name="control-loop", daemon=True)
         self._loop_thread.start()
+
+    def _fleet_event(self, what: str, fields: dict[str, Any]) -> None:
+        """What the plan feed says (io.fleet.PlanFeed.on_event), as the daemon's events."""
+        t = self.clock.wall()
+        if what == "heard":
+            self.emit(ev.NEIGHBOUR_HEARD(t, **fields))
+        elif what == "lost":
+            self.emit(ev.NEIGHBOUR_LOST(t, **fields))
+        else:
+            why = ("its clock is ahead of ours by more than the bound" if what == "clock_ahead"
+                   else "its plans arrive later than the bound: the network is that slow or the clocks differ more")
+            self.emit(ev.NEIGHBOUR_CLOCK(t, why=why, **fields))
 
     def _publish(self, what: str, payload: bytes) -> None:
         """The loop's outputs (never blocking the tick): to the native publisher, and to ROS 2."""
@@ -217,6 +239,8 @@ class Daemon:
             self._loop_thread.join(2.0)
         if self.feed is not None:
             self.feed.stop()
+        if self.plans is not None:
+            self.plans.stop()
         if self.publisher is not None:
             self.publisher.stop()
         if self.ros2 is not None:
@@ -243,6 +267,9 @@ class Daemon:
             "goal_reached": self.procedure.goal_wall is not None,
             "flight_time_s": round(flight_s, 2) if flight_s is not None else None,
             "feed": self.feed.stats_dict() if self.feed else None, "link": self.link.stats_dict(),
+            "fleet": ({**self.plans.stats_dict(), "vehicle_id": self.vehicle_id,
+                       "published": self.fleet.published if self.fleet is not None else 0}
+                      if self.plans is not None else None),
             **({"ros2": self.ros2.stats_dict()} if self.ros2 is not None else {}),
             "phase": self.phase.value,
             "exit_code": code, "reason": self.exit_reason, "log": str(self.log_path or ""),

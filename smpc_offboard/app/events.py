@@ -53,3 +53,9 @@ SUMMARY = kind("summary", "summary: {ticks} ticks, {setpoints_sent} setpoints, g
 GUIDE_DETOUR = kind("guide_detour", "guide: round the obstacles ahead{moved_text}")
 GUIDE_BLOCKED = kind("guide_blocked", "guide: {why}: waiting (Hold in {hold_s:.0f} s unless it clears)", "warning")
 GUIDE_CLEAR = kind("guide_clear", "guide: the way is clear again after {waited_s:.1f} s")
+NEIGHBOUR_HEARD = kind("neighbour_heard", "vehicle {vehicle} heard: its plans are taken ({phase}, radius "
+                       "{radius_m} m, priority {priority})")
+NEIGHBOUR_LOST = kind("neighbour_lost", "vehicle {vehicle}: no plan for {timeout_s} s, dropped (detections or tracks "
+                      "of it still count)", "warning")
+NEIGHBOUR_CLOCK = kind("neighbour_clock", "vehicle {vehicle}: {why} (least receive-minus-stamp {min_delay_s} s, "
+                       "fleet.neighbours.clock_offset_bound_s {bound_s} s)", "warning")

@@ -78,6 +78,17 @@ def open_zenoh(cfg: DaemonConfig, ctl_cfg: ControllerConfig, tracker: ObstacleTr
     return session, feed
 
 
+def open_plans(cfg: DaemonConfig, session: Any, vehicle_id: str, ctl_cfg: ControllerConfig,
+               gate: TickGate | NoGate, on_event: Callable[[str, dict[str, Any]], None]) -> Any:
+    """The other vehicles' plans (io.fleet.PlanFeed), subscribed."""
+    from smpc_offboard.io.fleet import PlanFeed
+
+    plans = PlanFeed(session, vehicle_id, cfg.fleet.neighbours, cfg.zenoh.prefix, limits=cfg.plausibility,
+                     box=(ctl_cfg.bounds_min_enu_m, ctl_cfg.bounds_max_enu_m), gate=gate, on_event=on_event)
+    plans.start()
+    return plans
+
+
 def open_ros2(cfg: DaemonConfig, feed: Any, link: VehicleLink, gate: TickGate | NoGate,
               emit: Callable[[Event], None]) -> Any:
     """The ROS 2 bridge (io/ros2, docs/ros2.md), opened: its detections into the feed, our
