@@ -50,7 +50,7 @@ bench: $(STAMP)
 # the tables and charts of docs/results.md, from the recorded sweeps (docs/results/*.jsonl;
 # the retired ones are in docs/results/history/, which tools.experiments does not read)
 EXPERIMENTS := environments covariance-sweep tolerance-sweep tolerance-sweep-fixed chance-validity linearization \
-	tracker-covariance crossing risk-time risk-headline model random-worlds
+	tracker-covariance crossing risk-time risk-headline model random-worlds random-worlds-parts tuning-worlds
 results: $(STAMP)
 	@for e in $(EXPERIMENTS); do \
 		if [ -f docs/results/$$e.jsonl ]; then \

@@ -143,7 +143,7 @@ def flood(a: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="tools.ros2_bench", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -160,7 +160,11 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument("--duration", type=float, default=0.0)
     f.add_argument("--seed", type=int, default=1)
     f.add_argument("--distribution", default="jazzy")
-    a = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
     return decode_bench(a) if a.cmd == "decode" else flood(a)
 
 
