@@ -71,6 +71,10 @@ ENV2 = FromFile("env2", "scenarios/env2.toml")
 SHORT = FromFile("short", "scenarios/short.toml")
 CROSSING = FromFile("env1 crossing", "scenarios/env1.toml", "crossing")
 DEFAULT = v("default")
+# the default before issue 27: no guide path, the static tracker, no slowing near obstacles, the gap
+# floor up to the per-row cap (issue 28's redesign is checked against its figures with this)
+BEFORE_27 = {"controller.guide.enabled": False, "tracker.model": "static", "controller.reference.slow_within_s": 0.0,
+             "controller.risk.gap_delta_max": 0.05}
 DELTAS = (0.35, 0.25, 0.15, 0.05, 0.01)
 # CI's generated worlds: short missions, few obstacles (a flight of about 10-20 simulated s)
 SMOKE_KNOBS: Pairs = (("legs", (1, 2)), ("leg_length_m", (6.0, 8.0)), ("obstacles", (4, 5)))
@@ -90,10 +94,10 @@ PLANS: dict[str, Plan] = {
             Generated(40, first_seed=1000), Generated(240, first_seed=3000)), (DEFAULT,), seeds=1, rows=("variant",),
         detail=True),
     "random-worlds-parts": Plan(
-        "the generated worlds with each part of the default taken away: the guide path, the IMM tracker, both "
-        "(the default before issue 27)", (Generated(60, first_seed=2001),),
+        "the generated worlds with each part of the default taken away: the guide path, the IMM tracker, and "
+        "all of issue 27's (the default before it)", (Generated(60, first_seed=2001),),
         (DEFAULT, v("no guide", {"controller.guide.enabled": False}), v("tracker static", {"tracker.model": "static"}),
-         v("no guide, tracker static", {"controller.guide.enabled": False, "tracker.model": "static"})),
+         v("before issue 27", BEFORE_27)),
         seeds=1, rows=("variant",), detail=True),
     "environments": Plan(
         "Fig. 5-8: the default and the paper's SMPC (delta 0.05 per stage, the tracker's covariance) against the "
@@ -152,7 +156,8 @@ PLANS: dict[str, Plan] = {
          v("no reserve", {"controller.risk.reserve": 0.0}, risk="flight", value=0.01),
          v("recovery 2", {"controller.obstacles.recovery_acc_m_s2": 2.0}, risk="flight", value=0.01),
          v("no gap floor", {"controller.risk.gap_width_m": 0.0}, risk="flight", value=0.01),
-         v("no cross-track clamp", {"controller.reference.cross_track_max_m": 0.0}, risk="flight", value=0.01)),
+         v("no cross-track clamp", {"controller.reference.cross_track_max_m": 0.0}, risk="flight", value=0.01),
+         v("before issue 27", BEFORE_27, risk="flight", value=0.01)),
         seeds=300),
     "model": Plan("the attitude prediction model against the full (12-state) one", (ENV1,),
                   (DEFAULT, v("full model", {"controller.model": "full"})), seeds=30),
