@@ -31,10 +31,10 @@ def test_the_timers_add_up_and_are_removed() -> None:
 
 
 def test_a_short_run_reports_consistent_figures(capsys: pytest.CaptureFixture[str]) -> None:
-    step, state = SmpcController.step, sim._state
+    step, state = SmpcController.step, sim.estimated_state
     assert bench_sim.main(["scenarios/short.toml", "--seeds", "1", "--repeats", "1", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert SmpcController.step is step and sim._state is state
+    assert SmpcController.step is step and sim.estimated_state is state
     assert out["sim_speed_x_median"] == out["sim_speed_x"][0] > 0.5
     shares = out["share_pct"]
     assert shares["controller step"] > 10.0 and shares["autopilot and plant (250 Hz)"] > 5.0

@@ -53,8 +53,8 @@ PARTS: tuple[tuple[Any, str, str], ...] = (
     (ObstacleWorld, "truth", "world and detector"),
     (Detector, "measure", "world and detector"),
     (Detector, "release", "world and detector"),
-    (sim, "_state", "telemetry to the daemon's VehicleState"),
-    (sim, "_send", "setpoint to the autopilot (SET_ATTITUDE_TARGET's frames)"),
+    (sim, "estimated_state", "telemetry to the daemon's VehicleState"),
+    (sim, "send_setpoint", "setpoint to the autopilot (SET_ATTITUDE_TARGET's frames)"),
 )
 
 

@@ -135,6 +135,56 @@ def score(vehicle_csv: Path, obstacles_csv: Path | None, goal_enu_m: np.ndarray,
     return score_tracks(v["t_unix_s"], pos, v["armed"], obs, goal_enu_m, goal_tol_m, speed, hz)
 
 
+# --- vehicles against each other (a fleet) ------------------------------------------------------
+@dataclass
+class PairScore:
+    """Vehicle-vehicle collisions of a fleet, at the scorer's 10 Hz: a collision step is a
+    sample at which two armed vehicles' centres are closer than their two radii (a step per
+    pair); events are entries into collision; the least centre distance and the least
+    clearance (distance less the two radii) over every pair, both armed."""
+
+    steps: int
+    events: int
+    min_distance_m: float
+    min_clearance_m: float
+    pairs: dict[str, int]         # "i-j" -> collision steps, the pairs that had any
+    samples: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def score_pairs(t: np.ndarray, pos_enu_m: np.ndarray, armed: np.ndarray, radii_m: np.ndarray,
+                hz: float = 10.0) -> PairScore:
+    """t (T,) the common times, pos_enu_m (V, T, 3) the vehicles' true positions there, armed
+    (V, T), radii_m (V,): sampled at hz from the first to the last sample (the latest record
+    at or before each sample), 3-D centre distances."""
+    v = len(radii_m)
+    if len(t) == 0 or v < 2:
+        return PairScore(0, 0, float("inf"), float("inf"), {}, 0)
+    ts = np.arange(t[0], t[-1] + 1e-9, 1.0 / hz)
+    idx = np.clip(np.searchsorted(t, ts, side="right") - 1, 0, len(t) - 1)
+    p, on = pos_enu_m[:, idx], armed[:, idx].astype(bool)
+    steps = events = 0
+    dmin = cmin = float("inf")
+    pairs: dict[str, int] = {}
+    for i in range(v):
+        for j in range(i + 1, v):
+            both = on[i] & on[j]
+            if not both.any():
+                continue
+            d = np.linalg.norm(p[i] - p[j], axis=1)
+            hit = both & (d < radii_m[i] + radii_m[j])
+            dmin = min(dmin, float(d[both].min()))
+            cmin = min(cmin, float(d[both].min()) - float(radii_m[i] + radii_m[j]))
+            n = int(hit.sum())
+            if n:
+                pairs[f"{i}-{j}"] = n
+                steps += n
+                events += int(np.sum(hit[1:] & ~hit[:-1]) + hit[0])
+    return PairScore(steps, events, dmin, cmin, pairs, len(ts))
+
+
 # --- where on the mission, why, and the path's shape -------------------------------------------
 TAKEOFF_BELOW_M = 1.0   # the take-off lasts until the vehicle is this close below the path's first height
 

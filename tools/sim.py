@@ -22,6 +22,7 @@ import json
 import math
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
@@ -31,13 +32,14 @@ from numpy.typing import NDArray
 from mock_vehicle.autopilot import Autopilot
 from mock_vehicle.world import Detector, ObstacleWorld
 from smpc_offboard.app.config import FlightConfig, LoopConfig, controller_for_scenario
+from smpc_offboard.app.fleet import FleetSide
 from smpc_offboard.app.policy import ActiveFlight, TickInput, TickOutput, TickPolicy
 from smpc_offboard.app.procedure import Phase, Procedure, ProcedureInput, Reply, mavlink_command, phase_event
 from smpc_offboard.app.runner import ProcedureRunner
 from smpc_offboard.contracts.events import Event
 from smpc_offboard.contracts.scenario import Scenario, load_scenario
 from smpc_offboard.contracts.tomlconf import ConfigError, load_section, with_overrides
-from smpc_offboard.contracts.types import Detection, ObstaclePrediction, Setpoint, VehicleState
+from smpc_offboard.contracts.types import Detection, ObstaclePrediction, Setpoint, VehiclePlan, VehicleState
 from smpc_offboard.core import frames
 from smpc_offboard.core.control.config import ControllerConfig
 from smpc_offboard.core.control.controller import SmpcController, StepResult
@@ -185,7 +187,7 @@ def airframe_for(sc: Scenario, opts: SimOptions) -> Scenario:
     return replace(sc, vehicle=replace(v, rotor_max_thrust_n=rotor))
 
 
-def _state(ap: Autopilot) -> VehicleState:
+def estimated_state(ap: Autopilot) -> VehicleState:
     """What the daemon's link builds from LOCAL_POSITION_NED and ATTITUDE_QUATERNION."""
     tel = ap.telemetry()
     pos = frames.local_ned_to_world_enu(tel.pos_ned_m, tuple(ap.origin_enu_m))  # type: ignore[arg-type]
@@ -194,7 +196,7 @@ def _state(ap: Autopilot) -> VehicleState:
                         tel.landed_state == 1)
 
 
-def _send(ap: Autopilot, sp: Setpoint) -> None:
+def send_setpoint(ap: Autopilot, sp: Setpoint) -> None:
     """SET_ATTITUDE_TARGET as the control loop sends it (loop.py): FRD rates with type_mask 0
     when the setpoint has them, else 7 (body rates ignored)."""
     rates = None if sp.rates_flu_rad_s is None else frames.flu_to_frd(sp.rates_flu_rad_s)
@@ -207,9 +209,11 @@ class DaemonSide:
     autopilot: inputs as the daemon's link and loop gather them, commands and setpoints
     carried out as they carry them out; time is the simulated time (t_mono = t_wall)."""
 
-    def __init__(self, sc: Scenario, ctl_cfg: ControllerConfig, fcfg: FlightConfig, lcfg: LoopConfig) -> None:
+    def __init__(self, sc: Scenario, ctl_cfg: ControllerConfig, fcfg: FlightConfig, lcfg: LoopConfig,
+                 fleet: FleetSide | None = None) -> None:
         self.sc, self.ctl_cfg = sc, ctl_cfg
-        self.policy = TickPolicy(lcfg, fcfg, ctl_cfg.hover_thrust_normalized, ctl_cfg.params.hover_thrust_n)
+        self.policy = TickPolicy(lcfg, fcfg, ctl_cfg.hover_thrust_normalized, ctl_cfg.params.hover_thrust_n,
+                                 fleet=fleet)
         self.procedure = Procedure(fcfg)
         self.phase = Phase.CONNECTING
         self.events: list[Event] = []
@@ -270,12 +274,12 @@ class DaemonSide:
         self.t_start = t
 
     def tick(self, t: float, st: VehicleState, ap: Autopilot, preds: list[ObstaclePrediction],
-             feed_age_s: float | None) -> TickOutput:
+             feed_age_s: float | None, neighbours: Sequence[VehiclePlan] = ()) -> TickOutput:
         """The control loop's tick (loop.py's tick_once): the policy, its phase and flags."""
         t0 = time.perf_counter()
         guide, self.guide = self.guide, None
         out = self.policy.tick(TickInput(t, t, self.phase, st, 0.0, ap.mode.px4_name, int(ap.land.state), preds,
-                                         feed_age_s, False, self.last_step_ms, guide))
+                                         feed_age_s, False, self.last_step_ms, guide, neighbours))
         if out.result is not None:
             self.last_step_ms = (time.perf_counter() - t0) * 1e3
         fl = self.policy.flight
@@ -362,7 +366,7 @@ def fly(sc: Scenario, ctl_cfg: ControllerConfig | None = None, opts: SimOptions 
             last_det[sd.obstacle_id] = det
         for oid, pos, _r, _v in world.truth():
             otruth[oid].append((t, float(pos[0]), float(pos[1])))
-        st = _state(ap)
+        st = estimated_state(ap)
         # the feed's tracks, for the pre-arm wait: the obstacles detected so far (the tracker's own
         # count would do, but tools.bench_sim replays flights with the tracker's updates skipped)
         if side.due(t) and side.step_procedure(ap, t, st, has_feed, len(last_det)):
@@ -374,7 +378,7 @@ def fly(sc: Scenario, ctl_cfg: ControllerConfig | None = None, opts: SimOptions 
         feed_age = t - last_accept if preds and last_accept is not None else None
         out = side.tick(t, st, ap, preds, feed_age)
         if out.setpoint is not None:
-            _send(ap, out.setpoint)
+            send_setpoint(ap, out.setpoint)
             if out.result is not None:
                 rec.add(t, ap, out.setpoint, out.result, side.last_step_ms, cfg.mpc_dt_s)
         for _ in range(n_sub):
