@@ -27,6 +27,12 @@ PLACES = ("take-off", "transfer", "leg", "corner", "goal")
 LISTED = 30   # missed goals listed per row at most
 
 
+
+def share(rate: float) -> str:
+    """A rate as a percentage that never rounds to 100 % or 0 % unless it is (598 of 600 is 99.7 %)."""
+    pct = 100.0 * rate
+    return f"{pct:.0f} %" if pct in (0.0, 100.0) or 1.0 <= pct <= 99.0 else f"{pct:.1f} %"
+
 def _r(x: Any, n: int = 4) -> float:
     return round(float(x), n)
 
@@ -190,7 +196,7 @@ def main_table(exp: Experiment, rows: list[dict[str, Any]]) -> str:
     for r in rows:
         lines.append([str(r.get(k, "-")) for k in keys] + [
             str(r["seeds"]), _ci(r["collisions_mean"], r["collisions_ci95"]),
-            f"{100 * r['collision_free_rate']:.0f} %", f"{100 * r['goal_rate']:.0f} %",
+            share(r['collision_free_rate']), share(r['goal_rate']),
             "-" if r["time_to_goal_s"] is None else f"{r['time_to_goal_s']:.1f}",
             f"{r['min_clearance_m']:.2f} / {r['min_clearance_median_m']:.2f}",
             f"{r['max_speed_m_s']:.2f} / {r['max_speed_median_m_s']:.2f}"] + [f(r) for _, f in used])
@@ -256,7 +262,7 @@ def line(exp: Experiment, r: dict[str, Any]) -> str:
     lo, hi = r["collisions_ci95"]
     return (f"{_name(exp, r)}: {r['seeds']} flights, collisions/flight {r['collisions_mean']:.3g} "
             f"[{lo:.3g}, {hi:.3g}], "
-            f"collision-free {100 * r['collision_free_rate']:.0f} %, goal {100 * r['goal_rate']:.0f} %, "
+            f"collision-free {share(r['collision_free_rate'])}, goal {share(r['goal_rate'])}, "
             f"time to goal {r['time_to_goal_s']} s, min clearance {r['min_clearance_m']} m"
             + (f", violation {r['violation_rate']:.3f} {r['violation_ci95']}" if "violation_rate" in r else "")
             + (f", ledger {r['ledger']['expected_mean']:.3g} ({r['ledger']['verdict']})" if "ledger" in r else "")
