@@ -236,17 +236,21 @@ class NoVehicle:
         raise AssertionError("nothing is sent while passive")
 
 
-def _loop(cfg: LoopConfig, sched: FakeSched, events: list[Event]) -> ControlLoop:
+def _loop(cfg: LoopConfig, sched: FakeSched, events: list[Event],
+          ticked: threading.Event | None = None) -> ControlLoop:
     return ControlLoop(TickPolicy(cfg, FlightConfig(), 0.5, 10.0), NoVehicle(), cfg, phase=lambda: Phase.PASSIVE,
-                       stopping=lambda: False, on_output=lambda o: None, emit=events.append, sched_os=sched)
+                       stopping=lambda: False, on_output=lambda o: ticked.set() if ticked is not None else None,
+                       emit=events.append, sched_os=sched)
 
 
 def test_the_loop_claims_its_cpu_on_its_own_thread_before_ticking_and_says_so() -> None:
     events: list[Event] = []
     k = FakeSched(privileged=False, floor=-20)
-    loop = _loop(LoopConfig(rate_hz=200.0), k, events)
+    ticked = threading.Event()
+    loop = _loop(LoopConfig(rate_hz=200.0), k, events, ticked)
     th = loop.start()
     try:
+        assert ticked.wait(10.0), "no tick within 10 s"   # a first tick, then stop (not a race with it)
         assert th.name == "control-loop" and th.is_alive()
         assert k.calls[0] == ("rt", th.native_id, "fifo", 10)  # the loop's own thread
         assert events[0].kind == "loop_sched" and events[0].severity == "warning"
