@@ -220,8 +220,12 @@ def fly_fleet(world: Scenario, ctl_cfg: ControllerConfig | None = None, opts: Si
     last_accept: float | None = None
     offsets = vs[0].side.ctl_cfg.mpc_dt_s * np.arange(1, vs[0].side.ctl_cfg.horizon + 1, dtype=np.float64)
     wall0 = time.perf_counter()
-    while not all(v.ended for v in vs) and vs[0].ap.t < opts.seconds:
-        t = T0 + vs[0].ap.t
+    sim_s = 0.0
+    while not all(v.ended for v in vs) and sim_s < opts.seconds:
+        # the fleet's clock: a vehicle still flying (an ended one's autopilot is no longer stepped;
+        # the flying ones step together)
+        sim_s = next(v.ap.t for v in vs if not v.ended)
+        t = T0 + sim_s
         omap.advance(t)
         if detector.due(t):
             detector.measure(t, seen)  # type: ignore[arg-type]  # what ObstacleWorld has: truth()
@@ -244,7 +248,7 @@ def fly_fleet(world: Scenario, ctl_cfg: ControllerConfig | None = None, opts: Si
                 for _ in range(n_sub):
                     v.ap.step()
     wall = time.perf_counter() - wall0
-    return _scored(vs, otruth, obstacles, fopts, net, wall, vs[0].ap.t)
+    return _scored(vs, otruth, obstacles, fopts, net, wall, sim_s)
 
 
 def _make(i: int, sc: Scenario, ctl_cfg: ControllerConfig | None, opts: SimOptions, fopts: FleetOptions,
