@@ -37,14 +37,12 @@ def test_near_an_obstacle_the_mission_slows_by_the_time_to_its_edge() -> None:
     """Known answers: an obstacle of radius 1, sigma 0.5, r_safe 0.5, its centre 4 m away: its
     edge 2 m beyond r_safe and one sigma. At 4 m/s that is 0.5 s, inside slow_within_s = 1 s:
     scale 0.5, floored at 0.7; at 2 m/s, 1 s: no slowing; none without obstacles or when off."""
-    cfg = ReferenceConfig(slow_within_s=1.0, slow_floor=0.7)
     p0, near = np.array([0.0, 0.0, 5.0]), [_pred("a", (4.0, 0.0), r=1.0, var=0.25)]
-    assert near_speed_scale(cfg, p0, np.array([4.0, 0.0, 0.0]), near, 0.5) == pytest.approx(0.7)
-    assert near_speed_scale(ReferenceConfig(slow_within_s=1.0, slow_floor=0.1), p0, np.array([0.0, 4.0, 1.0]),
-                            near, 0.5) == pytest.approx(0.5)
-    assert near_speed_scale(cfg, p0, np.array([2.0, 0.0, 0.0]), near, 0.5) == pytest.approx(1.0)
-    assert near_speed_scale(cfg, p0, np.array([4.0, 0.0, 0.0]), [], 0.5) == 1.0
-    assert near_speed_scale(ReferenceConfig(slow_within_s=0.0), p0, np.array([4.0, 0.0, 0.0]), near, 0.5) == 1.0
+    assert near_speed_scale(1.0, 0.7, p0, np.array([4.0, 0.0, 0.0]), near, 0.5) == pytest.approx(0.7)
+    assert near_speed_scale(1.0, 0.1, p0, np.array([0.0, 4.0, 1.0]), near, 0.5) == pytest.approx(0.5)
+    assert near_speed_scale(1.0, 0.7, p0, np.array([2.0, 0.0, 0.0]), near, 0.5) == pytest.approx(1.0)
+    assert near_speed_scale(1.0, 0.7, p0, np.array([4.0, 0.0, 0.0]), [], 0.5) == 1.0
+    assert near_speed_scale(0.0, 0.7, p0, np.array([4.0, 0.0, 0.0]), near, 0.5) == 1.0
 
 
 def test_progress_leads_the_vehicle_by_at_most_lead_s_and_slows_with_the_scale() -> None:

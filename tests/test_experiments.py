@@ -79,12 +79,12 @@ def test_sweep_appends_as_it_goes_and_resumes(tmp_path: Path) -> None:
         fh.write('{"torn": ')                                     # an interrupted write
     more = ex.run(SMOKE, 2, path, workers=2, progress=False)     # grown by a seed, two processes
     assert len(more) == 4 and len(_results(path)) == 4
-    summary = ex.report.summarize(SMOKE, more)
+    summary = ex.experiment_report.summarize(SMOKE, more)
     assert [r["variant"] for r in summary] == ["default", "stage 0.15"] and all(r["seeds"] == 2 for r in summary)
     for r in summary:
         assert r["goal_rate"] == 1.0 and r["collisions_ci95"][0] <= r["collisions_mean"] <= r["collisions_ci95"][1]
     assert "ledger" in summary[0] and "ledger" not in summary[1]      # the default's risk is the flight's
-    text = ex.report.markdown(SMOKE, summary)
+    text = ex.experiment_report.markdown(SMOKE, summary)
     assert "| variant | delta | seeds |" in text
     assert "\n| default | 2 | " in text.split("The ledger")[1]     # the ledger of the default only
 
@@ -155,16 +155,16 @@ def test_the_random_worlds_smoke_and_its_report(tmp_path: Path, capsys: pytest.C
         else:                   # else the simulator's time limit, or the procedure's hold with its reason
             assert f["end"]["reason"] == "time limit" or f["end"]["exit_code"] == 4
         assert f["goal_clear_at_end"]
-    (row,) = ex.report.summarize(exp, flights)
+    (row,) = ex.experiment_report.summarize(exp, flights)
     assert row["seeds"] == 3 and row["settings"] == 3
     by_motion = {c["kind"]: c for c in row["by_motion"]}
-    assert set(by_motion) == set(ex.report.MOTIONS)
+    assert set(by_motion) == set(ex.experiment_report.MOTIONS)
     assert sum(c["steps"] for c in by_motion.values()) == sum(c["steps"] for f in flights for c in f["causes"])
     assert sum(c["steps"] for c in row["by_place"]) == sum(c["steps"] for c in by_motion.values())
     assert sum(row["cusps"]["excess_hist"].values()) == 3
     assert row["ledger"]["flights"] == 3 and row["ledger"]["verdict"] in ("inside", "under", "over")
     assert len(row["missed_goals"]) == sum(not f["goal_reached"] for f in flights)
-    text = ex.report.markdown(exp, [row])
+    text = ex.experiment_report.markdown(exp, [row])
     for heading in ("by the obstacle's motion", "by the place on the mission", "Goals missed", "cusps", "ledger"):
         assert heading in text
     png = tmp_path / "smoke-worlds.png"
@@ -185,3 +185,30 @@ def test_results_doc_refreshes_keeps_and_names(tmp_path: Path) -> None:
     assert (done, kept, homeless) == (["a"], ["b"], ["c"])
     assert doc.read_text() == ("intro\n<!-- table:a -->\n| new a |\n<!-- end -->\nwords\n<!-- table:b -->\nold b\n"
                                "<!-- end -->\n")
+
+
+def test_the_fleet_smoke_and_its_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """CI's smoke of the fleet experiments: two vehicles head on (plans 300 ms late, 20 % lost)
+    and each alone, one seed, through tools.fleet_sim; the report pairs each vehicle with its
+    solo flight of the same seed for the time ratio. A fleet override outside a fleet plan is
+    refused, naming its key."""
+    exp = ex.experiment("fleet-smoke")
+    assert exp.fleet and all(s.fleet is not None for s in exp.settings)
+    assert len({s.key for s in exp.settings}) == 2
+    flights = ex.run(exp, 1, tmp_path / "fleet-smoke.jsonl", workers=2, progress=False)
+    assert len(flights) == 2
+    pair, solo = (next(f for f in flights if f["variant"] == n) for n in ("2 vehicles", "2 solo"))
+    assert pair["vv_collisions"] == 0 and pair["goals"] == 2 and pair["min_separation_m"] > 1.0
+    assert pair["network"]["sent"] > 0 and solo["network"]["sent"] == 0
+    rows = {r["variant"]: r for r in ex.fleet_report.summarize(exp, flights)}
+    r = rows["2 vehicles"]
+    assert r["vv_collisions_mean"] == 0 and r["vv_collisions_ci95"][1] == pytest.approx(3.689, abs=1e-3)
+    ratios = [a["goal_time_s"] / b["goal_time_s"] for a, b in zip(pair["per_vehicle"], solo["per_vehicle"])]
+    assert r["time_ratio_max"] == pytest.approx(max(ratios), abs=1e-3) and 0.7 < r["time_ratio_max"] < 1.5
+    assert "time_ratio_median" not in rows["2 solo"]
+    capsys.readouterr()
+    assert ex.main(["fleet-smoke", "--out", str(tmp_path), "--markdown"]) == 0
+    text = capsys.readouterr().out
+    assert "vehicle-vehicle collision steps/flight" in text and "| 2 vehicles | 2 | 0.3 | 0.2 |" in text
+    with pytest.raises(ConfigError, match="fleet.vehicles"):
+        ex.resolve((), "w", exp.settings[0].scenario, T.v("x", {"fleet.vehicles": 2}), ex.SimOptions())

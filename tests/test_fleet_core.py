@@ -76,6 +76,26 @@ def test_the_tracking_error_is_measured_per_stage() -> None:
     assert covs[10, 1, 1] == pytest.approx(0.01, abs=1e-6)
 
 
+def test_past_its_horizon_the_error_grows_by_the_allowance_and_is_capped() -> None:
+    """The same drift measured only up to 1 s: stage 10 as measured (1 m^2), then 1 m^2 per
+    second of the stage past it (the allowance for revisions), the largest eigenvalue capped:
+    stage 30 would be 1 + 2 east (capped at 2.5) and 0 + 2 north."""
+    te = TrackingError(30, 0.1, floor_m2=0.01, weight=0.05, horizon_s=1.0, growth_m2_s=1.0, max_variance_m2=2.5)
+    assert te.checkpoints == [1, 2, 5, 10]
+    t = 0.0
+    for _ in range(400):
+        te.add_plan(t, np.column_stack([np.full(31, t), np.zeros(31), np.zeros(31)]))
+        t = round(t + 0.1, 10)
+        te.observe(t, np.array([t, 0.0, 0.0]))
+    covs = te.covs()
+    assert covs[10, 0, 0] == pytest.approx(0.01 + 1.0, rel=0.05)
+    assert covs[20, 0, 0] == pytest.approx(0.01 + 1.0 + 1.0, rel=0.05)
+    assert covs[20, 1, 1] == pytest.approx(0.01 + 1.0, rel=1e-6)
+    assert covs[30, 0, 0] == pytest.approx(2.5, rel=1e-9)          # 3.01 capped
+    assert covs[30, 1, 1] == pytest.approx(0.01 + 2.0, rel=1e-6)
+    assert np.linalg.eigvalsh(covs).max() <= 2.5 + 1e-9
+
+
 def test_another_vehicle_is_first_passed_keeping_right() -> None:
     rows = ObstacleRows(ObstacleConfig(), max_obstacles=4, n_stages=30)
     lin = np.tile([0.0, 0.0], (30, 1))

@@ -49,6 +49,7 @@ class Plan:
     rows: tuple[str, ...] | None = None     # pool the settings that share these label keys (None: a row each)
     paper: Pairs = ()                        # variant name -> the paper's figure
     detail: bool = False                     # the report by cause, the missed goals, the path's cusps
+    fleet: bool = False                      # fleets (tools.fleet_sim; `fleet.KEY` overrides FleetOptions)
 
 
 def v(name: str, overrides: dict[str, Any] | None = None, **extra: Any) -> Variant:
@@ -78,6 +79,21 @@ BEFORE_27 = {"controller.guide.enabled": False, "tracker.model": "static", "cont
 DELTAS = (0.35, 0.25, 0.15, 0.05, 0.01)
 # CI's generated worlds: short missions, few obstacles (a flight of about 10-20 simulated s)
 SMOKE_KNOBS: Pairs = (("legs", (1, 2)), ("leg_length_m", (6.0, 8.0)), ("obstacles", (4, 5)))
+
+
+
+def fleet(n: int, delay_s: float = 0.3, loss: float = 0.2, non_cooperating: int = 0, obstacles: bool = True,
+          solo: bool = False, **more: Any) -> dict[str, Any]:
+    """A fleet variant: the antipodal swap of n vehicles (tools.fleet_sim.FleetOptions)."""
+    return {"fleet.vehicles": n, "fleet.delay_s": delay_s, "fleet.loss": loss, "fleet.non_cooperating": non_cooperating,
+            "fleet.obstacles": obstacles, "fleet.solo": solo, **{f"fleet.{k}": val for k, val in more.items()}}
+
+
+def swap_variants(ns: tuple[int, ...], obstacles: bool) -> tuple[Variant, ...]:
+    """n vehicles with plans 300 ms late and 20 % lost, and each of them alone (the solo times)."""
+    return tuple(x for n in ns for x in (v(f"{n} vehicles", fleet(n, obstacles=obstacles)),
+                                        v(f"{n} solo", fleet(n, 0.0, 0.0, obstacles=obstacles, solo=True))))
+
 
 PLANS: dict[str, Plan] = {
     "smoke": Plan("CI's smoke sweep: the short scenario, the default and the paper's delta 0.15",
@@ -159,6 +175,26 @@ PLANS: dict[str, Plan] = {
          v("no cross-track clamp", {"controller.reference.cross_track_max_m": 0.0}, risk="flight", value=0.01),
          v("before issue 27", BEFORE_27, risk="flight", value=0.01)),
         seeds=300),
+    "fleet-smoke": Plan("CI's smoke of the fleet: two vehicles head on in free space (circle 8 m), and each alone",
+                        (ENV1,), (v("2 vehicles", fleet(2, obstacles=False, circle_radius_m=8.0)),
+                                  v("2 solo", fleet(2, 0.0, 0.0, obstacles=False, solo=True, circle_radius_m=8.0))),
+                        seeds=1, fleet=True),
+    "fleet-swap": Plan("the antipodal swap in free space (circle 32 m, one height), plans 300 ms late and 20 % lost: "
+                       "2, 4, 8 and 16 vehicles, and each alone", (ENV1,), swap_variants((2, 4, 8, 16), False),
+                       seeds=30, fleet=True),
+    "fleet-env1": Plan("the antipodal swap through environment 1's obstacles (circle 32 m about its middle one), "
+                       "plans 300 ms late and 20 % lost: 4 and 8 vehicles, and each alone", (ENV1,),
+                       swap_variants((4, 8), True), seeds=100, fleet=True),
+    "fleet-network": Plan("4 vehicles through environment 1, the plans' delay (0, 100, 300 ms) and loss (0, 20, 50 %)",
+                          (ENV1,), tuple(v(f"4, {1000 * d:g} ms, {100 * p:g} %", fleet(4, d, p))
+                                         for d in (0.0, 0.1, 0.3) for p in (0.0, 0.2, 0.5))
+                          + (v("4 solo", fleet(4, 0.0, 0.0, solo=True)),),
+                          seeds=10, fleet=True),
+    "fleet-noncooperating": Plan(
+        "4 vehicles through environment 1, the last one publishing no plan and taking none (the others see it only "
+        "through the detector, as a moving obstacle)", (ENV1,),
+        (v("4 vehicles", fleet(4)), v("4, 1 not cooperating", fleet(4, non_cooperating=1)),
+         v("4 solo", fleet(4, 0.0, 0.0, solo=True))), seeds=30, fleet=True),
     "model": Plan("the attitude prediction model against the full (12-state) one", (ENV1,),
                   (DEFAULT, v("full model", {"controller.model": "full"})), seeds=30),
 }

@@ -43,16 +43,16 @@ from smpc_offboard.contracts.scenario import Scenario, load_scenario
 from smpc_offboard.contracts.tomlconf import ConfigError, to_data, with_overrides
 from smpc_offboard.core.control.config import ControllerConfig
 from smpc_offboard.core.tracking.tracker import TrackerConfig
-from tools import experiment_report as report
-from tools import scoring, worlds
+from tools import experiment_report, fleet_report, fleet_sim, scoring, worlds
 from tools.experiment_table import PLANS, FromFile, Generated, Pairs, Plan, Variant
+from tools.fleet_sim import FleetOptions
 from tools.procs import REPO_ROOT
 from tools.sim import FlightRecord, SimOptions, fly
 
 SCHEMA = 1              # the record's format: part of every key
 RESULTS = REPO_ROOT / "runs" / "experiments"
 TIMING_KEYS = ("sim_speed_x", "step_ms_p50", "step_ms_p99", "wall_s")  # vary run to run: not results
-SECTIONS = ("controller", "tracker", "sim")
+SECTIONS = ("controller", "tracker", "sim", "fleet")
 
 
 @dataclass(frozen=True)
@@ -67,13 +67,15 @@ class Setting:
     controller: ControllerConfig
     tracker: TrackerConfig
     sim: SimOptions            # its seed is the flight's
+    fleet: FleetOptions | None = None   # a fleet's flight (tools.fleet_sim), None: one vehicle's
 
     def resolved(self) -> dict[str, Any]:
         """The complete configuration as plain data: what the key hashes."""
         sim = to_data(self.sim)
         sim.pop("seed")
-        return {"schema": SCHEMA, "scenario": to_data(self.scenario), "controller": to_data(self.controller),
-                "tracker": to_data(self.tracker), "sim": sim}
+        out = {"schema": SCHEMA, "scenario": to_data(self.scenario), "controller": to_data(self.controller),
+               "tracker": to_data(self.tracker), "sim": sim}
+        return out if self.fleet is None else {**out, "fleet": to_data(self.fleet)}
 
     @cached_property
     def key(self) -> str:
@@ -90,22 +92,26 @@ class Experiment:
     rows: tuple[str, ...] | None = None    # the label keys a row pools over (None: a row per setting)
     paper: Pairs = ()                      # variant -> the paper's figure
     detail: bool = False
+    fleet: bool = False                    # fleet flights (tools.fleet_report's figures)
 
 
 # --- resolving the table ---------------------------------------------------------------------
-def resolve(label: Pairs, world: str, sc: Scenario, variant: Variant, sim: SimOptions) -> Setting:
+def resolve(label: Pairs, world: str, sc: Scenario, variant: Variant, sim: SimOptions,
+            fleet: bool = False) -> Setting:
     """A world and a variant as one complete configuration; a bad override names its key."""
-    groups: dict[str, dict[str, Any]] = {s: {} for s in SECTIONS}
+    sections = SECTIONS if fleet else SECTIONS[:-1]
+    groups: dict[str, dict[str, Any]] = {s: {} for s in sections}
     for k, val in variant.overrides:
         section, _, rest = k.partition(".")
         if section not in groups or not rest:
-            raise ConfigError([(k, f"an override is {', '.join(s + '.KEY' for s in SECTIONS)}")], variant.name)
+            raise ConfigError([(k, f"an override is {', '.join(s + '.KEY' for s in sections)}")], variant.name)
         groups[section][rest] = val
     src = f"variant {variant.name!r}"
     return Setting((*label, ("variant", variant.name), *variant.extra), variant.name, variant.overrides, world, sc,
                    with_overrides(ControllerConfig(), groups["controller"], src + " controller"),
                    with_overrides(TrackerConfig(), groups["tracker"], src + " tracker"),
-                   with_overrides(sim, groups["sim"], src + " sim"))
+                   with_overrides(sim, groups["sim"], src + " sim"),
+                   with_overrides(FleetOptions(), groups["fleet"], src + " fleet") if fleet else None)
 
 
 def _worlds(plan: Plan, count: int | None) -> Iterator[tuple[Pairs, str, Scenario, SimOptions]]:
@@ -130,14 +136,15 @@ def build(name: str, plan: Plan, count: int | None = None) -> Experiment:
     out: dict[str, Setting] = {}
     for label, where, sc, sim in _worlds(plan, count):
         for var in plan.variants:
-            s = resolve(label, where, sc, var, sim)
+            s = resolve(label, where, sc, var, sim, plan.fleet)
             if s.key in out:
                 first = out[s.key]
                 both = f"{first.variant} = {s.variant}"
                 s = replace(first, variant=both,
                             label=tuple((k, both if k == "variant" else val) for k, val in first.label))
             out[s.key] = s
-    return Experiment(name, plan.about, tuple(out.values()), plan.seeds, plan.rows, plan.paper, plan.detail)
+    return Experiment(name, plan.about, tuple(out.values()), plan.seeds, plan.rows, plan.paper, plan.detail,
+                      plan.fleet)
 
 
 def experiment(name: str, worlds_count: int | None = None) -> Experiment:
@@ -178,13 +185,28 @@ def flight_figures(fl: FlightRecord, setting: Setting, summary: dict[str, Any]) 
             "goal_clear_at_end": scoring.goal_clear(st, goal[:2], setting.controller.obstacles.r_safe_m)}
 
 
+def fleet_figures(setting: Setting, seed: int) -> dict[str, Any]:
+    """One seeded flight of a fleet setting (tools.fleet_sim): its summary, each vehicle's
+    goal, time, collisions and clearance."""
+    assert setting.fleet is not None
+    fl = fleet_sim.fly(setting.scenario, setting.controller, replace(setting.sim, seed=seed), setting.fleet,
+                       setting.tracker)
+    s = fl.summary()
+    keep = ("vehicle", "cooperating", "goal_reached", "goal_time_s", "collisions", "min_clearance_m", "risk_spent")
+    s["per_vehicle"] = [{k: v[k] for k in keep} for v in s["per_vehicle"]]
+    return s
+
+
 def run_one(setting: Setting, seed: int) -> dict[str, Any]:
-    """One seeded flight of a setting: what produced it, its summary (tools.sim) and figures."""
+    """One seeded flight of a setting: what produced it, its summary (tools.sim or, for a
+    fleet, tools.fleet_sim) and figures."""
+    head = {"key": setting.key, "variant": setting.variant, "overrides": dict(setting.overrides),
+            "world": setting.world, "label": dict(setting.label), "seed": seed}
+    if setting.fleet is not None:
+        return {**head, **fleet_figures(setting, seed)}
     fl = fly_setting(setting, seed)
     s = {k: (v.item() if hasattr(v, "item") else v) for k, v in fl.summary().items()}
-    return {"key": setting.key, "variant": setting.variant, "overrides": dict(setting.overrides),
-            "world": setting.world, "label": dict(setting.label), "seed": seed, "wall_s": round(fl.wall_s, 3),
-            **s, **flight_figures(fl, setting, s)}
+    return {**head, "wall_s": round(fl.wall_s, 3), **s, **flight_figures(fl, setting, s)}
 
 
 # --- running a sweep ---------------------------------------------------------------------------
@@ -377,6 +399,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         results = run(exp, a.seeds or exp.seeds, path, a.workers, a.scheduler, progress=not a.no_progress,
                       first_seed=a.first_seed)
+    report: Any = fleet_report if exp.fleet else experiment_report
     rows = report.summarize(exp, results)
     if a.plot:
         report.plot(exp, rows, a.plot)

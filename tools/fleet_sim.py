@@ -236,7 +236,7 @@ def fly_fleet(world: Scenario, ctl_cfg: ControllerConfig | None = None, opts: Si
             otruth[oid].append((t, float(pos[0]), float(pos[1])))
         for j, plan in net.due(t):
             feed = vs[j].plans
-            if feed is not None:
+            if feed is not None and not vs[j].ended:   # an ended vehicle's daemon has exited
                 feed.take(plan)
         tracker.expire(t)
         shared = tracker.predict(t, offsets) if tracker.tracks else []
@@ -290,7 +290,8 @@ def _tick(v: _Vehicle, t: float, shared: list[ObstaclePrediction], has_feed: boo
         v.risk_spent = out.result.diagnostics.risk_spent
     if out.plan is not None and v.plans is not None:
         v.published += 1
-        net.send(t, wire.encode_plan(out.plan), [u.index for u in vs if u is not v and u.plans is not None])
+        to = [k for k, u in enumerate(vs) if u is not v and u.plans is not None and not u.ended]
+        net.send(t, wire.encode_plan(out.plan), to)
     v.t.append(t)
     v.pos.append(v.ap.true_state.pos_enu_m.copy())
     v.armed.append(v.ap.armed)

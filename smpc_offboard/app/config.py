@@ -131,6 +131,16 @@ class FleetConfig:
     plan_hz: float = spec(10.0, ge=10.0, le=200.0, doc="the plan is published this often while the SMPC solves")
     tracking_floor_m2: float = spec(0.01, gt=0.0, le=100.0,
                                     doc="least variance (m^2) of the published covariance at every stage")
+    tracking_horizon_s: float = spec(1.0, gt=0.0, le=10.0,
+                                     doc="the published covariance is the tracking error measured up to this far "
+                                         "ahead (core.fleet.tracking_error: beyond, the plan's revisions dominate)")
+    revision_growth_m2_s: float = spec(1.0, ge=0.0, le=100.0,
+                                       doc="variance added per second of a stage past tracking_horizon_s: the "
+                                           "allowance for the plan's revisions (they reach the others in the next "
+                                           "plan)")
+    max_variance_m2: float = spec(25.0, gt=0.0, le=100.0,
+                                  doc="the published covariance's largest eigenvalue at most (a plan over the "
+                                      "wire's 100 m^2 would be refused: the vehicle would vanish for the others)")
     neighbours: NeighbourConfig = spec(NeighbourConfig(), doc="how the other vehicles' plans are taken "
                                                               "(core.fleet.plans)")
 

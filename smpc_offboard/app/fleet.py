@@ -50,7 +50,9 @@ class FleetSide:
     def __init__(self, cfg: FleetConfig, vehicle_id: str, n_stages: int, dt_s: float) -> None:
         self.cfg, self.vehicle_id = cfg, vehicle_id
         self.times_s = dt_s * np.arange(n_stages + 1, dtype=float)
-        self.error = TrackingError(n_stages, dt_s, cfg.tracking_floor_m2, cfg.placement_sigma_m ** 2)
+        self.error = TrackingError(n_stages, dt_s, cfg.tracking_floor_m2, cfg.placement_sigma_m ** 2,
+                                   horizon_s=cfg.tracking_horizon_s, growth_m2_s=cfg.revision_growth_m2_s,
+                                   max_variance_m2=cfg.max_variance_m2)
         self._next_plan_t = -math.inf
         self._covs = self.error.covs()
         self.published = 0

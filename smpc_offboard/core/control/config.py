@@ -33,6 +33,9 @@ class ReferenceConfig:
                          "is less than this far ahead at the vehicle's speed: a pass at speed leaves no time for "
                          "what its prediction missed (0: off)")
     slow_floor: float = spec(0.7, gt=0.0, le=1.0, doc="the least of that slowing: a share of the mission's speed")
+    vehicle_slow_within_s: float = spec(
+        0.0, ge=0.0, le=10.0, doc="the same slowing near another vehicle (its plan now), with its own window (0: off)")
+    vehicle_slow_floor: float = spec(0.5, gt=0.0, le=1.0, doc="the least of the slowing near other vehicles")
     yaw_policy: Literal["path", "fixed"] = spec("path", doc="path: face the direction of travel")
     yaw_enu_rad: float = spec(0.0, doc="yaw_policy = fixed")
     yaw_rate_limit_rad_s: float = spec(1.0, gt=0.0)

@@ -164,8 +164,11 @@ class SmpcController:
         p0, vel = np.asarray(state.pos_enu_m, float), np.asarray(state.vel_enu_m_s, float)
         g = self.reference.guide
         if g is None or not (g.blocked or g.covered):  # on the way (a wait point is no place to slow)
-            fixed = [p for p in predictions if p.source != "vehicle"]   # other vehicles: their own plans
-            scale *= near_speed_scale(cfg.reference, p0, vel, fixed, cfg.obstacles.r_safe_m)
+            rc, r_safe = cfg.reference, cfg.obstacles.r_safe_m
+            fixed = [p for p in predictions if p.source != "vehicle"]
+            others = [p for p in predictions if p.source == "vehicle"]
+            scale *= min(near_speed_scale(rc.slow_within_s, rc.slow_floor, p0, vel, fixed, r_safe),
+                         near_speed_scale(rc.vehicle_slow_within_s, rc.vehicle_slow_floor, p0, vel, others, r_safe))
         ref = self.reference.step(p0, dt_tick, scale)
         yaw = ref.yaw_enu_rad
         self.qp.set_yaw(yaw)

@@ -149,14 +149,14 @@ class IntegralAction:
         return frozen
 
 
-def near_speed_scale(cfg: ReferenceConfig, p0_enu_m: F64, vel_enu_m_s: F64,
+def near_speed_scale(within_s: float, floor: float, p0_enu_m: F64, vel_enu_m_s: F64,
                      predictions: Sequence[ObstaclePrediction], r_safe_m: float) -> float:
     """The share of the mission's speed to fly now: 1, or less where the nearest obstacle's edge
-    (beyond r_safe and one sigma of its mean now) is within slow_within_s at the vehicle's
-    horizontal speed, down to slow_floor: time traded for risk near what may move."""
-    if cfg.slow_within_s <= 0.0 or not predictions:
+    (beyond r_safe and one sigma of its mean now) is within `within_s` at the vehicle's
+    horizontal speed, down to `floor`: time traded for risk near what may move."""
+    if within_s <= 0.0 or not predictions:
         return 1.0
     clear = min(float(np.hypot(*(p0_enu_m[:2] - p.means_enu_m[0]))) - p.radius_m - r_safe_m
                 - math.sqrt(max(float(np.linalg.eigvalsh(p.covs_enu_m2[0])[-1]), 0.0)) for p in predictions)
-    reach = max(float(np.hypot(vel_enu_m_s[0], vel_enu_m_s[1])), 0.5) * cfg.slow_within_s
-    return float(min(1.0, max(cfg.slow_floor, clear / reach)))
+    reach = max(float(np.hypot(vel_enu_m_s[0], vel_enu_m_s[1])), 0.5) * within_s
+    return float(min(1.0, max(floor, clear / reach)))
