@@ -219,3 +219,17 @@ def test_the_default_configuration_is_what_the_docs_say() -> None:
     cfg = ControllerConfig()
     assert (cfg.risk.mode, cfg.risk.per_flight, cfg.reference.cross_track_max_m, cfg.obstacles.r_safe_m) == (
         "flight", 0.01, 1.0, 0.5)
+
+
+def test_the_slowing_takes_each_covariance_by_its_largest_axis() -> None:
+    """A tilted covariance (the closed form of a 2x2's largest eigenvalue against numpy's): the
+    clearance is the centre distance less radius, r_safe and the largest axis's sigma."""
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        m = rng.normal(size=(2, 2))
+        cov = m @ m.T
+        pred = ObstaclePrediction("t", 1.0, np.tile([6.0, 1.0], (30, 1)), np.tile(cov, (30, 1, 1)))
+        clear = float(np.hypot(6.0, 1.0)) - 1.0 - 0.5 - float(np.sqrt(np.linalg.eigvalsh(cov)[-1]))
+        want = min(1.0, max(0.01, clear / 4.0))
+        got = near_speed_scale(1.0, 0.01, np.zeros(3), np.array([4.0, 0.0, 0.0]), [pred], 0.5)
+        assert got == pytest.approx(want, rel=1e-9, abs=1e-12)

@@ -1,6 +1,6 @@
 """The in-process simulator's speed (simulated s per wall s) and where its time goes.
 
-    python -m tools.bench_sim [SCENARIO] [--seeds 3] [--repeats 2] [--json]
+    python -m tools.bench_sim [SCENARIO] [--seeds 3] [--repeats 2] [--set KEY=VALUE ...] [--json]
 
 Flies seeds 1..N of the scenario with the default controller (`tools.sim.fly`, the
 experiments' flight), each `--repeats` times, and prints the speed per seed (the best of its
@@ -37,8 +37,9 @@ import numpy as np
 from mock_vehicle.autopilot import Autopilot
 from mock_vehicle.world import Detector, ObstacleWorld
 from smpc_offboard.contracts.scenario import load_scenario
+from smpc_offboard.contracts.tomlconf import with_overrides
 from smpc_offboard.core.control.controller import SmpcController
-from smpc_offboard.core.tracking.tracker import ObstacleTracker
+from smpc_offboard.core.tracking.tracker import ObstacleTracker, TrackerConfig
 from tools import sim
 
 GOAL_X = 20.0  # issue 12: simulated seconds per wall second, one core, env1, default controller
@@ -120,13 +121,13 @@ def replayed() -> Iterator[dict[str, Any]]:
         SmpcController.step, sim._predictions, ObstacleTracker.update = step, predictions, update  # type: ignore[method-assign,assignment]
 
 
-def replay_speeds(sc: Any, seed: int) -> dict[str, Any]:
+def replay_speeds(sc: Any, seed: int, ctl: Any = None, trk: Any = None) -> dict[str, Any]:
     """seed's flight recorded once, then flown with the controller's steps replayed, then with
     the tracker's work replayed too: their speeds, DAQP's own solve time per simulated second
     (the recorded steps' figure) and the flights; raises if a replay leaves the recording."""
     out: dict[str, Any] = {}
     with replayed() as tape:
-        ref = sim.fly(sc, None, sim.SimOptions(seed=seed))
+        ref = sim.fly(sc, ctl, sim.SimOptions(seed=seed), trk)
         sim_s = float(ref.t[-1] - ref.t[0]) if len(ref.t) > 1 else 0.0
         solver_s = sum(r.diagnostics.solve_time_s for r in tape["step"])
         out["solver_own_ms_per_sim_s"] = round(1000.0 * solver_s / sim_s, 1) if sim_s > 0 else None
@@ -135,7 +136,7 @@ def replay_speeds(sc: Any, seed: int) -> dict[str, Any]:
         try:
             for mode, key in (("controller", "controller_free_x"), ("both", "controller_and_tracker_free_x")):
                 tape["mode"], tape["cursor"] = mode, {"step": 0, "pred": 0}
-                fl = sim.fly(sc, None, sim.SimOptions(seed=seed))
+                fl = sim.fly(sc, ctl, sim.SimOptions(seed=seed), trk)
                 if not (np.array_equal(fl.t, ref.t) and np.array_equal(fl.pos_enu_m, ref.pos_enu_m)):
                     raise RuntimeError("the replayed flight left the recorded one: the simulator is not deterministic")
                 out[key], out[f"{mode}_flight"] = round(fl.sim_speed_x, 2), fl
@@ -151,15 +152,20 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--repeats", type=int, default=2, help="flights per seed; the best counts")
     ap.add_argument("--json", action="store_true", help="one JSON object instead of words")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a controller key (guide.enabled=false), or tracker.model=static: what is flown")
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     sc = load_scenario(a.scenario)
+    trk_set = [kv.split("=", 1)[1].strip() for kv in a.set if kv.strip().startswith("tracker.model=")]
+    ctl = sim.controller_from_overrides([kv for kv in a.set if not kv.strip().startswith("tracker.")])
+    trk = with_overrides(TrackerConfig(), {"model": trk_set[-1]}, "--set tracker") if trk_set else None
     speeds = []
     for seed in range(1, a.seeds + 1):
-        runs = [sim.fly(sc, None, sim.SimOptions(seed=seed)) for _ in range(max(1, a.repeats))]
+        runs = [sim.fly(sc, ctl, sim.SimOptions(seed=seed), trk) for _ in range(max(1, a.repeats))]
         best = max(runs, key=lambda f: f.sim_speed_x)
         speeds.append(best.sim_speed_x)
         if not a.json:
@@ -168,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"in {best.wall_s:.2f} s; runs {each})", flush=True)
     acc: defaultdict[str, float] = defaultdict(float)
     with timed(PARTS, acc):
-        fl = sim.fly(sc, None, sim.SimOptions(seed=1))
+        fl = sim.fly(sc, ctl, sim.SimOptions(seed=1), trk)
     sim_s = fl.sim_speed_x * fl.wall_s
     shares = {part: round(100.0 * s / fl.wall_s, 1) for part, s in sorted(acc.items(), key=lambda kv: -kv[1])}
     shares["the rest (the loop, recording, scoring)"] = round(100.0 - sum(shares.values()), 1)
@@ -184,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
            "controller_cap_x": round(sim_s / step_s, 1) if step_s > 0 else None,
            "controller_step_ms_p50": round(float(statistics.median(fl.step_ms)), 3),
            "ms_per_sim_s": ms_per_sim_s, "goal_ms_per_sim_s": round(1000.0 / GOAL_X, 1)}
-    caps = replay_speeds(sc, 1)
+    caps = replay_speeds(sc, 1, ctl, trk)
     out.update({k: caps[k] for k in ("solver_own_ms_per_sim_s", "controller_free_x", "controller_and_tracker_free_x")})
     if a.json:
         print(json.dumps(out))

@@ -156,7 +156,11 @@ def near_speed_scale(within_s: float, floor: float, p0_enu_m: F64, vel_enu_m_s: 
     horizontal speed, down to `floor`: time traded for risk near what may move."""
     if within_s <= 0.0 or not predictions:
         return 1.0
-    clear = min(float(np.hypot(*(p0_enu_m[:2] - p.means_enu_m[0]))) - p.radius_m - r_safe_m
-                - math.sqrt(max(float(np.linalg.eigvalsh(p.covs_enu_m2[0])[-1]), 0.0)) for p in predictions)
+    mean = np.array([p.means_enu_m[0] for p in predictions])
+    c = np.array([p.covs_enu_m2[0] for p in predictions])
+    a, b, d = c[:, 0, 0], c[:, 0, 1], c[:, 1, 1]
+    top = 0.5 * (a + d) + np.sqrt(0.25 * (a - d) ** 2 + b * b)     # each 2x2's largest eigenvalue
+    radius = np.array([p.radius_m for p in predictions])
+    clear = float(np.min(np.hypot(*(p0_enu_m[:2] - mean).T) - radius - r_safe_m - np.sqrt(np.maximum(top, 0.0))))
     reach = max(float(np.hypot(vel_enu_m_s[0], vel_enu_m_s[1])), 0.5) * within_s
     return float(min(1.0, max(floor, clear / reach)))
