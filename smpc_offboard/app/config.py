@@ -81,6 +81,10 @@ class FlightConfig:
     world_origin_lla: tuple[float, float, float] | None = spec(
         None, doc="geodetic anchor of the world [lat deg, lon deg, alt m] (default: the scenario's)")
     placement_wait_s: float = spec(3.0, gt=0.0, doc="wait this long for GPS_GLOBAL_ORIGIN / HOME_POSITION")
+    heights: Literal["home", "anchor"] = spec(
+        "home", doc="home: the world's heights are above the vehicle's home (HOME_POSITION; the EKF origin without "
+                    "one), so a mission at 10 m flies 10 m above where it took off whatever the anchor's altitude; "
+                    "anchor: above the anchor's altitude (world_origin_lla), as GPS says")
     require_obstacle_feed: bool = spec(True, doc="pre-arm: wait for a first valid detection")
     obstacle_feed_wait_s: float = spec(15.0, gt=0.0)
     feed_timeout_s: float = spec(1.0, gt=0.0, doc="obstacle feed silent this long: slow down and stop")

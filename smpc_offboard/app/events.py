@@ -9,7 +9,8 @@ PHASE = kind("phase", "phase {old} -> {new}{why_text}")
 READY = kind("ready", "ready: sysid {sysid} on {connection}, zenoh {zenoh}, log {log}, mode {mode}")
 FOXGLOVE = kind("foxglove", "Foxglove live view on ws://{host}:{port}")
 MESSAGE_INTERVAL = kind("message_interval", "SET_MESSAGE_INTERVAL {message_id} -> {result}", "warning")
-PLACED = kind("placed", "vehicle placed: local origin at world ENU ({x:.2f}, {y:.2f}, {z:.2f}) m from {source}")
+PLACED = kind("placed", "vehicle placed: local origin at world ENU ({x:.2f}, {y:.2f}, {z:.2f}) m from {source}, "
+                        "heights from {heights}")
 PLACEMENT_DISAGREES = kind("placement_disagrees", "the vehicle's {source} places its origin {offset_m:.1f} m from "
                            "--local-origin {configured}: using {source}", "warning")
 HOVER_THRUST = kind("hover_thrust", "MPC_THR_HOVER = {value:.4f}")
