@@ -62,6 +62,10 @@ class ObstacleConfig:
     vehicles_keep_right: bool = spec(
         True, doc="another vehicle (a neighbour's plan) is first passed keeping right (it on the left), then with "
                   "the hysteresis of any obstacle: head-on pairs pass left to left, a swap becomes a roundabout")
+    vehicle_slack_weight: float = spec(
+        1.0, gt=0.0, le=1.0,
+        doc="another vehicle's rows give way at this share of an obstacle's slack weight when not all rows can "
+            "hold (the other vehicle avoids too; an obstacle does not): 1 treats them alike")
     recovery_acc_m_s2: float = spec(
         0.0, ge=0.0, le=20.0,
         doc="a row the vehicle is already past asks the plan to leave it at this acceleration along the normal "
