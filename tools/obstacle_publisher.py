@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import signal
 import sys
 import time
 from dataclasses import replace
@@ -38,7 +37,7 @@ from smpc_offboard.contracts.tomlconf import ConfigError
 from smpc_offboard.contracts.types import Detection
 from smpc_offboard.core.tracking.tracker import ObstacleTracker, TrackerConfig
 from smpc_offboard.io.zenoh_feed import DEFAULT_ENDPOINT, make_config
-from tools.procs import start_seconds
+from tools.procs import start_seconds, stop_on_signals
 
 TRUTH_HEADER = ["t_unix_s", "id", "x_enu_m", "y_enu_m", "radius_m"]
 
@@ -159,14 +158,7 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     det_spec = _detector_spec(a, sc)
-    running = True
-
-    def stop(signum: int, _f: object) -> None:
-        nonlocal running
-        running = False
-
-    signal.signal(signal.SIGINT, stop)
-    signal.signal(signal.SIGTERM, stop)
+    stop = stop_on_signals()
     cfg = make_config("client", connect=[a.connect], file=a.zenoh_config, connect_timeout_s=a.connect_timeout)
     try:
         session = zenoh.open(cfg)
@@ -183,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     next_summary = a.summary_every
     tick = 1.0 / max(det_spec.rate_hz, a.truth_rate, 100.0)
     try:
-        while running:
+        while not stop.is_set():
             t = time.monotonic() - pub.mono0
             if a.duration and t >= a.duration:
                 break

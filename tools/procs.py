@@ -66,6 +66,14 @@ def wait_until(cond: Callable[[], bool], timeout_s: float, what: str, poll_s: fl
         time.sleep(poll_s)
 
 
+def stop_on_signals() -> threading.Event:
+    """An event set on SIGINT or SIGTERM (the children's way to stop: loops run until it is set)."""
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
 def free_ports(n: int, kind: str = "udp") -> list[int]:
     """n distinct free ports (held open together so they differ)."""
     socks = []

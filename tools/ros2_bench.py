@@ -21,7 +21,6 @@ per second, until stopped.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import time
 from collections.abc import Callable
@@ -39,6 +38,7 @@ from smpc_offboard.io.ros2.config import Ros2Config
 from smpc_offboard.io.ros2.node import Ros2Node
 from smpc_offboard.io.ros2.schema import Schema
 from smpc_offboard.io.zenoh_feed import ObstacleFeed
+from tools.procs import stop_on_signals
 from tools.ros2_publisher import ArrayWriter
 
 FLOOD_EXIT = kind("ros2_flood.exit", "exit t={elapsed_s:.1f}s sent={sent} ({rate_hz:.0f}/s)")
@@ -110,14 +110,7 @@ def decode_bench(a: argparse.Namespace) -> int:
 
 
 def flood(a: argparse.Namespace) -> int:
-    running = True
-
-    def stop(*_: object) -> None:
-        nonlocal running
-        running = False
-
-    signal.signal(signal.SIGINT, stop)
-    signal.signal(signal.SIGTERM, stop)
+    stop = stop_on_signals()
     sch = Schema(a.distribution)
     node = Ros2Node(Ros2Config(router=a.router, node_name="detection_flood", connect_timeout_s=60.0,
                                distribution=a.distribution), sch)
@@ -131,7 +124,7 @@ def flood(a: argparse.Namespace) -> int:
     print(ready_line("ros2-flood", rate_hz=f"{a.rate:g}", topic=node.topic(a.topic), key=pub.key), flush=True)
     t0 = time.monotonic()
     sent = 0
-    while running and not (a.duration and time.monotonic() - t0 >= a.duration):
+    while not stop.is_set() and not (a.duration and time.monotonic() - t0 >= a.duration):
         due = int((time.monotonic() - t0) * a.rate)
         while sent < due:
             pub.put(payloads[sent % len(payloads)])

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import csv
 import math
-import signal
 import sys
 import time
 from collections.abc import Sequence
@@ -38,6 +37,7 @@ from smpc_offboard.io.ros2.config import Ros2Config
 from smpc_offboard.io.ros2.node import Ros2Node
 from smpc_offboard.io.ros2.schema import Schema
 from tools.obstacle_publisher import TRUTH_HEADER
+from tools.procs import stop_on_signals
 
 ROS2_PUBLISHER_EXIT = kind("ros2_publisher.exit", "exit t={elapsed_s:.1f}s arrays={arrays} detections={detections}")
 
@@ -100,14 +100,7 @@ class ArrayWriter:
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     sc = load_scenario(a.scenario)
-    running = True
-
-    def stop(*_: object) -> None:
-        nonlocal running
-        running = False
-
-    signal.signal(signal.SIGINT, stop)
-    signal.signal(signal.SIGTERM, stop)
+    stop = stop_on_signals()
     cfg = Ros2Config(enabled=True, distribution=a.distribution, domain_id=a.domain_id, router=a.router,
                      node_name=a.node_name, connect_timeout_s=60.0)
     sch = Schema(a.distribution)
@@ -132,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     last_truth = -1.0
     tick = 1.0 / max(sc.detector.rate_hz, 100.0)
     try:
-        while running:
+        while not stop.is_set():
             t = time.monotonic() - mono0
             if a.duration and t >= a.duration:
                 break

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -29,6 +29,9 @@ MAX_PAYLOAD_BYTES = 65536
 MAX_PLAN_STAGES = 1000   # the decode's bound (the plausibility's max_plan_stages is tighter)
 
 
+T = TypeVar("T")
+
+
 class WireError(ValueError):
     """A payload that does not decode. `cause` is one of CAUSES."""
 
@@ -41,6 +44,19 @@ class WireError(ValueError):
         assert cause in self.CAUSES, cause
         self.cause = cause
         super().__init__(f"{cause}: {detail}")
+
+
+def decoded(decode: Callable[[], T], reject: Callable[[str, str], None]) -> T | None:
+    """decode()'s result, or None with the rejection said to reject(cause, text): a WireError by
+    its cause, anything else a payload provokes as "parse" (a feed counts it, never raises it
+    into its transport's thread)."""
+    try:
+        return decode()
+    except WireError as e:
+        reject(e.cause, str(e))
+    except Exception as e:  # noqa: BLE001 (whatever a hostile payload provokes)
+        reject("parse", f"{type(e).__name__}: {e}")
+    return None
 
 
 def _obj(payload: bytes | str) -> dict[str, Any]:

@@ -120,13 +120,8 @@ class PlanFeed:
             return False
         with self.lock:
             self.stats.received += 1
-        try:
-            plan = wire.decode_plan(payload)
-        except wire.WireError as e:
-            self._reject(e.cause, str(e))
-            return False
-        except Exception as e:  # whatever else a payload provokes: counted, never raised into zenoh
-            self._reject("parse", f"{type(e).__name__}: {e}")
+        plan = wire.decoded(lambda: wire.decode_plan(payload), self._reject)
+        if plan is None:
             return False
         if len(parts) >= 2 and parts[-2] != plan.vehicle_id:
             self._reject("id", f"key {key} does not match id {plan.vehicle_id}")
@@ -145,10 +140,12 @@ class PlanFeed:
 
     def _take(self, plan: VehiclePlan) -> bool:
         now = self._wall()
-        try:
+
+        def plausible() -> VehiclePlan:
             wire.check_plausible(plan, self.limits, now, self.box)
-        except wire.WireError as e:
-            self._reject(e.cause, str(e))
+            return plan
+
+        if wire.decoded(plausible, self._reject) is None:
             return False
         with self.lock:
             ok, said = self._keep(plan, now)

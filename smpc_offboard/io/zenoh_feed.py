@@ -140,15 +140,15 @@ class ObstacleFeed:
             self.stats.received += 1
             self.stats.last_receive_mono = self._clock()
         is_track = key.endswith("/track")
-        try:
+
+        def decode() -> Detection | TrackEstimate:
             d: Detection | TrackEstimate = (wire.decode_track(payload) if is_track
                                             else wire.decode_detection(payload, self.anchor_lla))
             wire.check_plausible(d, self.limits, self._wall(), self.box)
-        except wire.WireError as e:
-            self._reject(e.cause, str(e))
-            return False
-        except Exception as e:  # whatever else a payload provokes: counted, never raised into zenoh
-            self._reject("parse", f"{type(e).__name__}: {e}")
+            return d
+
+        d = wire.decoded(decode, self._reject)
+        if d is None:
             return False
         parts = key.split("/")
         if len(parts) >= 3 and parts[-2] != d.obstacle_id:
