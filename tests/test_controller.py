@@ -675,29 +675,3 @@ def test_the_cross_track_clamp_brings_a_detour_back_without_a_sprint() -> None:
     v_lat0, v_max0, off_t0 = _return_from_offset(0.0)
     assert v_lat0 > 5.0 and v_max0 > 6.0 and off_t0 < 3.5, (v_lat0, v_max0, off_t0)
 
-
-@pytest.mark.parametrize("backend", ["daqp", "osqp"])
-def test_another_vehicles_rows_give_way_first_at_their_slack_weight(backend: str) -> None:
-    """Between a tree and another vehicle 1.5 m either side, both less sure the further ahead
-    (variance 0.01 to 0.6 m^2): the near stages fit, the far ones cannot hold both rows. At
-    vehicle_slack_weight 1 the two rows give alike; at 0.1 the tree's row holds and the
-    vehicle's gives (the other vehicle avoids too; the tree does not)."""
-    p = np.array([10.0, 0.0, 5.0])
-    cov = np.linspace(0.01, 0.6, 30)[:, None, None] * np.eye(2)
-    preds = [ObstaclePrediction("tree", 0.5, np.tile([10.0, 1.5], (30, 1)), cov),
-             ObstaclePrediction("vehicle/7", 0.5, np.tile([10.0, -1.5], (30, 1)), cov, source="vehicle")]
-    st = VehicleState(0.0, p, [0.0, 0.0, 0.0], [1, 0, 0, 0], armed=True)
-    slack = {}
-    for w in (1.0, 0.1):
-        cfg = config_for(SHORT)
-        cfg = replace(cfg, solver=backend, obstacles=replace(cfg.obstacles, vehicle_slack_weight=w))
-        ctl = SmpcController(cfg, Mission(SHORT.mission, SHORT.vehicle.start_enu_m))
-        for i in range(3):
-            ctl.step(0.02 * i, st, preds)
-        sol = ctl.qp.last_solution
-        assert sol is not None and sol.ok and sol.x is not None
-        by_key = dict(zip(ctl.qp.obstacle_keys, ctl.qp.obstacle_slacks(sol.x)))
-        slack[w] = (float(by_key["tree"]), float(by_key["vehicle/7"]))
-    (tree1, veh1), (tree01, veh01) = slack[1.0], slack[0.1]
-    assert tree1 > 0.1 and veh1 > 0.1 and abs(tree1 - veh1) < 0.2 * tree1, slack   # both give alike
-    assert tree01 < 0.5 * tree1 and veh01 > veh1 + 0.5 * tree1, slack   # measured: 0.41 -> 0.14, 0.41 -> 0.92

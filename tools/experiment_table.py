@@ -89,10 +89,24 @@ def fleet(n: int, delay_s: float = 0.3, loss: float = 0.2, non_cooperating: int 
             "fleet.obstacles": obstacles, "fleet.solo": solo, **{f"fleet.{k}": val for k, val in more.items()}}
 
 
-def swap_variants(ns: tuple[int, ...], obstacles: bool) -> tuple[Variant, ...]:
-    """n vehicles with plans 300 ms late and 20 % lost, and each of them alone (the solo times)."""
-    return tuple(x for n in ns for x in (v(f"{n} vehicles", fleet(n, obstacles=obstacles)),
-                                        v(f"{n} solo", fleet(n, 0.0, 0.0, obstacles=obstacles, solo=True))))
+# the slowing near other vehicles off (its floor as it was then: the configuration of the flights
+# from before it was on, whose results are kept); alone, a vehicle has no neighbour to slow for,
+# so the solo flights are the same with it off
+NO_VEHICLE_SLOWING = {"controller.reference.vehicle_slow_within_s": 0.0, "controller.reference.vehicle_slow_floor": 0.5}
+
+
+def solo(n: int, obstacles: bool = True, **more: Any) -> Variant:
+    """Each of the n vehicles alone in the world (the reference times)."""
+    return v(f"{n} solo", {**fleet(n, 0.0, 0.0, obstacles=obstacles, solo=True, **more), **NO_VEHICLE_SLOWING})
+
+
+def swap_variants(ns: tuple[int, ...], obstacles: bool, without: tuple[int, ...] = ()) -> tuple[Variant, ...]:
+    """n vehicles with plans 300 ms late and 20 % lost, each of them alone (the solo times), and
+    for the n in `without` the same without the slowing near other vehicles."""
+    return tuple(x for n in ns for x in (
+        v(f"{n} vehicles", fleet(n, obstacles=obstacles)), solo(n, obstacles),
+        *((v(f"{n} vehicles, no slowing near vehicles", {**fleet(n, obstacles=obstacles), **NO_VEHICLE_SLOWING}),)
+          if n in without else ())))
 
 
 PLANS: dict[str, Plan] = {
@@ -177,24 +191,24 @@ PLANS: dict[str, Plan] = {
         seeds=300),
     "fleet-smoke": Plan("CI's smoke of the fleet: two vehicles head on in free space (circle 8 m), and each alone",
                         (ENV1,), (v("2 vehicles", fleet(2, obstacles=False, circle_radius_m=8.0)),
-                                  v("2 solo", fleet(2, 0.0, 0.0, obstacles=False, solo=True, circle_radius_m=8.0))),
+                                  solo(2, False, circle_radius_m=8.0)),
                         seeds=1, fleet=True),
     "fleet-swap": Plan("the antipodal swap in free space (circle 32 m, one height), plans 300 ms late and 20 % lost: "
                        "2, 4, 8 and 16 vehicles, and each alone", (ENV1,), swap_variants((2, 4, 8, 16), False),
                        seeds=30, fleet=True),
     "fleet-env1": Plan("the antipodal swap through environment 1's obstacles (circle 32 m about its middle one), "
                        "plans 300 ms late and 20 % lost: 4 and 8 vehicles, and each alone", (ENV1,),
-                       swap_variants((4, 8), True), seeds=100, fleet=True),
+                       swap_variants((4, 8), True, without=(4, 8)), seeds=100, fleet=True),
     "fleet-network": Plan("4 vehicles through environment 1, the plans' delay (0, 100, 300 ms) and loss (0, 20, 50 %)",
                           (ENV1,), tuple(v(f"4, {1000 * d:g} ms, {100 * p:g} %", fleet(4, d, p))
                                          for d in (0.0, 0.1, 0.3) for p in (0.0, 0.2, 0.5))
-                          + (v("4 solo", fleet(4, 0.0, 0.0, solo=True)),),
+                          + (solo(4),),
                           seeds=10, fleet=True),
     "fleet-noncooperating": Plan(
         "4 vehicles through environment 1, the last one publishing no plan and taking none (the others see it only "
         "through the detector, as a moving obstacle)", (ENV1,),
         (v("4 vehicles", fleet(4)), v("4, 1 not cooperating", fleet(4, non_cooperating=1)),
-         v("4 solo", fleet(4, 0.0, 0.0, solo=True))), seeds=30, fleet=True),
+         solo(4)), seeds=30, fleet=True),
     "model": Plan("the attitude prediction model against the full (12-state) one", (ENV1,),
                   (DEFAULT, v("full model", {"controller.model": "full"})), seeds=30),
 }

@@ -34,8 +34,10 @@ class ReferenceConfig:
                          "what its prediction missed (0: off)")
     slow_floor: float = spec(0.7, gt=0.0, le=1.0, doc="the least of that slowing: a share of the mission's speed")
     vehicle_slow_within_s: float = spec(
-        0.0, ge=0.0, le=10.0, doc="the same slowing near another vehicle (its plan now), with its own window (0: off)")
-    vehicle_slow_floor: float = spec(0.5, gt=0.0, le=1.0, doc="the least of the slowing near other vehicles")
+        2.0, ge=0.0, le=10.0,
+        doc="the same slowing near another vehicle (its plan now), with its own window (0: off): vehicles that "
+            "meet at speed in a crowd leave each other no room (docs/fleet.md)")
+    vehicle_slow_floor: float = spec(0.3, gt=0.0, le=1.0, doc="the least of the slowing near other vehicles")
     yaw_policy: Literal["path", "fixed"] = spec("path", doc="path: face the direction of travel")
     yaw_enu_rad: float = spec(0.0, doc="yaw_policy = fixed")
     yaw_rate_limit_rad_s: float = spec(1.0, gt=0.0)
@@ -62,10 +64,6 @@ class ObstacleConfig:
     vehicles_keep_right: bool = spec(
         True, doc="another vehicle (a neighbour's plan) is first passed keeping right (it on the left), then with "
                   "the hysteresis of any obstacle: head-on pairs pass left to left, a swap becomes a roundabout")
-    vehicle_slack_weight: float = spec(
-        1.0, gt=0.0, le=1.0,
-        doc="another vehicle's rows give way at this share of an obstacle's slack weight when not all rows can "
-            "hold (the other vehicle avoids too; an obstacle does not): 1 treats them alike")
     recovery_acc_m_s2: float = spec(
         0.0, ge=0.0, le=20.0,
         doc="a row the vehicle is already past asks the plan to leave it at this acceleration along the normal "

@@ -226,10 +226,7 @@ class SmpcController:
         b_rel, b_world, base = self.rows.offsets(geo, deltas, p0[:2], vel[:2], self.stage_t_s[1:])
         k = len(geo.ids)
         a_all[:k], b_all[:k], active[:k] = geo.normals, b_rel, True
-        slack = np.ones(m)
-        slack[:k] = [cfg.obstacles.vehicle_slack_weight if predictions[i].source == "vehicle" else 1.0
-                     for i in geo.selected]
-        self.qp.set_obstacles(a_all, b_all, active, geo.ids, slack)
+        self.qp.set_obstacles(a_all, b_all, active, geo.ids)
         return StepRows(geo, b_rel, b_world, base)
 
     def _converge(self, t: float, p0: F64, vel: F64, ref: StageReference, predictions: Sequence[ObstaclePrediction],

@@ -356,8 +356,6 @@ class CondensedQp(QpForm):
         else:
             psi, c_vec = self._psi_turned(), c.ravel()
         zr = self.z_ref.ravel()
-        # each obstacle slot's slack at its own weight (another vehicle's rows: it shares the avoiding)
-        self._f_slack[n_v:n_v + pr.max_obstacles] = pr.weights.rho_obstacle * self.obstacle_slack_weight
         z_free, dz, f = kernels.free_response(self._phi, self.z0, psi, c_vec, zr, self._q_lin, self._r_lin,
                                               self.u_ref.ravel(), self._f_slack, n_v)
         act = np.flatnonzero(self.obstacle_active)

@@ -9,7 +9,7 @@ reading a solution, and `solve()`, which `SparseQp` (sparse.py) and `CondensedQp
 The QP (paper eq. 10, with the chance constraints of eq. 8 as half-spaces, chance.py):
     min  sum_k (z_k - r_k)' Q (z_k - r_k) + (z_N - r_N)' P_N (z_N - r_N)
          + sum_k (u_k - u_ref_k)' R (u_k - u_ref_k) + sum_k (u_k - u_{k-1})' R_d (u_k - u_{k-1})
-         + rho_obstacle sum w_j sigma_j + rho_soft sum eps + slack_quadratic |[sigma, eps]|^2
+         + rho_obstacle sum sigma + rho_soft sum eps + slack_quadratic |[sigma, eps]|^2
     s.t. z_0 = measured; z_{k+1} = Az z_k + Bz u_k + c_k; hard input bounds; u_k = u_{k-1}
          inside a move block; obstacle half-spaces a' p_k + sigma_j >= b; soft bounds
          lo - eps <= s_k <= hi + eps; command rows G v <= h (attitude model); slacks >= 0.
@@ -321,8 +321,6 @@ class QpForm(ABC):
         self.obstacle_a, self.obstacle_b = np.zeros((M, N, 2)), np.zeros((M, N))
         self.obstacle_active = np.zeros(M, dtype=bool)
         self.obstacle_keys: tuple[Hashable, ...] = ()
-        self._ones_m = np.ones(M)
-        self.obstacle_slack_weight = self._ones_m
         self.u_prev: F64 | None = None
         self.u_prev_dt_s = 0.0
         self.last_solution: QpSolution | None = None
@@ -338,14 +336,11 @@ class QpForm(ABC):
         self.p_terminal = t @ self.problem.p_terminal0 @ t.T
         self._turned(t)
 
-    def set_obstacles(self, a: F64, b: F64, active: NDArray[np.bool_], keys: Sequence[Hashable] = (),
-                      slack_weight: F64 | None = None) -> None:
+    def set_obstacles(self, a: F64, b: F64, active: NDArray[np.bool_], keys: Sequence[Hashable] = ()) -> None:
         """a: (M, N, 2) normals, b: (M, N) offsets in the QP frame, active: (M,); keys name
-        the obstacle in each slot (slots are re-sorted each step) for the solver's warm start;
-        slack_weight (M,) scales each slot's rho_obstacle (None: 1 for all)."""
+        the obstacle in each slot (slots are re-sorted each step) for the solver's warm start."""
         self.obstacle_a, self.obstacle_b, self.obstacle_active = a, b, active
         self.obstacle_keys = tuple(keys)
-        self.obstacle_slack_weight = self._ones_m if slack_weight is None else np.asarray(slack_weight, float)
         self._changed("obstacles")
 
     def set_initial(self, z0: F64) -> None:
@@ -385,8 +380,7 @@ class QpForm(ABC):
         self.set_reference(other.z_ref, other.u_ref)
         self.set_previous_input(other.u_prev, other.u_prev_dt_s)
         self.set_soft_bounds(other.soft_lo, other.soft_hi)
-        self.set_obstacles(other.obstacle_a, other.obstacle_b, other.obstacle_active, other.obstacle_keys,
-                           other.obstacle_slack_weight)
+        self.set_obstacles(other.obstacle_a, other.obstacle_b, other.obstacle_active, other.obstacle_keys)
 
     def first_input_bounds(self) -> tuple[F64, F64]:
         """Bounds of the first input: the hard ones, within a tick's rate of the last command."""

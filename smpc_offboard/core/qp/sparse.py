@@ -373,8 +373,6 @@ class SparseQp(QpForm):
             r = rows["obstacles"]
             l[r:r + M * N] = np.where(active[:, None], b, -INF).ravel()
             self._dirty_a = True
-            lay = self.layout
-            self._q[lay.sigma0:lay.sigma0 + M] = pr.weights.rho_obstacle * self.obstacle_slack_weight
         if "initial" in stale:
             l[:nz] = u[:nz] = self.z0
         if "affine" in stale:
