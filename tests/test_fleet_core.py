@@ -9,7 +9,7 @@ import pytest
 from smpc_offboard.contracts.types import ObstaclePrediction, VehiclePlan
 from smpc_offboard.core.control.config import ObstacleConfig
 from smpc_offboard.core.control.rows import ObstacleRows
-from smpc_offboard.core.fleet.plans import NeighbourConfig, predict_plan, predict_plans
+from smpc_offboard.core.fleet.plans import NeighbourConfig, predict_batch, predict_plan, predict_plans
 from smpc_offboard.core.fleet.tracking_error import TrackingError
 
 TIMES = 0.1 * np.arange(31)
@@ -110,3 +110,50 @@ def test_another_vehicle_is_first_passed_keeping_right() -> None:
     right = [ObstaclePrediction("vehicle/7", 0.5, np.tile([6.0, -0.2], (30, 1)), cov, source="vehicle")]
     rows2.geometry(right, lin, np.zeros(2), np.array([1.0, 0.0]))
     assert rows2.sides == {"vehicle/7": 1.0}
+
+
+def test_the_batched_prediction_is_predict_plans_specification() -> None:
+    """Many neighbours at once (predict_batch, the tick's form) against predict_plan one by one:
+    ages from fresh to stale and from a clock ahead, stages past the plans' ends, the own
+    covariance added; equal to rtol 1e-12, in the plans' order."""
+    rng = np.random.default_rng(11)
+    times = 0.1 * np.arange(31)
+    offsets = 0.1 * np.arange(1, 31)
+    cfg = NeighbourConfig()
+    own = np.tile(0.07 * np.eye(2), (30, 1, 1))
+    plans = []
+    for j in range(12):
+        pos = np.column_stack([np.cumsum(rng.normal(0.3, 0.2, (31, 2)), axis=0), np.full(31, 10.0)])
+        m = rng.normal(size=(31, 2, 2))
+        plans.append(VehiclePlan(str(j), 100.0 - rng.uniform(-0.1, 0.9), times, pos,
+                                 0.05 * np.eye(2) + 0.1 * m @ np.swapaxes(m, 1, 2), 0.5))
+    batch = predict_batch(plans, 100.0, offsets, cfg, own)
+    for pl, b in zip(plans, batch):
+        one = predict_plan(pl, 100.0, offsets, cfg, own)
+        assert one is not None and b.obstacle_id == one.obstacle_id and b.source == "vehicle"
+        np.testing.assert_allclose(b.means_enu_m, one.means_enu_m, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(b.covs_enu_m2, one.covs_enu_m2, rtol=1e-12, atol=1e-12)
+    stale = VehiclePlan("s", 100.0 - 5.0, times, plans[0].positions_enu_m, plans[0].covs_enu_m2, 0.5)
+    odd = VehiclePlan("o", 99.8, 0.2 * np.arange(31), plans[1].positions_enu_m, plans[1].covs_enu_m2, 0.5)
+    got = predict_plans([plans[0], stale, odd, plans[1]], 100.0, offsets, cfg, own)
+    assert [p.obstacle_id for p in got] == ["vehicle/0", "vehicle/o", "vehicle/1"]   # stale dropped, order kept
+    want_odd = predict_plan(odd, 100.0, offsets, cfg, own)
+    assert want_odd is not None
+    np.testing.assert_allclose(got[1].covs_enu_m2, want_odd.covs_enu_m2, rtol=1e-12)
+
+
+def test_the_fleet_step_benchmark_replays_with_its_neighbours(capsys: pytest.CaptureFixture[str]) -> None:
+    """tools.bench_solver --neighbours: K distinct plans 6-20 m about the vehicle; its run
+    prints one row with the step's figures with and without them."""
+    import json
+
+    from tools import bench_solver
+
+    sc, cfg, seq = bench_solver.record("attitude", 30, 10, 5)
+    plans = bench_solver.neighbour_plans(seq[0][0], 15, cfg.horizon, cfg.mpc_dt_s)
+    assert len(plans) == 15 and len({p.vehicle_id for p in plans}) == 15
+    d = [float(np.hypot(*(p.positions_enu_m[0, :2] - seq[0][0].pos_enu_m[:2]))) for p in plans]
+    assert 6.0 <= min(d) and max(d) <= 20.0
+    assert bench_solver.main(["--neighbours", "15", "--steps", "5", "--json"]) == 0
+    row = json.loads(capsys.readouterr().out)
+    assert row["neighbours"] == 15 and row["median_ms_15"] > 0 and row["median_ms_0"] > 0

@@ -2,6 +2,7 @@
 
     python -m tools.bench_solver [--steps 200] [--json] [--quick] [--no-ipopt]
     python -m tools.bench_solver --markdown docs/bench_solver.jsonl   # the docs' table
+    python -m tools.bench_solver --neighbours 15                      # the step in a fleet
 
 For each model (attitude, full), horizon N in {20, 30, 50} and obstacle count in
 {0, 3, 10, 30}, a closed-loop-like sequence of states and obstacle predictions is recorded
@@ -27,8 +28,9 @@ import numpy as np
 
 from smpc_offboard.app.config import controller_for_scenario as config_for
 from smpc_offboard.contracts.scenario import ObstacleSpec, load_scenario
-from smpc_offboard.contracts.types import ObstaclePrediction, VehicleState
+from smpc_offboard.contracts.types import ObstaclePrediction, VehiclePlan, VehicleState
 from smpc_offboard.core.control.controller import SmpcController, resolve_solver
+from smpc_offboard.core.fleet.plans import NeighbourConfig, predict_plans
 from smpc_offboard.core.missions import Mission
 from smpc_offboard.core.qp import ClarabelBackend, SparseQp, resolve_blocks
 from tools.eq3loop import run
@@ -66,11 +68,29 @@ def record(model: str, n: int, n_obs: int, steps: int, seed: int = 0) -> tuple[A
     return sc, cfg, seq
 
 
+def neighbour_plans(st: VehicleState, k: int, n: int, dt_s: float, seed: int = 0) -> list[VehiclePlan]:
+    """k other vehicles' plans about the vehicle (a ring of 6-20 m, crossing at 2 m/s), 0.2 s old."""
+    rng = np.random.default_rng(seed)
+    times = dt_s * np.arange(n + 1)
+    out = []
+    for j in range(k):
+        a, r = 2.0 * np.pi * j / max(k, 1), rng.uniform(6.0, 20.0)
+        p0 = np.asarray(st.pos_enu_m[:2]) + r * np.array([np.cos(a), np.sin(a)])
+        v = 2.0 * np.array([-np.sin(a), np.cos(a)])
+        xy = p0 + times[:, None] * v
+        pos = np.column_stack([xy, np.full(n + 1, float(st.pos_enu_m[2]))])
+        covs = (0.05 + 0.05 * times)[:, None, None] * np.eye(2)
+        out.append(VehiclePlan(str(100 + j), st.t - 0.2, times.astype(np.float64), pos, covs, 0.5))
+    return out
+
+
 def replay(sc: Any, cfg: Any, seq: list[Any], solver: str,
-           active: list[bool] | None = None) -> tuple[np.ndarray, list[tuple[Any, ...]]]:
+           active: list[bool] | None = None, neighbours: int = 0) -> tuple[np.ndarray, list[tuple[Any, ...]]]:
     ctl = SmpcController(replace(cfg, solver=solver), Mission(sc.mission, sc.vehicle.start_enu_m))
     times, qps = [], []
     guide, next_guide = None, -np.inf
+    offsets = cfg.mpc_dt_s * np.arange(1, cfg.horizon + 1, dtype=np.float64)
+    own = np.tile(0.05 * np.eye(2), (cfg.horizon, 1, 1))
     for st, preds in seq:
         # the guide path is planned outside the tick (the daemon's worker): here too, untimed; the
         # step that follows it is timed
@@ -78,7 +98,10 @@ def replay(sc: Any, cfg: Any, seq: list[Any], solver: str,
             guide = ctl.plan_guide(req, guide)
             ctl.follow_guide(guide)
             next_guide = st.t + cfg.guide.period_s
+        plans = neighbour_plans(st, neighbours, cfg.horizon, cfg.mpc_dt_s) if neighbours else []
         t0 = time.perf_counter()
+        if plans:   # as the tick does (app.fleet.FleetSide.neighbours)
+            preds = [*preds, *predict_plans(plans, st.t, offsets, NeighbourConfig(), own, st.pos_enu_m)]
         r = ctl.step(st.t, st, preds)
         times.append(time.perf_counter() - t0)
         if not r.diagnostics.ok:
@@ -201,6 +224,28 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(out)
 
 
+def fleet_step(k: int, steps: int, as_json: bool) -> int:
+    """The default step with k neighbours against none, the same sequence, in turn (twice)."""
+    sc, cfg, seq = record(DEFAULT["model"], DEFAULT["N"], DEFAULT["obstacles"], steps)
+    out: dict[str, list[float]] = {"0": [], str(k): []}
+    for _ in range(2):
+        for count in (0, k):
+            out[str(count)].extend(replay(sc, cfg, seq, "daqp", neighbours=count)[0].tolist())
+    row: dict[str, Any] = {"neighbours": k, "obstacles": DEFAULT["obstacles"], "steps": steps}
+    for label, ms in out.items():
+        med, p99 = stats(np.asarray(ms))
+        row[f"median_ms_{label}"], row[f"p99_ms_{label}"] = round(med, 3), round(p99, 3)
+    row["median_ratio"] = round(row[f"median_ms_{k}"] / row["median_ms_0"], 2)
+    if as_json:
+        print(json.dumps(row))
+    else:
+        print(f"the step (attitude, N=30, 10 obstacles, DAQP), {steps} steps x 2 in turn: "
+              f"no neighbours median/p99 {row['median_ms_0']:.3f}/{row['p99_ms_0']:.3f} ms; "
+              f"{k} neighbours {row[f'median_ms_{k}']:.3f}/{row[f'p99_ms_{k}']:.3f} ms "
+              f"({row['median_ratio']:.2f}x the median)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="tools.bench_solver", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -210,6 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-ipopt", action="store_true")
     ap.add_argument("--ipopt-steps", type=int, default=0, help="IPOPT on the first K QPs (default: all)")
     ap.add_argument("--markdown", metavar="JSONL", help="print the table of a saved --json run and exit")
+    ap.add_argument("--neighbours", type=int, default=0, metavar="K",
+                    help="the default configuration with K other vehicles' plans, against none")
     return ap
 
 
@@ -219,6 +266,8 @@ def main(argv: list[str] | None = None) -> int:
         with open(a.markdown) as fh:
             print(markdown([json.loads(line) for line in fh if line.strip()]))
         return 0
+    if a.neighbours:
+        return fleet_step(a.neighbours, a.steps, a.json)
     configs: list[tuple[str, int, int, str]] = [(m, n, k, "default") for m in ("attitude", "full")
                                                 for n in (20, 30, 50) for k in (0, 3, 10, 30)]
     configs += [(m, 30, 10, "none") for m in ("attitude", "full")]
