@@ -10,12 +10,14 @@ import re
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from smpc_offboard.contracts.tomlconf import ConfigError
 from smpc_offboard.core.control.config import ControllerConfig
 from tools import experiment_table as T
 from tools import experiments as ex
+from tools import worlds
 
 SMOKE = ex.experiment("smoke")
 
@@ -164,8 +166,13 @@ def test_the_random_worlds_smoke_and_its_report(tmp_path: Path, capsys: pytest.C
     assert sum(row["cusps"]["excess_hist"].values()) == 3
     assert row["ledger"]["flights"] == 3 and row["ledger"]["verdict"] in ("inside", "under", "over")
     assert len(row["missed_goals"]) == sum(not f["goal_reached"] for f in flights)
+    nominal = {s.key: worlds.nominal_time_s(s.scenario) for s in exp.settings}
+    ratios = sorted(f["goal_time_s"] / nominal[f["key"]] for f in flights if f["goal_reached"])
+    assert ratios and row["time_ratio_median"] == pytest.approx(float(np.median(ratios)), abs=1e-3)
+    assert 1.0 < row["time_ratio_median"] < 3.0   # the take-off's acceleration and the goal's approach cost time
     text = ex.experiment_report.markdown(exp, [row])
-    for heading in ("by the obstacle's motion", "by the place on the mission", "Goals missed", "cusps", "ledger"):
+    for heading in ("by the obstacle's motion", "by the place on the mission", "Goals missed", "cusps", "ledger",
+                    "time / nominal"):
         assert heading in text
     png = tmp_path / "smoke-worlds.png"
     capsys.readouterr()

@@ -70,6 +70,18 @@ def figures(rs: list[dict[str, Any]]) -> dict[str, Any]:
             "sim_speed_x": _r(np.mean([r["sim_speed_x"] for r in rs]), 2)}
 
 
+def time_ratio(rs: list[dict[str, Any]], settings: list[Setting]) -> dict[str, Any]:
+    """Time to goal over the mission's nominal time (tools.worlds.nominal_time_s: the climb,
+    then the path at the mission's speed), over the flights that reached their goal."""
+    from tools.worlds import nominal_time_s
+
+    nominal = {s.key: nominal_time_s(s.scenario) for s in settings if s.scenario.mission.kind in ("line", "waypoints")}
+    ratios = [r["goal_time_s"] / nominal[r["key"]] for r in rs if r["goal_reached"] and r["key"] in nominal]
+    if not ratios:
+        return {}
+    return {"time_ratio_median": _r(np.median(ratios), 3), "time_ratio_p90": _r(np.quantile(ratios, 0.9), 3)}
+
+
 def validity(rs: list[dict[str, Any]]) -> dict[str, Any]:
     """How often the true obstacle violated a tight row, pooled over stages, clustered by flight."""
     tight = [int(r.get("rows_tight", 0)) for r in rs]
@@ -153,6 +165,7 @@ def summarize(exp: Experiment, results: list[dict[str, Any]]) -> list[dict[str, 
         if flight_keys:
             row.update(ledger([r for r in rs if r["key"] in flight_keys]))
         if exp.detail:
+            row.update(time_ratio(rs, settings))
             row["depth_max_m"] = _r(max(float(r.get("depth_max_m", 0.0)) for r in rs), 3)
             row["by_motion"] = by_cause(rs, lambda c: str(c["motion"]), MOTIONS)
             row["by_place"] = by_cause(rs, lambda c: place_kind(str(c["place"])), PLACES)
@@ -188,6 +201,8 @@ def main_table(exp: Experiment, rows: list[dict[str, Any]]) -> str:
               f"{r['violation_ci95'][1]:.3f}]" if "violation_rate" in r else "-", "violation_rate"),
              ("worst flight steps / deepest m", lambda r: f"{r['worst_flight_collisions']} / {r['depth_max_m']:.2f}"
               if "depth_max_m" in r else "-", "depth_max_m"),
+             ("time / nominal (median / p90)", lambda r: f"{r['time_ratio_median']:.2f} / {r['time_ratio_p90']:.2f}"
+              if "time_ratio_median" in r else "-", "time_ratio_median"),
              ("ledger/flight", lambda r: f"{r['risk_spent_mean']:.3g}" if "risk_spent_mean" in r else "-",
               "risk_spent_mean"),
              ("paper", lambda r: r.get("paper", ""), "paper")]

@@ -140,13 +140,19 @@ class World:
 
 
 # --- geometry --------------------------------------------------------------------------------
-def time_limit_s(sc: Scenario) -> float:
-    """The flight's simulated time limit: twice the mission's nominal time, plus 30 s."""
+def nominal_time_s(sc: Scenario) -> float:
+    """The mission's nominal time: the climb at the take-off speed, then the path's length at
+    the mission's speed (what a flight without obstacles would take, less the goal's hold)."""
     m = sc.mission
     pts = np.asarray(m.waypoints_enu_m, float)
     climb = pts[0, 2] - sc.vehicle.start_enu_m[2]
     length = float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)))
-    return 2.0 * (climb / m.takeoff_speed_m_s + length / m.speed_m_s) + 30.0
+    return climb / m.takeoff_speed_m_s + length / m.speed_m_s
+
+
+def time_limit_s(sc: Scenario) -> float:
+    """The flight's simulated time limit: twice the mission's nominal time, plus 30 s."""
+    return 2.0 * nominal_time_s(sc) + 30.0
 
 
 def reach(o: ObstacleSpec, horizon_s: float, sigmas: float = 3.5) -> tuple[F64, F64, float]:
