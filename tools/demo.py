@@ -2,6 +2,7 @@
 
     python -m tools.demo [SCENARIO] [--seed N] [--base-port P] [--out DIR] [--json] [--timeout S]
         [--publish detections|tracks|both] [--ros2 [--ros2-flood HZ]]
+    python -m tools.demo --fleet N [SCENARIO] [--radius R] [--router-port P]   # tools/fleet_demo.py
 
 Starts `mock-vehicle` and the obstacle publisher (both with --truth-log) and the daemon as
 child processes from the checkout, each awaited by its READY line; shows the daemon's
@@ -30,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from smpc_offboard.contracts.scenario import load_scenario
+from tools import fleet_demo
 from tools.loopback import LoopbackFlight, LoopbackPorts
 from tools.procs import ChildError, start_child
 
@@ -54,11 +56,16 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with --ros2: also flood the bridge with HZ Detection3DArray messages of 10 detections")
     ap.add_argument("--daemon-arg", action="append", default=[], help="extra argument for the daemon")
     ap.add_argument("--publisher-arg", action="append", default=[], help="extra argument for the publisher")
+    fleet_demo.add_arguments(ap)
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
+    if a.fleet:
+        if a.out == Path("runs/demo"):
+            a.out = Path("runs/demo-fleet")
+        return fleet_demo.main(a)
     sc = load_scenario(a.scenario)
     ports = LoopbackPorts.at(a.base_port) if a.base_port else LoopbackPorts.px4_defaults(a.ros2)
     echo = not a.quiet

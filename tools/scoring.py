@@ -185,6 +185,22 @@ def score_pairs(t: np.ndarray, pos_enu_m: np.ndarray, armed: np.ndarray, radii_m
     return PairScore(steps, events, dmin, cmin, pairs, len(ts))
 
 
+def score_truth_pairs(truths: list[dict[str, np.ndarray]], radii_m: np.ndarray, hz: float = 10.0) -> PairScore:
+    """score_pairs of vehicles recorded apart (each its mock's truth log, read_vehicle_truth):
+    their positions and armed state on a common clock over the time they were all recorded
+    (the latest record at or before each sample)."""
+    t0 = max(float(tr["t_unix_s"][0]) for tr in truths)
+    t1 = min(float(tr["t_unix_s"][-1]) for tr in truths)
+    t = np.arange(t0, t1 + 1e-9, 1.0 / hz) if t1 > t0 else np.zeros(0)
+    pos = np.zeros((len(truths), len(t), 3))
+    armed = np.zeros((len(truths), len(t)), bool)
+    for k, tr in enumerate(truths):
+        i = np.clip(np.searchsorted(tr["t_unix_s"], t, side="right") - 1, 0, len(tr["t_unix_s"]) - 1)
+        pos[k] = np.column_stack([tr["x_enu_m"][i], tr["y_enu_m"][i], tr["z_enu_m"][i]])
+        armed[k] = tr["armed"][i] > 0
+    return score_pairs(t, pos, armed, np.asarray(radii_m, float), hz)
+
+
 # --- where on the mission, why, and the path's shape -------------------------------------------
 TAKEOFF_BELOW_M = 1.0   # the take-off lasts until the vehicle is this close below the path's first height
 
