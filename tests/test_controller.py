@@ -674,3 +674,4 @@ def test_the_cross_track_clamp_brings_a_detour_back_without_a_sprint() -> None:
     assert 0.8 < v_lat < 1.4 and v_max < 3.5 and off_t < 9.0, (v_lat, v_max, off_t)
     v_lat0, v_max0, off_t0 = _return_from_offset(0.0)
     assert v_lat0 > 5.0 and v_max0 > 6.0 and off_t0 < 3.5, (v_lat0, v_max0, off_t0)
+
