@@ -184,12 +184,12 @@ def label_keys(exp: Experiment) -> list[str]:
     return list(dict.fromkeys(k for s in exp.settings for k, _ in s.label))
 
 
-def _table(cols: list[str], lines: list[list[str]]) -> str:
+def md_table(cols: list[str], lines: list[list[str]]) -> str:
     return "\n".join(["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
                      + ["| " + " | ".join(cells) + " |" for cells in lines])
 
 
-def _ci(mean: float, ci: list[float]) -> str:
+def ci_text(mean: float, ci: list[float]) -> str:
     return f"{mean:.3g} [{ci[0]:.3g}, {ci[1]:.3g}]"
 
 
@@ -210,12 +210,12 @@ def main_table(exp: Experiment, rows: list[dict[str, Any]]) -> str:
     lines = []
     for r in rows:
         lines.append([str(r.get(k, "-")) for k in keys] + [
-            str(r["seeds"]), _ci(r["collisions_mean"], r["collisions_ci95"]),
+            str(r["seeds"]), ci_text(r["collisions_mean"], r["collisions_ci95"]),
             share(r['collision_free_rate']), share(r['goal_rate']),
             "-" if r["time_to_goal_s"] is None else f"{r['time_to_goal_s']:.1f}",
             f"{r['min_clearance_m']:.2f} / {r['min_clearance_median_m']:.2f}",
             f"{r['max_speed_m_s']:.2f} / {r['max_speed_median_m_s']:.2f}"] + [f(r) for _, f in used])
-    return _table(cols + [c for c, _ in used], lines)
+    return md_table(cols + [c for c, _ in used], lines)
 
 
 def _name(exp: Experiment, r: dict[str, Any]) -> str:
@@ -226,9 +226,9 @@ def detail_tables(exp: Experiment, rows: list[dict[str, Any]]) -> str:
     """By cause (motion, place), the missed goals and the path's cusps."""
     out = []
     for title, key in (("by the obstacle's motion", "by_motion"), ("by the place on the mission", "by_place")):
-        lines = [[_name(exp, r), c["kind"], str(c["steps"]), str(c["flights"]), _ci(c["per_flight"],
+        lines = [[_name(exp, r), c["kind"], str(c["steps"]), str(c["flights"]), ci_text(c["per_flight"],
                   c["per_flight_ci95"]), f"{c['deepest_m']:.2f}"] for r in rows for c in r[key]]
-        out.append(f"Collision steps {title} (a step inside two obstacles counts for each):\n\n" + _table(
+        out.append(f"Collision steps {title} (a step inside two obstacles counts for each):\n\n" + md_table(
             ["row", "cause", "steps", "flights with it", "steps/flight [95 %]", "deepest m"], lines))
     lines = []
     for r in rows:
@@ -239,28 +239,29 @@ def detail_tables(exp: Experiment, rows: list[dict[str, Any]]) -> str:
         if len(r["missed_goals"]) > LISTED:
             lines.append([_name(exp, r), f"... {len(r['missed_goals']) - LISTED} more", "", "", "", "", ""])
     goal_clear = "; ".join(
-        f"{_name(exp, r)}: {_ci(100 * r['goal_rate_clear'], [100 * v for v in r['goal_clear_ci95']])} %"
+        f"{_name(exp, r)}: {ci_text(100 * r['goal_rate_clear'], [100 * v for v in r['goal_clear_ci95']])} %"
         for r in rows if r.get("goal_rate_clear") is not None)
     n_missed = sum(len(r["missed_goals"]) for r in rows)
     out.append(f"Goals missed: {n_missed}; the goal reached where it was clear at the end: {goal_clear}"
-               + ("\n\n" + _table(["row", "world", "seed", "end", "distance to goal m", "where", "goal clear"], lines)
+               + ("\n\n" + md_table(["row", "world", "seed", "end", "distance to goal m", "where", "goal clear"], lines)
                   if lines else ""))
     lines = [[_name(exp, r), str(c["flights"]), *(str(c["excess_hist"][b]) for b in ("<=0", "1", "2", ">=3")),
-              _ci(100 * c["no_cusp_rate"], [100 * v for v in c["no_cusp_ci95"]]) + " %", str(c["excess_max"]),
+              ci_text(100 * c["no_cusp_rate"], [100 * v for v in c["no_cusp_ci95"]]) + " %", str(c["excess_max"]),
               f"{c['reversals_mean']:.2f} / {c['passed_mean']:.2f}"] for r in rows if (c := r["cusps"])]
     out.append("The path's cusps: per flight, the cross-track direction's reversals minus the obstacles passed "
                "(tools.scoring.cross_track_cusps; <= 0 is the goal):\n\n"
-               + _table(["row", "flights", "<= 0", "1", "2", ">= 3", "no cusp [95 %]", "worst", "reversals / passed"],
+               + md_table(["row", "flights", "<= 0", "1", "2", ">= 3", "no cusp [95 %]", "worst", "reversals / passed"],
                         lines))
     return "\n\n".join(out)
 
 
 def ledger_table(exp: Experiment, rows: list[dict[str, Any]]) -> str:
-    lines = [[_name(exp, r), str(g["flights"]), f"{g['expected_mean']:.3g}", _ci(g["counted_mean"], g["counted_ci95"]),
+    lines = [[_name(exp, r), str(g["flights"]), f"{g['expected_mean']:.3g}",
+              ci_text(g["counted_mean"], g["counted_ci95"]),
               "-" if g["ratio"] is None else f"{g['ratio']:.2f}", g["verdict"]] for r in rows if (g := r.get("ledger"))]
     return ("The ledger: the controller's own expected collision steps per flight (risk = flight) against the "
             "counted ones (`under`: it counted more than it expected):\n\n"
-            + _table(["row", "flights", "expected/flight", "counted/flight [95 %]", "counted/expected", "ledger"],
+            + md_table(["row", "flights", "expected/flight", "counted/flight [95 %]", "counted/expected", "ledger"],
                      lines))
 
 

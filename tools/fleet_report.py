@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from tools import stats
-from tools.experiment_report import _ci, _table, share
+from tools.experiment_report import ci_text, md_table, share
 
 if TYPE_CHECKING:
     from tools.experiments import Experiment, Setting
@@ -110,12 +110,12 @@ def markdown(exp: Experiment, rows: list[dict[str, Any]]) -> str:
                  f"{r['time_ratio_median']:.2f} / {r['time_ratio_max']:.2f} / {share(r['time_within_rate'])}")
         lines.append([_name(r), str(r["vehicles"]), "-" if r["solo"] else f"{r['delay_s']:g}",
                       "-" if r["solo"] else f"{r['loss']:g}", str(r["non_cooperating"]), str(r["seeds"]),
-                      "-" if r["solo"] else _ci(r["vv_collisions_mean"], r["vv_collisions_ci95"]),
+                      "-" if r["solo"] else ci_text(r["vv_collisions_mean"], r["vv_collisions_ci95"]),
                       "-" if r["solo"] else str(r["vv_flights"]),
-                      share(r["goal_rate"]), _ci(r["collisions_mean"], r["collisions_ci95"]),
+                      share(r["goal_rate"]), ci_text(r["collisions_mean"], r["collisions_ci95"]),
                       "-" if r["solo"] else f"{r['min_separation_m']:.2f}", f"{r['min_clearance_m']:.2f}",
                       f"{r['risk_spent_median']:.3g} / {r['risk_spent_max']:.3g}", ratio])
-    return _table(cols, lines)
+    return md_table(cols, lines)
 
 
 def line(exp: Experiment, r: dict[str, Any]) -> str:
