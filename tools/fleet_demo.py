@@ -41,7 +41,9 @@ RADIUS_M = 0.5   # fleet.vehicle_radius_m's default: what each daemon publishes
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--fleet", type=int, default=0, metavar="N", help="fly N vehicles (the swap) around a router")
-    ap.add_argument("--radius", type=float, default=20.0, help="--fleet: the swap's circle, m")
+    # 32 m (tools.fleet_sim's): on environment 1 a circle of 20 m puts two of four starts inside obstacles
+    ap.add_argument("--radius", type=float, default=FleetOptions().circle_radius_m,
+                    help="--fleet: the swap's circle, m")
     ap.add_argument("--router-port", type=int, default=7447, help="--fleet: the router's TCP port")
 
 
@@ -81,7 +83,8 @@ def vehicle_result(i: int, f: LoopbackFlight, code: int | None) -> dict[str, Any
             "collisions": score.collisions, "min_clearance_m": round(score.min_clearance_m, 3),
             "tick_ms_p99": s.get("tick_ms_p99"), "tick_overruns": s.get("tick_overruns"),
             "step_ms_p99": s.get("step_ms_p99"), "daemon_exit": code,
-            "neighbours_heard": sorted(e["vehicle"] for e in f.daemon.events("neighbour_heard")),
+            "neighbours_heard": sorted({e["vehicle"] for e in f.daemon.events("neighbour_heard")}),
+            "neighbours_lost": len(f.daemon.events("neighbour_lost")),   # plans too old, heard again later
             "plans_accepted": fleet.get("accepted"), "plans_published": fleet.get("published"),
             "offboard_losses": len(f.mock.events("mock.failsafe")) if f.mock is not None else None}
 
