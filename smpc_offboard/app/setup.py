@@ -95,9 +95,10 @@ def open_ros2(cfg: DaemonConfig, feed: Any, link: VehicleLink, gate: TickGate | 
     outputs out. No rosbags (the ros2 extra) or no router: exit 2."""
     try:
         from smpc_offboard.io.ros2.bridge import Ros2Bridge
+        from smpc_offboard.io.ros2.process import Ros2Process
 
-        bridge = Ros2Bridge(cfg.ros2, feed, vehicle_state=link.state, gate=gate, emit=emit,
-                            hardware_id=cfg.link.connection)
+        kind = Ros2Process if cfg.ros2.isolation == "process" else Ros2Bridge
+        bridge = kind(cfg.ros2, feed, vehicle_state=link.state, gate=gate, emit=emit, hardware_id=cfg.link.connection)
         bridge.open()
         return bridge
     except (ImportError, ConnectionError) as e:

@@ -64,6 +64,38 @@ class FeedStats:
                 "late": self.late, "ids": len(self.last_stamp)}
 
 
+@dataclass(frozen=True)
+class FeedChecks:
+    """What a payload must pass before it reaches the tracker: the wire's decode and checks,
+    the plausibility rules, its key's id. Pure (no session, no tracker), so the ROS 2 bridge's
+    own process (io/ros2/process.py) runs the very checks the feed runs."""
+
+    limits: wire.Plausibility = field(default_factory=wire.Plausibility)
+    box: tuple[tuple[float, ...], tuple[float, ...]] | None = None   # the environment box (its margin in limits)
+    anchor_lla: tuple[float, float, float] | None = None             # places "wgs84" detections in the world
+
+    def check(self, key: str, payload: bytes, now_wall: float,
+              reject: Callable[[str, str], None]) -> Detection | TrackEstimate | None:
+        """The payload decoded and checked, a detection or a track by its key; None (and
+        `reject(cause, detail)` called) when it fails."""
+        is_track = key.endswith("/track")
+
+        def decode() -> Detection | TrackEstimate:
+            d: Detection | TrackEstimate = (wire.decode_track(payload) if is_track
+                                            else wire.decode_detection(payload, self.anchor_lla))
+            wire.check_plausible(d, self.limits, now_wall, self.box)
+            return d
+
+        d = wire.decoded(decode, reject)
+        if d is None:
+            return None
+        parts = key.split("/")
+        if len(parts) >= 3 and parts[-2] != d.obstacle_id:
+            reject("id", f"key {key} does not match id {d.obstacle_id}")
+            return None
+        return d
+
+
 class ObstacleFeed:
     """Subscribes to <prefix>/obstacles/*/detection and <prefix>/obstacles/*/track, validates,
     and hands them to the obstacle sources (the tracker, or a publisher's tracks) under a lock.
@@ -80,11 +112,9 @@ class ObstacleFeed:
                  limits: wire.Plausibility | None = None,
                  box: tuple[tuple[float, ...], tuple[float, ...]] | None = None,
                  wall_clock: Callable[[], float] | None = None, sources: SourcesConfig | None = None) -> None:
-        self.limits = limits or wire.Plausibility()
-        self.box = box                     # the environment box (its margin in limits)
+        self.checks = FeedChecks(limits or wire.Plausibility(), box, anchor_lla)
         self._wall = wall_clock or time.time
         self.gate = gate  # the control tick's priority (gate.TickGate): wait while a tick runs
-        self.anchor_lla = anchor_lla  # places "wgs84" detections in the world
         self.session = session
         self.tracker = tracker
         self.sources = ObstacleSources(tracker, sources)
@@ -139,21 +169,17 @@ class ObstacleFeed:
         with self.lock:
             self.stats.received += 1
             self.stats.last_receive_mono = self._clock()
-        is_track = key.endswith("/track")
+        d = self.checks.check(key, payload, self._wall(), self._reject)
+        return d is not None and self._apply(d)
 
-        def decode() -> Detection | TrackEstimate:
-            d: Detection | TrackEstimate = (wire.decode_track(payload) if is_track
-                                            else wire.decode_detection(payload, self.anchor_lla))
-            wire.check_plausible(d, self.limits, self._wall(), self.box)
-            return d
+    def add_checked(self, d: Detection | TrackEstimate) -> bool:
+        """One that passed `FeedChecks.check` elsewhere (the ROS 2 bridge's process), applied."""
+        with self.lock:
+            self.stats.received += 1
+            self.stats.last_receive_mono = self._clock()
+        return self._apply(d)
 
-        d = wire.decoded(decode, self._reject)
-        if d is None:
-            return False
-        parts = key.split("/")
-        if len(parts) >= 3 and parts[-2] != d.obstacle_id:
-            self._reject("id", f"key {key} does not match id {d.obstacle_id}")
-            return False
+    def _apply(self, d: Detection | TrackEstimate) -> bool:
         with self.lock:
             now = self._clock()
             ok = self.sources.add_track(d, now) if isinstance(d, TrackEstimate) else self.sources.add_detection(d, now)

@@ -45,6 +45,11 @@ ROS2_SUMMARY = kind("ros2_summary", "ROS 2: {received} messages in ({rejected_me
 PLAN_STALE_S = 1.0   # a plan older than this is no longer published (the daemon stopped planning)
 
 
+def ready_event(cfg: Ros2Config, t: float, inputs: str) -> Event:
+    return ROS2_READY(t, node=f"{cfg.namespace.rstrip('/')}/{cfg.node_name}", domain_id=cfg.domain_id,
+                      distribution=cfg.distribution, router=cfg.config_file or cfg.router, inputs=inputs)
+
+
 @dataclass
 class BridgeStats:
     received: int = 0                 # messages on the input topics
@@ -85,9 +90,12 @@ class Ros2Bridge:
         self._worker: threading.Thread | None = None
         self.inbox: FairInbox[tuple[Callable[[bytes], int], bytes]] = FairInbox(cfg.queue_depth)
         self._logged: set[str] = set()
+        self.inputs = "nothing"
 
     # --- lifecycle ---------------------------------------------------------------------------
-    def open(self) -> None:
+    def open(self, publish_thread: bool = True) -> None:
+        """Connect, declare the endpoints, start the input worker and (unless the caller drives
+        `publish_once` itself, as the bridge's process does) the output thread."""
         cfg = self.cfg
         self.node.open()
         inputs = []
@@ -102,14 +110,14 @@ class Ros2Bridge:
                                 (cfg.status_topic, sm.DIAGNOSTIC_ARRAY)):
             if topic:
                 self._pubs[topic] = self.node.publisher(topic, ros_type)
-        self._thread = threading.Thread(target=self._run, name="ros2-pub", daemon=True)
-        self._thread.start()
+        if publish_thread:
+            self._thread = threading.Thread(target=self._run, name="ros2-pub", daemon=True)
+            self._thread.start()
         self._worker = threading.Thread(target=self._work, name="ros2-in", daemon=True)
         self._worker.start()
+        self.inputs = ", ".join(inputs) or "nothing"
         if self.emit is not None:
-            self.emit(ROS2_READY(self.wall(), node=f"{cfg.namespace.rstrip('/')}/{cfg.node_name}",
-                                 domain_id=cfg.domain_id, distribution=cfg.distribution,
-                                 router=cfg.config_file or cfg.router, inputs=", ".join(inputs) or "nothing"))
+            self.emit(ready_event(cfg, self.wall(), self.inputs))
 
     def close(self) -> None:
         self._stop.set()

@@ -1,0 +1,137 @@
+"""The ROS 2 bridge in its own process (io/ros2/process.py).
+
+- ForwardingFeed (logic): the feed's own checks refuse by cause; what passes waits, at most
+  `depth` per key (an older one pushed out, counted); batches take the keys in turn.
+- On a real graph (a router child, the bridge's child process, a client publishing and
+  observing): detections reach the daemon's tracker, implausible ones are refused in the
+  child without reaching it, the plan goes out as a Path at >= 9 Hz, the node's tokens are
+  there while it runs and gone after close; killed mid-run, the child is reported lost once
+  and nothing raises.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from smpc_offboard.contracts import wire
+from smpc_offboard.contracts.events import Event
+from smpc_offboard.contracts.types import Detection, VehiclePlan, VehicleState
+from smpc_offboard.core.tracking.tracker import ObstacleTracker, TrackerConfig
+from smpc_offboard.io.ros2 import graph
+from smpc_offboard.io.ros2 import schema as sm
+from smpc_offboard.io.ros2.config import Ros2Config
+from smpc_offboard.io.ros2.process import ForwardingFeed, Ros2Process
+from smpc_offboard.io.ros2.schema import Schema
+from smpc_offboard.io.zenoh_feed import FeedChecks, ObstacleFeed, make_config
+from tools.procs import Child, free_tcp_port, start_child, wait_until
+from tools.ros2_publisher import ArrayWriter
+
+BOX = ((-60.0, -60.0, 0.0), (60.0, 60.0, 30.0))
+
+
+def _det(oid: str, x: float, stamp: float) -> bytes:
+    return wire.encode_detection(Detection(oid, stamp, np.array([x, 0.0]), 1.0, np.eye(2) * 0.1))
+
+
+def test_forwarding_feed_checks_coalesces_and_batches() -> None:
+    now = time.time()
+    f = ForwardingFeed("smpc", FeedChecks(box=BOX), wall_clock=lambda: now, depth=2)
+    for x in (1.0, 2.0, 3.0):   # the third pushes the first out
+        assert f.handle("smpc/obstacles/a/detection", _det("a", x, now))
+    assert f.handle("smpc/obstacles/b/detection", _det("b", 10.0, now))
+    assert not f.handle("smpc/obstacles/c/detection", _det("c", 500.0, now))  # outside the world
+    assert not f.handle("smpc/obstacles/x/detection", _det("d", 4.0, now))    # the key's id is another
+    assert not f.handle("smpc/obstacles/e/detection", b"{not json")
+    assert sum(f.rejected.values()) == 3 and f.rejected["id"] == 1
+    assert f.counts()["pending"] == 3
+    batch = f.take(2, 0.0) + f.take(5, 0.0)    # the obstacles in turn, each one's oldest first
+    assert [(d.obstacle_id, float(d.position_enu_m[0])) for d in batch] == [("a", 2.0), ("b", 10.0), ("a", 3.0)]
+    assert f.take(5, 0.0) == []
+    assert f.counts() == {"forwarded": 3, "overflow": 1, "checks_rejected": dict(f.rejected), "pending": 0}
+    f.update({"received": 7, "accepted": 5, "rejected": {}}, 0.5)
+    age = f.accept_age_s(time.monotonic())
+    assert age is not None and 0.5 <= age < 1.5 and f.stats_dict()["accepted"] == 5
+
+
+@pytest.fixture
+def router() -> Iterator[str]:
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    child: Child = start_child("ros2-router", "tools.ros2_router", ["--listen", ep])
+    try:
+        yield ep
+    finally:
+        child.stop()
+
+
+def _tokens(s: zenoh.Session) -> list[str]:
+    return [str(r.ok.key_expr) for r in s.liveliness().get("@ros2_lv/0/**", timeout=2.0) if r.ok is not None]
+
+
+@pytest.mark.loopback
+def test_the_bridge_process_on_the_graph(router: str) -> None:
+    feed = ObstacleFeed(None, ObstacleTracker(TrackerConfig()), box=BOX)  # type: ignore[arg-type]  # no session
+    st = VehicleState(time.time(), [1.0, 2.0, 10.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])
+    events: list[Event] = []
+    bridge = Ros2Process(Ros2Config(enabled=True, router=router, footprint="inscribed", queue_depth=100), feed,
+                         vehicle_state=lambda: (st, 0.01), emit=events.append)
+    bridge.open()
+    sch = Schema("jazzy")
+    obs = zenoh.open(make_config("client", connect=[router], connect_timeout_s=10.0))
+    try:
+        assert bridge.proc.pid != os.getpid() and bridge.proc.is_alive()
+        wait_until(lambda: any(t.endswith("/NN/%/%/smpc_offboard") for t in _tokens(obs)), 10.0, "the node's token")
+        det, path = sch.types[sm.DETECTION3D_ARRAY], sch.types[sm.PATH]
+        got: list[float] = []
+        sub = obs.declare_subscriber(graph.data_key(0, "/smpc/path", path.dds_name, path.type_hash),
+                                     lambda s: got.append(time.monotonic()))
+        pub = obs.declare_publisher(graph.data_key(0, "/detections", det.dds_name, det.type_hash))
+        w = ArrayWriter(sch, "map", (0.0, 0.0, 0.0), 0.0, 20.0)
+        now = time.time()
+        far = [(f"far{i}", now, np.array([900.0, 900.0]), 1.0, None) for i in range(10)]
+        for i in range(50):   # implausible arrays: refused in the child, none reaches the tracker
+            pub.put(sch.serialize(w.message(now, far), sm.DETECTION3D_ARRAY),
+                    attachment=graph.encode_attachment(i + 1, int(now * 1e9), bytes(16)))
+        pub.put(sch.serialize(w.message(now, [("o1", now, np.array([5.0, 5.0]), 2.0, np.eye(2) * 0.1),
+                                              ("o2", now, np.array([-5.0, 5.0]), 3.0, None)]), sm.DETECTION3D_ARRAY),
+                attachment=graph.encode_attachment(51, int(now * 1e9), bytes(16)))
+        wait_until(lambda: feed.track_count() == 2, 20.0, "both detections in the daemon's tracker")
+        plan = np.column_stack([np.arange(31.0), np.zeros(31), np.full(31, 10.0)])
+        t_end = time.monotonic() + 3.0
+        while time.monotonic() < t_end:   # the daemon's loop offering its plans
+            bridge.offer("plan", wire.encode_plan(VehiclePlan("1", time.time(), 0.1 * np.arange(31), plan,
+                                                            np.tile(0.01 * np.eye(2), (31, 1, 1)), 0.5)))
+            time.sleep(0.05)
+        sub.undeclare()
+        assert len(got) >= 20 and (len(got) - 1) / (got[-1] - got[0]) >= 9.0, len(got)
+        wait_until(lambda: bridge.stats_dict()["received"] == 51, 10.0, "the child's counts sent back")
+        s = bridge.stats_dict()
+        assert (s["accepted"], s["forwarded"], s["late"], s["detections"]) == (2, 2, 0, 502), s
+        assert s["checks_rejected"] == {"implausible": 500} and feed.stats.received == 2, s
+    finally:
+        bridge.close()
+    assert bridge.proc.exitcode == 0
+    wait_until(lambda: not [t for t in _tokens(obs) if "smpc_offboard" in t], 10.0, "the node's tokens gone")
+    obs.close()
+    assert [e.kind for e in events] == ["ros2_ready", "ros2_summary"]
+
+
+@pytest.mark.loopback
+def test_a_dead_bridge_process_is_reported_once(router: str) -> None:
+    feed = ObstacleFeed(None, ObstacleTracker(TrackerConfig()), box=BOX)  # type: ignore[arg-type]
+    events: list[Event] = []
+    bridge = Ros2Process(Ros2Config(enabled=True, router=router), feed, emit=events.append)
+    bridge.open()
+    os.kill(bridge.proc.pid, signal.SIGKILL)
+    wait_until(lambda: any(e.kind == "ros2_lost" for e in events), 10.0, "the loss said")
+    bridge.offer("state", b"{}")   # the daemon goes on offering: nothing raises
+    bridge.close()
+    lost: list[dict[str, Any]] = [dict(e.fields) for e in events if e.kind == "ros2_lost"]
+    assert lost == [{"exit_code": -signal.SIGKILL}]
