@@ -1,5 +1,6 @@
 import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -22,3 +23,17 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 # test files that start child processes without the loopback marker (the daemon's start-up
 # failures; the experiments' real Dask LocalCluster)
 SPAWNING = {"test_startup_failures.py", "test_experiments.py"}
+
+
+@pytest.fixture
+def router() -> Iterator[str]:
+    """A ROS 2 router child (tools.ros2_router, rmw_zenohd's stand-in) on a free port: its
+    endpoint; stopped by pid after the test."""
+    from tools.procs import free_tcp_port, start_child
+
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    child = start_child("ros2-router", "tools.ros2_router", ["--listen", ep])
+    try:
+        yield ep
+    finally:
+        child.stop()

@@ -11,7 +11,6 @@ stand-in), the bridge as its client, other clients publishing and observing.
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -27,22 +26,12 @@ from smpc_offboard.io.ros2.bridge import Ros2Bridge
 from smpc_offboard.io.ros2.config import PoseInput, Ros2Config
 from smpc_offboard.io.ros2.schema import Schema
 from smpc_offboard.io.zenoh_feed import ObstacleFeed, make_config
-from tools.procs import Child, free_tcp_port, start_child, wait_until
+from tools.procs import wait_until
 from tools.ros2_bench import arrays
 from tools.ros2_publisher import ArrayWriter
 
 pytestmark = pytest.mark.loopback
 BOX = ((-60.0, -60.0, 0.0), (60.0, 60.0, 30.0))
-
-
-@pytest.fixture
-def router() -> Iterator[str]:
-    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    child: Child = start_child("ros2-router", "tools.ros2_router", ["--listen", ep])
-    try:
-        yield ep
-    finally:
-        child.stop()
 
 
 def _bridge(router: str, **kw: Any) -> tuple[Ros2Bridge, ObstacleFeed]:

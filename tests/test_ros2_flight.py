@@ -27,11 +27,13 @@ def test_flown_from_ros2_detections_in_another_frame(tmp_path: Path) -> None:
         flight.publisher.stop()
         (sent,) = [e.fields for e in flight.publisher.events("ros2_publisher.exit")]
     (bridge,) = [e.fields for e in flight.daemon.events("ros2_summary")]  # type: ignore[union-attr]
-    # through the bridge's own process (the default): every decoded detection tracked, pushed
-    # out while the daemon was busy, or still waiting at the close
+    # through the bridge's own process (the default): every decoded detection refused by the
+    # checks, tracked, refused by the tracker, pushed out while the daemon was busy, or still
+    # waiting at the close; all but a few (the close) tracked
     assert bridge["rejected_messages"] == 0 and bridge["detections"] > 100
-    assert bridge["accepted"] + bridge["late"] + bridge["overflow"] + bridge["pending"] == bridge["detections"]
-    assert bridge["accepted"] >= 0.95 * bridge["detections"], bridge
+    assert sum(bridge["checks_rejected"].values()) + bridge["accepted"] + bridge["late"] + bridge["overflow"] \
+        + bridge["pending"] == bridge["detections"], bridge
+    assert bridge["accepted"] >= 0.99 * bridge["detections"] and bridge["overflow"] == 0, bridge
     assert bridge["received"] <= sent["arrays"]       # the publisher ran on after the daemon closed
     s = flight.score()
     assert s.goal_reached and s.collisions == 0, s.as_dict()

@@ -1,4 +1,4 @@
-"""The ROS 2 bridge in its own process (io/ros2/process.py).
+"""The ROS 2 bridge in its own process (io/ros2/process.py, io/ros2/child.py).
 
 - ForwardingFeed (logic): the feed's own checks refuse by cause; what passes waits, at most
   `depth` per key (an older one pushed out, counted); batches take the keys in turn.
@@ -6,15 +6,15 @@
   observing): detections reach the daemon's tracker, implausible ones are refused in the
   child without reaching it, the plan goes out as a Path at >= 9 Hz, the node's tokens are
   there while it runs and gone after close; killed mid-run, the child is reported lost once
-  and nothing raises.
+  and nothing raises; stopped (SIGSTOP), it cannot hold up the daemon's close: killed.
 """
 
 from __future__ import annotations
 
 import os
 import signal
+import threading
 import time
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -27,11 +27,12 @@ from smpc_offboard.contracts.types import Detection, VehiclePlan, VehicleState
 from smpc_offboard.core.tracking.tracker import ObstacleTracker, TrackerConfig
 from smpc_offboard.io.ros2 import graph
 from smpc_offboard.io.ros2 import schema as sm
+from smpc_offboard.io.ros2.child import ForwardingFeed
 from smpc_offboard.io.ros2.config import Ros2Config
-from smpc_offboard.io.ros2.process import ForwardingFeed, Ros2Process
+from smpc_offboard.io.ros2.process import Ros2Process
 from smpc_offboard.io.ros2.schema import Schema
 from smpc_offboard.io.zenoh_feed import FeedChecks, ObstacleFeed, make_config
-from tools.procs import Child, free_tcp_port, start_child, wait_until
+from tools.procs import wait_until
 from tools.ros2_publisher import ArrayWriter
 
 BOX = ((-60.0, -60.0, 0.0), (60.0, 60.0, 30.0))
@@ -55,20 +56,13 @@ def test_forwarding_feed_checks_coalesces_and_batches() -> None:
     batch = f.take(2, 0.0) + f.take(5, 0.0)    # the obstacles in turn, each one's oldest first
     assert [(d.obstacle_id, float(d.position_enu_m[0])) for d in batch] == [("a", 2.0), ("b", 10.0), ("a", 3.0)]
     assert f.take(5, 0.0) == []
+    few = ForwardingFeed("smpc", FeedChecks(box=BOX), wall_clock=lambda: now, max_keys=2)
+    assert [few.handle(f"smpc/obstacles/{i}/detection", _det(i, 1.0, now)) for i in "abc"] == [True, True, False]
+    assert few.counts()["overflow"] == 1                                        # a third obstacle refused
     assert f.counts() == {"forwarded": 3, "overflow": 1, "checks_rejected": dict(f.rejected), "pending": 0}
-    f.update({"received": 7, "accepted": 5, "rejected": {}}, 0.5)
+    f.update({"received": 7, "accepted": 5, "rejected": {}}, 0.5, time.monotonic())
     age = f.accept_age_s(time.monotonic())
     assert age is not None and 0.5 <= age < 1.5 and f.stats_dict()["accepted"] == 5
-
-
-@pytest.fixture
-def router() -> Iterator[str]:
-    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    child: Child = start_child("ros2-router", "tools.ros2_router", ["--listen", ep])
-    try:
-        yield ep
-    finally:
-        child.stop()
 
 
 def _tokens(s: zenoh.Session) -> list[str]:
@@ -135,3 +129,41 @@ def test_a_dead_bridge_process_is_reported_once(router: str) -> None:
     bridge.close()
     lost: list[dict[str, Any]] = [dict(e.fields) for e in events if e.kind == "ros2_lost"]
     assert lost == [{"exit_code": -signal.SIGKILL}]
+
+
+@pytest.mark.loopback
+def test_a_stopped_bridge_process_cannot_hold_up_the_close(router: str) -> None:
+    feed = ObstacleFeed(None, ObstacleTracker(TrackerConfig()), box=BOX)  # type: ignore[arg-type]
+    bridge = Ros2Process(Ros2Config(enabled=True, router=router), feed)
+    bridge.open()
+    wait_until(lambda: bridge.stats_dict()["published"] > 0, 10.0, "the child publishing")
+    os.kill(bridge.proc.pid, signal.SIGSTOP)
+    for _ in range(200):   # the daemon goes on offering while the child does not read
+        bridge.offer("plan", b"x" * 4096)
+    wait_until(lambda: bridge.stats_dict()["skipped_outputs"] >= 3, 10.0, "output periods skipped, not queued")
+    closer = threading.Thread(target=bridge.close)
+    closer.start()
+    closer.join(60.0)
+    assert not closer.is_alive(), "close() hung on a stopped child"
+    assert bridge.proc.exitcode == -signal.SIGKILL
+
+
+@pytest.mark.loopback
+def test_sigterm_closes_the_bridge_process_cleanly(router: str) -> None:
+    """systemd stops every process of the service: the child closes its node and says so (a
+    warning, not the error of a loss)."""
+    feed = ObstacleFeed(None, ObstacleTracker(TrackerConfig()), box=BOX)  # type: ignore[arg-type]
+    events: list[Event] = []
+    bridge = Ros2Process(Ros2Config(enabled=True, router=router), feed, emit=events.append)
+    bridge.open()
+    obs = zenoh.open(make_config("client", connect=[router], connect_timeout_s=10.0))
+    try:
+        wait_until(lambda: any("smpc_offboard" in t for t in _tokens(obs)), 10.0, "the node's token")
+        os.kill(bridge.proc.pid, signal.SIGTERM)
+        wait_until(lambda: bridge.proc.exitcode is not None, 10.0, "the child ended")
+        assert bridge.proc.exitcode == 0
+        wait_until(lambda: not any("smpc_offboard" in t for t in _tokens(obs)), 10.0, "its tokens undeclared")
+        bridge.close()
+    finally:
+        obs.close()
+    assert [e.kind for e in events] == ["ros2_ready", "ros2_closed", "ros2_summary"]   # closed, not lost

@@ -1,17 +1,20 @@
 """The daemon on a ROS 2 graph (rmw_zenoh): ROS 2 detections in, its plan, pose, tracks and
-status out.
+status out. Runs in the bridge's own process by default (child.py, process.py), or on
+threads of the daemon's (`ros2.isolation = "thread"`).
 
 In: Zenoh's callback files each message under its publisher (inbox.py: publishers served in
 turn, so a flooding one cannot starve the others); the bridge's worker decodes each
 Detection3DArray (and each configured PoseWithCovarianceStamped) into the project's Detections
-in the world frame (codec.py), and each of those goes through the obstacle feed exactly as a
-native detection does (`ObstacleFeed.handle`: the wire's checks, the plausibility rules, the
-tracker, the counts by cause). What the codec refuses is counted here by cause; nothing
+in the world frame (codec.py), and each of those goes to `feed.handle` as a native detection
+does: in the daemon's process the obstacle feed itself (the wire's checks, the plausibility
+rules, the tracker, the counts by cause); in the bridge's process the same checks, then on to
+the daemon (child.ForwardingFeed). What the codec refuses is counted here by cause; nothing
 raises into Zenoh.
 Out: the daemon's native outputs (state, plan, tracks: the JSON the control loop publishes)
-are offered here as they go out (`offer`, a dict store on the loop's thread); the bridge's
-own thread turns the latest into ROS 2 messages at `publish_hz`, with the vehicle's attitude
-from the link (`vehicle_state`), waiting like the feed while a control tick runs.
+are offered here as they go out (`offer`, a dict store); `publish_safely` turns the latest
+into ROS 2 messages, with the vehicle's attitude (`vehicle_state`): on the bridge's own
+thread at `publish_hz` (waiting like the feed while a control tick runs), or when the daemon's
+side of the bridge's process sends them.
 """
 
 from __future__ import annotations
@@ -48,6 +51,23 @@ PLAN_STALE_S = 1.0   # a plan older than this is no longer published (the daemon
 def ready_event(cfg: Ros2Config, t: float, inputs: str) -> Event:
     return ROS2_READY(t, node=f"{cfg.namespace.rstrip('/')}/{cfg.node_name}", domain_id=cfg.domain_id,
                       distribution=cfg.distribution, router=cfg.config_file or cfg.router, inputs=inputs)
+
+
+def every(period_s: float, stop: threading.Event, gate: Any, body: Callable[[], bool]) -> None:
+    """`body` every period_s (after any running tick: `gate`) until `stop` is set or it
+    returns False; a late one starts the next period from now rather than catching up."""
+    next_t = time.monotonic()
+    while not stop.is_set():
+        next_t += period_s
+        if gate is not None:
+            gate.wait_idle()
+        if not body():
+            return
+        delay = next_t - time.monotonic()
+        if delay < 0:
+            next_t = time.monotonic()
+        elif stop.wait(delay):
+            return
 
 
 @dataclass
@@ -95,7 +115,7 @@ class Ros2Bridge:
     # --- lifecycle ---------------------------------------------------------------------------
     def open(self, publish_thread: bool = True) -> None:
         """Connect, declare the endpoints, start the input worker and (unless the caller drives
-        `publish_once` itself, as the bridge's process does) the output thread."""
+        `publish_safely` itself, as the bridge's process does) the output thread."""
         cfg = self.cfg
         self.node.open()
         inputs = []
@@ -239,21 +259,15 @@ class Ros2Bridge:
         self._latest[what] = payload
 
     def _run(self) -> None:
-        period = 1.0 / self.cfg.publish_hz
-        next_t = time.monotonic()
-        while not self._stop.is_set():
-            next_t += period
-            if self.gate is not None:
-                self.gate.wait_idle()
-            try:
-                self.publish_once(self.wall())
-            except Exception as e:  # never let one bad output stop the others
-                self._count_out_failure(e)
-            delay = next_t - time.monotonic()
-            if delay < 0:
-                next_t = time.monotonic()
-            elif self._stop.wait(delay):
-                return
+        every(1.0 / self.cfg.publish_hz, self._stop, self.gate, lambda: self.publish_safely(self.wall()))
+
+    def publish_safely(self, t: float) -> bool:
+        """`publish_once`, a failure counted (and logged once) rather than raised: True."""
+        try:
+            self.publish_once(t)
+        except Exception as e:  # never let one bad output stop the others
+            self._count_out_failure(e)
+        return True
 
     def _count_out_failure(self, e: Exception) -> None:
         with self._lock:
