@@ -17,6 +17,7 @@ from smpc_offboard.app.config import DaemonConfig
 from smpc_offboard.app.placement import place_vehicle
 from smpc_offboard.contracts import geodesy
 from smpc_offboard.contracts.events import Event
+from tests.fakes import FakeClock
 
 ROOT = Path(__file__).resolve().parents[1]
 ANCHOR = (47.397742, 8.545594, 488.0)
@@ -39,30 +40,14 @@ class FakeLink:
         self.origin = origin
 
 
-class Clock:
-    t = 0.0
-
-    def monotonic(self) -> float:
-        self.t += 0.05
-        return self.t
-
-    def wall(self) -> float:
-        return 1.0e9 + self.t
-
-    def perf(self) -> float:
-        return self.t
-
-    def sleep(self, seconds: float) -> None:
-        self.t += seconds
-
-
 def _place(heights: str, home: tuple[float, float, float] | None,
            local: tuple[float, float, float] | None = None) -> tuple[np.ndarray, list[Event]]:
     cfg = DaemonConfig(scenario=str(ROOT / "scenarios/env1.toml"))
     cfg = replace(cfg, flight=replace(cfg.flight, world_origin_lla=ANCHOR, heights=heights, local_origin_enu_m=local))
     events: list[Event] = []
     link = FakeLink(home)
-    got = place_vehicle(link, cfg, Clock(), shadow=False, stopped=lambda s: False, emit=events.append)  # type: ignore[arg-type]
+    clock = FakeClock(0.0, 0.05, 1.0e9)
+    got = place_vehicle(link, cfg, clock, shadow=False, stopped=lambda s: False, emit=events.append)  # type: ignore[arg-type]
     assert link.origin is got
     return got, events
 

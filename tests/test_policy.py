@@ -20,6 +20,7 @@ from smpc_offboard.core import frames
 from smpc_offboard.core.control.controller import SmpcController
 from smpc_offboard.core.missions import Mission
 from smpc_offboard.io.mavlink import px4
+from tests.fakes import FakeClock
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = load_scenario(ROOT / "scenarios/short.toml")
@@ -157,27 +158,10 @@ def test_status_every_two_seconds_names_the_nearest_clearance() -> None:
 
 
 # --- the loop around it ------------------------------------------------------------------------
-class ManualClock:
-    def __init__(self) -> None:
-        self.t = 100.0
-
-    def monotonic(self) -> float:
-        return self.t
-
-    def wall(self) -> float:
-        return 1e6 + self.t
-
-    def perf(self) -> float:
-        return self.t
-
-    def sleep(self, seconds: float) -> None:
-        self.t += seconds
-
-
 class FakeVehicle:
     """The link as the loop sees it: a state, a mode, and what was sent."""
 
-    def __init__(self, clock: ManualClock) -> None:
+    def __init__(self, clock: FakeClock) -> None:
         self.clock = clock
         self.sent: list[tuple[np.ndarray, float]] = []
         self.mode_name = "OFFBOARD"
@@ -200,7 +184,7 @@ class FakeVehicle:
 
 
 def test_the_loop_sends_what_the_policy_says_in_mavlinks_frames() -> None:
-    clock = ManualClock()
+    clock = FakeClock()
     veh = FakeVehicle(clock)
     phase = [Phase.FLYING]
     events: list[Event] = []
@@ -225,7 +209,7 @@ def test_the_loop_sends_what_the_policy_says_in_mavlinks_frames() -> None:
 
 
 def test_the_loop_in_shadow_sends_nothing() -> None:
-    clock = ManualClock()
+    clock = FakeClock()
     veh = FakeVehicle(clock)
     loop = ControlLoop(_policy(), veh, LoopConfig(), phase=lambda: Phase.SHADOW, stopping=lambda: False,
                        on_output=lambda o: None, emit=lambda e: None, clock=clock, shadow=True)

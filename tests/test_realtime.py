@@ -31,6 +31,7 @@ from smpc_offboard.app.realtime import (
 from smpc_offboard.contracts.events import Event
 from smpc_offboard.contracts.tomlconf import ConfigError
 from smpc_offboard.contracts.types import VehicleState
+from tests.fakes import FakeClock
 from tests.flight import LoopbackFlight
 from tools.procs import REPO_ROOT, spawn_child
 
@@ -357,21 +358,13 @@ def test_required_real_time_refused_exits_2_naming_the_key_before_waiting_for_a_
 
 
 # --- how late the ticks start ------------------------------------------------------------------
-class OversleepingClock:
+class OversleepingClock(FakeClock):
     """Time that a tick does not move and each sleep overshoots by `extra_s` (a thread woken
-    late, or kept waiting for the interpreter); the loop is stopped after `ticks` sleeps."""
+    late, or kept waiting for the interpreter); the loop is stopped once they are used up."""
 
     def __init__(self, loop_stop: list[ControlLoop], extra_s: list[float]) -> None:
-        self.t, self.extra_s, self.loop_stop = 100.0, extra_s, loop_stop
-
-    def monotonic(self) -> float:
-        return self.t
-
-    def wall(self) -> float:
-        return 1.7e9 + self.t
-
-    def perf(self) -> float:
-        return self.t
+        super().__init__(100.0, 0.0, 1.7e9)
+        self.extra_s, self.loop_stop = extra_s, loop_stop
 
     def sleep(self, seconds: float) -> None:
         self.t += seconds + (self.extra_s.pop(0) if self.extra_s else 0.0)
