@@ -154,17 +154,26 @@ class PairScore:
         return asdict(self)
 
 
+def _latest_at(t_rec: np.ndarray, ts: np.ndarray) -> np.ndarray:
+    """The index of the latest record at or before each sample time (the first for earlier ones)."""
+    return np.clip(np.searchsorted(t_rec, ts, side="right") - 1, 0, len(t_rec) - 1)
+
+
 def score_pairs(t: np.ndarray, pos_enu_m: np.ndarray, armed: np.ndarray, radii_m: np.ndarray,
                 hz: float = 10.0) -> PairScore:
     """t (T,) the common times, pos_enu_m (V, T, 3) the vehicles' true positions there, armed
     (V, T), radii_m (V,): sampled at hz from the first to the last sample (the latest record
     at or before each sample), 3-D centre distances."""
-    v = len(radii_m)
-    if len(t) == 0 or v < 2:
+    if len(t) == 0 or len(radii_m) < 2:
         return PairScore(0, 0, float("inf"), float("inf"), {}, 0)
     ts = np.arange(t[0], t[-1] + 1e-9, 1.0 / hz)
-    idx = np.clip(np.searchsorted(t, ts, side="right") - 1, 0, len(t) - 1)
-    p, on = pos_enu_m[:, idx], armed[:, idx].astype(bool)
+    idx = _latest_at(t, ts)
+    return _pair_counts(pos_enu_m[:, idx], armed[:, idx].astype(bool), np.asarray(radii_m, float))
+
+
+def _pair_counts(p: np.ndarray, on: np.ndarray, radii_m: np.ndarray) -> PairScore:
+    """Pairs both armed and closer than their radii summed, on samples already in common: p (V, S, 3), on (V, S)."""
+    v = len(radii_m)
     steps = events = 0
     dmin = cmin = float("inf")
     pairs: dict[str, int] = {}
@@ -182,23 +191,27 @@ def score_pairs(t: np.ndarray, pos_enu_m: np.ndarray, armed: np.ndarray, radii_m
                 pairs[f"{i}-{j}"] = n
                 steps += n
                 events += int(np.sum(hit[1:] & ~hit[:-1]) + hit[0])
-    return PairScore(steps, events, dmin, cmin, pairs, len(ts))
+    return PairScore(steps, events, dmin, cmin, pairs, p.shape[1])
 
 
 def score_truth_pairs(truths: list[dict[str, np.ndarray]], radii_m: np.ndarray, hz: float = 10.0) -> PairScore:
-    """score_pairs of vehicles recorded apart (each its mock's truth log, read_vehicle_truth):
-    their positions and armed state on a common clock over the time they were all recorded
-    (the latest record at or before each sample)."""
-    t0 = max(float(tr["t_unix_s"][0]) for tr in truths)
-    t1 = min(float(tr["t_unix_s"][-1]) for tr in truths)
-    t = np.arange(t0, t1 + 1e-9, 1.0 / hz) if t1 > t0 else np.zeros(0)
-    pos = np.zeros((len(truths), len(t), 3))
-    armed = np.zeros((len(truths), len(t)), bool)
+    """score_pairs of vehicles recorded apart (each its mock's truth log, read_vehicle_truth),
+    sampled once at hz over the time any of them was recorded: a vehicle counts only within
+    its own log (before its first record or after its last it is not there), at its latest
+    record at or before each sample."""
+    if len(truths) < 2:
+        return PairScore(0, 0, float("inf"), float("inf"), {}, 0)
+    t0 = min(float(tr["t_unix_s"][0]) for tr in truths)
+    t1 = max(float(tr["t_unix_s"][-1]) for tr in truths)
+    ts = np.arange(t0, t1 + 1e-9, 1.0 / hz)
+    pos = np.zeros((len(truths), len(ts), 3))
+    on = np.zeros((len(truths), len(ts)), bool)
     for k, tr in enumerate(truths):
-        i = np.clip(np.searchsorted(tr["t_unix_s"], t, side="right") - 1, 0, len(tr["t_unix_s"]) - 1)
+        t_rec = tr["t_unix_s"]
+        i = _latest_at(t_rec, ts)
         pos[k] = np.column_stack([tr["x_enu_m"][i], tr["y_enu_m"][i], tr["z_enu_m"][i]])
-        armed[k] = tr["armed"][i] > 0
-    return score_pairs(t, pos, armed, np.asarray(radii_m, float), hz)
+        on[k] = (tr["armed"][i] > 0) & (ts >= t_rec[0]) & (ts <= t_rec[-1])
+    return _pair_counts(pos, on, np.asarray(radii_m, float))
 
 
 # --- where on the mission, why, and the path's shape -------------------------------------------
