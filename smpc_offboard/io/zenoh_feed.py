@@ -68,7 +68,7 @@ class FeedStats:
 class FeedChecks:
     """What a payload must pass before it reaches the tracker: the wire's decode and checks,
     the plausibility rules, its key's id. Pure (no session, no tracker), so the ROS 2 bridge's
-    own process (io/ros2/process.py) runs the very checks the feed runs."""
+    own process (io/ros2/child.py) runs the very checks the feed runs."""
 
     limits: wire.Plausibility = field(default_factory=wire.Plausibility)
     box: tuple[tuple[float, ...], tuple[float, ...]] | None = None   # the environment box (its margin in limits)
