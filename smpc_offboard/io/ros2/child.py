@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import os
 import signal
 import threading
 import time
@@ -36,9 +35,9 @@ from smpc_offboard.io.zenoh_feed import FeedChecks
 
 log = logging.getLogger(__name__)
 
-NICE = 5          # the child's scheduling priority below the daemon's: the tick first on a busy core
 BATCH = 64        # the most detections the daemon takes at once
-DEPTH = 8         # detections of one obstacle waiting for the daemon at most (a flood's older ones go)
+DEPTH = 32        # detections of one obstacle waiting for the daemon at most (a flood's older ones go):
+#                   seconds of a detector's rate, for a daemon kept from them on a busy machine
 MAX_KEYS = 256    # obstacles with detections waiting at most (a flood of new ids is refused beyond)
 
 
@@ -149,15 +148,15 @@ def _on_sigterm(signum: int, frame: FrameType | None) -> None:
     raise _Terminated()
 
 
-def child_main(conn: Connection, cfg: Ros2Config, prefix: str, checks: FeedChecks, hardware_id: str,
-               nice: int = NICE) -> None:
+def child_main(conn: Connection, cfg: Ros2Config, prefix: str, checks: FeedChecks, hardware_id: str) -> None:
     """The bridge's process: open, then serve the daemon's messages until it says close, is
     gone, or SIGTERM comes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _on_sigterm)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s smpc-offboard ros2-bridge %(levelname)s %(message)s")
-    with contextlib.suppress(OSError):
-        os.nice(nice)
+    # the daemon's priority, not below it: the tick is first already by the loop thread's own
+    # claim (SCHED_FIFO, or nice -10), and a starved bridge would drop the detections (measured:
+    # at nice 5 beside a busy CI worker, 385 of 966 pushed out)
     feed, pose = ForwardingFeed(prefix, checks), _Pose()
     try:
         bridge = Ros2Bridge(cfg, feed, vehicle_state=pose, hardware_id=hardware_id)

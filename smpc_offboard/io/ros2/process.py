@@ -4,8 +4,8 @@ Why: CPython runs one thread at a time, and the bridge's work is Python through 
 (rosbags' CDR, the codec, the feed's checks). In the daemon's process that work holds the
 interpreter when a control tick wants it: the ROS 2 demo's tick p99 was 16-28 ms against the
 native demo's 5.6 ms, and a flood of 2,000 Detection3DArray/s added more (docs/ros2.md). In a
-child process (`child.py`) the decoding runs beside the tick, not in its way, at a lower
-scheduling priority.
+child process (`child.py`) the decoding runs beside the tick, not in its way (the tick first
+by the loop thread's own claim on the CPU).
 
 This is the daemon's side, `Ros2Process`, with Ros2Bridge's interface (`open`, `offer`,
 `stats_dict`, `close`). A receive thread applies each batch of checked detections to the
