@@ -24,6 +24,7 @@ import zenoh
 from smpc_offboard.contracts import wire
 from smpc_offboard.contracts.events import Event
 from smpc_offboard.contracts.types import Detection, VehiclePlan, VehicleState
+from smpc_offboard.core import compiled
 from smpc_offboard.core.tracking.tracker import ObstacleTracker, TrackerConfig
 from smpc_offboard.io.ros2 import graph
 from smpc_offboard.io.ros2 import schema as sm
@@ -71,6 +72,7 @@ def _tokens(s: zenoh.Session) -> list[str]:
 
 @pytest.mark.loopback
 def test_the_bridge_process_on_the_graph(router: str) -> None:
+    compiled.warm_up()   # as the daemon does before its feeds open (the tracker's kernels)
     feed = ObstacleFeed(None, ObstacleTracker(TrackerConfig()), box=BOX)  # type: ignore[arg-type]  # no session
     st = VehicleState(time.time(), [1.0, 2.0, 10.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])
     events: list[Event] = []
@@ -86,7 +88,8 @@ def test_the_bridge_process_on_the_graph(router: str) -> None:
         got: list[float] = []
         sub = obs.declare_subscriber(graph.data_key(0, "/smpc/path", path.dds_name, path.type_hash),
                                      lambda s: got.append(time.monotonic()))
-        pub = obs.declare_publisher(graph.data_key(0, "/detections", det.dds_name, det.type_hash))
+        pub = obs.declare_publisher(graph.data_key(0, "/detections", det.dds_name, det.type_hash),
+                                    congestion_control=zenoh.CongestionControl.BLOCK)   # none lost on the way
         w = ArrayWriter(sch, "map", (0.0, 0.0, 0.0), 0.0, 20.0)
         now = time.time()
         far = [(f"far{i}", now, np.array([900.0, 900.0]), 1.0, None) for i in range(10)]
