@@ -142,14 +142,11 @@ class Daemon:
         if cfg.viz.foxglove:
             self.live = parts.open_live_view(cfg)
             self.emit(ev.FOXGLOVE(now(), host=self.live.host, port=self.live.port))
-        # the core's compiled kernels (QP, tracker) loaded now, not in the first tick, and before
-        # the feeds open: a detection applied while a kernel compiles waits for it (seconds, on a
-        # cold cache), and the ROS 2 bridge's process pushed hundreds out meanwhile
-        compiled.warm_up()
         if cfg.zenoh.enabled:  # before the handshake: a bad zenoh config is said at once
             self.session, self.feed = parts.open_zenoh(cfg, self.ctl_cfg, self.tracker, self.gate)
         if cfg.ros2.enabled:  # the ROS 2 graph (docs/ros2.md): its detections into the feed, our outputs out
             self.ros2 = parts.open_ros2(cfg, self.feed, self.link, self.gate, self.emit)
+        compiled.warm_up()  # the core's compiled kernels (QP, tracker) loaded now, not in the first tick
         parts.open_link(self.link, cfg)
         if not self.shadow:  # shadow sends no command at all: the vehicle's default rates
             parts.set_telemetry_rates(self.link, cfg, self.emit, now)
