@@ -27,8 +27,19 @@ def test_flown_from_ros2_detections_in_another_frame(tmp_path: Path) -> None:
         flight.publisher.stop()
         (sent,) = [e.fields for e in flight.publisher.events("ros2_publisher.exit")]
     (bridge,) = [e.fields for e in flight.daemon.events("ros2_summary")]  # type: ignore[union-attr]
-    # the default bridge (on threads of the daemon's): every decoded detection tracked
-    assert bridge["rejected_messages"] == 0 and bridge["accepted"] == bridge["detections"] > 100, bridge
+    # through the bridge's own process (the default): every decoded detection refused by the
+    # checks, tracked, refused by the tracker, pushed out while the daemon was busy, or still
+    # waiting at the close
+    counts = {k: bridge.get(k) for k in ("detections", "accepted", "late", "overflow", "pending", "forwarded",
+                                         "checks_rejected", "failures", "rejected_messages")}
+    print("bridge counts:", counts)
+    assert bridge["rejected_messages"] == 0 and bridge["detections"] > 100, counts
+    assert sum(bridge["checks_rejected"].values()) + bridge["accepted"] + bridge["late"] + bridge["overflow"] \
+        + bridge["pending"] == bridge["detections"], counts
+    # (CI's clean clone pushed 385-480 of about 1,000 out while the receive thread compiled the
+    # tracker's kernels for the writable arrays pickle gave back; the contracts now unpickle
+    # through their constructors, and all but a few get through)
+    assert bridge["accepted"] >= 0.95 * bridge["detections"], counts
     assert bridge["received"] <= sent["arrays"]       # the publisher ran on after the daemon closed
     s = flight.score()
     assert s.goal_reached and s.collisions == 0, s.as_dict()

@@ -66,6 +66,18 @@ def test_forwarding_feed_checks_coalesces_and_batches() -> None:
     assert age is not None and 0.5 <= age < 1.5 and f.stats_dict()["accepted"] == 5
 
 
+def _signatures() -> dict[str, int]:
+    """How many specializations each compiled kernel has: one more is a compile at run time."""
+    from numba.core.registry import CPUDispatcher
+
+    from smpc_offboard.core.control import reference_kernel, rows_kernel
+    from smpc_offboard.core.qp import kernels as qp_kernels
+    from smpc_offboard.core.tracking import kernels as tracker_kernels
+    mods = (reference_kernel, rows_kernel, qp_kernels, tracker_kernels)
+    return {f"{m.__name__}.{k}": len(v.signatures) for m in mods for k, v in vars(m).items()
+            if isinstance(v, CPUDispatcher)}
+
+
 def _tokens(s: zenoh.Session) -> list[str]:
     return [str(r.ok.key_expr) for r in s.liveliness().get("@ros2_lv/0/**", timeout=2.0) if r.ok is not None]
 
@@ -73,6 +85,7 @@ def _tokens(s: zenoh.Session) -> list[str]:
 @pytest.mark.loopback
 def test_the_bridge_process_on_the_graph(router: str) -> None:
     compiled.warm_up()   # as the daemon does before its feeds open (the tracker's kernels)
+    compiled_before = _signatures()
     feed = ObstacleFeed(None, ObstacleTracker(TrackerConfig()), box=BOX)  # type: ignore[arg-type]  # no session
     st = VehicleState(time.time(), [1.0, 2.0, 10.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])
     events: list[Event] = []
@@ -96,10 +109,16 @@ def test_the_bridge_process_on_the_graph(router: str) -> None:
         for i in range(50):   # implausible arrays: refused in the child, none reaches the tracker
             pub.put(sch.serialize(w.message(now, far), sm.DETECTION3D_ARRAY),
                     attachment=graph.encode_attachment(i + 1, int(now * 1e9), bytes(16)))
-        pub.put(sch.serialize(w.message(now, [("o1", now, np.array([5.0, 5.0]), 2.0, np.eye(2) * 0.1),
-                                              ("o2", now, np.array([-5.0, 5.0]), 3.0, None)]), sm.DETECTION3D_ARRAY),
-                attachment=graph.encode_attachment(51, int(now * 1e9), bytes(16)))
-        wait_until(lambda: feed.track_count() == 2, 20.0, "both detections in the daemon's tracker")
+        for k in range(5):   # two obstacles, five times: each track born, then updated (the kernels run)
+            t = now + 0.1 * k
+            pub.put(sch.serialize(w.message(t, [("o1", t, np.array([5.0, 5.0]), 2.0, np.eye(2) * 0.1),
+                                                ("o2", t, np.array([-5.0, 5.0]), 3.0, None)]), sm.DETECTION3D_ARRAY),
+                    attachment=graph.encode_attachment(51 + k, int(t * 1e9), bytes(16)))
+        wait_until(lambda: bridge.stats_dict()["accepted"] == 10, 20.0, "every detection in the daemon's tracker")
+        assert feed.track_count() == 2
+        # what came through the pipe has the warmed types (read-only arrays): no compile on the
+        # receive thread, which on a cold cache stalled it for seconds (CI, docs/ros2.md)
+        assert _signatures() == compiled_before
         plan = np.column_stack([np.arange(31.0), np.zeros(31), np.full(31, 10.0)])
         t_end = time.monotonic() + 3.0
         while time.monotonic() < t_end:   # the daemon's loop offering its plans
@@ -108,10 +127,10 @@ def test_the_bridge_process_on_the_graph(router: str) -> None:
             time.sleep(0.05)
         sub.undeclare()
         assert len(got) >= 20 and (len(got) - 1) / (got[-1] - got[0]) >= 9.0, len(got)
-        wait_until(lambda: bridge.stats_dict()["received"] == 51, 10.0, "the child's counts sent back")
+        wait_until(lambda: bridge.stats_dict()["received"] == 55, 10.0, "the child's counts sent back")
         s = bridge.stats_dict()
-        assert (s["accepted"], s["forwarded"], s["late"], s["detections"]) == (2, 2, 0, 502), s
-        assert s["checks_rejected"] == {"implausible": 500} and feed.stats.received == 2, s
+        assert (s["accepted"], s["forwarded"], s["late"], s["detections"]) == (10, 10, 0, 510), s
+        assert s["checks_rejected"] == {"implausible": 500} and feed.stats.received == 10, s
     finally:
         bridge.close()
     assert bridge.proc.exitcode == 0

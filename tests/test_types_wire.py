@@ -1,5 +1,6 @@
 import json
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -19,6 +20,24 @@ def test_vehicle_state_shapes_checked() -> None:
         VehicleState(0.0, [0, 0, math.nan], [0, 0, 0], [1, 0, 0, 0])
     with pytest.raises(ValueError, match="unit quaternion"):
         VehicleState(0.0, [0, 0, 0], [0, 0, 0], [2, 0, 0, 0])
+
+
+def test_values_unpickled_are_checked_and_read_only_again() -> None:
+    """The ROS 2 bridge's process pickles its detections to the daemon: what arrives is built
+    by the constructor (writable arrays were a numba specialization compiled on arrival)."""
+    from smpc_offboard.contracts.types import TrackEstimate
+    values = [Detection("o1", 1.0, np.array([1.0, 2.0]), 1.5, 0.1 * np.eye(2)),
+              TrackEstimate("o2", 2.0, 1.0, np.zeros(2), np.eye(2), "constant_velocity", np.ones(2),
+                            np.eye(2), np.zeros((2, 2)), (("cv", 0.9), ("static", 0.1)), 1.5),
+              VehicleState(3.0, [0, 0, 1], [1, 0, 0], [1, 0, 0, 0], armed=True, mode="OFFBOARD"),
+              ObstaclePrediction("o3", 2.0, np.zeros((3, 2)), np.tile(np.eye(2), (3, 1, 1)))]
+    for v in values:
+        back = pickle.loads(pickle.dumps(v))
+        arrays = {k: a for k, a in vars(back).items() if isinstance(a, np.ndarray)}
+        assert arrays and all(not a.flags.writeable for a in arrays.values()), type(v)
+        assert all(np.array_equal(a, getattr(v, k)) for k, a in arrays.items())
+        assert {k: x for k, x in vars(back).items() if k not in arrays} == \
+            {k: x for k, x in vars(v).items() if k not in arrays}
 
 
 def test_prediction_and_setpoint_checks() -> None:

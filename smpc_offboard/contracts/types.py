@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -35,8 +35,22 @@ def _set(obj: object, name: str, value: Any) -> None:
     object.__setattr__(obj, name, value)
 
 
+class _Rebuilt:
+    """Unpickled through the constructor, checks and read-only arrays again.
+
+    Why: pickle's default puts the fields back as they were written, and its arrays come back
+    writable. The ROS 2 bridge's process sends its detections this way, and a writable
+    position is a numba specialization of its own: the tracker compiled it on the bridge's
+    receive thread at the first detection, for seconds on a cold cache, while 400 of 1,000
+    detections were pushed out (CI's clean clone, docs/ros2.md).
+    """
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        return type(self), tuple(getattr(self, f.name) for f in fields(self))  # type: ignore[arg-type]
+
+
 @dataclass(frozen=True, eq=False)
-class VehicleState:
+class VehicleState(_Rebuilt):
     """The vehicle as the controller sees it, world ENU, body FLU."""
 
     t: float
@@ -64,7 +78,7 @@ class VehicleState:
 
 
 @dataclass(frozen=True, eq=False)
-class ObstaclePrediction:
+class ObstaclePrediction(_Rebuilt):
     """Where one obstacle will be at each MPC stage k = 1..N: mean and covariance."""
 
     obstacle_id: str
@@ -109,7 +123,7 @@ class ObstaclePrediction:
 
 
 @dataclass(frozen=True, eq=False)
-class Setpoint:
+class Setpoint(_Rebuilt):
     """What goes to the autopilot: attitude of the FLU body in ENU and collective thrust."""
 
     q_enu_flu: FloatArray
@@ -134,7 +148,7 @@ class Setpoint:
 
 
 @dataclass(frozen=True, eq=False)
-class Detection:
+class Detection(_Rebuilt):
     """One obstacle detection (schema smpc.obstacle.detection/1), world ENU."""
 
     obstacle_id: str
@@ -154,7 +168,7 @@ TRACK_MODELS = ("static", "constant_velocity", "auto")
 
 
 @dataclass(frozen=True, eq=False)
-class TrackEstimate:
+class TrackEstimate(_Rebuilt):
     """One obstacle's track at `stamp` (schema smpc.obstacle.track/1), world ENU.
 
     `position_cov_m2` is the covariance of the obstacle's position, not only of the
@@ -217,7 +231,7 @@ VEHICLE_PHASES = ("flying", "holding", "landing", "failsafe")
 
 
 @dataclass(frozen=True, eq=False)
-class VehiclePlan:
+class VehiclePlan(_Rebuilt):
     """Another vehicle's plan (schema smpc.vehicle.plan/2), world ENU: where it means to be at
     each stage of its horizon, how sure it is of that (the covariance of its own tracking error
     at that stage, its placement's included), its size, what it is doing and its priority."""

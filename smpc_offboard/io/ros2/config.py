@@ -67,7 +67,7 @@ class Ros2Config:
         "circumscribed", doc="a box's footprint as a cylinder: the circle round the box (covers it), or the "
                              "circle in it (exact for a cylinder's box)")
     isolation: Literal["process", "thread"] = spec(
-        "thread", doc="where the bridge decodes and publishes: a child process of its own (the control tick "
+        "process", doc="where the bridge decodes and publishes: a child process of its own (the control tick "
                        "keeps the interpreter), or a thread of the daemon's (one process less)")
     queue_depth: int = spec(32, ge=1, le=100_000, doc="messages kept per ROS 2 publisher while the bridge decodes "
                                                      "(publishers are served in turn); older ones are shed, counted")
