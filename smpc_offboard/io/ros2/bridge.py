@@ -1,6 +1,6 @@
 """The daemon on a ROS 2 graph (rmw_zenoh): ROS 2 detections in, its plan, pose, tracks and
-status out. Runs on threads of the daemon's (the default), or in the bridge's own process
-(`ros2.isolation = "process"`: child.py, process.py).
+status out. Runs in the bridge's own process (`ros2.isolation = "process"`, the default:
+child.py, process.py), or on threads of the daemon's (`"thread"`).
 
 In: Zenoh's callback files each message under its publisher (inbox.py: publishers served in
 turn, so a flooding one cannot starve the others); the bridge's worker decodes each

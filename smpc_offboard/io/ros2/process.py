@@ -1,4 +1,4 @@
-"""The ROS 2 bridge in a process of its own (`ros2.isolation = "process"`, opt-in; docs/ros2.md).
+"""The ROS 2 bridge in a process of its own (`ros2.isolation = "process"`, the default; docs/ros2.md).
 
 Why: CPython runs one thread at a time, and the bridge's work is Python through and through
 (rosbags' CDR, the codec, the feed's checks). In the daemon's process that work holds the
