@@ -163,11 +163,16 @@ def main(argv: list[str] | None = None) -> int:
     trk_set = [kv.split("=", 1)[1].strip() for kv in a.set if kv.strip().startswith("tracker.model=")]
     ctl = sim.controller_from_overrides([kv for kv in a.set if not kv.strip().startswith("tracker.")])
     trk = with_overrides(TrackerConfig(), {"model": trk_set[-1]}, "--set tracker") if trk_set else None
-    speeds = []
+    speeds, cpu_speeds = [], []
     for seed in range(1, a.seeds + 1):
-        runs = [sim.fly(sc, ctl, sim.SimOptions(seed=seed), trk) for _ in range(max(1, a.repeats))]
+        runs, cpu = [], []
+        for _ in range(max(1, a.repeats)):
+            c0 = time.process_time()
+            runs.append(sim.fly(sc, ctl, sim.SimOptions(seed=seed), trk))
+            cpu.append(runs[-1].sim_speed_x * runs[-1].wall_s / max(time.process_time() - c0, 1e-9))
         best = max(runs, key=lambda f: f.sim_speed_x)
         speeds.append(best.sim_speed_x)
+        cpu_speeds.append(max(cpu))
         if not a.json:
             each = ", ".join(f"{f.sim_speed_x:.2f}" for f in runs)
             print(f"seed {seed}: {best.sim_speed_x:.2f}x real time ({best.sim_speed_x * best.wall_s:.1f} s simulated "
@@ -186,6 +191,10 @@ def main(argv: list[str] | None = None) -> int:
     out = {"scenario": sc.name, "seeds": a.seeds, "repeats": a.repeats,
            "sim_speed_x_median": round(statistics.median(speeds), 2),
            "sim_speed_x": [round(s, 2) for s in speeds],
+           # simulated s per CPU s of this process: a virtual machine's stolen time (40 % at times
+           # on this one) slows the wall figures, not this one, which compares code across sittings
+           "sim_cpu_speed_x_median": round(statistics.median(cpu_speeds), 2),
+           "sim_cpu_speed_x": [round(s, 2) for s in cpu_speeds],
            "timed_flight_speed_x": round(fl.sim_speed_x, 2), "share_pct": shares,
            "controller_cap_x": round(sim_s / step_s, 1) if step_s > 0 else None,
            "controller_step_ms_p50": round(float(statistics.median(fl.step_ms)), 3),
@@ -195,7 +204,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.json:
         print(json.dumps(out))
         return 0
-    print(f"median over {a.seeds} seeds: {out['sim_speed_x_median']}x real time")
+    print(f"median over {a.seeds} seeds: {out['sim_speed_x_median']}x real time "
+          f"({out['sim_cpu_speed_x_median']}x per CPU second of this process)")
     print(f"seed 1 with its parts timed: {out['timed_flight_speed_x']}x; share of the wall time, and wall ms per "
           f"simulated second (the {GOAL_X:g}x goal allows {out['goal_ms_per_sim_s']} ms in all):")
     for part, pct in shares.items():
