@@ -675,3 +675,47 @@ def test_the_cross_track_clamp_brings_a_detour_back_without_a_sprint() -> None:
     v_lat0, v_max0, off_t0 = _return_from_offset(0.0)
     assert v_lat0 > 5.0 and v_max0 > 6.0 and off_t0 < 3.5, (v_lat0, v_max0, off_t0)
 
+
+
+
+
+def _meeting(source: str) -> tuple[SmpcController, float, float]:
+    """One step with an obstacle or vehicle of `source` coming head on at 4 m/s, 4.5 m ahead
+    and 0.8 m to the side: the controller, the plan's largest horizontal speed (per axis, stages
+    5-30) and the slowing's share there."""
+    from smpc_offboard.core.control.reference import near_speed_scale
+    sc = replace(SHORT, obstacles=())
+    cfg = config_for(sc)
+    ctl = SmpcController(cfg, Mission(sc.mission, sc.vehicle.start_enu_m))
+    p0 = np.array(sc.vehicle.start_enu_m, float)
+    vel = np.array([2.0, 0.0, 0.0])
+    st = VehicleState(0.0, p0, vel, [1, 0, 0, 0], armed=True, landed=False)
+    means = p0[:2] + [4.5, 0.8] + np.outer(ctl.stage_offsets_s, [-4.0, 0.0])
+    other = ObstaclePrediction("vehicle/2" if source == "vehicle" else "tree", 0.5, means,
+                               np.tile(0.01 * np.eye(2), (len(means), 1, 1)), source=source)
+    res = ctl.step(0.0, st, [other])
+    assert res.diagnostics.ok
+    rc = cfg.reference
+    within, floor = (rc.vehicle_slow_within_s, rc.vehicle_slow_floor) if source == "vehicle" else \
+        (rc.slow_within_s, rc.slow_floor)
+    share = near_speed_scale(within, floor, p0, vel, [other], cfg.obstacles.r_safe_m)
+    return ctl, float(np.abs(res.plan.velocities_enu_m_s[5:, :2]).max()), share
+
+
+def test_near_another_vehicle_the_plan_is_slowed_too() -> None:
+    """Near another vehicle the slowing (reference.vehicle_slow_within_s) bounds the plan's
+    horizontal speed to its share of bounds.max_vel_m_s, not only the mission's: in a crowd an
+    evasion at 4-5 m/s left the others' copies of the plan wrong by metres (docs/fleet.md).
+    The same thing coming as an obstacle leaves the bound as it was."""
+    vmax = config_for(SHORT).bounds.max_vel_m_s[0]
+    ctl, fastest, share = _meeting("vehicle")
+    lay = ctl.problem.layout
+    vel = lay.soft_column_of(lay.states.vel)
+    horizontal = slice(vel.start, vel.start + 2)
+    assert 0.3 <= share < 0.9
+    np.testing.assert_allclose(ctl.qp.soft_hi[:, horizontal], share * vmax, rtol=1e-12)
+    np.testing.assert_allclose(ctl.qp.soft_lo[:, horizontal], -share * vmax, rtol=1e-12)
+    assert fastest <= share * vmax + 0.05
+    tree, _, _ = _meeting("tree")
+    np.testing.assert_allclose(tree.qp.soft_hi[:, horizontal], vmax, rtol=1e-12)
+    np.testing.assert_allclose(ctl.qp.soft_hi[:, vel.start + 2], tree.qp.soft_hi[:, vel.start + 2])  # vertical
