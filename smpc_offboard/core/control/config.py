@@ -36,8 +36,7 @@ class ReferenceConfig:
     vehicle_slow_within_s: float = spec(
         2.0, ge=0.0, le=10.0,
         doc="the same slowing near another vehicle (its plan now), with its own window (0: off): vehicles that "
-            "meet at speed in a crowd leave each other no room (docs/fleet.md). It also bounds the plan's "
-            "horizontal speed to that share of bounds.max_vel_m_s")
+            "meet at speed in a crowd leave each other no room (docs/fleet.md)")
     vehicle_slow_floor: float = spec(0.3, gt=0.0, le=1.0, doc="the least of the slowing near other vehicles")
     yaw_policy: Literal["path", "fixed"] = spec("path", doc="path: face the direction of travel")
     yaw_enu_rad: float = spec(0.0, doc="yaw_policy = fixed")

@@ -107,7 +107,6 @@ class SmpcController:
         lo = lay.soft_columns(position=cfg.bounds_min_enu_m, velocity=(-vb[0], -vb[0], -vb[1]), tilt=-tilt)
         self._soft_lo, self._soft_hi = np.tile(lo, (cfg.horizon, 1)), np.tile(hi, (cfg.horizon, 1))
         self._soft_pos = lay.soft_column_of(lay.states.pos)
-        self._soft_vel = lay.soft_column_of(lay.states.vel)
         self._new_parts()
 
     def _new_parts(self) -> None:
@@ -164,17 +163,12 @@ class SmpcController:
         mem.t = t
         p0, vel = np.asarray(state.pos_enu_m, float), np.asarray(state.vel_enu_m_s, float)
         g = self.reference.guide
-        speed_share = 1.0
         if g is None or not (g.blocked or g.covered):  # on the way (a wait point is no place to slow)
             rc, r_safe = cfg.reference, cfg.obstacles.r_safe_m
             fixed = [p for p in predictions if p.source != "vehicle"]
             others = [p for p in predictions if p.source == "vehicle"]
-            near_vehicle = near_speed_scale(rc.vehicle_slow_within_s, rc.vehicle_slow_floor, p0, vel, others, r_safe)
-            scale *= min(near_speed_scale(rc.slow_within_s, rc.slow_floor, p0, vel, fixed, r_safe), near_vehicle)
-            # near vehicles the plan's speed too, not only the mission's: in a crowd the rows of
-            # several neighbours pushed a vehicle sideways at 4-5 m/s, and its neighbours' copies
-            # of its plan (300 ms old) were wrong by metres (docs/fleet.md)
-            speed_share = near_vehicle
+            scale *= min(near_speed_scale(rc.slow_within_s, rc.slow_floor, p0, vel, fixed, r_safe),
+                         near_speed_scale(rc.vehicle_slow_within_s, rc.vehicle_slow_floor, p0, vel, others, r_safe))
         ref = self.reference.step(p0, dt_tick, scale)
         yaw = ref.yaw_enu_rad
         self.qp.set_yaw(yaw)
@@ -189,7 +183,7 @@ class SmpcController:
         motion = TickMotion(p0, vel, cfg.mpc_dt_s if first else dt_tick)
         if cfg.model == "attitude":
             self.qp.set_previous_input(u_prev, motion.dt_s)
-        self._set_reference(ref, p0, speed_share)
+        self._set_reference(ref, p0)
         rows = self._set_obstacles(t, p0, vel, ref, predictions)
         sol = self.qp.solve()
         if cfg.obstacles.linearization == "converged" and rows is not None:
@@ -198,9 +192,8 @@ class SmpcController:
             return self._accept(t, p0, ref, frozen, rows, sol, motion)
         return self._fallback(t, p0, vel, ref, frozen, rows, sol, motion)
 
-    def _set_reference(self, ref: StageReference, p0: F64, speed_share: float = 1.0) -> None:
-        """The references, the integrators' affine term and the soft bounds, in the QP's frame
-        (the horizontal speed's at speed_share of bounds.max_vel_m_s)."""
+    def _set_reference(self, ref: StageReference, p0: F64) -> None:
+        """The references, the integrators' affine term and the soft bounds, in the QP's frame."""
         cfg, n, lay = self.cfg, self.cfg.horizon, self.problem.layout
         att_ref, u_ref = self.model.reference(ref.acc_enu_m_s2, ref.vel_enu_m_s, ref.yaw_enu_rad)
         sts = lay.states
@@ -217,10 +210,6 @@ class SmpcController:
         up = pc.start + 2
         floor = np.minimum(cfg.altitude_floor_m, ref.pos_enu_m[1:, 2] - 0.5)
         lo[:, up] = np.maximum(lo[:, up], floor - p0[2])
-        if speed_share < 1.0:
-            vc = self._soft_vel
-            hi[:, vc.start:vc.start + 2] *= speed_share
-            lo[:, vc.start:vc.start + 2] *= speed_share
         self.qp.set_soft_bounds(lo, hi)
 
     def _set_obstacles(self, t: float, p0: F64, vel: F64, ref: StageReference,
