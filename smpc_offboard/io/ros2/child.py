@@ -155,8 +155,7 @@ def child_main(conn: Connection, cfg: Ros2Config, prefix: str, checks: FeedCheck
     signal.signal(signal.SIGTERM, _on_sigterm)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s smpc-offboard ros2-bridge %(levelname)s %(message)s")
     # the daemon's priority, not below it: the tick is first already by the loop thread's own
-    # claim (SCHED_FIFO, or nice -10), and a starved bridge would drop the detections (measured:
-    # at nice 5 beside a busy CI worker, 385 of 966 pushed out)
+    # claim (SCHED_FIFO, or nice -10), and a bridge below it gains the tick nothing
     feed, pose = ForwardingFeed(prefix, checks), _Pose()
     try:
         bridge = Ros2Bridge(cfg, feed, vehicle_state=pose, hardware_id=hardware_id)
@@ -168,6 +167,16 @@ def child_main(conn: Connection, cfg: Ros2Config, prefix: str, checks: FeedCheck
             conn.send(("error", str(e)))
         return
     _serve(conn, bridge, feed, pose)
+
+
+def _publish(msg: tuple[Any, ...], bridge: Ros2Bridge, feed: ForwardingFeed, pose: _Pose) -> None:
+    """The daemon's "out": what to publish, its state and its feed's counts; published now."""
+    _, latest, st, age, feed_stats, accept_age, at_mono = msg
+    for what, payload in latest.items():
+        bridge.offer(what, payload)
+    pose.set(st, age, at_mono)
+    feed.update(feed_stats, accept_age, at_mono)
+    bridge.publish_safely(time.time())
 
 
 def _serve(conn: Connection, bridge: Ros2Bridge, feed: ForwardingFeed, pose: _Pose) -> None:
@@ -188,20 +197,27 @@ def _serve(conn: Connection, bridge: Ros2Bridge, feed: ForwardingFeed, pose: _Po
                     return
 
     worker = threading.Thread(target=forward, name="ros2-forward", daemon=True)
+    failed: Counter[str] = Counter()   # messages from the daemon we could not take (unpickled, or used)
     try:
         send(("ready", bridge.inputs))
         worker.start()
-        while (msg := conn.recv())[0] != "close":
-            if msg[0] == "ack":
-                credit.set()
-            elif msg[0] == "out":
-                _, latest, st, age, feed_stats, accept_age, at_mono = msg
-                for what, payload in latest.items():
-                    bridge.offer(what, payload)
-                pose.set(st, age, at_mono)
-                feed.update(feed_stats, accept_age, at_mono)
-                bridge.publish_safely(time.time())
-                send(("stats", {**bridge.stats_dict(), **feed.counts()}))
+        while True:
+            try:
+                msg = conn.recv()
+                if msg[0] == "close":
+                    break
+                if msg[0] == "ack":
+                    credit.set()
+                elif msg[0] == "out":
+                    _publish(msg, bridge, feed, pose)
+                    send(("stats", {**bridge.stats_dict(), **feed.counts(), "child_failures": dict(failed)}))
+            except (EOFError, OSError, _Terminated):
+                raise
+            except Exception as e:  # one bad message must not end the bridge: counted, the stream read on
+                if not failed:
+                    log.warning("ros2 bridge: a message from the daemon failed: %s: %s (further ones counted)",
+                                type(e).__name__, e)
+                failed[type(e).__name__] += 1
     except (EOFError, OSError, _Terminated):  # the daemon is gone, or systemd stops us: close the node
         pass
     finally:
@@ -212,4 +228,4 @@ def _serve(conn: Connection, bridge: Ros2Bridge, feed: ForwardingFeed, pose: _Po
             worker.join(2.0)
         bridge.close()
         with contextlib.suppress(OSError, ValueError):
-            send(("closed", {**bridge.stats_dict(), **feed.counts()}))
+            send(("closed", {**bridge.stats_dict(), **feed.counts(), "child_failures": dict(failed)}))

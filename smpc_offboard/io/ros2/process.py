@@ -140,6 +140,8 @@ class Ros2Process:
                 break
             except Exception as e:  # a message we cannot unpickle: counted, the stream read on
                 self._failed("receive", e)
+                with contextlib.suppress(OSError, ValueError):
+                    self._send(("ack",))   # were it a batch, the child would wait for this for ever
                 continue
             if msg[0] == "det":
                 self._apply(msg[1])
@@ -224,7 +226,8 @@ class Ros2Process:
         output periods skipped for a slow child and the failures here."""
         with self._stats_lock:
             d = {"received": 0, "rejected_messages": 0, "rejected": {}, "detections": 0, "empty": 0, "shed": 0,
-                 "published": 0, "forwarded": 0, "overflow": 0, "pending": 0, "checks_rejected": {}, **self._child}
+                 "published": 0, "forwarded": 0, "overflow": 0, "pending": 0, "checks_rejected": {},
+                 "child_failures": {}, **self._child}
             d.update(accepted=self.accepted, late=self.late, skipped_outputs=self.skipped,
                      failures=dict(self.failures))
         return d
