@@ -32,13 +32,12 @@ def test_flown_from_ros2_detections_in_another_frame(tmp_path: Path) -> None:
     # waiting at the close
     counts = {k: bridge.get(k) for k in ("detections", "accepted", "late", "overflow", "pending", "forwarded",
                                          "checks_rejected", "failures", "rejected_messages")}
-    print("bridge counts:", counts)
     assert bridge["rejected_messages"] == 0 and bridge["detections"] > 100, counts
     assert sum(bridge["checks_rejected"].values()) + bridge["accepted"] + bridge["late"] + bridge["overflow"] \
         + bridge["pending"] == bridge["detections"], counts
-    # (CI's clean clone pushed 385-480 of about 1,000 out while the receive thread compiled the
-    # tracker's kernels for the writable arrays pickle gave back; the contracts now unpickle
-    # through their constructors, and all but a few get through)
+    # (CI's clean clones pushed 385-480 of about 1,000 out while the receive thread compiled the
+    # tracker's kernels for the writable arrays pickle gave back, docs/ros2.md; the contracts
+    # now unpickle through their constructors, and all but a few get through)
     assert bridge["accepted"] >= 0.95 * bridge["detections"], counts
     assert bridge["received"] <= sent["arrays"]       # the publisher ran on after the daemon closed
     s = flight.score()

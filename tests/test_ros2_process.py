@@ -74,8 +74,10 @@ def _signatures() -> dict[str, int]:
     from smpc_offboard.core.qp import kernels as qp_kernels
     from smpc_offboard.core.tracking import kernels as tracker_kernels
     mods = (reference_kernel, rows_kernel, qp_kernels, tracker_kernels)
-    return {f"{m.__name__}.{k}": len(v.signatures) for m in mods for k, v in vars(m).items()
-            if isinstance(v, CPUDispatcher)}
+    out = {f"{m.__name__}.{k}": len(v.signatures) for m in mods for k, v in vars(m).items()
+           if isinstance(v, CPUDispatcher)}
+    assert len(out) >= 12, out   # the kernels are there to count (not numba switched off)
+    return out
 
 
 def _tokens(s: zenoh.Session) -> list[str]:
@@ -87,6 +89,14 @@ def test_the_bridge_process_on_the_graph(router: str) -> None:
     compiled.warm_up()   # as the daemon does before its feeds open (the tracker's kernels)
     compiled_before = _signatures()
     feed = ObstacleFeed(None, ObstacleTracker(TrackerConfig()), box=BOX)  # type: ignore[arg-type]  # no session
+    writable: list[str] = []   # what reached the tracker with an array one could write to
+    add_checked = feed.add_checked
+
+    def watched(d: Any) -> bool:
+        writable.extend(k for k, a in vars(d).items() if isinstance(a, np.ndarray) and a.flags.writeable)
+        return add_checked(d)
+
+    feed.add_checked = watched  # type: ignore[method-assign]
     st = VehicleState(time.time(), [1.0, 2.0, 10.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])
     events: list[Event] = []
     bridge = Ros2Process(Ros2Config(enabled=True, router=router, footprint="inscribed", queue_depth=100), feed,
@@ -118,7 +128,7 @@ def test_the_bridge_process_on_the_graph(router: str) -> None:
         assert feed.track_count() == 2
         # what came through the pipe has the warmed types (read-only arrays): no compile on the
         # receive thread, which on a cold cache stalled it for seconds (CI, docs/ros2.md)
-        assert _signatures() == compiled_before
+        assert _signatures() == compiled_before and writable == []
         plan = np.column_stack([np.arange(31.0), np.zeros(31), np.full(31, 10.0)])
         t_end = time.monotonic() + 3.0
         while time.monotonic() < t_end:   # the daemon's loop offering its plans
@@ -131,6 +141,9 @@ def test_the_bridge_process_on_the_graph(router: str) -> None:
         s = bridge.stats_dict()
         assert (s["accepted"], s["forwarded"], s["late"], s["detections"]) == (10, 10, 0, 510), s
         assert s["checks_rejected"] == {"implausible": 500} and feed.stats.received == 10, s
+        bridge._send(("out", "not what the child can use"))   # one bad message: counted, the child serves on
+        wait_until(lambda: bridge.stats_dict()["child_failures"] == {"ValueError": 1}, 10.0, "the child's count")
+        assert bridge.proc.is_alive()
     finally:
         bridge.close()
     assert bridge.proc.exitcode == 0
@@ -189,3 +202,25 @@ def test_sigterm_closes_the_bridge_process_cleanly(router: str) -> None:
     finally:
         obs.close()
     assert [e.kind for e in events] == ["ros2_ready", "ros2_closed", "ros2_summary"]   # closed, not lost
+
+
+def test_a_message_the_daemon_cannot_read_still_returns_the_credit() -> None:
+    """A batch that fails to unpickle is counted, and the child is told to send the next: it
+    sends one batch at a time, and would wait for ever (a fake pipe: the logic alone)."""
+    class Pipe:
+        def __init__(self) -> None:
+            self.sent: list[tuple[Any, ...]] = []
+            self.script: list[BaseException] = [ValueError("a batch that does not unpickle"), EOFError()]
+
+        def recv(self) -> Any:
+            raise self.script.pop(0)
+
+        def send(self, msg: tuple[Any, ...]) -> None:
+            self.sent.append(msg)
+
+    feed = ObstacleFeed(None, ObstacleTracker(TrackerConfig()), box=BOX)  # type: ignore[arg-type]
+    bridge = Ros2Process(Ros2Config(enabled=True), feed)
+    pipe = Pipe()
+    bridge._conn = pipe  # type: ignore[assignment]
+    bridge._receive()
+    assert pipe.sent == [("ack",)] and bridge.failures == {"receive": 1} and bridge._closed.is_set()
