@@ -22,22 +22,44 @@ def test_vehicle_state_shapes_checked() -> None:
         VehicleState(0.0, [0, 0, 0], [0, 0, 0], [2, 0, 0, 0])
 
 
+def _one_of_each() -> list[object]:
+    from smpc_offboard.contracts.types import TrackEstimate, VehiclePlan
+    q = [0.9238795325112867, 0.0, 0.0, 0.3826834323650898]   # 45 degrees of yaw
+    return [Detection("o1", 1.0, np.array([1.0, 2.0]), 1.5, 0.1 * np.eye(2)),
+            TrackEstimate("o2", 2.0, 1.0, np.zeros(2), np.eye(2), "constant_velocity", np.ones(2),
+                          np.eye(2), np.zeros((2, 2)), (("cv", 0.9), ("static", 0.1)), 1.5),
+            VehicleState(3.0, [0, 0, 1], [1, 0, 0], q, [0.1, 0.0, 0.0], armed=True, mode="OFFBOARD", landed=False),
+            *ObstaclePrediction.many(["o3", "o4"], [2.0, 1.0], np.zeros((2, 3, 2)), np.tile(np.eye(2), (2, 3, 1, 1)),
+                                     ["detection", "vehicle"], [(), (("cv", 1.0),)]),
+            Setpoint(q, 14.7, 0.5, [0.0, 0.1, 0.0]),
+            VehiclePlan("2", 4.0, 0.1 * np.arange(3), np.zeros((3, 3)), np.tile(0.01 * np.eye(2), (3, 1, 1)), 0.5,
+                        "holding", 3)]
+
+
 def test_values_unpickled_are_checked_and_read_only_again() -> None:
     """The ROS 2 bridge's process pickles its detections to the daemon: what arrives is built
-    by the constructor (writable arrays were a numba specialization compiled on arrival)."""
-    from smpc_offboard.contracts.types import TrackEstimate
-    values = [Detection("o1", 1.0, np.array([1.0, 2.0]), 1.5, 0.1 * np.eye(2)),
-              TrackEstimate("o2", 2.0, 1.0, np.zeros(2), np.eye(2), "constant_velocity", np.ones(2),
-                            np.eye(2), np.zeros((2, 2)), (("cv", 0.9), ("static", 0.1)), 1.5),
-              VehicleState(3.0, [0, 0, 1], [1, 0, 0], [1, 0, 0, 0], armed=True, mode="OFFBOARD"),
-              ObstaclePrediction("o3", 2.0, np.zeros((3, 2)), np.tile(np.eye(2), (3, 1, 1)))]
+    by the constructor (writable arrays were a numba specialization compiled on arrival), for
+    every value of the contracts, however it was made (ObstaclePrediction.many too)."""
+    import dataclasses
+
+    from smpc_offboard.contracts.types import _Rebuilt
+    values = _one_of_each()
+    assert {type(v) for v in values} == set(_Rebuilt.__subclasses__())   # a new one is added here
+    for cls in _Rebuilt.__subclasses__():   # what __reduce__ needs: every field the constructor's, positional
+        assert all(f.init and not f.kw_only for f in dataclasses.fields(cls)), cls
     for v in values:
         back = pickle.loads(pickle.dumps(v))
         arrays = {k: a for k, a in vars(back).items() if isinstance(a, np.ndarray)}
         assert arrays and all(not a.flags.writeable for a in arrays.values()), type(v)
-        assert all(np.array_equal(a, getattr(v, k)) for k, a in arrays.items())
+        for k, a in arrays.items():   # (a quaternion is normalized again: equal to the last bit or so)
+            np.testing.assert_allclose(a, getattr(v, k), rtol=1e-15, atol=1e-15)
         assert {k: x for k, x in vars(back).items() if k not in arrays} == \
             {k: x for k, x in vars(v).items() if k not in arrays}
+    # and checked again: a pickled value made wrong on the way does not arrive
+    bad = pickle.dumps(Detection("o1", 1.0, np.array([1.0, 2.0]), 1.5)).replace(b"\x00\x00\x00\x00\x00\x00\xf0?",
+                                                                               b"\x00\x00\x00\x00\x00\x00\xf8\x7f")
+    with pytest.raises(ValueError, match="non-finite"):
+        pickle.loads(bad)
 
 
 def test_prediction_and_setpoint_checks() -> None:

@@ -41,8 +41,9 @@ class _Rebuilt:
     Why: pickle's default puts the fields back as they were written, and its arrays come back
     writable. The ROS 2 bridge's process sends its detections this way, and a writable
     position is a numba specialization of its own: the tracker compiled it on the bridge's
-    receive thread at the first detection, for seconds on a cold cache, while 400 of 1,000
-    detections were pushed out (CI's clean clone, docs/ros2.md).
+    receive thread at the first detection, for seconds on a cold cache, while 385-480 of about
+    1,000 detections were pushed out (CI's clean clones, docs/ros2.md). Every field must be
+    the constructor's, positional (tests/test_types_wire.py checks).
     """
 
     def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
