@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from collections import defaultdict
 
 import pytest
@@ -37,9 +36,9 @@ def test_a_short_run_reports_consistent_figures(capsys: pytest.CaptureFixture[st
     out = json.loads(capsys.readouterr().out)
     assert SmpcController.step is step and sim.estimated_state is state
     assert out["sim_speed_x_median"] == out["sim_speed_x"][0] > 0.5
-    # a process has at most one CPU second per core and wall second (fewer when it waits)
-    cores = os.cpu_count() or 1
-    assert out["sim_cpu_speed_x_median"] == out["sim_cpu_speed_x"][0] >= 0.98 * out["sim_speed_x"][0] / cores
+    # the simulator runs on one thread: at most one CPU second per wall second (fewer when it
+    # waits), so its speed per CPU second is at least its wall speed
+    assert out["sim_cpu_speed_x_median"] == out["sim_cpu_speed_x"][0] >= 0.98 * out["sim_speed_x"][0]
     shares = out["share_pct"]
     assert shares["controller step"] > 10.0 and shares["autopilot and plant (250 Hz)"] > 5.0
     assert all(v >= 0.0 for v in shares.values())

@@ -165,14 +165,11 @@ def main(argv: list[str] | None = None) -> int:
     trk = with_overrides(TrackerConfig(), {"model": trk_set[-1]}, "--set tracker") if trk_set else None
     speeds, cpu_speeds = [], []
     for seed in range(1, a.seeds + 1):
-        runs, cpu = [], []
-        for _ in range(max(1, a.repeats)):
-            c0 = time.process_time()
-            runs.append(sim.fly(sc, ctl, sim.SimOptions(seed=seed), trk))
-            cpu.append(runs[-1].sim_speed_x * runs[-1].wall_s / max(time.process_time() - c0, 1e-9))
+        runs = [sim.fly(sc, ctl, sim.SimOptions(seed=seed), trk) for _ in range(max(1, a.repeats))]
         best = max(runs, key=lambda f: f.sim_speed_x)
         speeds.append(best.sim_speed_x)
-        cpu_speeds.append(max(cpu))
+        # the same flight's simulated seconds per CPU second, over the same loop as its wall time
+        cpu_speeds.append(best.sim_speed_x * best.wall_s / max(best.cpu_s, 1e-9))
         if not a.json:
             each = ", ".join(f"{f.sim_speed_x:.2f}" for f in runs)
             print(f"seed {seed}: {best.sim_speed_x:.2f}x real time ({best.sim_speed_x * best.wall_s:.1f} s simulated "

@@ -123,6 +123,7 @@ class FlightRecord:
     hard_limited: int = 0          # ticks whose command the hard speed/box limits clipped
     risk_spent: float = 0.0        # risk = flight: the controller's expected collision steps at the end
     exit_code: int | None = None   # the daemon's exit code for this flight (None: the simulated time ran out)
+    cpu_s: float = 0.0             # this process's CPU seconds over the same loop as wall_s
     exit_reason: str = ""
     phase_end: str = ""            # the procedure's phase at the end
     daemon_events: list[Event] = field(default_factory=list)  # the procedure's and the tick policy's
@@ -353,7 +354,7 @@ def fly(sc: Scenario, ctl_cfg: ControllerConfig | None = None, opts: SimOptions 
     last_accept: float | None = None   # the feed's last accepted detection (its silence slows the mission)
     has_feed = bool(sc.obstacles)      # a world without obstacles flies as the daemon with --no-zenoh
     rec = _Record()
-    wall0 = time.perf_counter()
+    wall0, cpu0_s = time.perf_counter(), time.process_time()
     while ap.t < opts.seconds:
         t = ap.t
         world.advance(t)
@@ -383,7 +384,8 @@ def fly(sc: Scenario, ctl_cfg: ControllerConfig | None = None, opts: SimOptions 
                 rec.add(t, ap, out.setpoint, out.result, side.last_step_ms, cfg.mpc_dt_s)
         for _ in range(n_sub):
             ap.step()
-    return _flight(sc, cfg, ap, side, rec, otruth, time.perf_counter() - wall0)
+    return replace(_flight(sc, cfg, ap, side, rec, otruth, time.perf_counter() - wall0),
+                   cpu_s=time.process_time() - cpu0_s)
 
 
 def _flight(sc: Scenario, cfg: ControllerConfig, ap: Autopilot, side: DaemonSide, rec: _Record,
