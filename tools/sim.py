@@ -384,12 +384,11 @@ def fly(sc: Scenario, ctl_cfg: ControllerConfig | None = None, opts: SimOptions 
                 rec.add(t, ap, out.setpoint, out.result, side.last_step_ms, cfg.mpc_dt_s)
         for _ in range(n_sub):
             ap.step()
-    return replace(_flight(sc, cfg, ap, side, rec, otruth, time.perf_counter() - wall0),
-                   cpu_s=time.process_time() - cpu0_s)
+    return _flight(sc, cfg, ap, side, rec, otruth, time.perf_counter() - wall0, time.process_time() - cpu0_s)
 
 
 def _flight(sc: Scenario, cfg: ControllerConfig, ap: Autopilot, side: DaemonSide, rec: _Record,
-            otruth: dict[str, list[tuple[float, float, float]]], wall: float) -> FlightRecord:
+            otruth: dict[str, list[tuple[float, float, float]]], wall: float, cpu_s: float) -> FlightRecord:
     """The recorded flight, scored."""
     radii = {o.id: o.radius_m for o in sc.obstacles}
     obstacles = {oid: (np.array([r[0] for r in rows]), np.array([r[1:] for r in rows]), radii[oid])
@@ -410,7 +409,7 @@ def _flight(sc: Scenario, cfg: ControllerConfig, ap: Autopilot, side: DaemonSide
                   ap.t / wall if wall > 0 else float("inf"), cfg.bounds.max_tilt_rad, cfg.bounds.max_thrust_normalized,
                   events=list(ap.counters.events), boundary_ticks=rec.boundary_ticks, rows_tight=n_tight,
                   rows_violated=n_viol, hard_limited=rec.hard_limited, risk_spent=rec.risk_spent,
-                  exit_code=end.code if end is not None else None,
+                  exit_code=end.code if end is not None else None, cpu_s=cpu_s,
                   exit_reason=end.reason if end is not None else f"the simulated time ran out at {ap.t:.1f} s",
                   phase_end=side.phase.value, daemon_events=side.events)
 
