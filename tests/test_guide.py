@@ -103,6 +103,39 @@ def test_inflation_keeps_the_chance_constraints_and_the_gap() -> None:
         1.0 + 0.5 + 1.0 * 1.5)   # 1 m/s for 1.5 s
 
 
+def test_a_crossing_obstacle_is_passed_behind() -> None:
+    """An obstacle 1 m below the line, 15 m ahead, crossing it upward at 1 m/s: as a disk where
+    it is now, the shorter way round is above it, where it is going; swept along its way until
+    the vehicle (3 m/s) could reach it, the guide passes below, behind it. An obstacle at
+    0.2 m/s is not swept (its disk alone), and one parked is the same disk with or without."""
+    cov = np.tile(0.01 * np.eye(2), (30, 1, 1))
+    mission = Mission(LINE, (0.0, 0.0, 10.0))
+    start = np.array([0.0, 0.0, 10.0])
+
+    def crossing(speed: float) -> ObstaclePrediction:
+        return ObstaclePrediction("x", 2.0, np.array([[15.0, -1.0 + speed * 0.1 * k] for k in range(30)]), cov)
+
+    def y_at_15(obstacles: tuple[GuideObstacle, ...]) -> float:
+        pts = plan(GuideConfig(), mission, GuideRequest(0.0, start, 0.0, obstacles)).path.points
+        return float(np.interp(15.0, pts[:, 0], pts[:, 1]))
+
+    cfg = GuideConfig()
+    now = inflated_obstacles(cfg, [crossing(1.0)], 0.5, 0.1)
+    ahead = inflated_obstacles(cfg, [crossing(1.0)], 0.5, 0.1, from_xy=start[:2], speed_m_s=3.0)
+    assert len(now) == 1 and y_at_15(now) > now[0].radius_m - 1.0            # above: ahead of it
+    assert len(ahead) > 1 and {o.obstacle_id for o in ahead} == {"x"}
+    assert all(o.radius_m == now[0].radius_m for o in ahead)
+    # swept to where it is when the vehicle could reach it: (d - R) / (3 m/s + its speed toward
+    # the vehicle, 1/d m/s), at 1 m/s
+    d = math.hypot(15.0, 1.0)
+    reach = max(o.center_xy[1] for o in ahead) + 1.0
+    assert reach == pytest.approx((d - now[0].radius_m) / (3.0 + 1.0 / d), rel=1e-6)
+    assert y_at_15(ahead) < -1.0 - now[0].radius_m + 1e-6                     # below: behind it
+    assert len(inflated_obstacles(cfg, [crossing(0.2)], 0.5, 0.1, from_xy=start[:2], speed_m_s=3.0)) == 1
+    parked = inflated_obstacles(cfg, [crossing(0.0)], 0.5, 0.1, from_xy=start[:2], speed_m_s=3.0)
+    assert len(parked) == 1 and parked[0].radius_m == inflated_obstacles(cfg, [crossing(0.0)], 0.5, 0.1)[0].radius_m
+
+
 def test_a_jittering_obstacle_does_not_flip_the_route() -> None:
     """An obstacle on the line: the first guide passes it on one side; the same obstacle moved
     10 cm to that side makes the other side 1 % shorter: the route is kept."""

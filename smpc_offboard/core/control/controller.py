@@ -131,7 +131,9 @@ class SmpcController:
         gap = (risk.gap_width_m, min(risk.delta, risk.gap_delta_max)) if risk.mode == "flight" else (0.0, 0.0)
         # other vehicles move on plans of their own: the MPC's rows keep clear of them, the guide does not route
         fixed = [p for p in predictions if p.source != "vehicle"]
-        obstacles = guide.inflated_obstacles(g, fixed, self.cfg.obstacles.r_safe_m, self.cfg.mpc_dt_s, *gap)
+        obstacles = guide.inflated_obstacles(g, fixed, self.cfg.obstacles.r_safe_m, self.cfg.mpc_dt_s, *gap,
+                                             from_xy=np.asarray(state.pos_enu_m)[:2],
+                                             speed_m_s=self.mission.spec.speed_m_s)
         return GuideRequest(t, np.array(state.pos_enu_m, dtype=float), progress, obstacles)
 
     def plan_guide(self, request: GuideRequest, previous: GuidePath | None = None) -> GuidePath:

@@ -85,25 +85,29 @@ class GuidePath:
 
 
 def inflated_obstacles(cfg: GuideConfig, predictions: Sequence[ObstaclePrediction], r_safe_m: float,
-                       stage_dt_s: float, gap_width_m: float = 0.0,
-                       gap_delta: float = 0.0) -> tuple[GuideObstacle, ...]:
+                       stage_dt_s: float, gap_width_m: float = 0.0, gap_delta: float = 0.0,
+                       from_xy: F64 | None = None, speed_m_s: float = 0.0) -> tuple[GuideObstacle, ...]:
     """Each predicted obstacle as a disk: its mean now, grown beyond r_obs by r_safe + z sigma_max
     + the clearance + (moving) its speed times motion_lookahead_s. Where two obstacles leave a
     gap that a strip of gap_width_m fits with each side backed off by r_safe + Phi^-1(1 - gap_delta)
     sigma, each grows by at most half of what leaves that strip: the risk allocation's gap floor
     (risk.py, capped at gap_delta as well), so that the guide does not close a gap the MPC may
-    take. A narrower gap stays closed: too narrow for the budget."""
+    take. A narrower gap stays closed: too narrow for the budget. Given the vehicle's position
+    and the mission's speed, an obstacle that clearly moves is also swept along its way (swept)."""
     if not predictions:
         return ()
     z = float(chance.back_off_factor(cfg.delta))
     means = np.array([p.means_enu_m[0] for p in predictions], dtype=float)
     radii = np.array([p.radius_m for p in predictions], dtype=float)
-    grow, sigma = np.empty(len(predictions)), np.empty(len(predictions))
+    grow, sigma, speeds = np.empty(len(predictions)), np.empty(len(predictions)), np.zeros(len(predictions))
+    velocity = np.zeros((len(predictions), 2))
     for i, p in enumerate(predictions):
         sigma[i] = math.sqrt(max(float(np.linalg.eigvalsh(p.covs_enu_m2[0])[-1]), 0.0))
-        k = min(len(p.means_enu_m) - 1, 10)   # about a second of the prediction: its speed
-        speed = float(np.hypot(*(p.means_enu_m[k] - means[i]))) / max(k * stage_dt_s, 1e-9) if k else 0.0
-        grow[i] = r_safe_m + z * sigma[i] + cfg.clearance_m + speed * cfg.motion_lookahead_s
+        k = min(len(p.means_enu_m) - 1, 10)   # about a second of the prediction: its velocity
+        if k:
+            velocity[i] = (p.means_enu_m[k] - means[i]) / max(k * stage_dt_s, 1e-9)
+            speeds[i] = float(np.hypot(*velocity[i]))
+        grow[i] = r_safe_m + z * sigma[i] + cfg.clearance_m + speeds[i] * cfg.motion_lookahead_s
     if gap_width_m > 0.0 and gap_delta > 0.0 and len(predictions) > 1:
         d = np.hypot(*(means[:, None, :] - means[None, :, :]).transpose(2, 0, 1))
         gaps = d - radii[:, None] - radii[None, :]
@@ -114,7 +118,35 @@ def inflated_obstacles(cfg: GuideConfig, predictions: Sequence[ObstaclePredictio
         least = r_safe_m + float(chance.back_off_factor(gap_delta)) * sigma
         wide = gap >= gap_width_m + least + least[j]
         grow = np.where(wide, np.maximum(np.minimum(grow, 0.5 * (gap - gap_width_m)), least), grow)
-    return tuple(GuideObstacle(p.obstacle_id, means[i], float(radii[i] + grow[i])) for i, p in enumerate(predictions))
+    disks = [GuideObstacle(p.obstacle_id, means[i], float(radii[i] + grow[i])) for i, p in enumerate(predictions)]
+    if from_xy is not None and speed_m_s > 0.0:
+        disks += [d for i, o in enumerate(disks) if speeds[i] >= SWEEP_MIN_SPEED_M_S
+                  for d in swept(o, velocity[i], np.asarray(from_xy, dtype=float)[:2], speed_m_s)]
+    return tuple(disks)
+
+
+# A crossing obstacle is swept along its way only when it clearly moves: a gaussian redraw's or a
+# jittering track's few cm/s are the tracker's noise, and its isotropic growth covers them.
+SWEEP_MIN_SPEED_M_S = 0.3
+SWEEP_MAX_S = 4.0   # no further than this: the constant-velocity prediction's spread has grown past use
+
+
+def swept(disk: GuideObstacle, velocity_xy: F64, from_xy: F64, speed_m_s: float) -> list[GuideObstacle]:
+    """The disks that sweep a moving obstacle's inflated disk along its velocity until the
+    vehicle, at the mission's speed, could reach it (at most SWEEP_MAX_S): where it will be when
+    the vehicle gets there. The shortest route then crosses its way behind it, not ahead where
+    the gap closes as the vehicle goes for it. Spaced half a radius apart, so that the chain's
+    waist is within 3 % of the disk's radius."""
+    v = float(np.hypot(*velocity_xy))
+    rel = disk.center_xy - from_xy
+    d = float(np.hypot(*rel))
+    closing = max(-float(velocity_xy @ rel) / max(d, 1e-9), 0.0)   # the obstacle's speed toward the vehicle
+    t_s = min(max(d - disk.radius_m, 0.0) / (speed_m_s + closing), SWEEP_MAX_S)
+    length = v * t_s
+    n = min(int(math.ceil(length / (0.5 * disk.radius_m))), 16) if length > 1e-6 else 0
+    u = velocity_xy / max(v, 1e-9)
+    return [GuideObstacle(disk.obstacle_id, disk.center_xy + u * (length * k / n), disk.radius_m)
+            for k in range(1, n + 1)]
 
 
 def _blocked(p: F64, q: F64, centers: F64, radii: F64) -> NDArray[np.bool_]:
