@@ -118,6 +118,10 @@ PLANS: dict[str, Plan] = {
         "generated worlds (tools.worlds: 1-3 legs of 6-14 m at 2-4 m/s, 4-10 obstacles of 2-6 m of every motion, "
         "waypoints inside obstacles, pairs with gaps, crossing obstacles), never tuned on, at the default",
         (Generated(),), (DEFAULT,), seeds=3, rows=("variant",), detail=True),
+    "held-out-worlds": Plan(
+        "generated worlds 5001-5200, one seed each, at the default: first flown on 2026-12-21 after the guide's "
+        "sweep, where random-worlds' and crossing's failures had been looked at while designing it",
+        (Generated(200, first_seed=5001),), (DEFAULT,), seeds=1, rows=("variant",), detail=True),
     "tuning-worlds": Plan(
         "the generated worlds the guide, the gap rule and the slowing were tuned on (1000-1039, 3000-3239; "
         "random-worlds and random-worlds-parts are never looked at while tuning): where a change is tried first", (
