@@ -59,7 +59,7 @@ def _parser_and_argv(line: str) -> tuple[Any, list[str], bool]:
 
 
 def test_the_readme_shows_commands() -> None:
-    assert len(SH) >= 15 and len(INLINE) >= 3
+    assert len(SH) >= 15 and len(INLINE) >= 5
     assert any("--local-origin -45,25,0" in line for line in SH + INLINE)
 
 

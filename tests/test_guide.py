@@ -136,6 +136,25 @@ def test_a_crossing_obstacle_is_passed_behind() -> None:
     assert len(parked) == 1 and parked[0].radius_m == inflated_obstacles(cfg, [crossing(0.0)], 0.5, 0.1)[0].radius_m
 
 
+def test_the_sweep_ends_where_they_would_meet_and_at_4_s() -> None:
+    """Head on: an obstacle 20 m ahead coming at 2 m/s, the vehicle going at 3 m/s: they meet
+    (edge to vehicle) after (20 - R) / 5 s, and the chain's near edge is there, where the vehicle
+    would be. Far off (60 m) and crossing at 1 m/s, the chain stops 4 m along its way. Every
+    disk of a chain has the obstacle's id and radius, and neighbours overlap (spacing <= R/2)."""
+    from smpc_offboard.core.control.guide import SWEEP_MAX_S, swept
+    here = np.array([0.0, 0.0])
+    head_on = swept(_disk("h", 20.0, 0.0, 4.0), np.array([-2.0, 0.0]), here, 3.0)
+    meet_s = (20.0 - 4.0) / 5.0
+    assert head_on[-1].center_xy[0] - 4.0 == pytest.approx(3.0 * meet_s)
+    assert all(np.hypot(*o.center_xy) > o.radius_m for o in head_on)       # the vehicle stays outside
+    far = swept(_disk("f", 60.0, 0.0, 4.0), np.array([0.0, 1.0]), here, 3.0)
+    assert far[-1].center_xy[1] == pytest.approx(1.0 * SWEEP_MAX_S) and SWEEP_MAX_S == 4.0
+    for chain in (head_on, far):
+        assert {(o.obstacle_id, o.radius_m) for o in chain} == {(chain[0].obstacle_id, 4.0)}
+        centers = np.vstack([[20.0, 0.0] if chain is head_on else [60.0, 0.0], *[o.center_xy for o in chain]])
+        assert np.hypot(*np.diff(centers, axis=0).T).max() <= 0.5 * 4.0 + 1e-9
+
+
 def test_a_jittering_obstacle_does_not_flip_the_route() -> None:
     """An obstacle on the line: the first guide passes it on one side; the same obstacle moved
     10 cm to that side makes the other side 1 % shorter: the route is kept."""

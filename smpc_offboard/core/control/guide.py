@@ -7,7 +7,8 @@ outside the control tick, it plans the shortest route from the vehicle through t
 own waypoints (the next ones, up to `lookahead_m` along the mission) around every obstacle,
 each inflated to the distance the chance constraints will keep (r_obs + r_safe +
 Phi^-1(1 - delta) sigma + a clearance, and for a moving one the way it goes in
-`motion_lookahead_s`). Each leg is a shortest path in the visibility graph of the inflated
+`motion_lookahead_s`), one that clearly moves swept along its way until the vehicle could
+reach it (so that the route crosses behind it). Each leg is a shortest path in the visibility graph of the inflated
 disks (their circumscribed polygons' vertices; scipy's Dijkstra). A corner inside an
 obstacle is moved to the nearest free point on the route's side (the mission's waypoints
 still say where the vehicle goes), or passed by where the route would have to turn back
@@ -135,8 +136,11 @@ def swept(disk: GuideObstacle, velocity_xy: F64, from_xy: F64, speed_m_s: float)
     """The disks that sweep a moving obstacle's inflated disk along its velocity until the
     vehicle, at the mission's speed, could reach it (at most SWEEP_MAX_S): where it will be when
     the vehicle gets there. The shortest route then crosses its way behind it, not ahead where
-    the gap closes as the vehicle goes for it. Spaced half a radius apart, so that the chain's
-    waist is within 3 % of the disk's radius."""
+    the gap closes as the vehicle goes for it. Spaced at most half a radius apart, so that the
+    chain's waist is at least sqrt(1 - 1/16) = 96.8 % of the disk's radius. The gap floor
+    (above) does not trim the chain: a gap that a moving obstacle will close is no gap to take.
+    The time to reach assumes the mission's speed; slowed near obstacles the vehicle arrives
+    later, and the chain is the shorter side of the truth."""
     v = float(np.hypot(*velocity_xy))
     rel = disk.center_xy - from_xy
     d = float(np.hypot(*rel))
