@@ -219,3 +219,15 @@ def test_the_fleet_smoke_and_its_report(tmp_path: Path, capsys: pytest.CaptureFi
     assert "vehicle-vehicle collision steps/flight" in text and "| 2 vehicles | 2 | 0.3 | 0.2 |" in text
     with pytest.raises(ConfigError, match="fleet.vehicles"):
         ex.resolve((), "w", exp.settings[0].scenario, T.v("x", {"fleet.vehicles": 2}), ex.SimOptions())
+
+
+def test_a_flight_that_passed_the_goal_without_finishing_did_not_reach_it() -> None:
+    """Scored within the goal's sphere but never declared by the procedure (it held beside a
+    covered goal): no goal, and the time to goal is the finished flight's alone."""
+    from tools.experiment_report import figures
+    base = {"collisions": 0, "min_clearance_m": 1.0, "max_speed_m_s": 3.0, "boundary_ticks": 0, "sim_speed_x": 20.0}
+    rs = [{**base, "goal_reached": True, "goal_time_s": 30.0}, {**base, "goal_reached": True, "goal_time_s": None},
+          {**base, "goal_reached": False, "goal_time_s": None}]
+    f = figures(rs)
+    assert f["goal_rate"] == pytest.approx(1 / 3, abs=1e-3) and f["time_to_goal_s"] == 30.0
+

@@ -48,12 +48,18 @@ def groups(exp: Experiment) -> list[tuple[dict[str, Any], list[Setting]]]:
     return list(out.values())
 
 
+def finished(r: dict[str, Any]) -> bool:
+    """The goal as the daemon's procedure declares it: a flight that only passed through the
+    goal's sphere (waiting beside a covered goal, say) has no goal time and did not finish."""
+    return bool(r["goal_reached"]) and r.get("goal_time_s") is not None
+
+
 def figures(rs: list[dict[str, Any]]) -> dict[str, Any]:
     """The usual figures of a set of flights."""
     n = len(rs)
     coll = [int(r["collisions"]) for r in rs]
     free = sum(c == 0 for c in coll)
-    goals = [r for r in rs if r["goal_reached"]]
+    goals = [r for r in rs if finished(r)]
     times = [r["goal_time_s"] for r in goals]
     return {"seeds": n, "collisions_mean": _r(np.mean(coll)), "collisions_ci95": [_r(v) for v in stats.counts_ci(coll)],
             "worst_flight_collisions": max(coll),
@@ -76,7 +82,7 @@ def time_ratio(rs: list[dict[str, Any]], settings: list[Setting]) -> dict[str, A
     from tools.worlds import nominal_time_s
 
     nominal = {s.key: nominal_time_s(s.scenario) for s in settings if s.scenario.mission.kind in ("line", "waypoints")}
-    ratios = [r["goal_time_s"] / nominal[r["key"]] for r in rs if r["goal_reached"] and r["key"] in nominal]
+    ratios = [r["goal_time_s"] / nominal[r["key"]] for r in rs if finished(r) and r["key"] in nominal]
     if not ratios:
         return {}
     return {"time_ratio_median": _r(np.median(ratios), 3), "time_ratio_p90": _r(np.quantile(ratios, 0.9), 3)}
@@ -142,9 +148,9 @@ def cusps(rs: list[dict[str, Any]]) -> dict[str, Any]:
 def missed(rs: list[dict[str, Any]]) -> dict[str, Any]:
     """The flights that missed the goal, with how they ended; the goal rate where it was clear."""
     miss = [{"world": r["label"].get("world", r["world"]), "seed": r["seed"], **r.get("end", {}),
-             "goal_clear_at_end": r.get("goal_clear_at_end")} for r in rs if not r["goal_reached"]]
+             "goal_clear_at_end": r.get("goal_clear_at_end")} for r in rs if not finished(r)]
     clear = [r for r in rs if r.get("goal_clear_at_end", True)]
-    hit = sum(bool(r["goal_reached"]) for r in clear)
+    hit = sum(finished(r) for r in clear)
     return {"missed_goals": sorted(miss, key=lambda m: (str(m["world"]), m["seed"])),
             "goal_rate_clear": _r(hit / len(clear)) if clear else None,
             "goal_clear_ci95": [_r(v) for v in stats.clopper_pearson(hit, len(clear))] if clear else None}
