@@ -8,10 +8,11 @@ them, and the tracker the daemon runs (core.tracking) folds the detections in. E
 `--every` seconds the tracker predicts each obstacle at the stage offsets `--offsets`; when
 that time comes, the true position is compared with the prediction: its NEES (e' P^-1 e, chi^2
 with 2 degrees of freedom if the spread is honest: median 1.39, 1 % beyond 9.21). The chance
-constraints (eq. 4-6) rely on that spread; an obstacle whose truth falls outside it more often
-than delta is under-covered. Figures per motion and offset: the median NEES and the share
-beyond the 99 % ellipse, the mean over worlds with a bootstrap interval over worlds (samples
-within a world are correlated in time; the worlds are independent).
+constraints (eq. 4-6) tighten each half-space by the spread along its normal; a spread that
+is too small there is too small here, so this checks the spread's size, not a row's own tail
+at its delta. Figures per motion and offset: the median NEES and the share beyond the 99 %
+ellipse, pooled, the share's interval resampling worlds (samples within a world are
+correlated in time). Every world uses the same `--seed`, as the experiments do.
 """
 
 from __future__ import annotations
@@ -62,28 +63,30 @@ def calibrate(sc: Scenario, world_name: str, seed: int, seconds: float, every_s:
     pending: list[tuple[float, float, str, F64, F64]] = []   # (due, offset, id, mean, cov)
     out: list[Sample] = []
     next_ask = 1.0   # a second of detections first
-    for k in range(int(seconds * hz) + 1):
+    steps = int(round(seconds * hz))
+    t_end = steps / hz
+    for k in range(steps + 1):
         t = k / hz
         world.advance(t)
         if detector.due(t):
             detector.measure(t, world)
         for sd in detector.release(t):
             tracker.update(Detection(sd.obstacle_id, sd.stamp, sd.position_enu_m, sd.radius_m, sd.covariance_m2))
+        if t >= next_ask - 1e-9:   # asked first, so that an offset of 0 meets the truth of now
+            next_ask += every_s
+            tracker.expire(t)
+            for p in tracker.predict(t, offsets):
+                for j, off in enumerate(offsets):
+                    if t + off <= t_end + 0.5 / hz:
+                        pending.append((t + off, float(off), p.obstacle_id, p.means_enu_m[j], p.covs_enu_m2[j]))
         truth = {oid: pos for oid, pos, _r, _v in world.truth()}
         keep = []
-        for due, off, oid, mean, cov in pending:
+        for due, off, oid, mean, cov in pending:   # at the grid time nearest the stage's
             if due <= t + 0.5 / hz:
                 out.append(Sample(world_name, motion[oid], off, nees(truth[oid] - mean, cov)))
             else:
                 keep.append((due, off, oid, mean, cov))
         pending = keep
-        if t >= next_ask - 1e-9:
-            next_ask += every_s
-            tracker.expire(t)
-            for p in tracker.predict(t, offsets):
-                for j, off in enumerate(offsets):
-                    if t + off <= seconds:
-                        pending.append((t + off, float(off), p.obstacle_id, p.means_enu_m[j], p.covs_enu_m2[j]))
     return out
 
 
@@ -94,23 +97,25 @@ class Row:
     samples: int
     worlds: int
     nees_median: float
-    beyond_99: float                      # the mean over worlds of each world's share
-    beyond_99_ci95: tuple[float, float]   # bootstrap over worlds
+    beyond_99: float                            # the pooled share
+    beyond_99_ci95: tuple[float, float] | None  # bootstrap over worlds (None with one world)
 
 
 def summarize(samples: Sequence[Sample]) -> list[Row]:
-    """Per motion and offset: samples, worlds, the median NEES, the share beyond 99 % (the mean
-    over worlds, its bootstrap interval over worlds)."""
+    """Per motion and offset: samples, worlds, the median NEES and the share beyond 99 %, both
+    pooled; the share's interval resamples worlds (stats.clustered_ratio_ci), as samples within
+    a world are correlated."""
     by: dict[tuple[str, float], dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     for s in samples:
         by[(s.motion, s.offset_s)][s.world].append(s.nees)
     rows = []
     for (motion, off), worlds in sorted(by.items()):
         every = np.concatenate([np.asarray(v) for v in worlds.values()])
-        shares = [float(np.mean(np.asarray(v) > CHI2_2_99)) for v in worlds.values()]
-        lo, hi = stats.bootstrap_mean_ci(shares) if len(shares) > 1 else (shares[0], shares[0])
+        beyond = [int(np.sum(np.asarray(v) > CHI2_2_99)) for v in worlds.values()]
+        n = [len(v) for v in worlds.values()]
+        ci = stats.clustered_ratio_ci(beyond, n) if len(n) > 1 else None
         rows.append(Row(motion, off, int(len(every)), len(worlds), round(float(np.median(every)), 3),
-                        round(float(np.mean(shares)), 4), (round(lo, 4), round(hi, 4))))
+                        round(sum(beyond) / sum(n), 4), None if ci is None else (round(ci[1], 4), round(ci[2], 4))))
     return rows
 
 
@@ -119,7 +124,11 @@ def markdown(rows: Sequence[Row]) -> str:
             "[95 %, over worlds] |\n|---|---|---|---|---|---|\n")
     return head + "\n".join(
         f"| {r.motion} | {r.offset_s:g} | {r.worlds} | {r.samples} | {r.nees_median:.2f} | "
-        f"{100 * r.beyond_99:.1f} % [{100 * r.beyond_99_ci95[0]:.1f}, {100 * r.beyond_99_ci95[1]:.1f}] |" for r in rows)
+        f"{100 * r.beyond_99:.1f} % {_interval(r.beyond_99_ci95)} |" for r in rows)
+
+
+def _interval(ci: tuple[float, float] | None) -> str:
+    return "(one world: no interval)" if ci is None else f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -131,7 +140,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, default=1, help="the obstacles' and the detector's seed")
     ap.add_argument("--seconds", type=float, default=40.0)
     ap.add_argument("--every", type=float, default=0.5, help="predict this often, s")
-    ap.add_argument("--offsets", default="0,1,2.9", help="stage offsets to check, s (comma-separated)")
+    ap.add_argument("--offsets", default="0.1,1,3", help="offsets ahead to check, s (comma-separated; the "
+                    "controller's stages are 0.1 .. 3 s)")
     ap.add_argument("--json", action="store_true", help="one JSON object per row")
     return ap
 
