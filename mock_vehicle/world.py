@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from smpc_offboard.contracts.scenario import DetectorSpec, ObstacleSpec
+from smpc_offboard.contracts.types import Detection
 
 F64 = NDArray[np.float64]
 _ZERO2 = np.zeros(2)
@@ -178,6 +179,14 @@ class Detector:
             z = pos + self.rng.normal(0.0, sigma, 2) if sigma > 0 else pos.copy()
             self.pending.append(SimDetection(oid, t, t + self.spec.delay_s, z, r, cov))
             self.measured += 1
+
+    def detections(self, t: float, world: ObstacleWorld) -> list[Detection]:
+        """At time t (the world already there): measure if due, and what is released now, as the
+        daemon's feed receives it (the in-process simulators' detector)."""
+        if self.due(t):
+            self.measure(t, world)
+        return [Detection(d.obstacle_id, d.stamp, d.position_enu_m, d.radius_m, d.covariance_m2)
+                for d in self.release(t)]
 
     def release(self, t: float) -> list[SimDetection]:
         """Detections whose delay has passed, in measurement order."""

@@ -43,7 +43,7 @@ from smpc_offboard.app.fleet import FleetSide
 from smpc_offboard.contracts import wire
 from smpc_offboard.contracts.scenario import MissionSpec, Scenario, load_scenario
 from smpc_offboard.contracts.tomlconf import ConfigError, spec, with_overrides
-from smpc_offboard.contracts.types import Detection, ObstaclePrediction, VehiclePlan
+from smpc_offboard.contracts.types import ObstaclePrediction, VehiclePlan
 from smpc_offboard.core.control.config import ControllerConfig
 from smpc_offboard.core.tracking.tracker import ObstacleTracker, TrackerConfig
 from smpc_offboard.io.fleet import PlanFeed
@@ -227,10 +227,8 @@ def fly_fleet(world: Scenario, ctl_cfg: ControllerConfig | None = None, opts: Si
         sim_s = next(v.ap.t for v in vs if not v.ended)
         t = T0 + sim_s
         omap.advance(t)
-        if detector.due(t):
-            detector.measure(t, seen)  # type: ignore[arg-type]  # what ObstacleWorld has: truth()
-        for sd in detector.release(t):
-            if tracker.update(Detection(sd.obstacle_id, sd.stamp, sd.position_enu_m, sd.radius_m, sd.covariance_m2)):
+        for det in detector.detections(t, seen):  # type: ignore[arg-type]  # what ObstacleWorld has: truth()
+            if tracker.update(det):
                 last_accept = t
         for oid, pos, _r, _v in omap.truth():
             otruth[oid].append((t, float(pos[0]), float(pos[1])))

@@ -358,13 +358,10 @@ def fly(sc: Scenario, ctl_cfg: ControllerConfig | None = None, opts: SimOptions 
     while ap.t < opts.seconds:
         t = ap.t
         world.advance(t)
-        if detector.due(t):
-            detector.measure(t, world)
-        for sd in detector.release(t):
-            det = Detection(sd.obstacle_id, sd.stamp, sd.position_enu_m, sd.radius_m, sd.covariance_m2)
+        for det in detector.detections(t, world):
             if tracker.update(det):
                 last_accept = t
-            last_det[sd.obstacle_id] = det
+            last_det[det.obstacle_id] = det
         for oid, pos, _r, _v in world.truth():
             otruth[oid].append((t, float(pos[0]), float(pos[1])))
         st = estimated_state(ap)

@@ -29,7 +29,6 @@ from numpy.typing import NDArray
 
 from mock_vehicle.world import Detector, ObstacleWorld
 from smpc_offboard.contracts.scenario import Scenario, load_scenario
-from smpc_offboard.contracts.types import Detection
 from smpc_offboard.core.tracking.tracker import ObstacleTracker, TrackerConfig
 from tools import stats
 from tools.worlds import generate
@@ -68,10 +67,8 @@ def calibrate(sc: Scenario, world_name: str, seed: int, seconds: float, every_s:
     for k in range(steps + 1):
         t = k / hz
         world.advance(t)
-        if detector.due(t):
-            detector.measure(t, world)
-        for sd in detector.release(t):
-            tracker.update(Detection(sd.obstacle_id, sd.stamp, sd.position_enu_m, sd.radius_m, sd.covariance_m2))
+        for det in detector.detections(t, world):
+            tracker.update(det)
         if t >= next_ask - 1e-9:   # asked first, so that an offset of 0 meets the truth of now
             next_ask += every_s
             tracker.expire(t)
