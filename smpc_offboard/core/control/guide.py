@@ -8,8 +8,8 @@ own waypoints (the next ones, up to `lookahead_m` along the mission) around ever
 each inflated to the distance the chance constraints will keep (r_obs + r_safe +
 Phi^-1(1 - delta) sigma + a clearance, and for a moving one the way it goes in
 `motion_lookahead_s`), one that clearly moves swept along its way until the vehicle could
-reach it (so that the route crosses behind it). Each leg is a shortest path in the visibility graph of the inflated
-disks (their circumscribed polygons' vertices; scipy's Dijkstra). A corner inside an
+reach it (so that the route crosses behind it). Each leg is a shortest path in the visibility
+graph of the inflated disks (their circumscribed polygons' vertices; scipy's Dijkstra). A corner inside an
 obstacle is moved to the nearest free point on the route's side (the mission's waypoints
 still say where the vehicle goes), or passed by where the route would have to turn back
 from it; a route with no way through is `blocked`; a goal inside an obstacle is `covered`
@@ -130,6 +130,7 @@ def inflated_obstacles(cfg: GuideConfig, predictions: Sequence[ObstaclePredictio
 # jittering track's few cm/s are the tracker's noise, and its isotropic growth covers them.
 SWEEP_MIN_SPEED_M_S = 0.3
 SWEEP_MAX_S = 4.0   # no further than this: the constant-velocity prediction's spread has grown past use
+SWEEP_MAX_DISKS = 16   # the chain's links: the visibility graph grows with the square of its vertices
 
 
 def swept(disk: GuideObstacle, velocity_xy: F64, from_xy: F64, speed_m_s: float) -> list[GuideObstacle]:
@@ -147,7 +148,7 @@ def swept(disk: GuideObstacle, velocity_xy: F64, from_xy: F64, speed_m_s: float)
     closing = max(-float(velocity_xy @ rel) / max(d, 1e-9), 0.0)   # the obstacle's speed toward the vehicle
     t_s = min(max(d - disk.radius_m, 0.0) / (speed_m_s + closing), SWEEP_MAX_S)
     length = v * t_s
-    n = min(int(math.ceil(length / (0.5 * disk.radius_m))), 16) if length > 1e-6 else 0
+    n = min(int(math.ceil(length / (0.5 * disk.radius_m))), SWEEP_MAX_DISKS) if length > 1e-6 else 0
     u = velocity_xy / max(v, 1e-9)
     return [GuideObstacle(disk.obstacle_id, disk.center_xy + u * (length * k / n), disk.radius_m)
             for k in range(1, n + 1)]

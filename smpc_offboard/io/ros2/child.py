@@ -211,8 +211,8 @@ def _serve(conn: Connection, bridge: Ros2Bridge, feed: ForwardingFeed, pose: _Po
                 elif msg[0] == "out":
                     _publish(msg, bridge, feed, pose)
                     send(("stats", {**bridge.stats_dict(), **feed.counts(), "child_failures": dict(failed)}))
-            except (EOFError, OSError, _Terminated):
-                raise
+            except (EOFError, OSError, _Terminated):  # the daemon is gone, or systemd stops us: close the node
+                break
             except Exception as e:  # one bad message must not end the bridge: counted, the stream read on
                 if not failed:
                     log.warning("ros2 bridge: a message from the daemon failed: %s: %s (further ones counted)",
