@@ -14,6 +14,7 @@ from smpc_offboard.core.control.config import ReferenceConfig
 from smpc_offboard.core.control.guide import (
     GuideConfig,
     GuideObstacle,
+    GuidePath,
     GuideRequest,
     free_point,
     inflated_obstacles,
@@ -21,7 +22,7 @@ from smpc_offboard.core.control.guide import (
     shortest_leg,
 )
 from smpc_offboard.core.control.reference import MissionReference
-from smpc_offboard.core.missions import Mission
+from smpc_offboard.core.missions import Mission, TimedPath
 
 LINE = MissionSpec(kind="line", waypoints_enu_m=((0.0, 0.0, 10.0), (40.0, 0.0, 10.0)), speed_m_s=3.0)
 CORNER = MissionSpec(kind="waypoints", waypoints_enu_m=((0.0, 0.0, 10.0), (20.0, 0.0, 10.0), (20.0, 20.0, 10.0)),
@@ -236,3 +237,51 @@ def test_from_inside_an_inflated_disk_the_way_leaves_it_never_deeper() -> None:
     seg = np.linspace(0.0, 1.0, 50)
     pts = np.vstack([a + seg[:, None] * (b - a) for a, b in zip(leg[:-1], leg[1:], strict=True)])
     assert np.hypot(*pts.T).min() >= 4.0 - 1e-6
+
+
+def test_a_loops_sharp_corner_inside_an_obstacle_is_visited_not_skipped() -> None:
+    """The mission turns back at (12, 0) toward a goal beside the start; the corner lies in an
+    obstacle. Its free point is a turn back, but so is the mission's own corner: the route goes
+    out to the obstacle's rim (passing it by would fly start -> goal, 1 m, and call the
+    mission done)."""
+    spec = MissionSpec(kind="waypoints", waypoints_enu_m=((0.0, 0.0, 10.0), (12.0, 0.0, 10.0), (1.0, 1.0, 10.0)),
+                       speed_m_s=3.0)
+    mission = Mission(spec, (0.0, 0.0, 10.0))
+    g = plan(GuideConfig(), mission, GuideRequest(0.0, np.array([0.0, 0.0, 10.0]), 0.0, (_disk("a", 13.0, 0.0, 4.0),)))
+    assert g.moved == ("waypoint 1 out of a",)
+    assert g.path.points[:, 0].max() == pytest.approx(9.0, abs=0.05)       # the rim nearest the corner
+    assert g.path.duration_s * 3.0 == pytest.approx(9.0 + math.hypot(8.0, 1.0), abs=0.1)
+    # the mission's progress along the guide reaches the corner's time only at the rim
+    at_rim = 9.0 / 3.0
+    assert g.mission_progress(at_rim - 0.2) < mission.waypoint_times_s[1] - 0.2
+    assert g.mission_progress(g.path.duration_s) == pytest.approx(mission.duration_s, abs=1e-6)
+    assert g.mission_progress(at_rim) == pytest.approx(mission.waypoint_times_s[1], abs=0.01)
+
+
+def test_a_kept_guide_is_cut_on_its_own_leg_not_on_a_later_one_that_passes_near() -> None:
+    """A narrow U (legs 4 m apart): a detour over an obstacle on the first leg comes nearer the
+    third leg than the first. Replanned with the old guide kept, the mission's progress where
+    the kept part ends is on the first leg (projected onto the whole mission it jumped to the
+    third, and the U's end and its corners went missing)."""
+    spec = MissionSpec(kind="waypoints", waypoints_enu_m=((0.0, 0.0, 10.0), (30.0, 0.0, 10.0), (30.0, 4.0, 10.0),
+                                                        (0.0, 4.0, 10.0)), speed_m_s=3.0)
+    mission = Mission(spec, (0.0, 0.0, 10.0))
+    cfg = GuideConfig(lookahead_m=30.0)
+    wall = (_disk("a", 15.0, -0.4, 3.0),)
+    g0 = plan(cfg, mission, GuideRequest(0.0, np.array([0.0, 0.0, 10.0]), 0.0, wall))
+    assert g0.detour and g0.path.points[:, 1].max() > 2.5                    # over the top, nearer y = 4
+    g1 = plan(cfg, mission, GuideRequest(0.5, np.array([1.5, 0.0, 10.0]), 0.5, wall), previous=g0)
+    assert g1.marks_progress_s is not None
+    assert g1.marks_progress_s.max() == pytest.approx(0.5 + 30.0 / 3.0)       # the lookahead's end, no later
+    assert np.hypot(*(g1.path.points[:, :2] - [30.0, 0.0]).T).min() < 0.05   # through the first corner
+    np.testing.assert_allclose(g1.path.points[-1, :2], [30.0, 1.5], atol=0.05)  # on to the mission at 10.5 s
+
+
+def test_marks_around_a_time_on_the_guide() -> None:
+    g = GuidePath(0.0, TimedPath.at_speed(np.array([[0.0, 0.0, 1.0], [9.0, 0.0, 1.0]]), 3.0), 7.0, True,
+                  marks_t_s=np.array([0.0, 1.0, 3.0]), marks_progress_s=np.array([2.0, 4.0, 7.0]))
+    assert g.marks_around(0.5, 0.0) == (2.0, 4.0)
+    assert g.marks_around(1.0, 0.0) == (4.0, 7.0)
+    assert g.marks_around(5.0, 0.0) == (7.0, 7.0)
+    bare = GuidePath(0.0, g.path, 7.0, True)
+    assert bare.marks_around(0.5, 1.5) == (1.5, 7.0)

@@ -12,7 +12,7 @@ reach it (so that the route crosses behind it). Each leg is a shortest path in t
 graph of the inflated disks (their circumscribed polygons' vertices; scipy's Dijkstra). A corner inside an
 obstacle is moved to the nearest free point on the route's side (the mission's waypoints
 still say where the vehicle goes), or passed by where the route would have to turn back
-from it; a route with no way through is `blocked`; a goal inside an obstacle is `covered`
+from it (not where the mission itself turns back: a loop's legs are flown); a route with no way through is `blocked`; a goal inside an obstacle is `covered`
 and waited for at the nearest free point. The reference then follows the guide at the
 mission's speed (reference.py); the MPC keeps its rows and its risk budget as before. Pure:
 what it plans from is passed in.
@@ -77,6 +77,15 @@ class GuidePath:
     moved: tuple[str, ...] = ()   # the waypoints moved out of an obstacle, or passed by
     marks_t_s: F64 | None = None          # times along the guide at which ...
     marks_progress_s: F64 | None = None   # ... the mission's progress is this (its waypoints reached or passed by)
+
+    def marks_around(self, guide_progress_s: float, default_s: float) -> tuple[float, float]:
+        """The mission's progress at the marks either side of a time along the guide (the
+        waypoints it had reached and the next; default_s and the guide's end without marks)."""
+        if self.marks_t_s is None or self.marks_progress_s is None:
+            return default_s, self.end_progress_s
+        i = int(np.searchsorted(self.marks_t_s, guide_progress_s, side="right"))
+        last = len(self.marks_t_s) - 1
+        return float(self.marks_progress_s[min(max(i - 1, 0), last)]), float(self.marks_progress_s[min(i, last)])
 
     def mission_progress(self, guide_progress_s: float) -> float | None:
         """The mission's progress at a time along the guide (None without marks)."""
@@ -288,9 +297,12 @@ def _route_from(cfg: GuideConfig, start: F64, route: F64, times: F64, obstacles:
         b, hit = free_point(wp[:2], obstacles, (a, route[min(k + 1, len(route) - 1)]))
         if hit:
             detour = True
-            if not last and _doubles_back(a, b, free_point(route[k + 1][:2], obstacles)[0], obstacles, cfg):
+            nxt = free_point(route[k + 1][:2], obstacles)[0] if not last else b
+            if not last and _doubles_back(a, b, nxt, obstacles, cfg) \
+                    and not _turns_back(wp[:2] - a, route[k + 1][:2] - wp[:2]):
                 # a corner inside an obstacle whose nearest free point the route would have to come
-                # back from: passed by, on the way round that obstacle to the next
+                # back from: passed by, on the way round that obstacle to the next; the mission's own
+                # sharp corner is not (it would skip the legs of a loop back toward the start)
                 moved.append(f"waypoint {k + 1} inside {hit}: passed by")
                 passing.append((wp[:2], float(times[k])))
                 continue
@@ -326,22 +338,26 @@ def _nearest_along(leg: F64, lengths: F64, p: F64) -> float:
     return float(lengths[i] + t[i] * (lengths[i + 1] - lengths[i]))
 
 
+def _turns_back(u: F64, v: F64) -> bool:
+    """Whether a way in direction u, then v, turns back (by more than 100 degrees)."""
+    nu, nv = float(np.hypot(*u)), float(np.hypot(*v))
+    return nu > 1e-9 and nv > 1e-9 and float(u @ v) / (nu * nv) < math.cos(math.radians(100.0))
+
+
 def _doubles_back(a: F64, b: F64, c: F64, obstacles: Sequence[GuideObstacle], cfg: GuideConfig) -> bool:
     """Whether the way a -> b -> c turns back at b (by more than 100 degrees): b then is a dead
     end the reference could not follow (a path that retraces itself projects ambiguously)."""
     into, out = shortest_leg(a, b, obstacles, cfg.polygon_sides), shortest_leg(b, c, obstacles, cfg.polygon_sides)
     if into is None or out is None:
         return False
-    u, v = into[-1] - into[-2], out[1] - out[0]
-    nu, nv = float(np.hypot(*u)), float(np.hypot(*v))
-    return nu > 1e-9 and nv > 1e-9 and float(u @ v) / (nu * nv) < math.cos(math.radians(100.0))
+    return _turns_back(into[-1] - into[-2], out[1] - out[0])
 
 
 def _still_free(path: TimedPath, pos_xy: F64, keep_m: float, obstacles: Sequence[GuideObstacle],
-                slack_m: float) -> F64 | None:
-    """Up to keep_m of a previous guide from its point nearest the vehicle, if no (new) disk,
-    less slack_m, crosses it; else None. (Its far end was the lookahead's cut, not a corner to
-    keep.)"""
+                slack_m: float) -> tuple[F64, float] | None:
+    """Up to keep_m of a previous guide from its point nearest the vehicle, and the guide's
+    time at its end, if no (new) disk, less slack_m, crosses it; else None. (Its far end was
+    the lookahead's cut, not a corner to keep.)"""
     pts = path.points[:, :2]
     i = int(np.argmin(np.hypot(*(pts - pos_xy).T)))
     along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts[i:], axis=0).T))])
@@ -355,7 +371,7 @@ def _still_free(path: TimedPath, pos_xy: F64, keep_m: float, obstacles: Sequence
         hit[0] = _blocked(rest[:1, :2], rest[1:2, :2], centers, _leaving(pos_xy, centers, radii))[0]
         if hit.any():
             return None
-    return rest
+    return rest, float(path.times[i + len(rest) - 1])
 
 
 def plan(cfg: GuideConfig, mission: Mission, req: GuideRequest, previous: GuidePath | None = None,
@@ -376,10 +392,14 @@ def plan(cfg: GuideConfig, mission: Mission, req: GuideRequest, previous: GuideP
             break
     if previous is not None and not previous.blocked and not new.blocked:
         # the clearance is a buffer: an old route that a jitter brings within it is still good
-        rest = _still_free(previous.path, start[:2], 0.5 * cfg.lookahead_m, req.obstacles, cfg.clearance_m)
-        if rest is not None:
-            cut_s = max(mission.project(rest[-1], req.progress_s + 0.5 * cfg.lookahead_m / speed, (-30.0, 30.0)),
-                        req.progress_s)
+        kept_rest = _still_free(previous.path, start[:2], 0.5 * cfg.lookahead_m, req.obstacles, cfg.clearance_m)
+        if kept_rest is not None:
+            rest, rest_end_s = kept_rest
+            # the mission's progress where the kept part ends: projected onto the mission between the
+            # old guide's marks either side of it (unbounded, a loop's last leg that passes near
+            # would take it, skipping the legs between)
+            lo_s, hi_s = previous.marks_around(rest_end_s, req.progress_s)
+            cut_s = max(mission.project(rest[-1], lo_s, (-1.0, hi_s - lo_s)), req.progress_s)
             tail = _route_from(cfg, rest[-1], *_route(mission, cut_s, end_s), req.obstacles, at_goal, cut_s)
             kept = np.vstack([start, rest[1:], tail.points[1:]])
             kept_len = float(np.sum(np.hypot(*np.diff(kept[:, :2], axis=0).T)))
