@@ -104,8 +104,24 @@ def test_a_changed_setting_is_flown_again_under_its_old_label(tmp_path: Path) ->
     assert len(lines) == 3                                        # only the changed setting flew again
     assert json.loads(lines[-1])["key"] == exp.settings[0].key and rows[1] == first[1]
     assert [r["key"] for r in rows] == [s.key for s in exp.settings]
-    kept, stale = ex.recorded(exp, path)
-    assert stale == 1 and {r["key"] for r in kept} == {s.key for s in exp.settings}
+    rec = ex.recorded(exp, path)
+    assert rec.undefined == 1 and {r["key"] for r in rec.results} == {s.key for s in exp.settings}
+    assert rec.at_code == 2 and rec.freshness().startswith("All 2 flights flown at the code of now")
+
+
+def test_a_result_flown_at_other_code_is_flown_again_and_said_to_be_old(tmp_path: Path,
+                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "smoke.jsonl"
+    first = ex.run(SMOKE, 1, path, workers=1, progress=False)
+    assert {r["code"] for r in first} == {ex.code_digest()}
+    monkeypatch.setattr(ex, "code_digest", lambda: "0123456789abcdef")       # the code changed since
+    rec = ex.recorded(SMOKE, path)
+    assert rec.at_code == 0 and len(rec.results) == 2
+    assert rec.freshness().startswith("**2 of 2 flights were flown at older code** (commits ")
+    again = ex.run(SMOKE, 1, path, workers=1, progress=False)
+    assert len(path.read_text().splitlines()) == 4 and {r["code"] for r in again} == {"0123456789abcdef"}
+    rec = ex.recorded(SMOKE, path)
+    assert rec.at_code == 2 and [r["code"] for r in rec.results] == ["0123456789abcdef"] * 2
 
 
 def test_a_dask_local_cluster_gives_the_local_results(tmp_path: Path) -> None:
@@ -177,7 +193,9 @@ def test_the_random_worlds_smoke_and_its_report(tmp_path: Path, capsys: pytest.C
     png = tmp_path / "smoke-worlds.png"
     capsys.readouterr()
     assert ex.main(["smoke-worlds", "--out", str(tmp_path), "--markdown", "--plot", str(png)]) == 0
-    assert png.stat().st_size > 10_000 and capsys.readouterr().out.strip() == text    # from the JSONL, as it was
+    out = capsys.readouterr().out.strip()
+    assert png.stat().st_size > 10_000 and out.startswith(text)                      # from the JSONL, as it was
+    assert out.endswith(f"All 3 flights flown at the code of now (tools.code_digest {ex.code_digest()}).")
 
 
 def test_results_doc_refreshes_keeps_and_names(tmp_path: Path) -> None:

@@ -15,8 +15,11 @@ Each seed of each setting is one flight of `tools.sim.fly`, deterministic for a 
 run in parallel: `--workers K` local processes (default: all cores), or `--scheduler ADDRESS`
 on a Dask distributed cluster. Every finished flight is appended to `runs/experiments/
 NAME.jsonl` (`--out DIR`) at once, with its key, variant, overrides, world and the code's git
-commit; each key's full configuration goes once to NAME.configs.jsonl. A rerun skips the
-seeds already there, so a sweep survives an interruption (and grows with more seeds).
+commit and the digest of the code that flew and scored it (tools.code_digest); each key's
+full configuration goes once to NAME.configs.jsonl. A rerun skips the seeds already there at
+the same code, so a sweep survives an interruption (and grows with more seeds), and a result
+flown at other code is flown again; `--markdown` says how many of a table's flights the code
+of now flew.
 
 With --json: one JSON object per row (tools.experiment_report.summarize): `seeds` (flights),
 `collisions_mean` (collision steps per flight, the paper's count) with `collisions_ci95`
@@ -44,6 +47,7 @@ from smpc_offboard.contracts.tomlconf import ConfigError, to_data, with_override
 from smpc_offboard.core.control.config import ControllerConfig
 from smpc_offboard.core.tracking.tracker import TrackerConfig
 from tools import experiment_report, fleet_report, fleet_sim, scoring, worlds
+from tools.code_digest import code_digest
 from tools.experiment_table import PLANS, FromFile, Generated, Pairs, Plan, Variant
 from tools.fleet_sim import FleetOptions
 from tools.procs import REPO_ROOT
@@ -235,11 +239,12 @@ def read_jsonl(path: Path) -> Iterator[dict[str, Any]]:
             yield r
 
 
-def done_seeds(path: Path) -> dict[str, dict[int, dict[str, Any]]]:
-    """What a JSONL file already holds: key -> seed -> result."""
+def done_seeds(path: Path, code: str | None = None) -> dict[str, dict[int, dict[str, Any]]]:
+    """What a JSONL file already holds: key -> seed -> result (flown at `code` only, given one;
+    of several, the last)."""
     out: dict[str, dict[int, dict[str, Any]]] = {}
     for r in read_jsonl(path):
-        if "seed" in r:
+        if "seed" in r and (code is None or r.get("code") == code):
             out.setdefault(r["key"], {})[int(r["seed"])] = r
     return out
 
@@ -291,7 +296,8 @@ def run(exp: Experiment, seeds: int, out: Path, workers: int | None = None, sche
     """Fly what is missing of `seeds` seeds per setting, appending each result as it comes;
     return every result of these seeds (old and new)."""
     out.parent.mkdir(parents=True, exist_ok=True)
-    have = done_seeds(out)
+    code = code_digest()
+    have = done_seeds(out, code)   # a result flown at other code is flown again
     wanted = range(first_seed, first_seed + seeds)
     tasks = [(s, seed) for seed in wanted for s in exp.settings if seed not in have.get(s.key, {})]
     known = {r["key"] for r in read_jsonl(configs_path(out))}
@@ -306,7 +312,7 @@ def run(exp: Experiment, seeds: int, out: Path, workers: int | None = None, sche
         bar = tqdm(total=len(tasks), desc=exp.name, unit="flight", file=sys.stderr, smoothing=0.1)
     commit = git_commit()
     stream = _dask(tasks, scheduler) if scheduler is not None else _local(tasks, workers or os.cpu_count() or 1)
-    for rec in _append(out, ({"experiment": exp.name, "commit": commit, **r} for r in stream)):
+    for rec in _append(out, ({"experiment": exp.name, "commit": commit, "code": code, **r} for r in stream)):
         have.setdefault(rec["key"], {})[int(rec["seed"])] = json.loads(json.dumps(rec))  # as it reads back
         if bar is not None:
             bar.update(1)
@@ -321,13 +327,32 @@ def recorded_worlds(out: Path) -> int | None:
     return max(seeds) if seeds else None
 
 
-def recorded(exp: Experiment, out: Path) -> tuple[list[dict[str, Any]], int]:
-    """The results the file holds for the experiment's settings, and how many it holds of
-    settings no longer defined (stale: left out)."""
-    have = done_seeds(out)
+@dataclass(frozen=True)
+class Recorded:
+    results: list[dict[str, Any]]   # per setting and seed, the one flown at the code of now, else the last
+    undefined: int                  # results of settings no longer defined (left out)
+    at_code: int                    # of `results`, those flown at the code of now
+    code: str                       # the code of now (tools.code_digest)
+
+    def freshness(self) -> str:
+        """One line for the tables: how many of their flights the code of now flew."""
+        n = len(self.results)
+        if self.at_code == n:
+            return f"All {n} flights flown at the code of now (tools.code_digest {self.code})."
+        old = sorted({(r.get("commit") or "?")[:7] for r in self.results if r.get("code") != self.code})
+        return (f"**{n - self.at_code} of {n} flights were flown at older code** (commits {', '.join(old)}; "
+                f"tools.code_digest now {self.code}): `tools.experiments` flies them again.")
+
+
+def recorded(exp: Experiment, out: Path) -> Recorded:
+    """The results the file holds for the experiment's settings, preferring those flown at the
+    code of now."""
+    code = code_digest()
+    have, now = done_seeds(out), done_seeds(out, code)
     keys = {s.key for s in exp.settings}
-    stale = sum(len(v) for k, v in have.items() if k not in keys)
-    return [r for s in exp.settings for r in have.get(s.key, {}).values()], stale
+    undefined = sum(len(v) for k, v in have.items() if k not in keys)
+    results = [now.get(s.key, {}).get(seed, r) for s in exp.settings for seed, r in have.get(s.key, {}).items()]
+    return Recorded(results, undefined, sum(r.get("code") == code for r in results), code)
 
 
 # --- the command line ----------------------------------------------------------------------------
@@ -392,9 +417,10 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps({"key": s.key, "world": s.world, "variant": s.variant, "overrides": dict(s.overrides)}))
         return 0
     if a.markdown or a.plot:
-        results, stale = recorded(exp, path)
-        if stale:
-            print(f"tools.experiments: {path}: {stale} results of settings no longer defined left out",
+        rec = recorded(exp, path)
+        results = rec.results
+        if rec.undefined:
+            print(f"tools.experiments: {path}: {rec.undefined} results of settings no longer defined left out",
                   file=sys.stderr)
     else:
         results = run(exp, a.seeds or exp.seeds, path, a.workers, a.scheduler, progress=not a.no_progress,
@@ -404,7 +430,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.plot:
         report.plot(exp, rows, a.plot)
     if a.markdown:
-        print(report.markdown(exp, rows))
+        print(report.markdown(exp, rows) + ("\n\n" + rec.freshness() if rec.results else ""))
     elif a.plot:
         print(a.plot)
     elif a.json:
