@@ -47,7 +47,7 @@ from smpc_offboard.contracts.tomlconf import ConfigError, to_data, with_override
 from smpc_offboard.core.control.config import ControllerConfig
 from smpc_offboard.core.tracking.tracker import TrackerConfig
 from tools import experiment_report, fleet_report, fleet_sim, scoring, worlds
-from tools.code_digest import code_digest
+from tools.code_digest import FLIGHT_CODE, code_digest
 from tools.experiment_table import PLANS, FromFile, Generated, Pairs, Plan, Variant
 from tools.fleet_sim import FleetOptions
 from tools.procs import REPO_ROOT
@@ -215,12 +215,13 @@ def run_one(setting: Setting, seed: int) -> dict[str, Any]:
 
 # --- running a sweep ---------------------------------------------------------------------------
 def git_commit() -> str | None:
-    """The code's commit (+dirty with uncommitted changes to tracked files), None without git."""
+    """The code's commit (+dirty with uncommitted changes to the flight code's tracked files:
+    not the results a sweep appends to), None without git."""
     try:
         head = subprocess.run(["git", "-C", str(REPO_ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
                               check=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(REPO_ROOT), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, check=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(REPO_ROOT), "status", "--porcelain", "--untracked-files=no", "--",
+                                *FLIGHT_CODE], capture_output=True, text=True, check=True, timeout=10).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return None
     return head + ("+dirty" if dirty else "")
