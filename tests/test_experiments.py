@@ -6,6 +6,7 @@ CI's smoke of the random worlds with its report by cause, cusps and ledger."""
 from __future__ import annotations
 
 import json
+import math
 import re
 from dataclasses import replace
 from pathlib import Path
@@ -249,3 +250,21 @@ def test_a_flight_that_passed_the_goal_without_finishing_did_not_reach_it() -> N
     f = figures(rs)
     assert f["goal_rate"] == pytest.approx(1 / 3, abs=1e-3) and f["time_to_goal_s"] == 30.0
 
+
+
+def test_the_shortest_way_round_a_disk_is_tangent_arc_tangent() -> None:
+    """A 20 m leg at 2 m/s, climbed to 5 m at 1.5 m/s, with a disk of radius 5 (its own 4.5 m and
+    r_safe 0.5) in the middle: two tangents of sqrt(100 - 25) and an arc of 5 (pi - 2 acos 0.5);
+    24 sides stand for the circle (within 1 %). Without the disk, the nominal time."""
+    from smpc_offboard.contracts.scenario import MissionSpec, ObstacleSpec, Scenario, ScenarioInfo, VehicleSpec
+
+    mission = MissionSpec(kind="waypoints", waypoints_enu_m=((0.0, 0.0, 5.0), (20.0, 0.0, 5.0)), speed_m_s=2.0,
+                          takeoff_speed_m_s=1.5)
+    clear = Scenario(scenario=ScenarioInfo(name="leg"), vehicle=VehicleSpec(start_enu_m=(0.0, 0.0, 0.0)),
+                     mission=mission)
+    assert ex.experiment_report.shortest_way_s(clear, 0.5) == pytest.approx(worlds.nominal_time_s(clear))
+    blocked = replace(clear, obstacles=(ObstacleSpec(id="o", center_enu_m=(10.0, 0.0), radius_m=4.5,
+                                                     motion="static"),))
+    way = 2.0 * math.sqrt(75.0) + 5.0 * (math.pi - 2.0 * math.acos(0.5))
+    got = ex.experiment_report.shortest_way_s(blocked, 0.5)
+    assert got == pytest.approx(5.0 / 1.5 + way / 2.0, rel=0.01) and got > 5.0 / 1.5 + way / 2.0

@@ -20,6 +20,7 @@ import numpy as np
 from tools import stats
 
 if TYPE_CHECKING:
+    from smpc_offboard.contracts.scenario import Scenario
     from tools.experiments import Experiment, Setting
 
 MOTIONS = ("gaussian", "random_walk", "constant_velocity", "static")
@@ -76,16 +77,48 @@ def figures(rs: list[dict[str, Any]]) -> dict[str, Any]:
             "sim_speed_x": _r(np.mean([r["sim_speed_x"] for r in rs]), 2)}
 
 
-def time_ratio(rs: list[dict[str, Any]], settings: list[Setting]) -> dict[str, Any]:
-    """Time to goal over the mission's nominal time (tools.worlds.nominal_time_s: the climb,
-    then the path at the mission's speed), over the flights that reached their goal."""
+def shortest_way_s(sc: Scenario, r_safe_m: float) -> float:
+    """What the mission needs at least, as a time: the climb at the take-off speed, then the
+    shortest way at the mission's speed through its waypoints (one inside an obstacle moved to
+    the nearest free point) round every obstacle where it starts, each a disk of its radius
+    plus r_safe (tools.worlds.nominal_time_s with the obstacles in the way; it, where there is
+    no way through)."""
+    from smpc_offboard.core.control.guide import GuideObstacle, free_point, shortest_leg
     from tools.worlds import nominal_time_s
 
-    nominal = {s.key: nominal_time_s(s.scenario) for s in settings if s.scenario.mission.kind in ("line", "waypoints")}
+    disks = [GuideObstacle(o.id, np.asarray(o.center_enu_m, float), o.radius_m + r_safe_m)
+             for o in sc.obstacles]
+    pts = np.asarray(sc.mission.waypoints_enu_m, float)
+    way, a = 0.0, pts[0, :2]
+    for wp in pts[1:]:
+        b = free_point(wp[:2], disks)[0]
+        leg = shortest_leg(a, b, disks, 24)
+        if leg is None:
+            return nominal_time_s(sc)
+        way += float(np.sum(np.hypot(*np.diff(leg, axis=0).T)))
+        a = b
+    return (pts[0, 2] - sc.vehicle.start_enu_m[2]) / sc.mission.takeoff_speed_m_s + way / sc.mission.speed_m_s
+
+
+def time_ratio(rs: list[dict[str, Any]], settings: list[Setting]) -> dict[str, Any]:
+    """Time to goal over the mission's nominal time (tools.worlds.nominal_time_s: the climb,
+    then the path at the mission's speed), and over its shortest way round the obstacles
+    (shortest_way_s), over the flights that reached their goal; and how much longer the
+    shortest way is than the nominal path (the world's share of the time)."""
+    from tools.worlds import nominal_time_s
+
+    paths = [s for s in settings if s.scenario.mission.kind in ("line", "waypoints")]
+    nominal = {s.key: nominal_time_s(s.scenario) for s in paths}
     ratios = [r["goal_time_s"] / nominal[r["key"]] for r in rs if finished(r) and r["key"] in nominal]
     if not ratios:
         return {}
-    return {"time_ratio_median": _r(np.median(ratios), 3), "time_ratio_p90": _r(np.quantile(ratios, 0.9), 3)}
+    out = {"time_ratio_median": _r(np.median(ratios), 3), "time_ratio_p90": _r(np.quantile(ratios, 0.9), 3)}
+    if any(s.scenario.mission.kind == "waypoints" for s in paths):
+        way = {s.key: shortest_way_s(s.scenario, s.controller.obstacles.r_safe_m) for s in paths}
+        free = [r["goal_time_s"] / way[r["key"]] for r in rs if finished(r) and r["key"] in way]
+        out.update({"time_way_median": _r(np.median(free), 3), "time_way_p90": _r(np.quantile(free, 0.9), 3),
+                    "way_nominal_median": _r(np.median([way[k] / nominal[k] for k in way]), 3)})
+    return out
 
 
 def validity(rs: list[dict[str, Any]]) -> dict[str, Any]:
@@ -209,6 +242,10 @@ def main_table(exp: Experiment, rows: list[dict[str, Any]]) -> str:
               if "depth_max_m" in r else "-", "depth_max_m"),
              ("time / nominal (median / p90)", lambda r: f"{r['time_ratio_median']:.2f} / {r['time_ratio_p90']:.2f}"
               if "time_ratio_median" in r else "-", "time_ratio_median"),
+             ("time / shortest way (median / p90)", lambda r: f"{r['time_way_median']:.2f} / {r['time_way_p90']:.2f}"
+              if "time_way_median" in r else "-", "time_way_median"),
+             ("shortest way / nominal (median)", lambda r: f"{r['way_nominal_median']:.2f}"
+              if "way_nominal_median" in r else "-", "way_nominal_median"),
              ("ledger/flight", lambda r: f"{r['risk_spent_mean']:.3g}" if "risk_spent_mean" in r else "-",
               "risk_spent_mean"),
              ("paper", lambda r: r.get("paper", ""), "paper")]

@@ -12,8 +12,9 @@ reach it (so that the route crosses behind it). Each leg is a shortest path in t
 graph of the inflated disks (their circumscribed polygons' vertices; scipy's Dijkstra). A corner inside an
 obstacle is moved to the nearest free point on the route's side (the mission's waypoints
 still say where the vehicle goes), or passed by where the route would have to turn back
-from it (not where the mission itself turns back: a loop's legs are flown); a route with no way through is `blocked`; a goal inside an obstacle is `covered`
-and waited for at the nearest free point. The reference then follows the guide at the
+from it (not where the mission itself turns back: a loop's legs are flown); a route with no
+way through is `blocked`; a goal inside an obstacle is `covered` and waited for at the
+nearest free point. The reference then follows the guide at the
 mission's speed (reference.py); the MPC keeps its rows and its risk budget as before. Pure:
 what it plans from is passed in.
 """
