@@ -57,8 +57,10 @@ def test_results_of_a_clean_commit_are_stamped_with_its_digest(tmp_path: Path) -
     f = tmp_path / "r.jsonl"
     rows = [{"key": "a", "seed": 1, "commit": head}, {"key": "a", "seed": 2, "commit": head + "+dirty"},
             {"key": "a", "seed": 3, "commit": head, "code": "ffffffffffffffff"}]
-    f.write_text("\n".join(json.dumps(r) for r in rows) + "\n" + '{"torn": \n')
+    f.write_text("\n".join(json.dumps(r) for r in rows) + "\n" + '{"torn": \n[1, 2]\n')
     assert stamp(f) == (1, 1)
     lines = f.read_text().splitlines()
     back = [json.loads(x) for x in lines[:3]]
-    assert [r.get("code") for r in back] == [at_head, None, "ffffffffffffffff"] and lines[3] == '{"torn": '
+    assert [r.get("code") for r in back] == [at_head, None, "ffffffffffffffff"]
+    assert lines[3:] == ['{"torn": ', "[1, 2]"]                      # kept as they were
+    assert len(commit_digest("f9cc6e0~1")) == 16                      # a commit from before tools/fleet_sim.py

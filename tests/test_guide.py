@@ -206,6 +206,23 @@ def test_a_corner_whose_free_point_is_a_dead_end_is_passed_by() -> None:
     np.testing.assert_allclose(pts[-1], [10.0, 20.0], atol=1e-9)
 
 
+def test_a_corner_passed_by_stays_passed_by_when_planned_again_on_the_way() -> None:
+    """The dead-end corner again, planned afresh from where the guide has taken the vehicle a
+    second later: the mission's own corner (from its waypoint before, not from the vehicle)
+    still does not turn back, so the corner is still passed by, not flown to and back."""
+    spec = MissionSpec(kind="waypoints", waypoints_enu_m=((0.0, 0.0, 10.0), (10.0, 0.0, 10.0), (10.0, 20.0, 10.0)),
+                       speed_m_s=3.0)
+    mission = Mission(spec, (0.0, 0.0, 10.0))
+    walls = (_disk("a", 10.0, 2.0, 4.0), _disk("b", 14.0, 8.0, 4.0))
+    g0 = plan(GuideConfig(), mission, GuideRequest(0.0, np.array([0.0, 0.0, 10.0]), 0.0, walls))
+    p = g0.path.sample(np.array([1.0])).pos_enu_m[0]
+    progress = g0.mission_progress(1.0)
+    assert progress is not None and np.hypot(*(p[:2] - [0.0, 0.0])) > 2.5      # on its way, off the mission
+    g1 = plan(GuideConfig(), mission, GuideRequest(1.0, p, progress, walls))
+    assert g1.moved == ("waypoint 1 inside a: passed by",)
+    assert g1.path.duration_s < g0.path.duration_s - 0.9                    # the rest of the same way
+
+
 def test_the_schedule_says_a_blocked_way_once_and_holds_after_its_time() -> None:
     from smpc_offboard.app.guiding import GuideSchedule
     from smpc_offboard.core.control.results import Diagnostics

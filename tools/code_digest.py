@@ -3,7 +3,8 @@
 A result is keyed by its complete configuration (tools.experiments.Setting.key) and by this:
 a hash of the abstract syntax trees of every Python file of the package, the mock and the
 tools that fly a flight and score it (FLIGHT_CODE), with their docstrings dropped, so that a
-comment or a docstring edited does not count and any change to what runs does. A result
+comment or a docstring edited does not count and any change to what runs does (the trees are
+Python's own, ast.dump's: another interpreter version may give another digest). A result
 flown at other code is stale: a sweep flies it again, and the tables say how many of theirs
 were flown at the code of now.
 
@@ -20,6 +21,7 @@ from __future__ import annotations
 import ast
 import hashlib
 import json
+import os
 import subprocess
 import sys
 import tarfile
@@ -29,8 +31,9 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parents[1]
 # what a flight runs (the package, the mock, the simulators and the world generator) and what
 # scores it; the experiment's own bookkeeping is not among them (its settings are in the key)
-FLIGHT_CODE = ("smpc_offboard", "mock_vehicle", "tools/sim.py", "tools/fleet_sim.py", "tools/worlds.py",
-               "tools/scoring.py")
+# (tools/__init__.py pins the numeric environment; tools.scoring also makes each row's figures)
+FLIGHT_CODE = ("smpc_offboard", "mock_vehicle", "tools/__init__.py", "tools/sim.py", "tools/fleet_sim.py",
+               "tools/worlds.py", "tools/scoring.py")
 
 
 def flight_files(root: Path = REPO_ROOT) -> list[Path]:
@@ -62,10 +65,13 @@ def code_digest(root: Path = REPO_ROOT) -> str:
 
 
 def commit_digest(commit: str, repo: Path = REPO_ROOT) -> str:
-    """The digest of a commit's tree (its flight code, exported by git archive)."""
+    """The digest of a commit's tree (its flight code, exported by git archive; of the paths
+    it has: an old commit may lack one)."""
+    have = subprocess.run(["git", "-C", str(repo), "ls-tree", "--name-only", commit, "--", *FLIGHT_CODE],
+                          check=True, capture_output=True, text=True, timeout=60).stdout.split()
     with tempfile.TemporaryDirectory() as tmp:
         tar = Path(tmp) / "tree.tar"
-        subprocess.run(["git", "-C", str(repo), "archive", "--format=tar", "-o", str(tar), commit, *FLIGHT_CODE],
+        subprocess.run(["git", "-C", str(repo), "archive", "--format=tar", "-o", str(tar), commit, *have],
                        check=True, capture_output=True, timeout=60)
         with tarfile.open(tar) as tf:
             tf.extractall(Path(tmp) / "tree", filter="data")
@@ -73,7 +79,8 @@ def commit_digest(commit: str, repo: Path = REPO_ROOT) -> str:
 
 
 def stamp(path: Path, repo: Path = REPO_ROOT) -> tuple[int, int]:
-    """Give each result of a JSONL file without a digest its clean commit's; (stamped, left)."""
+    """Give each result of a JSONL file without a digest its clean commit's; (stamped, left).
+    The file is replaced whole: not while a sweep appends to it."""
     lines = path.read_text().splitlines()
     digests: dict[str, str] = {}
     out, stamped, left = [], 0, 0
@@ -83,8 +90,11 @@ def stamp(path: Path, repo: Path = REPO_ROOT) -> tuple[int, int]:
         except ValueError:
             out.append(line)
             continue
+        if not isinstance(r, dict):
+            out.append(line)
+            continue
         commit = r.get("commit") or ""
-        if isinstance(r, dict) and "code" not in r and "key" in r:
+        if "code" not in r and "key" in r:
             if len(commit) == 40 and all(c in "0123456789abcdef" for c in commit):
                 if commit not in digests:
                     digests[commit] = commit_digest(commit, repo)
@@ -93,7 +103,9 @@ def stamp(path: Path, repo: Path = REPO_ROOT) -> tuple[int, int]:
             else:
                 left += 1
         out.append(line)
-    path.write_text("\n".join(out) + "\n")
+    tmp = path.with_name(path.name + ".stamping")
+    tmp.write_text("\n".join(out) + "\n")
+    os.replace(tmp, path)
     return stamped, left
 
 

@@ -10,6 +10,7 @@ flights' collision steps.
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Callable
 from pathlib import Path
@@ -90,12 +91,12 @@ def shortest_way_s(sc: Scenario, r_safe_m: float) -> float:
              for o in sc.obstacles]
     pts = np.asarray(sc.mission.waypoints_enu_m, float)
     way, a = 0.0, pts[0, :2]
-    for wp in pts[1:]:
+    for z0, wp in zip(pts[:-1, 2], pts[1:]):
         b = free_point(wp[:2], disks)[0]
         leg = shortest_leg(a, b, disks, 24)
         if leg is None:
             return nominal_time_s(sc)
-        way += float(np.sum(np.hypot(*np.diff(leg, axis=0).T)))
+        way += math.hypot(float(np.sum(np.hypot(*np.diff(leg, axis=0).T))), float(wp[2] - z0))  # a climb, too
         a = b
     return (pts[0, 2] - sc.vehicle.start_enu_m[2]) / sc.mission.takeoff_speed_m_s + way / sc.mission.speed_m_s
 

@@ -166,29 +166,6 @@ def fly_setting(setting: Setting, seed: int) -> FlightRecord:
     return fly(setting.scenario, setting.controller, replace(setting.sim, seed=seed), setting.tracker)
 
 
-def flight_figures(fl: FlightRecord, setting: Setting, summary: dict[str, Any]) -> dict[str, Any]:
-    """What the report needs of a flight beyond its summary: its collision steps by cause, the
-    path's cusps, how it ended and whether the goal was clear then (tools.scoring)."""
-    sc = setting.scenario
-    if sc.mission.kind not in ("line", "waypoints"):
-        return {}
-    st = scoring.sample_steps(fl.t, fl.pos_enu_m, fl.armed, fl.obstacles, vel_enu_m_s=fl.vel_enu_m_s)
-    if st is None:
-        return {}
-    places = scoring.MissionPlaces.of(sc.mission, sc.vehicle.start_enu_m)
-    kinds: dict[str, tuple[str, float]] = {o.id: (o.motion, o.radius_m) for o in sc.obstacles}
-    causes = scoring.collision_causes(st, places, kinds)
-    goal = places.waypoints_enu_m[-1]
-    reason = summary.get("exit_reason") or ("goal" if summary["goal_reached"] else "time limit")
-    return {"causes": [c.as_dict() for c in causes],
-            "depth_max_m": round(max((c.max_depth_m for c in causes), default=0.0), 3),
-            "cusps": scoring.cross_track_cusps(st, places, sc.mission.goal_tolerance_m).as_dict(),
-            "end": {"reason": reason, "exit_code": summary.get("exit_code"),
-                    "goal_distance_m": round(float(((st.pos_enu_m[-1] - goal) ** 2).sum() ** 0.5), 3),
-                    "place": places.places(st.pos_enu_m)[-1]},
-            "goal_clear_at_end": scoring.goal_clear(st, goal[:2], setting.controller.obstacles.r_safe_m)}
-
-
 def fleet_figures(setting: Setting, seed: int) -> dict[str, Any]:
     """One seeded flight of a fleet setting (tools.fleet_sim): its summary, each vehicle's
     goal, time, collisions and clearance."""
@@ -210,7 +187,8 @@ def run_one(setting: Setting, seed: int) -> dict[str, Any]:
         return {**head, **fleet_figures(setting, seed)}
     fl = fly_setting(setting, seed)
     s = {k: (v.item() if hasattr(v, "item") else v) for k, v in fl.summary().items()}
-    return {**head, "wall_s": round(fl.wall_s, 3), **s, **flight_figures(fl, setting, s)}
+    figures = scoring.flight_figures(fl, setting.scenario, setting.controller.obstacles.r_safe_m, s)
+    return {**head, "wall_s": round(fl.wall_s, 3), **s, **figures}
 
 
 # --- running a sweep ---------------------------------------------------------------------------

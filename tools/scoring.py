@@ -10,9 +10,13 @@ from __future__ import annotations
 import csv
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from smpc_offboard.contracts.scenario import Scenario
+    from tools.sim import FlightRecord
 
 
 @dataclass
@@ -389,3 +393,26 @@ def goal_clear(steps: Steps, goal_xy: np.ndarray, margin_m: float = 0.5) -> bool
         if len(c) and np.all(np.isfinite(c[-1])) and np.linalg.norm(c[-1] - goal_xy) < steps.radius_m[oid] + margin_m:
             return False
     return True
+
+
+def flight_figures(fl: FlightRecord, sc: Scenario, r_safe_m: float, summary: dict[str, Any]) -> dict[str, Any]:
+    """What a result row records of a simulated flight beyond its summary: its collision steps
+    by cause, the path's cusps, how it ended and whether the goal was clear then (a waypoint
+    or line mission; {} for another)."""
+    if sc.mission.kind not in ("line", "waypoints"):
+        return {}
+    st = sample_steps(fl.t, fl.pos_enu_m, fl.armed, fl.obstacles, vel_enu_m_s=fl.vel_enu_m_s)
+    if st is None:
+        return {}
+    places = MissionPlaces.of(sc.mission, sc.vehicle.start_enu_m)
+    kinds: dict[str, tuple[str, float]] = {o.id: (o.motion, o.radius_m) for o in sc.obstacles}
+    causes = collision_causes(st, places, kinds)
+    goal = places.waypoints_enu_m[-1]
+    reason = summary.get("exit_reason") or ("goal" if summary["goal_reached"] else "time limit")
+    return {"causes": [c.as_dict() for c in causes],
+            "depth_max_m": round(max((c.max_depth_m for c in causes), default=0.0), 3),
+            "cusps": cross_track_cusps(st, places, sc.mission.goal_tolerance_m).as_dict(),
+            "end": {"reason": reason, "exit_code": summary.get("exit_code"),
+                    "goal_distance_m": round(float(((st.pos_enu_m[-1] - goal) ** 2).sum() ** 0.5), 3),
+                    "place": places.places(st.pos_enu_m)[-1]},
+            "goal_clear_at_end": goal_clear(st, goal[:2], r_safe_m)}

@@ -261,13 +261,17 @@ def _segment_distance(c: F64, a: F64, b: F64) -> float:
     return float(np.hypot(*(c - (a + t * d))))
 
 
-def _route(mission: Mission, after_s: float, end_s: float) -> tuple[F64, F64]:
+def _route(mission: Mission, after_s: float, end_s: float) -> tuple[F64, F64, F64]:
     """The mission's waypoints (3-D) after after_s and before end_s, then its point at end_s;
-    and their times on the mission."""
-    later = (mission.waypoint_times_s > after_s + 1e-6) & (mission.waypoint_times_s < end_s - 1e-6)
+    their times on the mission; and the mission's own point before the first of them (its
+    waypoint before, or where it starts)."""
+    times = mission.waypoint_times_s
+    later = (times > after_s + 1e-6) & (times < end_s - 1e-6)
     end = mission.sample(np.array([end_s])).pos_enu_m[0]
-    return (np.vstack([mission.waypoints_enu_m[later].reshape(-1, 3), end]),
-            np.concatenate([mission.waypoint_times_s[later], [end_s]]))
+    earlier = times <= after_s + 1e-6
+    before = mission.waypoints_enu_m[earlier][-1] if earlier.any() else mission.sample(np.zeros(1)).pos_enu_m[0]
+    return (np.vstack([mission.waypoints_enu_m[later].reshape(-1, 3), end]), np.concatenate([times[later], [end_s]]),
+            before)
 
 
 @dataclass(frozen=True)
@@ -284,11 +288,12 @@ class _Route:
         return float(np.sum(np.hypot(*np.diff(self.points[:, :2], axis=0).T)))
 
 
-def _route_from(cfg: GuideConfig, start: F64, route: F64, times: F64, obstacles: Sequence[GuideObstacle],
-                ends_at_goal: bool, start_s: float) -> _Route:
+def _route_from(cfg: GuideConfig, start: F64, route: F64, times: F64, before: F64,
+                obstacles: Sequence[GuideObstacle], ends_at_goal: bool, start_s: float) -> _Route:
     """The shortest way from start through each waypoint of the route; one inside an obstacle
-    is moved to the nearest free point, or passed by where the route would turn back there;
-    the last, if inside, moved (a covered goal is waited for there). Marked with the mission's
+    is moved to the nearest free point, or passed by where the route would turn back there and
+    the mission (from `before`, its point before the route's first) would not; the last, if
+    inside, moved (a covered goal is waited for there). Marked with the mission's
     progress at each waypoint reached or passed by (where the route comes nearest it)."""
     corners, z_at, moved = [start[:2]], [float(start[2])], []
     marks, passing = [(0.0, start_s)], []
@@ -298,9 +303,9 @@ def _route_from(cfg: GuideConfig, start: F64, route: F64, times: F64, obstacles:
         b, hit = free_point(wp[:2], obstacles, (a, route[min(k + 1, len(route) - 1)]))
         if hit:
             detour = True
-            nxt = free_point(route[k + 1][:2], obstacles)[0] if not last else b
-            if not last and _doubles_back(a, b, nxt, obstacles, cfg) \
-                    and not _turns_back(wp[:2] - a, route[k + 1][:2] - wp[:2]):
+            prev = (before if k == 0 else route[k - 1])[:2]
+            if not last and not _turns_back(wp[:2] - prev, route[k + 1][:2] - wp[:2]) \
+                    and _doubles_back(a, b, free_point(route[k + 1][:2], obstacles)[0], obstacles, cfg):
                 # a corner inside an obstacle whose nearest free point the route would have to come
                 # back from: passed by, on the way round that obstacle to the next; the mission's own
                 # sharp corner is not (it would skip the legs of a loop back toward the start)
